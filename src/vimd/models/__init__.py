@@ -1,0 +1,1 @@
+"""Depth backbones, the VIMD refiner, the SML and GA baselines, and losses."""

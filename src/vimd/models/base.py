@@ -1,0 +1,48 @@
+"""What every depth-completion model (``vimd``, ``sml``, ``ga``) takes and returns.
+
+All models share one forward signature so the LightningModule, evaluation, inference and export
+treat them alike::
+
+    prediction = model(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=None)
+
+with, at the native resolution ``(H, W)`` of the batch:
+
+* ``image``      ``(B, 3, H, W)`` target RGB in [0, 1]
+* ``ga_inv``     ``(B, 1, H, W)`` globally aligned inverse depth (1/m)
+* ``scaffold``   ``(B, 1, H, W)`` scale-map scaffold, min-max normalised to [0, 1]
+* ``K``          ``(B, 3, 3)``    intrinsics at ``(H, W)``
+* ``ref_images`` ``(B, R, 3, H, W)`` reference images
+* ``T_ref_tgt``  ``(B, R, 4, 4)`` target-to-reference poses
+* ``iters``      refinement iterations at test time (``None``: the model's configured number)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class DepthPrediction:
+    """Predictions of one forward pass, first (initial) to last (final).
+
+    ``inv_depth[i]`` and ``log_var[i]`` are ``(B, 1, H, W)`` at the native resolution;
+    ``*_lowres`` the same at the model's working resolution (for low-resolution supervision).
+    ``log_var`` is ``None`` for models without an uncertainty head.
+    """
+
+    inv_depth: list[torch.Tensor]
+    inv_depth_lowres: list[torch.Tensor] = field(default_factory=list)
+    log_var: list[torch.Tensor] | None = None
+    log_var_lowres: list[torch.Tensor] | None = None
+
+    @property
+    def final_inv_depth(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` the last prediction."""
+        return self.inv_depth[-1]
+
+    @property
+    def final_log_var(self) -> torch.Tensor | None:
+        """``(B, 1, H, W)`` the last log-variance, if the model has an uncertainty head."""
+        return None if self.log_var is None else self.log_var[-1]
