@@ -1,0 +1,30 @@
+# Checkpoints (best by the validation metric + last, for `ckpt_path=last`), learning rate,
+# progress bar and the image panels of the dashboard.
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  # "/" in metric names would create folders, so the file name carries epoch and step only.
+  filename: "epoch_{epoch:03d}-step_{step:06d}"
+  auto_insert_metric_name: false
+  monitor: val/model/imae
+  mode: min
+  save_top_k: 1
+  save_last: true
+  save_on_train_epoch_end: false
+  verbose: false
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step
+rich_progress_bar:
+  _target_: lightning.pytorch.callbacks.RichProgressBar
+  leave: false
+image_logger:
+  _target_: vimd.callbacks.DepthImageLogger
+  # Training panels every N optimizer steps (0: never) and the first validation batch(es).
+  every_n_steps: 50
+  val_batches: 1
+  max_images: 4
+  # Shared depth range of all depth panels (m) and of the error map (+-m).
+  depth_range: [0.2, 5.0]
+  error_range: 0.5
+  cmap: turbo

@@ -1,0 +1,1 @@
+# No callbacks (evaluation): no checkpoints are written.

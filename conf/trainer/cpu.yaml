@@ -1,0 +1,6 @@
+# Force the CPU (laptops, CI).
+defaults:
+  - default
+
+accelerator: cpu
+devices: 1

@@ -1,0 +1,26 @@
+# Lightning Trainer for `python train.py` (the `make demo` default: a short CPU run).
+# Every key is a Trainer argument; override any of them: `trainer.max_epochs=25`.
+_target_: lightning.pytorch.trainer.Trainer
+
+default_root_dir: ${paths.output_dir}
+accelerator: auto
+devices: 1
+num_nodes: 1
+precision: 32-true
+min_epochs: 1
+max_epochs: 3
+# null: all batches; an int or fraction limits each epoch (tests use 1-2 batches).
+limit_train_batches: null
+limit_val_batches: null
+limit_test_batches: null
+val_check_interval: null
+check_val_every_n_epoch: 1
+num_sanity_val_steps: 2
+log_every_n_steps: 5
+gradient_clip_val: null
+accumulate_grad_batches: 1
+# true: bitwise-reproducible kernels (slower); `ckpt_path=last` resume tests rely on it.
+deterministic: false
+benchmark: false
+fast_dev_run: false
+enable_model_summary: true

@@ -1,0 +1,7 @@
+# One GPU. Mixed precision is an option: `trainer.precision=16-mixed`.
+defaults:
+  - default
+
+accelerator: gpu
+devices: 1
+benchmark: true

@@ -1,0 +1,499 @@
+"""`vimd-report <sweep dir>`: aggregate the runs of a sweep into the paper's table layouts.
+
+A run is any folder below the sweep dir holding a ``metrics.json`` (written by ``train.py`` /
+``eval.py``) next to Hydra's ``.hydra/`` folder (``overrides.yaml``, ``config.yaml``,
+``hydra.yaml``). ``metrics.json`` maps ``method -> reduction % -> metric -> value``.
+
+Two layouts:
+
+* **ablation** (the paper's Tab. IV): one row per ablation (the ``ablation=`` choice), the
+  model's metrics at 0 % reduction averaged over seeds, and the switches Full-res / GRU /
+  Uncert. as ✓/✗ read from each run's resolved config.
+* **reduction** (Tab. II): one row per sparse-point reduction level, and for each metric one
+  column per method (GA, SML, Ours), averaged over the runs that report it.
+
+Each layout is written as Markdown and CSV, with a bar chart PNG, into ``--out`` (default:
+``<sweep dir>/report``), and the Markdown is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+METRICS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
+TABLE_METRICS: tuple[str, ...] = ("rmse", "mae", "irmse", "imae")
+METRIC_LABELS = {
+    "mae": "MAE",
+    "rmse": "RMSE",
+    "absrel": "AbsRel",
+    "imae": "iMAE",
+    "irmse": "iRMSE",
+    "iabsrel": "iAbsRel",
+}
+METHOD_LABELS = {"ga": "GA", "sml": "SML", "vimd": "Ours"}
+# Where each ablation switch of Tab. IV lives in a run's resolved config: the first path that
+# exists wins. `--switch NAME=dotted.path` adds or replaces one.
+DEFAULT_SWITCHES: dict[str, tuple[str, ...]] = {
+    "Full-res": (
+        "ablation.full_res",
+        "model.loss.full_res",
+        "model.full_res_supervision",
+        "model.net.full_res",
+    ),
+    "GRU": ("ablation.gru", "model.net.use_gru", "model.net.gru", "model.use_gru"),
+    "Uncert.": (
+        "ablation.uncertainty",
+        "model.net.uncertainty",
+        "model.net.predict_uncertainty",
+        "model.uncertainty",
+    ),
+}
+LOSS_PATHS: tuple[str, ...] = ("ablation.loss", "model.loss.kind", "model.loss.name", "model.loss")
+CHECK, CROSS, UNKNOWN = "✓", "✗", "?"
+
+
+@dataclass
+class Run:
+    """One finished job of a sweep."""
+
+    path: Path
+    metrics: dict[str, dict[str, dict[str, float]]]
+    overrides: list[str] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+    choices: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ablation(self) -> str:
+        """The ``ablation=`` choice (from overrides, else Hydra's recorded choices)."""
+        ov = self.override_dict()
+        return str(ov.get("ablation", self.choices.get("ablation", "default")))
+
+    @property
+    def seed(self) -> Any:
+        return self.override_dict().get("seed", self.config.get("seed"))
+
+    def override_dict(self) -> dict[str, str]:
+        out = {}
+        for o in self.overrides:
+            if "=" in o:
+                k, v = o.split("=", 1)
+                out[k.lstrip("+~")] = v
+        return out
+
+    @property
+    def model_methods(self) -> list[str]:
+        """Methods of this run other than the GA baseline every run reports."""
+        return [m for m in self.metrics if m != "ga"]
+
+
+def _load_yaml(path: Path) -> Any:
+    try:
+        with path.open() as f:
+            return yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise ValueError(f"cannot parse YAML file {path}: {e}") from e
+
+
+def load_metrics(path: Path) -> dict[str, dict[str, dict[str, float]]]:
+    """Read and validate a ``metrics.json``: ``{method: {reduction: {metric: value}}}``."""
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from e
+    if not isinstance(data, dict) or not data:
+        raise ValueError(f"{path}: expected a non-empty object of methods, got {type(data)}")
+    for method, per_red in data.items():
+        if not isinstance(per_red, dict):
+            raise ValueError(f"{path}: method {method!r} must map reductions to metrics")
+        for red, m in per_red.items():
+            if not isinstance(m, dict):
+                raise ValueError(f"{path}: {method!r}/{red!r} must be an object of metrics")
+            missing = [k for k in TABLE_METRICS if k not in m]
+            if missing:
+                raise ValueError(f"{path}: {method!r}/{red!r} lacks metrics {missing}")
+    return data
+
+
+def find_runs(sweep_dir: str | Path) -> list[Run]:
+    """Every run below ``sweep_dir`` (sorted by path), with its Hydra metadata when present."""
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"sweep dir {root} does not exist or is not a directory")
+    runs = []
+    for mpath in sorted(root.rglob("metrics.json")):
+        if any(part.startswith(".") or part in ("wandb", "report") for part in mpath.parts):
+            continue
+        run_dir = mpath.parent
+        hydra_dir = run_dir / ".hydra"
+        overrides = (
+            _load_yaml(hydra_dir / "overrides.yaml") or []
+            if (hydra_dir / "overrides.yaml").is_file()
+            else []
+        )
+        config = (
+            _load_yaml(hydra_dir / "config.yaml") or {}
+            if (hydra_dir / "config.yaml").is_file()
+            else {}
+        )
+        choices: dict[str, str] = {}
+        if (hydra_dir / "hydra.yaml").is_file():
+            hy = _load_yaml(hydra_dir / "hydra.yaml") or {}
+            choices = dict(((hy.get("hydra") or {}).get("runtime") or {}).get("choices") or {})
+        runs.append(
+            Run(
+                path=run_dir,
+                metrics=load_metrics(mpath),
+                overrides=[str(o) for o in overrides],
+                config=config,
+                choices={k: str(v) for k, v in choices.items()},
+            )
+        )
+    if not runs:
+        raise FileNotFoundError(
+            f"no metrics.json below {root}: is it a sweep dir of finished runs?"
+        )
+    return runs
+
+
+def select(config: dict[str, Any], dotted: str) -> tuple[bool, Any]:
+    """``(found, value)`` of a dotted key in a nested dict."""
+    node: Any = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def _switch_mark(value: Any) -> str:
+    if isinstance(value, bool):
+        return CHECK if value else CROSS
+    if isinstance(value, (int, float)):
+        return CHECK if value else CROSS
+    if isinstance(value, str):
+        low = value.lower()
+        if low in ("true", "yes", "on", "1"):
+            return CHECK
+        if low in ("false", "no", "off", "0", "none", "null", ""):
+            return CROSS
+    return UNKNOWN
+
+
+def _loss_name(config: dict[str, Any]) -> str:
+    for p in LOSS_PATHS:
+        found, v = select(config, p)
+        if not found or v is None:
+            continue
+        if isinstance(v, dict):
+            target = v.get("_target_")
+            if not target:
+                continue
+            v = str(target).rsplit(".", 1)[-1]
+        return str(v)
+    return ""
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+
+
+def _fmt(mean: float, std: float | None = None, digits: int = 2) -> str:
+    if not math.isfinite(mean):
+        return "–"
+    s = f"{mean:.{digits}f}"
+    if std is not None and std > 0:
+        s += f" ± {std:.{digits}f}"
+    return s
+
+
+def _reduction_key(red: str) -> float:
+    try:
+        return float(red)
+    except ValueError:
+        return float("inf")
+
+
+def method_label(method: str) -> str:
+    """``vimd`` -> ``Ours``; ``vimd[iters=0]`` -> ``Ours (iters=0)``."""
+    base, _, variant = method.partition("[")
+    label = METHOD_LABELS.get(base, base)
+    return f"{label} ({variant.rstrip(']')})" if variant else label
+
+
+@dataclass
+class Table:
+    """A table as header + rows of strings, plus the numbers behind it for plots."""
+
+    header: list[str]
+    rows: list[list[str]]
+    numbers: dict[str, dict[str, float]] = field(default_factory=dict)
+    title: str = ""
+
+    def markdown(self) -> str:
+        lines = [f"### {self.title}", ""] if self.title else []
+        lines.append("| " + " | ".join(self.header) + " |")
+        lines.append("|" + "|".join("---" for _ in self.header) + "|")
+        lines += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return "\n".join(lines) + "\n"
+
+    def write_csv(self, path: Path) -> None:
+        with path.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(self.header)
+            w.writerows([[c.replace("**", "") for c in r] for r in self.rows])
+
+
+def ablation_table(
+    runs: Sequence[Run],
+    reduction: str = "0",
+    metrics: Sequence[str] = TABLE_METRICS,
+    switches: dict[str, tuple[str, ...]] | None = None,
+) -> Table:
+    """Tab. IV: one row per (ablation, method), mean ± std over seeds, with ✓/✗ switches."""
+    switches = DEFAULT_SWITCHES if switches is None else switches
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    for r in runs:
+        for m in r.model_methods:
+            if reduction in r.metrics[m]:
+                groups[(r.ablation, m)].append(r)
+    if not groups:
+        raise ValueError(f"no run reports a model (non-GA) method at reduction {reduction!r}")
+    header = ["Ablation", "Method", "Loss"] + [METRIC_LABELS[k] for k in metrics]
+    header += list(switches) + ["Runs"]
+    rows: list[list[str]] = []
+    numbers: dict[str, dict[str, float]] = {}
+    one_method = len({m for _, m in groups}) == 1
+    for (abl, method), rs in sorted(groups.items()):
+        row = [abl, method_label(method), _loss_name(rs[0].config)]
+        # Bar-chart group name: the ablation, plus the method when a sweep mixes methods.
+        key = abl if one_method else f"{abl} {method_label(method)}"
+        numbers[key] = {}
+        for k in metrics:
+            mean, std = _mean_std([float(r.metrics[method][reduction].get(k, "nan")) for r in rs])
+            row.append(_fmt(mean, std))
+            numbers[key][k] = mean
+        for paths in switches.values():
+            marks = set()
+            for r in rs:
+                mark = UNKNOWN
+                for p in paths:
+                    found, v = select(r.config, p)
+                    if found:
+                        mark = _switch_mark(v)
+                        break
+                marks.add(mark)
+            row.append(marks.pop() if len(marks) == 1 else UNKNOWN)
+        row.append(str(len(rs)))
+        rows.append(row)
+    return Table(header, rows, numbers, title=f"Ablations (reduction {reduction} %)")
+
+
+def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS) -> Table:
+    """Tab. II: one row per reduction %, per metric one column per method; best in bold."""
+    values: dict[tuple[str, str, str], list[float]] = defaultdict(list)
+    methods: list[str] = []
+    reductions: set[str] = set()
+    for r in runs:
+        for m, per_red in r.metrics.items():
+            if m not in methods:
+                methods.append(m)
+            for red, vals in per_red.items():
+                reductions.add(red)
+                for k in metrics:
+                    values[(red, m, k)].append(float(vals.get(k, "nan")))
+    # GA first, then SML, then the rest in order of appearance (the paper's column order).
+    order = {"ga": 0, "sml": 1}
+    seen = {m: i for i, m in enumerate(methods)}
+    methods.sort(key=lambda m: (order.get(m.partition("[")[0], 2), seen[m]))
+    header = ["Reduction %"] + [
+        f"{METRIC_LABELS[k]} {method_label(m)}" for k in metrics for m in methods
+    ]
+    rows, numbers = [], {}
+    for red in sorted(reductions, key=_reduction_key):
+        row = [red]
+        for k in metrics:
+            means = {m: _mean_std(values.get((red, m, k), []))[0] for m in methods}
+            finite = [v for v in means.values() if math.isfinite(v)]
+            best = min(finite) if finite else None
+            for m in methods:
+                cell = _fmt(means[m])
+                if best is not None and len(finite) > 1 and means[m] == best:
+                    cell = f"**{cell}**"
+                row.append(cell)
+                numbers.setdefault(f"{k}/{method_label(m)}", {})[red] = means[m]
+        rows.append(row)
+    return Table(header, rows, numbers, title="Sparse point reduction")
+
+
+def _bar_chart(
+    groups: list[str], series: dict[str, list[float]], path: Path, title: str, ylabel: str
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    n = max(len(series), 1)
+    width = 0.8 / n
+    x = np.arange(len(groups))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(groups) + 2), 3.8), dpi=100)
+    for i, (name, vals) in enumerate(series.items()):
+        ax.bar(x + (i - (n - 1) / 2) * width, np.nan_to_num(vals, nan=0.0), width, label=name)
+    ax.set_xticks(x, groups, rotation=20 if len(groups) > 4 else 0)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    sweep_dir: str | Path,
+    out_dir: str | Path | None = None,
+    tables: Sequence[str] = ("ablation", "reduction"),
+    metrics: Sequence[str] = TABLE_METRICS,
+    switches: dict[str, tuple[str, ...]] | None = None,
+) -> dict[str, Path]:
+    """Aggregate ``sweep_dir`` and write the tables (.md, .csv) and bar charts (.png).
+
+    Returns a map of artefact name -> path (``ablation_md``, ``ablation_csv``, ``ablation_png``,
+    the same for ``reduction``, and ``runs_csv`` listing every run found).
+    """
+    for k in metrics:
+        if k not in METRICS:
+            raise ValueError(f"unknown metric {k!r}; expected one of {METRICS}")
+    runs = find_runs(sweep_dir)
+    out = Path(out_dir) if out_dir is not None else Path(sweep_dir) / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+
+    with (out / "runs.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "ablation", "seed", "method", "reduction", *METRICS, "n_images"])
+        for r in runs:
+            for m, per_red in r.metrics.items():
+                for red, vals in sorted(per_red.items(), key=lambda kv: _reduction_key(kv[0])):
+                    w.writerow(
+                        [str(r.path), r.ablation, r.seed, m, red]
+                        + [vals.get(k, "") for k in METRICS]
+                        + [vals.get("n_images", "")]
+                    )
+    written["runs_csv"] = out / "runs.csv"
+
+    if "ablation" in tables:
+        try:
+            t = ablation_table(runs, metrics=metrics, switches=switches)
+        except ValueError as e:
+            print(f"vimd-report: skipping the ablation table: {e}", file=sys.stderr)
+        else:
+            (out / "table_ablation.md").write_text(t.markdown())
+            t.write_csv(out / "table_ablation.csv")
+            groups = list(t.numbers)
+            series = {METRIC_LABELS[k]: [t.numbers[g][k] for g in groups] for k in metrics}
+            _bar_chart(groups, series, out / "table_ablation.png", "Ablations", "error")
+            written |= {
+                "ablation_md": out / "table_ablation.md",
+                "ablation_csv": out / "table_ablation.csv",
+                "ablation_png": out / "table_ablation.png",
+            }
+    if "reduction" in tables:
+        t = reduction_table(runs, metrics=metrics)
+        (out / "table_reduction.md").write_text(t.markdown())
+        t.write_csv(out / "table_reduction.csv")
+        reds = sorted({red for v in t.numbers.values() for red in v}, key=_reduction_key)
+        # One chart of the first metric (RMSE by default): a bar per method per reduction.
+        k0 = metrics[0]
+        series = {
+            name.split("/", 1)[1]: [vals.get(red, float("nan")) for red in reds]
+            for name, vals in t.numbers.items()
+            if name.startswith(f"{k0}/")
+        }
+        _bar_chart(
+            [f"{r} %" for r in reds],
+            series,
+            out / "table_reduction.png",
+            f"{METRIC_LABELS[k0]} vs sparse point reduction",
+            METRIC_LABELS[k0],
+        )
+        written |= {
+            "reduction_md": out / "table_reduction.md",
+            "reduction_csv": out / "table_reduction.csv",
+            "reduction_png": out / "table_reduction.png",
+        }
+    return written
+
+
+def _parse_switches(items: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    switches = dict(DEFAULT_SWITCHES)
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--switch expects NAME=dotted.config.path, got {item!r}")
+        name, path = item.split("=", 1)
+        switches[name] = tuple(p for p in path.split(",") if p)
+    return switches
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``vimd-report``."""
+    p = argparse.ArgumentParser(
+        prog="vimd-report",
+        description="Aggregate a sweep of vimd runs (each with metrics.json) into the paper's "
+        "table layouts (Tab. IV ablations, Tab. II reductions) as Markdown, CSV and PNG.",
+    )
+    p.add_argument("sweep_dir", type=Path, help="a multirun dir, e.g. logs/train/multiruns/<date>")
+    p.add_argument("--out", type=Path, default=None, help="output dir (default <sweep>/report)")
+    p.add_argument(
+        "--table",
+        choices=["ablation", "reduction", "all"],
+        default="all",
+        help="which layout(s) to write",
+    )
+    p.add_argument(
+        "--metrics",
+        nargs="+",
+        default=list(TABLE_METRICS),
+        help=f"metric columns, from {list(METRICS)}",
+    )
+    p.add_argument(
+        "--switch",
+        action="append",
+        default=[],
+        metavar="NAME=PATH[,PATH]",
+        help="an ablation switch column and the config key(s) it reads, e.g. GRU=model.net.iters",
+    )
+    args = p.parse_args(argv)
+    tables = ("ablation", "reduction") if args.table == "all" else (args.table,)
+    try:
+        written = write_report(
+            args.sweep_dir, args.out, tables, args.metrics, _parse_switches(args.switch)
+        )
+    except (FileNotFoundError, ValueError) as e:
+        print(f"vimd-report: {e}", file=sys.stderr)
+        return 2
+    for key in ("ablation_md", "reduction_md"):
+        if key in written:
+            print(written[key].read_text())
+    print("written:", ", ".join(str(p) for p in written.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
