@@ -28,3 +28,5 @@ image_logger:
   depth_range: [0.2, 5.0]
   error_range: 0.5
   cmap: turbo
+  # PNG copies of the panels (null: only the loggers get them).
+  save_dir: ${paths.output_dir}/images

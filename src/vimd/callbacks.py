@@ -1,0 +1,170 @@
+"""Lightning callbacks of the dashboard: depth image panels every N steps and at validation.
+
+The panels of one sample, left to right: RGB, monocular prior, GA depth, scaffold, predicted
+depth, ground truth, error map and uncertainty, coloured as :mod:`vimd.logging_utils` fixes
+(one colormap and one depth range for all depth tiles). They are logged to every logger that
+can take images (W&B ``log_image``; TensorBoard ``add_image``) and, with ``save_dir``, written
+as PNG files (``val_epoch003.png``) so ``logger=csv``/``none`` runs get pictures too.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.utilities import rank_zero_only
+
+from vimd.logging_utils import depth_panels, inverse_to_depth, stack_rows, tile_row
+from vimd.uncertainty import laplace_scale
+
+
+def panels_from_output(
+    batch: dict[str, Any],
+    out: Any,
+    max_images: int = 4,
+    depth_range: tuple[float, float] = (0.2, 5.0),
+    error_range: float = 0.5,
+    cmap: str = "turbo",
+    log_var_eps: float = 1e-3,
+) -> tuple[np.ndarray, list[str]]:
+    """Render the first ``max_images`` samples of a batch into one ``uint8 (H', W', 3)`` image.
+
+    Args:
+        batch: a collated batch (``image (B,3,H,W)``, ``gt_depth``/``gt_valid (B,1,H,W)``).
+        out: the module's ``BatchOutput`` (``rel_inv``, ``ga_inv``, ``scaffold``,
+            ``prediction`` with ``final_inv_depth`` / ``final_log_var``, all ``(B,1,H,W)``).
+
+    Returns:
+        the composite image and the tile names of one row (its caption).
+    """
+    pred = out.prediction
+    pred_depth = inverse_to_depth(pred.final_inv_depth.detach())
+    ga_depth = inverse_to_depth(out.ga_inv.detach()) if out.ga_inv is not None else None
+    log_var = pred.final_log_var
+    unc = laplace_scale(log_var.detach(), log_var_eps) if log_var is not None else None
+    rows, names = [], []
+    n = min(max_images, batch["image"].shape[0])
+    for b in range(n):
+        tiles = depth_panels(
+            {
+                "image": batch["image"][b],
+                "rel_inv": None if out.rel_inv is None else out.rel_inv[b],
+                "ga_depth": None if ga_depth is None else ga_depth[b],
+                "scaffold": None if out.scaffold is None else out.scaffold[b],
+                "pred_depth": pred_depth[b],
+                "gt_depth": batch["gt_depth"][b] if "gt_depth" in batch else None,
+                "gt_valid": batch["gt_valid"][b] if "gt_valid" in batch else None,
+                "uncertainty": None if unc is None else unc[b],
+            },
+            depth_range=depth_range,
+            error_range=error_range,
+            cmap=cmap,
+        )
+        names = list(tiles)
+        rows.append(tile_row(tiles))
+    return stack_rows(rows), names
+
+
+class DepthImageLogger(pl.Callback):
+    """Log depth panels every ``every_n_steps`` training steps and for the first validation
+    batches of each validation run.
+
+    The forward pass for training panels runs again under ``no_grad`` in eval mode (so
+    batch-norm statistics and the RNG of dropout-free models are not disturbed) and the module's
+    mode is restored afterwards.
+    """
+
+    def __init__(
+        self,
+        every_n_steps: int = 50,
+        val_batches: int = 1,
+        max_images: int = 4,
+        depth_range: tuple[float, float] | list[float] = (0.2, 5.0),
+        error_range: float = 0.5,
+        cmap: str = "turbo",
+        save_dir: str | None = None,
+    ) -> None:
+        super().__init__()
+        if every_n_steps < 0 or val_batches < 0 or max_images < 1:
+            raise ValueError(
+                "DepthImageLogger: every_n_steps and val_batches must be >= 0 and max_images "
+                f">= 1, got {every_n_steps}, {val_batches}, {max_images}"
+            )
+        if len(depth_range) != 2 or depth_range[1] <= depth_range[0]:
+            raise ValueError(f"DepthImageLogger: depth_range must be [min, max], got {depth_range}")
+        self.every_n_steps = every_n_steps
+        self.val_batches = val_batches
+        self.max_images = max_images
+        self.depth_range = (float(depth_range[0]), float(depth_range[1]))
+        self.error_range = float(error_range)
+        self.cmap = cmap
+        self.save_dir = Path(save_dir) if save_dir else None
+        self._last_step_logged = -1
+
+    def _render(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> tuple:
+        was_training = pl_module.training
+        pl_module.eval()
+        try:
+            with torch.no_grad():
+                out = pl_module.forward_batch(batch)
+        finally:
+            pl_module.train(was_training)
+        eps = float(getattr(getattr(pl_module, "loss", None), "eps", 1e-3))
+        return panels_from_output(
+            batch,
+            out,
+            self.max_images,
+            self.depth_range,
+            self.error_range,
+            self.cmap,
+            log_var_eps=eps,
+        )
+
+    @rank_zero_only
+    def _log(self, trainer: pl.Trainer, key: str, image: np.ndarray, caption: str) -> None:
+        step = trainer.global_step
+        for logger in trainer.loggers:
+            if hasattr(logger, "log_image"):  # WandbLogger
+                logger.log_image(key=key, images=[image], caption=[caption], step=step)
+            elif hasattr(getattr(logger, "experiment", None), "add_image"):  # TensorBoard
+                logger.experiment.add_image(key, image, step, dataformats="HWC")
+        if self.save_dir is not None:
+            import cv2
+
+            self.save_dir.mkdir(parents=True, exist_ok=True)
+            name = key.replace("/", "_") + f"_step{step:07d}.png"
+            cv2.imwrite(str(self.save_dir / name), image[..., ::-1])
+
+    def on_train_batch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        outputs: Any,
+        batch: dict[str, Any],
+        batch_idx: int,
+    ) -> None:
+        step = trainer.global_step
+        if self.every_n_steps <= 0 or step % self.every_n_steps != 0:
+            return
+        if step == self._last_step_logged:  # gradient accumulation: one panel per step
+            return
+        self._last_step_logged = step
+        image, names = self._render(pl_module, batch)
+        self._log(trainer, "train/panels", image, " | ".join(names))
+
+    def on_validation_batch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        outputs: Any,
+        batch: dict[str, Any],
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        if batch_idx >= self.val_batches or trainer.sanity_checking:
+            return
+        image, names = self._render(pl_module, batch)
+        self._log(trainer, f"val/panels_{batch_idx}", image, " | ".join(names))
