@@ -1,0 +1,10 @@
+# @package _global_
+# Tab. IV row 2: full-res supervision, no GRU refinement, L1.
+# Sets only keys that every model config (vimd, sml, ga) has; sml/ga ignore iterations and
+# uncertainty, and a likelihood loss on a model without log-variance falls back to L1 (warning).
+model:
+  iterations: 0
+  uncertainty: false
+  loss:
+    kind: l1
+    supervision: full

@@ -1,0 +1,10 @@
+# @package _global_
+# Tab. IV row 5: full-res supervision, no GRU refinement, Gaussian NLL with uncertainty head.
+# Sets only keys that every model config (vimd, sml, ga) has; sml/ga ignore iterations and
+# uncertainty, and a likelihood loss on a model without log-variance falls back to L1 (warning).
+model:
+  iterations: 0
+  uncertainty: true
+  loss:
+    kind: gaussian
+    supervision: full

@@ -1,0 +1,50 @@
+# Global alignment only (no parameters, no training): `python eval.py model=ga`.
+defaults:
+  - backbone: precomputed
+  - _self_
+
+_target_: vimd.lightning.DepthModule
+method_name: ga
+# Present so every ablation composes with model=ga; GA ignores them.
+iterations: 0
+uncertainty: false
+min_depth: 0.1
+max_depth: 8.0
+sparse_min_depth: 0.2
+sparse_max_depth: 5.0
+eval_min_depth: 0.2
+eval_max_depth: 5.0
+image_log_every_n_steps: 500
+use_gt_poses: false
+
+net:
+  _target_: vimd.models.ga.GlobalAlignmentModel
+  min_depth: ${..min_depth}
+  max_depth: ${..max_depth}
+  working_hw: [288, 384]
+
+loss:
+  _target_: vimd.models.losses.DepthLoss
+  kind: l1
+  gamma: 0.85
+  supervision: full
+  min_depth: 0.1
+  max_depth: 5.0
+  eps: 1.0e-3
+  lowres_gt: min
+  unmasked_mean: null
+  missing_log_var: l1
+
+# Kept for a uniform config shape; DepthModule.configure_optimizers returns None for ga.
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: ${optim.lr}
+  betas: [0.9, 0.999]
+  weight_decay: 1.0e-3
+
+scheduler:
+  _target_: torch.optim.lr_scheduler.StepLR
+  _partial_: true
+  step_size: 8
+  gamma: 0.5

@@ -1,0 +1,71 @@
+# The VIMD refiner (paper defaults): `python train.py model=vimd`.
+defaults:
+  - backbone: precomputed
+  - _self_
+
+_target_: vimd.lightning.DepthModule
+method_name: vimd
+# Ablation switches live at this level so every model config has them (conf/ablation/*.yaml).
+iterations: 3
+uncertainty: true
+# Prediction clamp (m), sparse-point range for GA/scaffold (m), metric GT range (m).
+min_depth: 0.1
+max_depth: 8.0
+sparse_min_depth: 0.2
+sparse_max_depth: 5.0
+eval_min_depth: 0.2
+eval_max_depth: 5.0
+image_log_every_n_steps: 500
+use_gt_poses: false
+
+net:
+  _target_: vimd.models.refiner.VIMDRefiner
+  working_hw: [288, 384]
+  iterations: ${..iterations}
+  cost: cosine            # cosine | sqdiff
+  feature_dim: 64
+  hidden_dim: 128
+  context_dim: 32         # 64 = research code
+  proj_dim: 32            # 128 = research code
+  num_refs: 2
+  detach: true
+  uncertainty: ${..uncertainty}
+  min_depth: ${..min_depth}
+  max_depth: ${..max_depth}
+  # Local ImageNet weights of the ResNet-18 trunk (e.g. ${paths.weights_dir}/resnet18.a1_in1k.safetensors);
+  # null = random init. Nothing is downloaded.
+  pretrained_path: null
+  feature_model: resnet18
+  ga_mean: 0.729
+  ga_std: 0.210
+  scaffold_mean: 0.404
+  scaffold_std: 0.117
+  context_norm: batch
+  upsample_intermediate: false
+  channels_last: true
+  input_resize: bicubic   # bicubic | bilinear | area
+
+loss:
+  _target_: vimd.models.losses.DepthLoss
+  kind: laplace           # l1 | laplace | gaussian | l1_sequence
+  gamma: 0.85
+  supervision: full       # full | low
+  min_depth: 0.1
+  max_depth: 5.0
+  eps: 1.0e-3
+  lowres_gt: min          # min | nearest
+  unmasked_mean: null     # null: true only for l1_sequence
+  missing_log_var: l1     # l1 (warn and fall back) | error
+
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: ${optim.lr}
+  betas: [0.9, 0.999]
+  weight_decay: 1.0e-3
+
+scheduler:
+  _target_: torch.optim.lr_scheduler.StepLR
+  _partial_: true
+  step_size: 8
+  gamma: 0.5

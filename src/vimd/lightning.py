@@ -1,0 +1,353 @@
+"""The one LightningModule of vimd: backbone -> GA -> scaffold -> model -> loss and metrics.
+
+:meth:`DepthModule.forward_batch` is the single inference path of training, validation, test,
+``vimd-infer`` and ``vimd-export``::
+
+    rel_inv  = backbone.predict(batch)                                  (B,1,H,W) relative
+    ga_inv   = global_align(rel_inv, sparse, sparse_valid in range)     (B,1,H,W) 1/m
+    scaffold = scale_scaffold(ga_inv, sparse, sparse_valid in range)    (B,1,H,W) [0,1]
+    pred     = net(image, ga_inv, scaffold, K, ref_images, T_ref_tgt)   DepthPrediction
+
+Logged keys: ``train/loss``, ``train/loss_iter{i}`` (``i = 0`` the initial prediction),
+``{val,test}/loss`` and ``{val,test}/{ga|model}/{metric}`` (e.g. ``val/model/imae``, the
+checkpoint monitor). GA metrics are computed in the same pass, so every table has its GA row.
+
+A ``ga`` model has no trainable parameter: :meth:`configure_optimizers` returns ``None`` and
+:meth:`training_step` returns ``None`` (Lightning skips the step), so an accidental
+``trainer.fit`` runs without crashing; ``train.py`` skips fitting for ``ga`` anyway.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as L
+import matplotlib
+import numpy as np
+import torch
+from torch import nn
+
+from vimd.alignment import global_align
+from vimd.metrics import DepthMetrics
+from vimd.models.base import DepthPrediction
+from vimd.models.losses import DepthLoss, LossOutput
+from vimd.scaffold import scale_scaffold
+
+METRIC_METHODS = ("ga", "model")
+
+
+@dataclass
+class BatchOutput:
+    """Everything one forward pass computes (all ``(B, 1, H, W)`` at the batch resolution)."""
+
+    rel_inv: torch.Tensor
+    ga_inv: torch.Tensor
+    scaffold: torch.Tensor
+    scaffold_raw: torch.Tensor
+    prediction: DepthPrediction
+
+
+def colorize(
+    x: torch.Tensor,
+    vmin: float,
+    vmax: float,
+    cmap: str = "magma_r",
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Map a ``(H, W)`` (or ``(1, H, W)``) tensor through a matplotlib colormap.
+
+    Values are clipped to ``[vmin, vmax]``; pixels where ``mask`` is False are black.
+
+    Returns:
+        ``(3, H, W)`` float32 RGB in [0, 1] on the input's device.
+    """
+    arr = x.detach().float().reshape(x.shape[-2:]).cpu().numpy()
+    t = np.clip((arr - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
+    t = np.nan_to_num(t, nan=0.0)
+    rgb = matplotlib.colormaps[cmap](t)[..., :3].astype(np.float32)
+    if mask is not None:
+        rgb[~mask.detach().reshape(x.shape[-2:]).cpu().numpy().astype(bool)] = 0.0
+    return torch.from_numpy(rgb).permute(2, 0, 1).to(x.device)
+
+
+class DepthModule(L.LightningModule):
+    """Train / evaluate any vimd model (``vimd``, ``sml``, ``ga``) in one pipeline.
+
+    Args:
+        backbone: a ``vimd.models.backbones.DepthBackbone`` (``predict(batch) -> (B,1,H,W)``).
+        net: a model with the common signature of ``vimd.models.base``.
+        loss: the depth loss.
+        optimizer: ``functools.partial`` of a torch optimizer (Hydra ``_partial_: true``),
+            called with ``params=``; ``None`` for evaluation-only use.
+        scheduler: partial of an LR scheduler, called with ``optimizer=``; stepped per epoch.
+        method_name: name in result tables (``vimd``/``sml``/``ga``); default ``net.method_name``.
+        iterations: refinement iterations passed to the net (``None``: the net's own). The
+            ablation configs set it for every model; models without iterations ignore it.
+        uncertainty: whether the net has an uncertainty head. The ``vimd`` config wires its
+            net's ``uncertainty`` to this key, so ablations can switch it for every model
+            (for ``sml``/``ga`` it only controls whether ``visual_batch`` looks for one).
+        min_depth, max_depth: prediction clamp (m); inverse depths leave the module in
+            ``[1/max_depth, 1/min_depth]``.
+        sparse_min_depth, sparse_max_depth: open range of sparse points used by GA/scaffold.
+        eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
+        image_log_every_n_steps: how often the logging callback should call :meth:`visual_batch`.
+        use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        net: nn.Module,
+        loss: DepthLoss,
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        scheduler: Callable[..., Any] | None = None,
+        method_name: str | None = None,
+        iterations: int | None = None,
+        uncertainty: bool = True,
+        min_depth: float = 0.1,
+        max_depth: float = 8.0,
+        sparse_min_depth: float = 0.2,
+        sparse_max_depth: float = 5.0,
+        eval_min_depth: float = 0.2,
+        eval_max_depth: float = 5.0,
+        image_log_every_n_steps: int = 500,
+        use_gt_poses: bool = False,
+    ) -> None:
+        super().__init__()
+        for name, (lo, hi) in {
+            "min_depth/max_depth": (min_depth, max_depth),
+            "sparse_min_depth/sparse_max_depth": (sparse_min_depth, sparse_max_depth),
+            "eval_min_depth/eval_max_depth": (eval_min_depth, eval_max_depth),
+        }.items():
+            if not 0 <= lo < hi:
+                raise ValueError(f"DepthModule: {name} = {lo}/{hi}; need 0 <= min < max")
+        if min_depth <= 0:
+            raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
+        self.save_hyperparameters(
+            ignore=["backbone", "net", "loss", "optimizer", "scheduler"], logger=False
+        )
+        self.backbone = backbone
+        self.net = net
+        self.loss = loss
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self._method_name = method_name
+        self.iterations = iterations
+        self.uncertainty = uncertainty
+        self.min_depth = min_depth
+        self.max_depth = max_depth
+        self.sparse_min_depth = sparse_min_depth
+        self.sparse_max_depth = sparse_max_depth
+        self.eval_min_depth = eval_min_depth
+        self.eval_max_depth = eval_max_depth
+        self.image_log_every_n_steps = image_log_every_n_steps
+        self.use_gt_poses = use_gt_poses
+        self.metrics = nn.ModuleDict(
+            {
+                f"{stage}_{method}": DepthMetrics(
+                    min_depth=eval_min_depth, max_depth=eval_max_depth
+                )
+                for stage in ("val", "test")
+                for method in METRIC_METHODS
+            }
+        )
+        self._test_results: dict[str, dict[str, float]] | None = None
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def method_name(self) -> str:
+        """``vimd`` | ``sml`` | ``ga`` (the config's ``method_name`` or the net's attribute)."""
+        if self._method_name:
+            return self._method_name
+        return str(getattr(self.net, "method_name", type(self.net).__name__.lower()))
+
+    @staticmethod
+    def _meta_str(batch: dict[str, Any]) -> str:
+        meta = batch.get("meta") or {}
+        paths = meta.get("image_path") if isinstance(meta, dict) else None
+        if paths is None:
+            return repr(meta)[:300]
+        return ", ".join(map(str, list(paths)[:8]))
+
+    def forward_batch(self, batch: dict[str, Any], iters: int | None = None) -> BatchOutput:
+        """Run the whole pipeline on a collated batch (``vimd.data.sample`` keys).
+
+        Args:
+            batch: needs ``image (B,3,H,W)``, ``sparse_depth``/``sparse_valid (B,1,H,W)``,
+                ``K (B,3,3)``, ``ref_images (B,R,3,H,W)``, ``T_ref_tgt (B,R,4,4)`` (and
+                ``rel_depth`` for the precomputed backbone, ``T_ref_tgt_gt`` with use_gt_poses).
+            iters: refinement iterations (``None``: ``self.iterations``, else the net's).
+
+        Returns:
+            :class:`BatchOutput`; predictions clamped to ``[1/max_depth, 1/min_depth]``.
+        """
+        for key in ("image", "sparse_depth", "sparse_valid", "K", "ref_images", "T_ref_tgt"):
+            if key not in batch:
+                raise KeyError(
+                    f"DepthModule.forward_batch: batch has no {key!r} (keys: {sorted(batch)})"
+                )
+        pose_key = "T_ref_tgt_gt" if self.use_gt_poses else "T_ref_tgt"
+        if pose_key not in batch:
+            raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
+        rel_inv = self.backbone.predict(batch)
+        sparse = batch["sparse_depth"]
+        sparse_valid = batch["sparse_valid"].bool() & (sparse > self.sparse_min_depth)
+        sparse_valid &= sparse < self.sparse_max_depth
+        ga_inv = global_align(
+            rel_inv, sparse, sparse_valid, min_depth=self.min_depth, max_depth=self.max_depth
+        )[0]
+        scaffold, scaffold_raw = scale_scaffold(
+            ga_inv.detach(),
+            sparse,
+            sparse_valid,
+            min_depth=self.sparse_min_depth,
+            max_depth=self.sparse_max_depth,
+        )
+        iters = self.iterations if iters is None else iters
+        pred = self.net(
+            batch["image"],
+            ga_inv,
+            scaffold,
+            batch["K"],
+            batch["ref_images"],
+            batch[pose_key],
+            iters=iters,
+        )
+        lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
+        pred = DepthPrediction(
+            inv_depth=[x.clamp(lo, hi) for x in pred.inv_depth],
+            inv_depth_lowres=[x.clamp(lo, hi) for x in pred.inv_depth_lowres],
+            log_var=pred.log_var,
+            log_var_lowres=pred.log_var_lowres,
+        )
+        if not torch.isfinite(pred.final_inv_depth).all():
+            raise FloatingPointError(
+                f"{self.method_name} predicted NaN/inf inverse depth for images: "
+                f"{self._meta_str(batch)}"
+            )
+        return BatchOutput(rel_inv, ga_inv, scaffold, scaffold_raw, pred)
+
+    def model_step(self, batch: dict[str, Any], stage: str) -> tuple[LossOutput, BatchOutput]:
+        """Forward + loss, shared by train/val/test; raises on a non-finite loss."""
+        out = self.forward_batch(batch)
+        loss = self.loss(out.prediction, batch["gt_depth"], batch["gt_valid"])
+        if not torch.isfinite(loss.total):
+            raise FloatingPointError(
+                f"non-finite {stage} loss {loss.total.item()} (per prediction: "
+                f"{[round(float(v), 4) for v in loss.per_prediction]}) for images: "
+                f"{self._meta_str(batch)}"
+            )
+        return loss, out
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor | None:
+        """Log ``train/loss`` and ``train/loss_iter{i}``; ``None`` when nothing is trainable."""
+        loss, _ = self.model_step(batch, "train")
+        bs = int(batch["image"].shape[0])
+        self.log(
+            "train/loss", loss.total, on_step=True, on_epoch=True, prog_bar=True, batch_size=bs
+        )
+        for i, value in enumerate(loss.per_prediction):
+            self.log(f"train/loss_iter{i}", value, on_step=True, on_epoch=True, batch_size=bs)
+        if not loss.total.requires_grad:  # ga: no parameter to update
+            return None
+        return loss.total
+
+    def _eval_step(self, batch: dict[str, Any], stage: str) -> BatchOutput:
+        loss, out = self.model_step(batch, stage)
+        bs = int(batch["image"].shape[0])
+        self.log(f"{stage}/loss", loss.total, on_epoch=True, sync_dist=True, batch_size=bs)
+        gt, valid = batch["gt_depth"], batch["gt_valid"].bool()
+        self.metrics[f"{stage}_ga"].update(1.0 / out.ga_inv.clamp_min(1e-6), gt, valid)
+        self.metrics[f"{stage}_model"].update(1.0 / out.prediction.final_inv_depth, gt, valid)
+        return out
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Loss and metrics of GA and the model on a validation batch."""
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Loss and metrics of GA and the model on a test batch."""
+        self._eval_step(batch, "test")
+
+    def _log_metrics(self, stage: str) -> dict[str, dict[str, float]]:
+        results: dict[str, dict[str, float]] = {}
+        for method in METRIC_METHODS:
+            metric = self.metrics[f"{stage}_{method}"]
+            values = metric.compute()
+            for key, value in values.items():
+                if key == "n_images":
+                    continue
+                self.log(f"{stage}/{method}/{key}", value, sync_dist=True)
+            name = "ga" if method == "ga" else self.method_name
+            results[name] = {k: float(v) for k, v in values.items()}
+            metric.reset()
+        return results
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._test_results = self._log_metrics("test")
+
+    def test_results(self) -> dict[str, dict[str, float]]:
+        """Last test epoch: ``{"ga": {metric: mean, "n_images": n}, "<method_name>": {...}}``."""
+        if self._test_results is None:
+            raise RuntimeError(
+                "DepthModule.test_results(): no test epoch has run (call trainer.test)"
+            )
+        return self._test_results
+
+    def configure_optimizers(self) -> Any:
+        """Optimizer over the trainable parameters + per-epoch scheduler; ``None`` for ``ga``."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        if not params or self.optimizer_factory is None:
+            return None
+        optimizer = self.optimizer_factory(params=params)
+        if self.scheduler_factory is None:
+            return optimizer
+        scheduler = self.scheduler_factory(optimizer=optimizer)
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch", "frequency": 1},
+        }
+
+    # ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def visual_batch(
+        self, batch: dict[str, Any], out: BatchOutput, index: int = 0
+    ) -> dict[str, torch.Tensor]:
+        """Dashboard images of sample ``index``: each ``(3, H, W)`` float RGB in [0, 1].
+
+        Keys: ``rgb``, ``prior`` (relative inverse depth, its own min-max, colours reversed so
+        near looks like near), ``ga``, ``prediction``, ``gt`` (black where invalid) - all
+        metric depths with the colormap ``magma_r`` over ONE range ``[eval_min_depth, d_max]``
+        (``d_max`` = largest valid GT depth, else ``eval_max_depth``) - ``scaffold``
+        (viridis, [0, 1]), ``error`` (``|pred - gt|`` in m, inferno over ``[0, d_max / 4]``,
+        black where no GT) and ``uncertainty`` (Laplace scale ``exp(log_var)`` in m, inferno
+        over ``[0, 98th percentile]``; only when the model predicts it).
+        """
+        gt = batch["gt_depth"][index, 0]
+        valid = batch["gt_valid"][index, 0].bool() & (gt > 0)
+        d_min = self.eval_min_depth
+        d_max = float(gt[valid].max()) if bool(valid.any()) else self.eval_max_depth
+        d_max = max(d_max, d_min + 1e-3)
+        pred_depth = 1.0 / out.prediction.final_inv_depth[index, 0]
+        rel = out.rel_inv[index, 0]
+        r_lo, r_hi = float(rel.min()), float(rel.max())
+        images = {
+            "rgb": batch["image"][index].detach().float().clamp(0, 1),
+            "prior": colorize(r_hi + r_lo - rel, r_lo, r_hi, "magma_r"),
+            "ga": colorize(1.0 / out.ga_inv[index, 0].clamp_min(1e-6), d_min, d_max),
+            "scaffold": colorize(out.scaffold[index, 0], 0.0, 1.0, "viridis"),
+            "prediction": colorize(pred_depth, d_min, d_max),
+            "gt": colorize(gt, d_min, d_max, mask=valid),
+            "error": colorize((pred_depth - gt).abs(), 0.0, d_max / 4, "inferno", mask=valid),
+        }
+        log_var = out.prediction.final_log_var
+        if log_var is not None and self.uncertainty:
+            b = torch.exp(log_var[index, 0].float())
+            hi = float(torch.quantile(b.flatten()[:: max(b.numel() // 100000, 1)], 0.98))
+            images["uncertainty"] = colorize(b, 0.0, max(hi, 1e-6), "inferno")
+        return images

@@ -1,0 +1,440 @@
+"""The VIMD refiner (paper Sec. "Iterative Refinement") and its streaming mode for sequences.
+
+Pipeline of :meth:`VIMDRefiner.forward` (shapes for a 480x640 batch, working size 288x384)::
+
+    image, refs (B,1+R,3,480,640) --resize--> (B(1+R),3,288,384) --FeatureEncoder--> (.,64,72,96)
+    [GA, scaffold] (B,2,480,640) --resize, normalise--> ContextEncoder -> h0 (128), ctx (32)
+    init head -> ds_init = ReLU(1 + x), log_var_init;  Z0 = clamp(Z_GA * ds_init)
+    for k < K:  cost = mean_r (1 - cos(F_t, warp(F_r, Z_k, K/4, T_r))) * valid
+                h = SepConvGRU(h, [Proj(Z_k, cost), ctx]);  ds = 1 + 0.5 tanh(phi(h))
+                Z_{k+1} = clamp(Z_k * ds, 1/Z_max, 1/Z_min)
+    every Z_k: bicubic to 480x640, clamp again (bicubic overshoots)
+
+The final 1x1 convs of the heads start at zero, so an untrained refiner returns the GA input
+exactly (ds = 1): training starts from the baseline it must beat.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vimd.geometry import invert_pose, scale_intrinsics, warp
+from vimd.models.base import DepthPrediction
+from vimd.models.context import ContextEncoder, NormKind
+from vimd.models.features import FeatureEncoder
+from vimd.models.update import UpdateBlock, UpsampleHead
+
+CostKind = Literal["cosine", "sqdiff"]
+ResizeMode = Literal["bicubic", "bilinear", "area"]
+
+
+def resize(x: torch.Tensor, size: tuple[int, int], mode: ResizeMode = "bicubic") -> torch.Tensor:
+    """Resize ``(N, C, H, W)`` to ``size``; antialiased when shrinking with bicubic/bilinear."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    if mode == "area":
+        return F.interpolate(x, size=size, mode="area")
+    shrink = size[0] < x.shape[-2] or size[1] < x.shape[-1]
+    return F.interpolate(x, size=size, mode=mode, align_corners=False, antialias=shrink)
+
+
+class VIMDRefiner(nn.Module):
+    """Iterative multi-view scale refiner (the paper's model; defaults are the paper's).
+
+    Args:
+        working_hw: ``(H, W)`` the network runs at (default 288x384 for 480x640 frames, as the
+            reference code); ``None`` runs at the input resolution.
+        iterations: GRU refinement iterations K (0 = no GRU: neither the feature encoder nor
+            the update block is built, the ablation's "no GRU" rows).
+        cost: ``cosine`` (paper: 1 channel) or ``sqdiff`` (per-channel squared difference).
+        feature_dim: channels of the stride-4 features (paper 64).
+        hidden_dim: GRU hidden channels (paper 128).
+        context_dim: context channels (paper 32).
+        proj_dim: projection channels (paper 32).
+        num_refs: reference frames used (the first ``num_refs`` of ``ref_images``).
+        detach: detach the inverse depth at the start of every iteration (RAFT/research code).
+        uncertainty: predict log-variances (needed by the Laplace/Gaussian losses).
+        min_depth: smallest predicted depth Z_min (m); inverse depth is clamped to 1/Z_min.
+        max_depth: largest predicted depth Z_max (m).
+        pretrained_path: local ImageNet weights for the ResNet-18 trunk (``None``: random).
+        feature_model: timm model name of the feature trunk.
+        ga_mean, ga_std, scaffold_mean, scaffold_std: input normalisation of the GA inverse
+            depth and the scaffold (VI-Depth's dpt_hybrid / void_150 constants, sml.md Sec. 7).
+        context_norm: normalisation inside the context encoder.
+        upsample_intermediate: at inference (``self.training`` False) also upsample the
+            intermediate predictions to native resolution. ``False`` (default) upsamples only the
+            final one, so ``inv_depth``/``log_var`` then hold one entry while the ``*_lowres``
+            lists hold all; the final prediction is identical either way.
+        channels_last: run the convolutions in NHWC (faster oneDNN convs on CPU).
+        input_resize: interpolation of images and depth planes to the working size.
+    """
+
+    method_name = "vimd"
+
+    def __init__(
+        self,
+        working_hw: Sequence[int] | None = (288, 384),
+        iterations: int = 3,
+        cost: CostKind = "cosine",
+        feature_dim: int = 64,
+        hidden_dim: int = 128,
+        context_dim: int = 32,
+        proj_dim: int = 32,
+        num_refs: int = 2,
+        detach: bool = True,
+        uncertainty: bool = True,
+        min_depth: float = 0.1,
+        max_depth: float = 8.0,
+        pretrained_path: str | None = None,
+        feature_model: str = "resnet18",
+        ga_mean: float = 0.729,
+        ga_std: float = 0.210,
+        scaffold_mean: float = 0.404,
+        scaffold_std: float = 0.117,
+        context_norm: NormKind = "batch",
+        upsample_intermediate: bool = False,
+        channels_last: bool = True,
+        input_resize: ResizeMode = "bicubic",
+    ) -> None:
+        super().__init__()
+        if iterations < 0:
+            raise ValueError(f"VIMDRefiner: iterations={iterations} must be >= 0")
+        if cost not in ("cosine", "sqdiff"):
+            raise ValueError(f"VIMDRefiner: cost={cost!r}; expected 'cosine' or 'sqdiff'")
+        if not 0 < min_depth < max_depth:
+            raise ValueError(
+                f"VIMDRefiner: need 0 < min_depth ({min_depth}) < max_depth ({max_depth})"
+            )
+        if num_refs < 0:
+            raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
+        self.working_hw = None if working_hw is None else (int(working_hw[0]), int(working_hw[1]))
+        self.iterations = iterations
+        self.cost = cost
+        self.num_refs = num_refs
+        self.detach = detach
+        self.uncertainty = uncertainty
+        self.min_depth = min_depth
+        self.max_depth = max_depth
+        self.ga_norm = (ga_mean, ga_std)
+        self.scaffold_norm = (scaffold_mean, scaffold_std)
+        self.upsample_intermediate = upsample_intermediate
+        self.channels_last = channels_last
+        self.input_resize = input_resize
+
+        self.context = ContextEncoder(2, hidden_dim, context_dim, norm=context_norm)
+        self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1)
+        self.fnet: FeatureEncoder | None = None
+        self.update: UpdateBlock | None = None
+        if iterations > 0:
+            self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
+            cost_dim = 1 if cost == "cosine" else feature_dim
+            self.update = UpdateBlock(cost_dim, hidden_dim, context_dim, proj_dim, uncertainty)
+        # Zero-initialised output layers: ds_init = ReLU(1 + 0) = 1 and ds = 1 + 0.5 tanh(0) = 1,
+        # so the untrained refiner reproduces Z_GA and training starts from the GA baseline.
+        heads = [self.init_head] + ([self.update.head] if self.update is not None else [])
+        for head in heads:
+            nn.init.zeros_(head.out.weight)
+            nn.init.zeros_(head.out.bias)
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def inv_range(self) -> tuple[float, float]:
+        """``(1/Z_max, 1/Z_min)``: the clamp range of the inverse depth."""
+        return 1.0 / self.max_depth, 1.0 / self.min_depth
+
+    def _work_hw(self, native_hw: tuple[int, int]) -> tuple[int, int]:
+        return native_hw if self.working_hw is None else self.working_hw
+
+    def _nhwc(self, x: torch.Tensor) -> torch.Tensor:
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
+
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """Feature maps of images already at the working resolution.
+
+        Args:
+            images: ``(N, 3, H_w, W_w)`` RGB in [0, 1].
+
+        Returns:
+            ``(N, feature_dim, ceil(H_w/4), ceil(W_w/4))``.
+        """
+        if self.fnet is None:
+            raise RuntimeError("VIMDRefiner was built with iterations=0: it has no feature encoder")
+        return self.fnet(self._nhwc(images))
+
+    def prepare_image(self, image: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` -> ``(N, 3, H_w, W_w)`` at the working resolution, clamped to [0, 1]."""
+        return resize(image, self._work_hw(tuple(image.shape[-2:])), self.input_resize).clamp(0, 1)
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        ref_images: torch.Tensor,
+        T_ref_tgt: torch.Tensor,
+        iters: int | None = None,
+    ) -> DepthPrediction:
+        """Refine the globally aligned inverse depth (common signature of ``vimd.models.base``).
+
+        Args:
+            image: ``(B, 3, H, W)`` target RGB in [0, 1].
+            ga_inv: ``(B, 1, H, W)`` globally aligned inverse depth (1/m).
+            scaffold: ``(B, 1, H, W)`` scale-map scaffold in [0, 1].
+            K: ``(B, 3, 3)`` intrinsics at ``(H, W)``.
+            ref_images: ``(B, R, 3, H, W)`` reference images, ``R >= num_refs``.
+            T_ref_tgt: ``(B, R, 4, 4)`` target-to-reference poses.
+            iters: iterations (``None``: ``self.iterations``).
+
+        Returns:
+            :class:`DepthPrediction` with ``1 + iters`` predictions ``(B, 1, H, W)`` (native) and
+            ``(B, 1, H_w, W_w)`` (``*_lowres``); see ``upsample_intermediate``.
+        """
+        iters = self.iterations if iters is None else iters
+        f_tgt = f_refs = T = None
+        if iters > 0:
+            r = self.num_refs
+            if ref_images.shape[1] < r or T_ref_tgt.shape[1] < r:
+                raise ValueError(
+                    f"VIMDRefiner: num_refs={r} but the batch has ref_images "
+                    f"{tuple(ref_images.shape)} and T_ref_tgt {tuple(T_ref_tgt.shape)}"
+                )
+            b = image.shape[0]
+            frames = torch.cat([image[:, None], ref_images[:, :r]], dim=1).flatten(0, 1)
+            feats = self.encode_images(self.prepare_image(frames))
+            feats = feats.unflatten(0, (b, 1 + r))
+            f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
+        return self.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters)
+
+    def cost_volume(
+        self,
+        f_tgt: torch.Tensor,
+        f_refs: torch.Tensor,
+        inv_depth: torch.Tensor,
+        K: torch.Tensor,
+        T: torch.Tensor,
+    ) -> torch.Tensor:
+        """Matching cost of the current inverse depth, averaged over references.
+
+        Args:
+            f_tgt: ``(B, C, h, w)`` target features.
+            f_refs: ``(B, R, C, h, w)`` reference features.
+            inv_depth: ``(B, 1, h, w)`` inverse depth at feature resolution.
+            K: ``(B, 3, 3)`` intrinsics at feature resolution.
+            T: ``(B, R, 4, 4)`` target-to-reference poses.
+
+        Returns:
+            ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
+            ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``cost='sqdiff'``.
+        """
+        b, r = f_refs.shape[:2]
+        c, h, w = f_tgt.shape[1:]
+        out_c = 1 if self.cost == "cosine" else c
+        if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
+            return f_tgt.new_zeros(b, out_c, h, w)
+        warped, valid = warp(
+            f_refs.flatten(0, 1),
+            inv_depth.repeat_interleave(r, 0),
+            K.repeat_interleave(r, 0),
+            T.flatten(0, 1).to(f_tgt.dtype),
+        )
+        warped = warped.unflatten(0, (b, r))
+        valid = valid.unflatten(0, (b, r))
+        if self.cost == "cosine":
+            sim = (F.normalize(f_tgt, dim=1)[:, None] * F.normalize(warped, dim=2)).sum(
+                2, keepdim=True
+            )
+            cost = (1.0 - sim) * valid
+        else:
+            cost = (f_tgt[:, None] - warped).square() * valid
+        return cost.mean(dim=1)
+
+    def refine(
+        self,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        f_tgt: torch.Tensor | None,
+        f_refs: torch.Tensor | None,
+        T_ref_tgt: torch.Tensor | None,
+        iters: int | None = None,
+    ) -> DepthPrediction:
+        """Everything after the feature encoder (shared by :meth:`forward` and streaming).
+
+        Args:
+            ga_inv: ``(B, 1, H, W)`` GA inverse depth at native resolution.
+            scaffold: ``(B, 1, H, W)`` scaffold in [0, 1].
+            K: ``(B, 3, 3)`` intrinsics at ``(H, W)``.
+            f_tgt: ``(B, C, h, w)`` target features at the working resolution / 4 (``None`` when
+                ``iters == 0``).
+            f_refs: ``(B, R, C, h, w)`` reference features (R may be 0).
+            T_ref_tgt: ``(B, R, 4, 4)``.
+            iters: iterations (``None``: ``self.iterations``).
+
+        Returns:
+            :class:`DepthPrediction` (see :meth:`forward`).
+        """
+        iters = self.iterations if iters is None else iters
+        if iters > 0 and self.update is None:
+            raise ValueError(
+                f"VIMDRefiner: iters={iters} requested but the model was built with iterations=0"
+            )
+        native_hw = (int(ga_inv.shape[-2]), int(ga_inv.shape[-1]))
+        work_hw = self._work_hw(native_hw)
+        lo, hi = self.inv_range
+        ga_w = resize(ga_inv, work_hw, self.input_resize).clamp(lo, hi)
+        scaffold_w = resize(scaffold, work_hw, self.input_resize).clamp(0.0, 1.0)
+        ctx_in = torch.cat(
+            [
+                (ga_w - self.ga_norm[0]) / self.ga_norm[1],
+                (scaffold_w - self.scaffold_norm[0]) / self.scaffold_norm[1],
+            ],
+            dim=1,
+        )
+        features, hidden, context = self.context(self._nhwc(ctx_in))
+        out = self.init_head(features, work_hw)
+        z = (ga_w * torch.relu(1.0 + out[:, :1])).clamp(lo, hi)
+        lowres = [z]
+        log_vars = [out[:, 1:2]] if self.uncertainty else None
+
+        if iters > 0:
+            assert f_tgt is not None and f_refs is not None and T_ref_tgt is not None
+            feat_hw = (int(f_tgt.shape[-2]), int(f_tgt.shape[-1]))
+            K_feat = scale_intrinsics(scale_intrinsics(K, native_hw, work_hw), work_hw, feat_hw)
+            for _ in range(iters):
+                z_in = z.detach() if self.detach else z
+                # area = mean over each 4x4 block: the feature pixel's footprint.
+                z_feat = F.interpolate(z_in, size=feat_hw, mode="area")
+                cost = self.cost_volume(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt)
+                z_feat_n = (z_feat - self.ga_norm[0]) / self.ga_norm[1]
+                hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
+                z = (z_in * delta).clamp(lo, hi)
+                lowres.append(z)
+                if log_vars is not None:
+                    log_vars.append(log_var)
+
+        every = self.training or self.upsample_intermediate
+        idx = range(len(lowres)) if every else [len(lowres) - 1]
+        native = [self._to_native(lowres[i], native_hw).clamp(lo, hi) for i in idx]
+        native_lv = (
+            None if log_vars is None else [self._to_native(log_vars[i], native_hw) for i in idx]
+        )
+        return DepthPrediction(
+            inv_depth=native, inv_depth_lowres=lowres, log_var=native_lv, log_var_lowres=log_vars
+        )
+
+    @staticmethod
+    def _to_native(x: torch.Tensor, native_hw: tuple[int, int]) -> torch.Tensor:
+        if tuple(x.shape[-2:]) == native_hw:
+            return x
+        return F.interpolate(x, size=native_hw, mode="bicubic", align_corners=False)
+
+
+class StreamingRefiner:
+    """Run a :class:`VIMDRefiner` over a frame sequence, encoding every frame once.
+
+    Each frame's feature map is computed on first use and kept in an LRU cache of
+    ``cache_size`` frames; the references of a frame are taken from the cached past frames
+    (most recent first, preferring those at least ``min_baseline`` metres away), so a
+    sliding window never re-encodes a frame.
+
+    Args:
+        refiner: the trained model (put in eval mode by this class).
+        cache_size: past frames kept.
+        num_refs: references per frame (``None``: ``refiner.num_refs``).
+        min_baseline: preferred minimum camera distance (m) between target and reference.
+    """
+
+    def __init__(
+        self,
+        refiner: VIMDRefiner,
+        cache_size: int = 8,
+        num_refs: int | None = None,
+        min_baseline: float = 0.0,
+    ) -> None:
+        if refiner.fnet is None:
+            raise ValueError("StreamingRefiner needs a refiner with iterations > 0")
+        self.refiner = refiner.eval()
+        self.cache_size = max(int(cache_size), 1)
+        self.num_refs = refiner.num_refs if num_refs is None else num_refs
+        self.min_baseline = min_baseline
+        self.cache: OrderedDict[object, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.num_encoded = 0  # feature-encoder calls, for tests and profiling
+        self._next_id = 0
+
+    def reset(self) -> None:
+        """Forget all cached frames (new sequence)."""
+        self.cache.clear()
+
+    def features(self, frame_id: object, image: torch.Tensor) -> torch.Tensor:
+        """Cached features ``(B, C, h, w)`` of ``image (B, 3, H, W)``; encoded only on a miss."""
+        if frame_id in self.cache:
+            self.cache.move_to_end(frame_id)
+            return self.cache[frame_id][0]
+        self.num_encoded += 1
+        return self.refiner.encode_images(self.refiner.prepare_image(image))
+
+    def _select_refs(self, T_world_cam: torch.Tensor, exclude: object) -> list[object]:
+        past = [k for k in reversed(self.cache) if k != exclude]  # most recent first
+        pos = T_world_cam[..., :3, 3]
+        far = [
+            k
+            for k in past
+            if (self.cache[k][1][..., :3, 3] - pos).norm(dim=-1).min() >= self.min_baseline
+        ]
+        near = [k for k in past if k not in far]
+        return (far + near)[: self.num_refs]
+
+    @torch.no_grad()
+    def step(
+        self,
+        image: torch.Tensor,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        T_world_cam: torch.Tensor,
+        frame_id: object | None = None,
+        iters: int | None = None,
+    ) -> DepthPrediction:
+        """Refine one frame of the stream.
+
+        Args:
+            image: ``(B, 3, H, W)`` RGB in [0, 1] (usually B = 1).
+            ga_inv: ``(B, 1, H, W)`` GA inverse depth.
+            scaffold: ``(B, 1, H, W)`` scaffold in [0, 1].
+            K: ``(B, 3, 3)`` intrinsics at ``(H, W)``.
+            T_world_cam: ``(B, 4, 4)`` camera-to-world pose of this frame (VIO).
+            frame_id: key of this frame in the cache (default: a running counter).
+            iters: refinement iterations (``None``: the refiner's).
+
+        Returns:
+            the frame's :class:`DepthPrediction`.
+        """
+        if frame_id is None:
+            frame_id = self._next_id
+        self._next_id += 1
+        f_tgt = self.features(frame_id, image)
+        refs = self._select_refs(T_world_cam, frame_id)
+        b = image.shape[0]
+        if refs:
+            f_refs = torch.stack([self.cache[k][0] for k in refs], dim=1)
+            T = torch.stack(
+                [invert_pose(self.cache[k][1]) @ T_world_cam for k in refs], dim=1
+            )  # T_ref_tgt = inv(T_world_ref) @ T_world_tgt, (B, R, 4, 4)
+        else:
+            f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
+            T = T_world_cam.new_zeros(b, 0, 4, 4)
+        pred = self.refiner.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters)
+        self.cache[frame_id] = (f_tgt, T_world_cam)
+        self.cache.move_to_end(frame_id)
+        while len(self.cache) > self.cache_size:
+            self.cache.popitem(last=False)
+        return pred
