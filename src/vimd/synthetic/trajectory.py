@@ -1,0 +1,178 @@
+"""Smooth hand-held 6-DoF camera trajectories through a scene's free space.
+
+A trajectory is built from random waypoints: positions follow a smooth random walk at the
+configured speed inside the room (kept ``clearance`` metres from every surface), and at each
+waypoint the camera looks at a target point that itself random-walks across the room, with a
+random roll. Positions are interpolated with a cubic spline (``scipy.interpolate.CubicSpline``)
+and orientations with ``scipy.spatial.transform.RotationSpline``, so the motion is C2 in
+position and smooth in rotation, as needed for IMU simulation. Poses are camera-to-world
+``T_world_cam`` with OpenCV camera axes in a z-up world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from vimd.synthetic.scene import Scene
+
+
+@dataclass
+class TrajectoryOptions:
+    """Motion parameters.
+
+    Attributes:
+        fps: frame rate in Hz (timestamps ``t0 + i / fps``).
+        speed: mean camera speed in m/s (hand-held: 0.3-1 m/s).
+        waypoint_interval: seconds between spline waypoints (smaller = more agile).
+        target_step: metres the look-at target moves between waypoints (more = more rotation).
+        max_roll_deg: random roll about the optical axis at each waypoint.
+        height: camera height range in metres.
+        clearance: minimum distance in metres from the camera path to any surface.
+        min_view_distance: look-at targets are at least this far from the camera.
+    """
+
+    fps: float = 10.0
+    speed: float = 0.7
+    waypoint_interval: float = 0.8
+    target_step: float = 0.8
+    max_roll_deg: float = 8.0
+    height: tuple[float, float] = (0.9, 1.6)
+    clearance: float = 0.45
+    min_view_distance: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name in ("fps", "speed", "waypoint_interval", "clearance"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TrajectoryOptions.{name} must be > 0, got {getattr(self, name)}")
+
+
+def look_at(position: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
+    """Rotation ``(3, 3)`` camera-to-world of an OpenCV camera at ``position`` looking at ``target``.
+
+    Columns are the camera x (right), y (down), z (forward) axes in the z-up world.
+    """
+    f = np.asarray(target, dtype=np.float64) - np.asarray(position, dtype=np.float64)
+    f /= np.linalg.norm(f)
+    up = np.array([0.0, 0.0, 1.0])
+    r = np.cross(f, up)
+    if np.linalg.norm(r) < 1e-6:  # looking straight up/down: pick any right vector
+        r = np.array([1.0, 0.0, 0.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    R = np.stack([r, d, f], axis=1)
+    return R @ Rotation.from_rotvec([0.0, 0.0, roll_rad]).as_matrix()
+
+
+def poses_from_splines(
+    times: np.ndarray, position: CubicSpline, rotation: RotationSpline
+) -> np.ndarray:
+    """Sample ``(N, 4, 4)`` poses from position/rotation splines at ``times (N,)``."""
+    T = np.tile(np.eye(4), (len(times), 1, 1))
+    T[:, :3, :3] = rotation(times).as_matrix()
+    T[:, :3, 3] = position(times)
+    return T
+
+
+def _anchor_points(scene: Scene, rng: np.random.Generator, n_random: int = 12) -> np.ndarray:
+    """Candidate look-at points ``(M, 3)``: object centres and random points near the walls."""
+    room = scene.room
+    pts = []
+    for prim in scene.primitives[1:]:
+        c = getattr(prim, "center", None)
+        if c is None:  # cylinders have a ground-plane centre and a height range
+            c = np.array([*prim.center_xy, 0.5 * (prim.z0 + prim.z1)])  # type: ignore[attr-defined]
+        pts.append(np.asarray(c, dtype=np.float64))
+    for _ in range(n_random):
+        q = rng.uniform(room.lo + 0.3, room.hi - 0.3)
+        q[2] = rng.uniform(0.3, min(1.6, room.hi[2] - 0.3))
+        pts.append(q)
+    return np.stack(pts)
+
+
+def random_trajectory(
+    scene: Scene,
+    n_frames: int,
+    seed: int,
+    options: TrajectoryOptions | None = None,
+    t0: float = 0.0,
+    max_attempts: int = 50,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A collision-free smooth trajectory through ``scene``.
+
+    Args:
+        scene: the scene (its room bounds and primitives define free space).
+        n_frames: number of camera frames.
+        seed: random seed.
+        options: motion parameters.
+        t0: timestamp of the first frame in seconds.
+        max_attempts: waypoint sets tried before giving up.
+
+    Returns:
+        ``timestamps (N,)`` in seconds and ``T_world_cam (N, 4, 4)``.
+
+    Raises:
+        RuntimeError: if no collision-free path is found (scene too cluttered for the clearance).
+    """
+    opt = options or TrajectoryOptions()
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    rng = np.random.default_rng(seed)
+    room = scene.room
+    duration = max((n_frames - 1) / opt.fps, 1e-3)
+    n_way = max(4, int(np.ceil(duration / opt.waypoint_interval)) + 1)
+    way_t = t0 + np.linspace(-0.1 * duration, 1.1 * duration, n_way)  # margins: no end effects
+    step = opt.speed * (way_t[1] - way_t[0])
+    lo = room.lo + opt.clearance
+    hi = room.hi - opt.clearance
+    lo[2], hi[2] = max(lo[2], opt.height[0]), min(hi[2], opt.height[1])
+    times = t0 + np.arange(n_frames) / opt.fps
+    for _ in range(max_attempts):
+        pos = [rng.uniform(lo * 0.5 + hi * 0.5 - 0.5, lo * 0.5 + hi * 0.5 + 0.5)]
+        heading = rng.normal(size=3)
+        heading[2] *= 0.2
+        for _k in range(n_way - 1):
+            heading = heading / np.linalg.norm(heading) + rng.normal(scale=0.6, size=3) * [
+                1,
+                1,
+                0.3,
+            ]
+            heading /= np.linalg.norm(heading)
+            nxt = pos[-1] + heading * step * rng.uniform(0.7, 1.3)
+            # Reflect off the allowed box instead of leaving it.
+            over, under = nxt > hi, nxt < lo
+            heading = np.where(over | under, -heading, heading)
+            nxt = np.clip(nxt, lo, hi)
+            pos.append(nxt)
+        way_p = np.array(pos)
+        # Look-at targets: object centres (depth variety) and points across the room, chosen
+        # near a random walk of the previous target so the view turns smoothly.
+        anchors = _anchor_points(scene, rng)
+        target = anchors[rng.integers(len(anchors))]
+        targets, rolls = [], []
+        for p in way_p:
+            wanted = target + rng.normal(scale=opt.target_step, size=3)
+            far = np.linalg.norm(anchors[:, :2] - p[None, :2], axis=1) >= opt.min_view_distance
+            if np.any(far):
+                cands = anchors[far]
+                target = cands[np.argmin(np.linalg.norm(cands - wanted[None], axis=1))]
+            else:  # look across the room through its centre
+                away = -p[:2] / (np.linalg.norm(p[:2]) + 1e-9)
+                target = np.array([*(p[:2] + away * opt.min_view_distance), 1.0])
+            targets.append(target + rng.normal(scale=0.15, size=3))
+            rolls.append(np.deg2rad(rng.uniform(-opt.max_roll_deg, opt.max_roll_deg)))
+        rots = Rotation.from_matrix(
+            np.stack([look_at(p, q, r) for p, q, r in zip(way_p, targets, rolls, strict=True)])
+        )
+        pos_spline = CubicSpline(way_t, way_p)
+        rot_spline = RotationSpline(way_t, rots)
+        dense_t = np.linspace(times[0], times[-1], max(20, 4 * n_frames))
+        if scene.free_space_distance(pos_spline(dense_t)).min() >= 0.6 * opt.clearance:
+            return times, poses_from_splines(times, pos_spline, rot_spline)
+    raise RuntimeError(
+        f"random_trajectory: no path with clearance {opt.clearance} m found in {max_attempts} "
+        f"attempts (seed {seed}); reduce TrajectoryOptions.clearance or the scene clutter"
+    )
