@@ -1,0 +1,286 @@
+"""Readers and writers for the on-disk formats of VOID, TartanAir, AR Table and OpenVINS.
+
+Every reader validates what it reads and raises :class:`DatasetError` naming the file and the
+problem (a truncated PNG, an 8-bit depth map, a non-rigid pose, a K of the wrong shape, ...),
+so bad data fails where it is read and never deep inside a collate function or as a NaN.
+
+Depth encodings (``kind`` strings used by the dataset records):
+
+* ``png256``: 16-bit PNG, metres = value / 256, 0 = no value (VOID).
+* ``png_mm``: 16-bit PNG, millimetres, 0 = no value (RealSense 16UC1, OpenVINS ``loop_depth``).
+* ``npy``:    float32 ``.npy`` in metres (TartanAir ``depth_left``); non-finite values are
+  masked by the caller, negative values are an error.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from vimd.geometry import is_rigid, pose_from_quat
+
+DepthKind = Literal["png256", "png_mm", "npy"]
+DEPTH_KINDS: tuple[str, ...] = ("png256", "png_mm", "npy")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, malformed or inconsistent; the message names file and problem."""
+
+
+def _check_png_container(path: Path) -> None:
+    """Fail on files that are not PNGs or whose tail (IEND chunk) is missing, i.e. truncated.
+
+    OpenCV returns ``None`` for most broken files, but a file cut just before its IEND chunk can
+    still decode; the tail check catches those cheaply (two small reads).
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            fh.seek(max(size - 8, 0))
+            tail = fh.read(8)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: file not found") from err
+    if head != _PNG_SIGNATURE:
+        raise DatasetError(f"{path}: not a PNG file (bad signature {head[:8]!r})")
+    if tail != _PNG_IEND:
+        raise DatasetError(f"{path}: truncated or corrupt PNG (no IEND chunk at the end)")
+
+
+def read_png(path: str | os.PathLike[str]) -> np.ndarray:
+    """Decode a PNG unchanged (bit depth and channels kept); raise on missing/corrupt files."""
+    path = Path(path)
+    _check_png_container(path)
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None:
+        raise DatasetError(f"{path}: corrupt PNG (OpenCV could not decode it)")
+    return data
+
+
+def read_rgb(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a colour image as ``(H, W, 3)`` float32 RGB in [0, 1].
+
+    8- and 16-bit images are accepted (scaled by their range); grey images are replicated to
+    three channels and an alpha channel is dropped.
+    """
+    data = read_png(path)
+    if data.dtype == np.uint8:
+        scale = 255.0
+    elif data.dtype == np.uint16:
+        scale = 65535.0
+    else:
+        raise DatasetError(f"{path}: unsupported image dtype {data.dtype} (expected 8 or 16 bit)")
+    if data.ndim == 2:
+        data = np.repeat(data[:, :, None], 3, axis=2)
+    elif data.ndim == 3 and data.shape[2] == 4:
+        data = cv2.cvtColor(data, cv2.COLOR_BGRA2RGB)
+    elif data.ndim == 3 and data.shape[2] == 3:
+        data = cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
+    else:
+        raise DatasetError(f"{path}: unsupported image shape {data.shape}")
+    return data.astype(np.float32) / scale
+
+
+def read_depth(path: str | os.PathLike[str], kind: DepthKind) -> np.ndarray:
+    """Read a depth map as ``(H, W)`` float32 metres (0 or non-finite where there is no value).
+
+    Raises:
+        DatasetError: missing/corrupt file, a PNG that is not single-channel 16-bit, an ``.npy``
+            that is not 2-D or holds negative values.
+    """
+    path = Path(path)
+    if kind in ("png256", "png_mm"):
+        data = read_png(path)
+        if data.dtype != np.uint16 or data.ndim != 2:
+            bits = data.dtype.itemsize * 8
+            channels = 1 if data.ndim == 2 else data.shape[2]
+            raise DatasetError(
+                f"{path}: wrong bit depth for a depth PNG: got {bits}-bit with {channels} "
+                "channel(s), expected single-channel 16-bit"
+            )
+        return data.astype(np.float32) / (256.0 if kind == "png256" else 1000.0)
+    if kind == "npy":
+        try:
+            data = np.load(path, allow_pickle=False)
+        except FileNotFoundError as err:
+            raise DatasetError(f"{path}: file not found") from err
+        except ValueError as err:
+            raise DatasetError(f"{path}: corrupt .npy depth file ({err})") from err
+        data = np.squeeze(np.asarray(data))
+        if data.ndim != 2 or not np.issubdtype(data.dtype, np.floating):
+            raise DatasetError(
+                f"{path}: expected a 2-D float depth array, got {data.dtype} {data.shape}"
+            )
+        data = data.astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            negative = np.isfinite(data) & (data < 0)
+        if negative.any():
+            raise DatasetError(
+                f"{path}: {int(negative.sum())} negative depth values (min {data[negative].min()})"
+            )
+        return data
+    raise DatasetError(f"{path}: unknown depth kind {kind!r}; expected one of {DEPTH_KINDS}")
+
+
+def read_validity(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a VOID validity map (16-bit PNG, {0, 256}) as a ``(H, W)`` bool array."""
+    data = read_png(path)
+    if data.ndim != 2 or data.dtype not in (np.uint8, np.uint16):
+        raise DatasetError(
+            f"{path}: validity map must be single-channel 8/16-bit, got {data.shape}"
+        )
+    return data > 0
+
+
+def read_relative_depth(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a precomputed monocular prior ``.npy`` as ``(H, W)`` float32; it must be finite."""
+    path = Path(path)
+    try:
+        data = np.load(path, allow_pickle=False)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: relative depth file not found") from err
+    except ValueError as err:
+        raise DatasetError(f"{path}: corrupt relative depth .npy ({err})") from err
+    data = np.squeeze(np.asarray(data, dtype=np.float32))
+    if data.ndim != 2:
+        raise DatasetError(f"{path}: relative depth must be (H, W) or (1, H, W), got {data.shape}")
+    if not np.all(np.isfinite(data)):
+        raise DatasetError(
+            f"{path}: relative depth holds {int((~np.isfinite(data)).sum())} NaN/inf"
+        )
+    return data
+
+
+def read_matrix_txt(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a whitespace-separated numpy text matrix (float64)."""
+    path = Path(path)
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: file not found") from err
+    except ValueError as err:
+        raise DatasetError(f"{path}: not a numeric text matrix ({err})") from err
+
+
+def read_intrinsics(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a 3x3 intrinsics text file; checks shape, finiteness and positive focal lengths."""
+    K = read_matrix_txt(path)
+    check_intrinsics(K, str(path))
+    return K
+
+
+def check_intrinsics(K: np.ndarray, source: str) -> None:
+    """Raise :class:`DatasetError` naming ``source`` unless ``K`` is a plausible pinhole matrix."""
+    if K.shape != (3, 3):
+        raise DatasetError(f"{source}: intrinsics K must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise DatasetError(f"{source}: intrinsics K holds NaN/inf")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise DatasetError(f"{source}: intrinsics K is not a pinhole matrix: {K.tolist()}")
+
+
+def read_pose(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a camera-to-world pose text file (3x4 or 4x4) as a 4x4 rigid transform."""
+    T = read_matrix_txt(path)
+    return check_pose(T, str(path))
+
+
+def check_pose(T: np.ndarray, source: str) -> np.ndarray:
+    """Validate a 3x4/4x4 pose and return it as 4x4; the error names ``source``."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape not in ((3, 4), (4, 4)):
+        raise DatasetError(f"{source}: a pose must be 3x4 or 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise DatasetError(f"{source}: pose holds NaN/inf values")
+    if not is_rigid(T, atol=1e-3):
+        raise DatasetError(
+            f"{source}: pose is not a rigid transform (R not orthonormal or det != 1)"
+        )
+    out = np.eye(4)
+    out[:3] = T[:3]
+    return out
+
+
+def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Read an OpenVINS/TUM-style trajectory ``timestamp tx ty tz qx qy qz qw`` (``#`` comments).
+
+    Returns:
+        ``timestamps (N,)`` float64 seconds and poses ``(N, 4, 4)``.
+    """
+    path = Path(path)
+    try:
+        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: trajectory file not found") from err
+    except ValueError as err:
+        raise DatasetError(f"{path}: not a numeric trajectory ({err})") from err
+    if data.shape[0] == 0 or data.shape[1] != 8:
+        raise DatasetError(
+            f"{path}: a trajectory needs 8 columns 'timestamp tx ty tz qx qy qz qw', "
+            f"got shape {data.shape}"
+        )
+    if not np.all(np.isfinite(data)):
+        rows = np.unique(np.nonzero(~np.isfinite(data))[0])
+        raise DatasetError(f"{path}: NaN/inf in trajectory rows {rows[:10].tolist()}")
+    norms = np.linalg.norm(data[:, 4:8], axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-2):
+        bad = int(np.argmax(np.abs(norms - 1.0)))
+        raise DatasetError(f"{path}: quaternion of row {bad} is not unit length ({norms[bad]:.4f})")
+    if np.any(np.diff(data[:, 0]) <= 0):
+        raise DatasetError(f"{path}: trajectory timestamps are not strictly increasing")
+    return data[:, 0], pose_from_quat(data[:, 1:4], data[:, 4:8] / norms[:, None])
+
+
+def write_trajectory(
+    path: str | os.PathLike[str], timestamps: np.ndarray, poses: np.ndarray, header: bool = True
+) -> Path:
+    """Write ``timestamps (N,)`` and poses ``(N, 4, 4)`` as ``timestamp tx ty tz qx qy qz qw``."""
+    from vimd.geometry import pose_to_quat
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t, q = pose_to_quat(np.asarray(poses))
+    rows = np.concatenate([np.asarray(timestamps, dtype=np.float64)[:, None], t, q], axis=1)
+    np.savetxt(
+        path,
+        rows,
+        fmt="%.9f",
+        header="timestamp(s) tx ty tz qx qy qz qw" if header else "",
+    )
+    return path
+
+
+def write_depth_png(path: str | os.PathLike[str], depth_m: np.ndarray, kind: DepthKind) -> Path:
+    """Write metres ``(H, W)`` as a 16-bit PNG (``png256`` or ``png_mm``); 0 where not finite.
+
+    Values beyond the 16-bit range raise instead of wrapping around.
+    """
+    path = Path(path)
+    scale = {"png256": 256.0, "png_mm": 1000.0}.get(kind)
+    if scale is None:
+        raise DatasetError(f"{path}: cannot write depth kind {kind!r} as PNG")
+    depth = np.where(np.isfinite(depth_m), depth_m, 0.0)
+    scaled = np.round(depth * scale)
+    if scaled.min() < 0 or scaled.max() > 65535:
+        raise DatasetError(f"{path}: depth out of the 16-bit range of {kind} ({depth.max():.2f} m)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), scaled.astype(np.uint16)):
+        raise DatasetError(f"{path}: OpenCV failed to write the PNG")
+    return path
+
+
+def write_rgb(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
+    """Write ``(H, W, 3)`` RGB (uint8, or float in [0, 1]) as an 8-bit PNG."""
+    path = Path(path)
+    if rgb.dtype != np.uint8:
+        rgb = np.clip(np.round(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise DatasetError(f"{path}: OpenCV failed to write the PNG")
+    return path

@@ -1,0 +1,409 @@
+"""TartanAir v1: trajectory folders, the ``vimd-prepare tartanair`` output, and the DataModule.
+
+Input layout (as distributed; an extra ``<env>/<env>/`` level from the zips is accepted)::
+
+    ROOT/<env>/{Easy,Hard}/P000/
+        image_left/000000_left.png          RGB
+        depth_left/000000_left_depth.npy    float32 metres (sky: very large)
+        pose_left.txt                       tx ty tz qx qy qz qw per frame, NED axes
+        relative_depth/000000_left.npy      optional precomputed prior
+
+Preparation output (``prepared_root`` mirrors the trajectory ids ``<env>/<Easy|Hard>/P000``)::
+
+    PREPARED/<env>/<Easy|Hard>/P000/
+        imu.txt                  # timestamp wx wy wz ax ay az  (200 Hz, IMU = left camera,
+                                 #   OpenCV camera axes, z-up world; ImuNoise of the paper)
+        sparse_depth/000000_left.png   # 16-bit PNG, metres = value / 256, 0 = no point
+        pose_vio.txt             # timestamp tx ty tz qx qy qz qw, camera-to-world, OpenCV
+                                 #   camera axes (simulated drift, or an imported OpenVINS run)
+        prepare.json             # the options used; written last (marks completion)
+
+Frame ``i`` has timestamp ``i / fps`` (TartanAir has none). Ground-truth poses are converted
+from NED to OpenCV axes with :func:`vimd.geometry.ned_to_opencv`; non-finite and out-of-range
+depths (sky) are masked by the GT range. The split is a deterministic 70/30 permutation of the
+trajectories within each difficulty (seeded), unless explicit lists are given.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vimd.data.base import Frame, VimdDataModule
+from vimd.data.io import (
+    DatasetError,
+    check_intrinsics,
+    check_pose,
+    read_depth,
+    read_rgb,
+    read_trajectory,
+    write_depth_png,
+    write_trajectory,
+)
+from vimd.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat, scale_intrinsics
+
+log = logging.getLogger(__name__)
+
+TARTANAIR_K = (320.0, 320.0, 320.0, 240.0)  # fx, fy, cx, cy at 480x640
+TARTANAIR_HW = (480, 640)
+DIFFICULTIES = ("Easy", "Hard")
+# NED world (z down) -> z-up world: a rotation of 180 deg about x, as IMU simulation needs.
+NED_WORLD_TO_ZUP = np.diag([1.0, -1.0, -1.0, 1.0])
+# The world of ned_to_opencv poses (axes permuted by NED_TO_OPENCV) -> the z-up world.
+CV_WORLD_TO_ZUP = NED_WORLD_TO_ZUP @ NED_TO_OPENCV.T
+
+
+def find_trajectories(root: str | Path) -> dict[str, Path]:
+    """``{"<env>/<Easy|Hard>/P000": folder}`` of every trajectory below ``root``."""
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise DatasetError(f"{root}: TartanAir root does not exist")
+    found: dict[str, Path] = {}
+    for pattern in ("*/*/P*", "*/*/*/P*"):
+        for traj in sorted(root.glob(pattern)):
+            if traj.parent.name in DIFFICULTIES and (traj / "image_left").is_dir():
+                env = traj.parent.parent.name
+                found.setdefault(f"{env}/{traj.parent.name}/{traj.name}", traj)
+    if not found:
+        raise DatasetError(f"{root}: no TartanAir trajectories <env>/<Easy|Hard>/P*/image_left")
+    return found
+
+
+def split_trajectories(
+    ids: list[str], train_fraction: float = 0.7, seed: int = 0
+) -> tuple[list[str], list[str]]:
+    """Deterministic train/test split of trajectory ids, stratified by difficulty.
+
+    Within each difficulty the sorted ids are permuted with ``seed`` and the first
+    ``round(train_fraction * n)`` go to train (at least one to each split when ``n >= 2``).
+    """
+    train, test = [], []
+    for diff in sorted({i.split("/")[1] for i in ids}):
+        group = sorted(i for i in ids if i.split("/")[1] == diff)
+        order = np.random.default_rng(seed).permutation(len(group))
+        n_train = int(round(train_fraction * len(group)))
+        if len(group) >= 2:
+            n_train = min(max(n_train, 1), len(group) - 1)
+        train += [group[k] for k in order[:n_train]]
+        test += [group[k] for k in order[n_train:]]
+    return sorted(train), sorted(test)
+
+
+def read_tartanair_poses(path: Path) -> np.ndarray:
+    """``pose_left.txt`` -> ``(N, 4, 4)`` camera-to-world poses in OpenCV axes."""
+    try:
+        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: pose file not found") from err
+    except ValueError as err:
+        raise DatasetError(f"{path}: not a numeric pose file ({err})") from err
+    if data.shape[1] != 7:
+        raise DatasetError(f"{path}: expected 7 columns 'tx ty tz qx qy qz qw', got {data.shape}")
+    if not np.all(np.isfinite(data)):
+        rows = np.unique(np.nonzero(~np.isfinite(data))[0])
+        raise DatasetError(f"{path}: pose rows {rows[:10].tolist()} hold NaN/inf")
+    norms = np.linalg.norm(data[:, 3:], axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-2):
+        bad = int(np.argmax(np.abs(norms - 1.0)))
+        raise DatasetError(
+            f"{path}: row {bad} is not a rigid pose (quaternion norm {norms[bad]:.4f})"
+        )
+    return ned_to_opencv(pose_from_quat(data[:, :3], data[:, 3:] / norms[:, None]))
+
+
+def trajectory_frames(traj: Path) -> tuple[list[Path], list[Path]]:
+    """Image and depth paths of a trajectory, checked to pair up one to one."""
+    images = sorted((traj / "image_left").glob("*_left.png"))
+    if not images:
+        raise DatasetError(f"{traj / 'image_left'}: no *_left.png images")
+    depths = [traj / "depth_left" / f"{p.stem}_depth.npy" for p in images]
+    for d in depths:
+        if not d.is_file():
+            raise DatasetError(f"{d}: missing depth file for image {d.stem.replace('_depth', '')}")
+    return images, depths
+
+
+def tartanair_intrinsics(
+    image_hw: tuple[int, int], K: tuple[float, ...] = TARTANAIR_K
+) -> np.ndarray:
+    """The fixed TartanAir intrinsics (given at 480x640) scaled to ``image_hw``."""
+    fx, fy, cx, cy = K
+    K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    return np.asarray(scale_intrinsics(K0, TARTANAIR_HW, image_hw))
+
+
+def index_tartanair(
+    root: str | Path,
+    prepared_root: str | Path | None,
+    trajectories: list[str],
+    *,
+    intrinsics: tuple[float, ...] = TARTANAIR_K,
+    use_gt_poses: bool = False,
+    fps: float = 10.0,
+) -> dict[str, list[Frame]]:
+    """Index trajectories (ids ``env/Easy/P000``) with their preparation output."""
+    found = find_trajectories(root)
+    out: dict[str, list[Frame]] = {}
+    for tid in trajectories:
+        if tid not in found:
+            raise DatasetError(f"{Path(root) / tid}: trajectory not found under {root}")
+        traj = found[tid]
+        images, depths = trajectory_frames(traj)
+        poses_gt = read_tartanair_poses(traj / "pose_left.txt")
+        if len(poses_gt) != len(images):
+            raise DatasetError(
+                f"{traj / 'pose_left.txt'}: {len(poses_gt)} poses but {len(images)} images in "
+                f"{traj / 'image_left'}"
+            )
+        hw = read_rgb(images[0]).shape[:2]
+        K = tartanair_intrinsics(hw, tuple(intrinsics))
+        check_intrinsics(K, f"{traj} (configured TartanAir intrinsics)")
+        prep = None if prepared_root is None else Path(prepared_root) / tid
+        if prep is None or not (prep / "prepare.json").is_file():
+            raise DatasetError(
+                f"{prep or tid}: TartanAir trajectory not prepared (no prepare.json); run "
+                f"`vimd-prepare tartanair --root {root} --output <prepared_root>` "
+                "or set data.auto_prepare=true"
+            )
+        if use_gt_poses:
+            poses = poses_gt
+        else:
+            _, poses = read_trajectory(prep / "pose_vio.txt")
+            if len(poses) != len(images):
+                raise DatasetError(
+                    f"{prep / 'pose_vio.txt'}: {len(poses)} poses but {len(images)} images"
+                )
+            for i, T in enumerate(poses):
+                check_pose(T, f"{prep / 'pose_vio.txt'} row {i}")
+        frames = []
+        for i, (img, dep) in enumerate(zip(images, depths, strict=True)):
+            sparse = prep / "sparse_depth" / f"{img.stem}.png"
+            if not sparse.is_file():
+                raise DatasetError(f"{sparse}: missing sparse depth for {img}")
+            frames.append(
+                Frame(
+                    sequence=tid,
+                    timestamp=f"{i / fps:.6f}",
+                    image=str(img),
+                    gt=str(dep),
+                    gt_kind="npy",
+                    sparse=str(sparse),
+                    sparse_kind="png256",
+                    K=K,
+                    pose=poses[i],
+                    pose_gt=poses_gt[i],
+                    rel_depth=str(traj / "relative_depth" / f"{img.stem}.npy"),
+                )
+            )
+        out[tid] = frames
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Preparation: simulated IMU, tracked sparse depth, VIO-like poses.
+# ---------------------------------------------------------------------------------------------
+
+
+def prepare_trajectory(
+    traj: Path,
+    out_dir: Path,
+    *,
+    fps: float = 10.0,
+    imu_rate: float = 200.0,
+    imu_noise: dict[str, float] | None = None,
+    n_points: int = 150,
+    error_model: dict[str, Any] | None = None,
+    drift_model: dict[str, float] | None = None,
+    openvins_trajectory: Path | None = None,
+    T_cam_imu: np.ndarray | None = None,
+    seed: int = 0,
+    chunk: int = 256,
+    overwrite: bool = False,
+) -> bool:
+    """Prepare one trajectory (see the module docstring for the output). Idempotent.
+
+    Args:
+        traj: the trajectory folder (``.../<env>/Easy/P000``).
+        out_dir: its output folder.
+        fps: assumed frame rate (frame ``i`` at ``i / fps``).
+        imu_rate: IMU rate (200 Hz in the paper).
+        imu_noise: :class:`vimd.synthetic.imu.ImuNoise` fields (default: the paper's values).
+        n_points: sparse points per frame for the tracker.
+        error_model: :class:`vimd.synthetic.vio.VioErrorModel` fields.
+        drift_model: :class:`vimd.synthetic.vio.VioDriftModel` fields.
+        openvins_trajectory: an OpenVINS ``traj_estimate`` to use instead of simulated drift.
+        T_cam_imu: camera-IMU extrinsic for the OpenVINS import (default identity).
+        seed: seed of noise, tracking errors and drift.
+        chunk: frames tracked per chunk (bounds memory; tracks restart between chunks).
+        overwrite: redo a finished trajectory.
+
+    Returns:
+        ``True`` when work was done, ``False`` when skipped as already finished.
+    """
+    from vimd.synthetic.imu import ImuNoise, simulate_imu
+    from vimd.synthetic.vio import VioDriftModel, VioErrorModel, track_sparse_points, vio_poses
+
+    marker = out_dir / "prepare.json"
+    options = {
+        "fps": fps,
+        "imu_rate": imu_rate,
+        "imu_noise": imu_noise or {},
+        "n_points": n_points,
+        "error_model": error_model or {},
+        "drift_model": drift_model or {},
+        "openvins_trajectory": str(openvins_trajectory) if openvins_trajectory else None,
+        "seed": seed,
+        "chunk": chunk,
+    }
+    if marker.is_file() and not overwrite:
+        previous = json.loads(marker.read_text()).get("options")
+        if previous == json.loads(json.dumps(options)):
+            return False
+        log.info("%s: options changed, re-preparing", out_dir)
+    images, depths = trajectory_frames(traj)
+    poses_gt = read_tartanair_poses(traj / "pose_left.txt")
+    if len(poses_gt) != len(images):
+        raise DatasetError(
+            f"{traj / 'pose_left.txt'}: {len(poses_gt)} poses but {len(images)} images"
+        )
+    if len(images) < 3:
+        raise DatasetError(
+            f"{traj}: {len(images)} frames; at least 3 are needed for the IMU spline"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if marker.exists():
+        marker.unlink()
+    times = np.arange(len(images)) / fps
+    # IMU = left camera (identity extrinsic): OpenCV camera axes in a z-up world. poses_gt are
+    # T_cv = M P M^T (M = NED_TO_OPENCV), so the NED world is M^T T_cv and the z-up one W M^T T_cv.
+    T_zup_cam = CV_WORLD_TO_ZUP @ poses_gt
+    imu = simulate_imu(
+        times, T_zup_cam, rate=imu_rate, noise=ImuNoise(**(imu_noise or {})), seed=seed
+    )
+    header = "timestamp wx wy wz ax ay az (IMU = left camera, OpenCV axes, z-up world)"
+    np.savetxt(
+        out_dir / "imu.txt",
+        np.concatenate([imu.timestamps[:, None], imu.gyro, imu.accel], axis=1),
+        fmt="%.9f",
+        header=header,
+    )
+    model = VioErrorModel(**(error_model or {}))
+    sparse_dir = out_dir / "sparse_depth"
+    for start in range(0, len(images), chunk):
+        idx = range(start, min(start + chunk, len(images)))
+        rgb = np.stack([np.round(read_rgb(images[i]) * 255).astype(np.uint8) for i in idx])
+        gt = np.stack([read_depth(depths[i], "npy") for i in idx])
+        gt = np.where(np.isfinite(gt), gt, 0.0)
+        sparse, valid = track_sparse_points(rgb, gt, n_points, error_model=model, seed=seed + start)
+        for k, i in enumerate(idx):
+            write_depth_png(
+                sparse_dir / f"{images[i].stem}.png", np.where(valid[k], sparse[k], 0.0), "png256"
+            )
+    if openvins_trajectory is not None:
+        from vimd.data.openvins import camera_poses_at
+
+        poses_vio = camera_poses_at(Path(openvins_trajectory), times, T_cam_imu=T_cam_imu)
+    else:
+        # Drift is applied in the z-up world (it acts on x, y, z and yaw about gravity).
+        poses_zup = vio_poses(T_zup_cam, VioDriftModel(**(drift_model or {})), seed=seed)
+        poses_vio = CV_WORLD_TO_ZUP.T @ poses_zup  # back into the world of poses_gt
+    write_trajectory(out_dir / "pose_vio.txt", times, poses_vio)
+    marker.write_text(json.dumps({"trajectory": str(traj), "options": options}, indent=1))
+    return True
+
+
+class TartanAirDataModule(VimdDataModule):
+    """TartanAir DataModule (``conf/data/tartanair.yaml``).
+
+    Args:
+        root: the TartanAir folder (``<env>/<Easy|Hard>/P*``).
+        prepared_root: the ``vimd-prepare tartanair`` output folder.
+        train_fraction: share of trajectories (per difficulty) in train (0.7).
+        split_seed: seed of the trajectory split.
+        train_trajectories, test_trajectories: explicit id lists (override the split).
+        environments: restrict to these environments (``None``: all found).
+        intrinsics: ``[fx, fy, cx, cy]`` at 480x640 (scaled to the actual image size).
+        fps: assumed frame rate for the timestamps.
+        use_gt_poses: use ground-truth instead of VIO poses for ``T_ref_tgt``.
+        auto_prepare: run the preparation in :meth:`prepare_data` for unprepared trajectories.
+        prepare: options of :func:`prepare_trajectory` for ``auto_prepare``.
+        **kwargs: :class:`vimd.data.base.VimdDataModule` options.
+    """
+
+    name = "tartanair"
+
+    def __init__(
+        self,
+        root: str,
+        prepared_root: str,
+        train_fraction: float = 0.7,
+        split_seed: int = 0,
+        train_trajectories: list[str] | None = None,
+        test_trajectories: list[str] | None = None,
+        environments: list[str] | None = None,
+        intrinsics: list[float] | tuple[float, ...] = TARTANAIR_K,
+        fps: float = 10.0,
+        use_gt_poses: bool = False,
+        auto_prepare: bool = False,
+        prepare: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self.root = str(root)
+        self.prepared_root = str(prepared_root)
+        self.train_fraction = float(train_fraction)
+        self.split_seed = int(split_seed)
+        self.train_trajectories = list(train_trajectories) if train_trajectories else None
+        self.test_trajectories = list(test_trajectories) if test_trajectories else None
+        self.environments = list(environments) if environments else None
+        self.intrinsics = tuple(float(v) for v in intrinsics)
+        if len(self.intrinsics) != 4:
+            raise ValueError(f"intrinsics must be [fx, fy, cx, cy], got {intrinsics}")
+        self.fps = float(fps)
+        self.use_gt_poses = bool(use_gt_poses)
+        self.auto_prepare = bool(auto_prepare)
+        self.prepare_options = dict(prepare or {})
+
+    def trajectory_ids(self) -> list[str]:
+        ids = sorted(find_trajectories(self.root))
+        if self.environments is not None:
+            ids = [i for i in ids if i.split("/")[0] in self.environments]
+            if not ids:
+                raise DatasetError(f"{self.root}: none of the environments {self.environments}")
+        return ids
+
+    def splits(self) -> tuple[list[str], list[str]]:
+        ids = self.trajectory_ids()
+        train, test = split_trajectories(ids, self.train_fraction, self.split_seed)
+        return self.train_trajectories or train, self.test_trajectories or test
+
+    def prepare_data(self) -> None:
+        """Check (or with ``auto_prepare`` run) the preparation of every trajectory."""
+        found = find_trajectories(self.root)
+        train, test = self.splits()
+        for tid in (*train, *test):
+            out = Path(self.prepared_root) / tid
+            if tid not in found:
+                raise DatasetError(f"{Path(self.root) / tid}: trajectory not found")
+            if self.auto_prepare:
+                prepare_trajectory(found[tid], out, fps=self.fps, **self.prepare_options)
+            elif not (out / "prepare.json").is_file():
+                raise DatasetError(
+                    f"{out}: not prepared; run `vimd-prepare tartanair --root {self.root} "
+                    f"--output {self.prepared_root}` or set data.auto_prepare=true"
+                )
+
+    def index_split(self, split: str) -> dict[str, list[Frame]]:
+        train, test = self.splits()
+        return index_tartanair(
+            self.root,
+            self.prepared_root,
+            train if split == "train" else test,
+            intrinsics=self.intrinsics,
+            use_gt_poses=self.use_gt_poses,
+            fps=self.fps,
+        )

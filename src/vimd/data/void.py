@@ -1,0 +1,307 @@
+"""VOID (Wong et al., RA-L 2020) as released, and the synthetic world written in its layout.
+
+Layout read as is (``root`` is the ``void_release`` folder)::
+
+    void_release/void_{150,500,1500}/
+        data/<sequence>/{image,sparse_depth,validity_map,ground_truth}/<timestamp>.png
+                        absolute_pose/<timestamp>.txt  (camera-to-world, 3x4 or 4x4)
+                        K.txt                          (3x3)
+                        relative_depth/<timestamp>.npy (optional precomputed prior)
+        {train,test}_{image,sparse_depth,validity_map,ground_truth,absolute_pose,intrinsics}.txt
+
+List lines may be relative to ``void_release/`` (``void_150/data/...``) or to ``void_150/``
+(``data/...``), or absolute. The image list is required; each other list is used when present
+(all lists of a split must have the same length and matching timestamps), otherwise the
+sibling path is derived by replacing the ``image`` folder component. Every file is checked at
+index time, so a missing sibling fails at once with its path.
+
+Splits: ``train`` and ``test`` are the release lists; validation is carved from ``train``
+(``val_split="sequence"`` by default: ``ceil(val_fraction * n)`` whole sequences, seeded), or
+``val_split="test"`` validates on the test list.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vimd.data.base import Frame, VimdDataModule
+from vimd.data.io import DatasetError, read_intrinsics, read_pose
+
+log = logging.getLogger(__name__)
+
+VOID_DENSITIES = (150, 500, 1500)
+SIBLINGS = {
+    "sparse_depth": "sparse_depth",
+    "validity_map": "validity_map",
+    "ground_truth": "ground_truth",
+    "absolute_pose": "absolute_pose",
+}
+
+
+def resolve_density_dir(root: str | Path, density: int) -> tuple[Path, Path]:
+    """``(release_root, density_dir)`` for ``root`` = ``void_release`` (or ``void_<density>``)."""
+    root = Path(root).expanduser()
+    if (root / f"void_{density}").is_dir():
+        return root, root / f"void_{density}"
+    if root.name == f"void_{density}" and root.is_dir():
+        return root.parent, root
+    if not root.exists():
+        raise DatasetError(f"{root}: VOID root does not exist (expected the void_release folder)")
+    raise DatasetError(
+        f"{root}: no void_{density}/ folder inside; point data.root at void_release "
+        f"(found: {sorted(p.name for p in root.iterdir())[:10]})"
+    )
+
+
+def _read_list(path: Path) -> list[str]:
+    return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+
+
+def _resolve_line(line: str, release_root: Path, density_dir: Path) -> Path:
+    p = Path(line)
+    if p.is_absolute():
+        return p
+    if p.parts and p.parts[0] == density_dir.name:
+        return release_root / p
+    return density_dir / p
+
+
+def sibling_path(image_path: Path, folder: str, suffix: str | None = None) -> Path:
+    """Replace the ``image`` folder component (the file's parent) with ``folder``.
+
+    Only that component is replaced, never a substring elsewhere in the path (a sequence may
+    well be called ``image_room``).
+    """
+    if image_path.parent.name != "image":
+        raise DatasetError(f"{image_path}: expected the image inside an 'image/' folder")
+    out = image_path.parent.parent / folder / image_path.name
+    return out.with_suffix(suffix) if suffix else out
+
+
+def index_void(
+    root: str | Path,
+    density: int,
+    split: str,
+    relative_depth_root: str | None = None,
+) -> dict[str, list[Frame]]:
+    """Index one VOID split into ``{sequence: [Frame, ...]}`` sorted by timestamp.
+
+    Raises:
+        DatasetError: a missing list or file, lists of different lengths, misaligned
+            timestamps, a malformed K or pose (each names the file).
+    """
+    release_root, density_dir = resolve_density_dir(root, density)
+    image_list = density_dir / f"{split}_image.txt"
+    if not image_list.is_file():
+        raise DatasetError(f"{image_list}: list file missing for split {split!r}")
+    images = [_resolve_line(x, release_root, density_dir) for x in _read_list(image_list)]
+    if not images:
+        raise DatasetError(f"{image_list}: list file is empty")
+    columns: dict[str, list[Path]] = {}
+    for key in (*SIBLINGS, "intrinsics"):
+        list_path = density_dir / f"{split}_{key}.txt"
+        if list_path.is_file():
+            entries = [_resolve_line(x, release_root, density_dir) for x in _read_list(list_path)]
+            if len(entries) != len(images):
+                raise DatasetError(
+                    f"{list_path}: {len(entries)} lines but {image_list} has {len(images)}; "
+                    "the lists of a split must have the same length"
+                )
+            columns[key] = entries
+    K_cache: dict[Path, np.ndarray] = {}
+    sequences: dict[str, list[Frame]] = {}
+    for n, image in enumerate(images):
+        paths: dict[str, Path] = {}
+        for key, folder in SIBLINGS.items():
+            if key in columns:
+                paths[key] = columns[key][n]
+            else:
+                suffix = ".txt" if key == "absolute_pose" else None
+                paths[key] = sibling_path(image, folder, suffix)
+            if key != "absolute_pose" and paths[key].stem != image.stem:
+                raise DatasetError(
+                    f"{density_dir / f'{split}_{key}.txt'} line {n + 1}: {paths[key].name} does "
+                    f"not match image {image.name} (lists are misaligned)"
+                )
+        K_path = (
+            columns["intrinsics"][n] if "intrinsics" in columns else image.parent.parent / "K.txt"
+        )
+        for p in (image, *paths.values(), K_path):
+            if not p.is_file():
+                raise DatasetError(f"{p}: missing file (listed for image {image})")
+        if K_path not in K_cache:
+            K_cache[K_path] = read_intrinsics(K_path)
+        pose = read_pose(paths["absolute_pose"])
+        # Extension (vimd.synthetic writers): ground-truth poses next to the VIO ones.
+        gt_pose_path = (
+            paths["absolute_pose"].parent.parent
+            / "absolute_pose_gt"
+            / (paths["absolute_pose"].name)
+        )
+        pose_gt = read_pose(gt_pose_path) if gt_pose_path.is_file() else None
+        if relative_depth_root is not None:
+            try:
+                rel = image.relative_to(release_root)
+            except ValueError:
+                rel = Path(image.parent.parent.name) / image.parent.name / image.name
+            rel_path = Path(relative_depth_root) / sibling_path(rel, "relative_depth", ".npy")
+        else:
+            rel_path = sibling_path(image, "relative_depth", ".npy")
+        sequence = image.parent.parent.name
+        sequences.setdefault(sequence, []).append(
+            Frame(
+                sequence=sequence,
+                timestamp=image.stem,
+                image=str(image),
+                gt=str(paths["ground_truth"]),
+                gt_kind="png256",
+                sparse=str(paths["sparse_depth"]),
+                sparse_kind="png256",
+                validity=str(paths["validity_map"]),
+                K=K_cache[K_path],
+                pose=pose,
+                # VOID's poses come from the VIO (XIVO); the release has no ground truth.
+                pose_gt=pose_gt,
+                rel_depth=str(rel_path),
+            )
+        )
+
+    def order(f: Frame) -> tuple[float, str]:
+        try:
+            return float(f.timestamp), f.timestamp
+        except ValueError:
+            return 0.0, f.timestamp
+
+    return {k: sorted(v, key=order) for k, v in sequences.items()}
+
+
+class VoidDataModule(VimdDataModule):
+    """VOID DataModule (``conf/data/void.yaml``); see the module docstring for the layout.
+
+    Args:
+        root: the ``void_release`` folder.
+        density: 150, 500 or 1500.
+        **kwargs: :class:`vimd.data.base.VimdDataModule` options.
+    """
+
+    name = "void"
+    allowed_densities: tuple[int, ...] | None = VOID_DENSITIES
+
+    def __init__(self, root: str, density: int = 150, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.root = str(root)
+        self.density = int(density)
+        if self.allowed_densities is not None and self.density not in self.allowed_densities:
+            raise ValueError(f"density must be one of {VOID_DENSITIES}, got {density}")
+
+    def prepare_data(self) -> None:
+        """Fail early, with the path, when the release folder or its lists are missing."""
+        _, density_dir = resolve_density_dir(self.root, self.density)
+        for split in ("train", "test"):
+            if not (density_dir / f"{split}_image.txt").is_file():
+                raise DatasetError(f"{density_dir / f'{split}_image.txt'}: list file missing")
+
+    def index_split(self, split: str) -> dict[str, list[Frame]]:
+        return index_void(self.root, self.density, split, self.relative_depth_root)
+
+
+class SyntheticDataModule(VoidDataModule):
+    """The synthetic visual-inertial world, generated once in VOID layout and read as VOID.
+
+    :meth:`prepare_data` calls :func:`vimd.synthetic.writers.write_void` into
+    ``<root>/<key>/`` where ``key`` hashes every generation option, so a changed option
+    generates a new tree and an unchanged one is reused (a ``.vimd_complete.json`` marker is
+    written last, so an interrupted generation is redone).
+
+    Args:
+        root: the folder where generated trees live (``${paths.cache_dir}/synthetic``); each
+            option set gets its own ``<root>/<key>/void_release``.
+        generation: keyword arguments of ``write_void`` (seed, n_train_sequences,
+            n_test_sequences, n_frames, height, width, densities, world options ...).
+        density: which generated density to read (must be in ``generation.densities``).
+        **kwargs: :class:`vimd.data.base.VimdDataModule` options (``height``/``width`` here
+            are the *loader's* input resolution, independent of the generated one).
+    """
+
+    name = "synthetic"
+    allowed_densities = None  # the synthetic world tracks any number of points
+
+    def __init__(
+        self,
+        root: str,
+        generation: dict[str, Any] | None = None,
+        density: int = 150,
+        **kwargs: Any,
+    ) -> None:
+        self.cache_root = Path(root).expanduser()
+        self.generation = _plain(generation or {})
+        densities = self.generation.get("densities")
+        if densities is not None and int(density) not in [int(d) for d in densities]:
+            raise ValueError(f"density {density} is not among the generated densities {densities}")
+        super().__init__(root=str(self.tree_dir / "void_release"), density=density, **kwargs)
+
+    @property
+    def key(self) -> str:
+        """Hash of the generation options (the cache key)."""
+        # ``progress`` only changes the console output, not the data.
+        options = {k: v for k, v in self.generation.items() if k != "progress"}
+        blob = json.dumps(options, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    @property
+    def tree_dir(self) -> Path:
+        return self.cache_root / self.key
+
+    def prepare_data(self) -> None:
+        """Generate the VOID tree unless a complete one with the same options exists."""
+        marker = self.tree_dir / ".vimd_complete.json"
+        if marker.is_file():
+            return
+        from vimd.synthetic.writers import write_void
+
+        if self.tree_dir.exists():
+            log.warning("%s: incomplete synthetic tree, regenerating", self.tree_dir)
+            shutil.rmtree(self.tree_dir)
+        self.tree_dir.mkdir(parents=True, exist_ok=True)
+        log.info("generating the synthetic VOID tree in %s (%s)", self.tree_dir, self.generation)
+        written = Path(
+            write_void(self.tree_dir / "void_release", overwrite=True, **self.generation)
+        )
+        self.root = str(written)
+        marker.write_text(
+            json.dumps({"generation": self.generation, "root": str(written)}, default=str)
+        )
+        super().prepare_data()
+
+    def index_split(self, split: str) -> dict[str, list[Frame]]:
+        marker = self.tree_dir / ".vimd_complete.json"
+        if marker.is_file():
+            self.root = json.loads(marker.read_text())["root"]
+        elif not Path(self.root).exists():
+            raise DatasetError(
+                f"{self.tree_dir}: synthetic data not generated yet; call prepare_data() first"
+            )
+        return super().index_split(split)
+
+
+def _plain(obj: Any) -> Any:
+    """OmegaConf containers -> plain dicts/lists (hashable as JSON, passable as kwargs)."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(obj, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(obj, resolve=True)
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        pass
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
