@@ -1,0 +1,347 @@
+"""Scale-map scaffold: piecewise-linear interpolation of sparse scale ratios (VI-Depth, sml.md §5).
+
+At every valid sparse pixel the *knot* value is ``sparse_inv / aligned_inv`` (how much the
+globally aligned inverse depth must be scaled to hit the metric point there). The dense map is
+the linear interpolation of the knots over their Delaunay triangulation, with fill value 1.0
+(no correction) outside the knots' convex hull, exactly what VI-Depth computes with
+``scipy.interpolate.griddata(method="linear", fill_value=1.0)``; it is then min-max normalised
+to ``[0, 1]`` per image.
+
+``griddata`` locates every pixel in the triangulation with a point-location walk, which costs
+tens of milliseconds per 480x640 image. Here the triangulation is the same (scipy's
+:class:`~scipy.spatial.Delaunay` with griddata's default Qhull options on the same points in the
+same order, so even ties between cocircular knots are broken identically), but pixels are
+found by *scan-line rasterisation* of the triangles, vectorised in numpy:
+
+1. every triangle is split at its middle vertex into two halves bounded by two straight edges;
+   every integer row crossing a half gives one span of columns;
+2. a pixel belongs to the triangle that contains its centre nudged by ``(d, d^2)`` for an
+   infinitesimal ``d > 0`` (a fill rule: rows ``y_top <= y < y_bottom`` and columns
+   ``x_left <= x < x_right``), so the triangles partition the hull's pixels exactly, without
+   overlaps at shared edges;
+3. each span adds its triangle's plane ``v = a + b x + c y`` restricted to its row
+   (``alpha + b x``) to the pixels it covers, as ``+(alpha - fill, b)`` at its first pixel and
+   ``-(alpha - fill, b)`` one past its last, in row-wise difference arrays (one
+   ``torch.bincount``); a cumulative sum along each row gives per pixel ``A, B`` and the value
+   ``fill + A + B x`` (``fill`` outside every span);
+4. the fill rule leaves out pixels on right- and bottom-facing hull edges, which griddata counts
+   as inside: every lattice point on an outer edge is written with the 1-D interpolation of the
+   edge's two end knots (the interpolant's value there).
+
+Knots live on the integer pixel grid (sparse depth maps), so edge crossings of a row are
+rationals with denominators below the image height: an integer pixel that is not on an edge
+is at least ``1 / H`` away from it, and the tolerance :data:`EDGE_EPS` (1e-7 px) classifies
+every pixel exactly like griddata's barycentric test. Knots must therefore be integer pixel
+positions (a clear error otherwise).
+
+Degenerate inputs (documented behaviour):
+
+* fewer than 3 knots, or all knots collinear (Qhull cannot triangulate them): the raw map is the
+  fill value 1.0 everywhere;
+* a (nearly) constant raw map, ``max - min <= CONSTANT_TOL * max(1, |max|)``: the normalised
+  map is :data:`CONSTANT_SCAFFOLD` (0.5) everywhere instead of a division by zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import Delaunay, QhullError
+
+# Tolerance (pixels) for a pixel centre lying on a triangle edge; see the module docstring.
+EDGE_EPS = 1e-7
+# Value of the normalised scaffold when the raw map is constant (nothing to normalise).
+CONSTANT_SCAFFOLD = 0.5
+# Relative range below which a raw map counts as constant.
+CONSTANT_TOL = 1e-9
+# Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
+FILL_VALUE = 1.0
+
+
+def scaffold_knots(
+    sparse_depth: np.ndarray,
+    valid: np.ndarray,
+    min_depth: float = 0.1,
+    max_depth: float = 8.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Knot positions of one image: valid sparse pixels with ``min_depth < depth < max_depth``.
+
+    Args:
+        sparse_depth: ``(H, W)`` sparse metric depth (m), 0 where no point.
+        valid: ``(H, W)`` bool validity of the sparse points.
+        min_depth, max_depth: open depth interval of usable points (m).
+
+    Returns:
+        ``points (N, 2)`` float64 ``(u, v)`` = (column, row), in row-major order (the order of
+        ``np.nonzero``; Delaunay ties depend on it), and the integer ``rows (N,)``, ``cols (N,)``.
+    """
+    depth = np.asarray(sparse_depth, dtype=np.float64)
+    mask = np.asarray(valid, dtype=bool) & np.isfinite(depth) & (depth > min_depth)
+    mask &= depth < max_depth
+    rows, cols = np.nonzero(mask)
+    points = np.stack([cols, rows], axis=1).astype(np.float64)
+    return points, rows, cols
+
+
+def interpolate_linear(
+    points: np.ndarray,
+    values: np.ndarray,
+    height: int,
+    width: int,
+    fill_value: float = FILL_VALUE,
+) -> np.ndarray:
+    """Linear interpolation of scattered knots over their Delaunay triangulation, on a pixel grid.
+
+    Equals ``scipy.interpolate.griddata(points, values, (u, v), method="linear",
+    fill_value=fill_value)`` with ``v, u = np.mgrid[:height, :width]``.
+
+    Args:
+        points: ``(N, 2)`` knot positions ``(u, v)``: integer pixel coordinates (sparse depth
+            maps live on the pixel grid); they may lie outside the output grid.
+        values: ``(N,)`` knot values.
+        height, width: output grid size.
+        fill_value: value outside the convex hull, and everywhere when the knots cannot be
+            triangulated (fewer than 3, or collinear).
+
+    Returns:
+        ``(height, width)`` float64 map.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or values.shape != (points.shape[0],):
+        raise ValueError(
+            f"interpolate_linear needs points (N, 2) and values (N,), got {points.shape} "
+            f"and {values.shape}"
+        )
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(values))):
+        raise ValueError("interpolate_linear got non-finite knot positions or values")
+    if not np.array_equal(points, np.round(points)):
+        # The exact on-edge test relies on knots at pixel centres (see the module docstring).
+        raise ValueError("interpolate_linear needs integer pixel positions (u, v) as knots")
+    out_fill = np.full((height, width), fill_value, dtype=np.float64)
+    if points.shape[0] < 3:
+        return out_fill
+    try:
+        # Default options: the triangulation LinearNDInterpolator (griddata) builds.
+        tri = Delaunay(points)
+    except QhullError:  # all knots collinear (or coincident): no triangle exists
+        return out_fill
+    return _rasterise(points, values, tri, height, width, fill_value)
+
+
+def _rasterise(
+    points: np.ndarray,
+    values: np.ndarray,
+    tri: Delaunay,
+    height: int,
+    width: int,
+    fill_value: float,
+) -> np.ndarray:
+    """Scan-line rasterisation of the triangles' planes; see the module docstring.
+
+    Args:
+        points: ``(N, 2)`` integer-valued ``(u, v)``; values ``(N,)``; tri: their triangulation.
+
+    Returns:
+        ``(height, width)`` float64 map.
+    """
+    simplices = tri.simplices
+    px = points[simplices, 0]  # (T, 3)
+    py = points[simplices, 1]
+    pv = values[simplices]
+    # Plane v = a + b x + c y through the three vertices (Cramer's rule on the edge vectors).
+    dx1, dy1, dv1 = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pv[:, 1] - pv[:, 0]
+    dx2, dy2, dv2 = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pv[:, 2] - pv[:, 0]
+    det = dx1 * dy2 - dy1 * dx2
+    # Zero-area triangles (collinear knots) own no pixel; their edges are fixed up below.
+    flat = det == 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = (dv1 * dy2 - dv2 * dy1) / det
+        c = (dx1 * dv2 - dx2 * dv1) / det
+    a = pv[:, 0] - b * px[:, 0] - c * py[:, 0]
+
+    # Sort each triangle's vertices by row: y0 <= y1 <= y2 (integers).
+    order = np.argsort(py, axis=1, kind="stable")
+    xs = np.take_along_axis(px, order, axis=1)
+    ys = np.take_along_axis(py, order, axis=1)
+    x0, x1, x2 = xs[:, 0], xs[:, 1], xs[:, 2]
+    y0, y1, y2 = ys[:, 0], ys[:, 1], ys[:, 2]
+    # A pixel belongs to the triangle containing the pixel centre nudged by (d, d^2), d -> 0+:
+    # rows y0 <= y < y1 (lower half, edges 0-2 and 0-1) and y1 <= y < y2 (upper half, edges
+    # 0-2 and 1-2), and in a row the columns xl <= x < xr. This partitions the hull exactly.
+    first = np.concatenate([y0, y1])
+    last = np.concatenate([y1, y2]) - 1.0
+    first = np.maximum(first, 0.0)
+    last = np.minimum(last, float(height - 1))
+    last[np.concatenate([flat, flat])] = -1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s02 = np.where(y2 > y0, (x2 - x0) / (y2 - y0), 0.0)
+        s01 = np.where(y1 > y0, (x1 - x0) / (y1 - y0), 0.0)
+        s12 = np.where(y2 > y1, (x2 - x1) / (y2 - y1), 0.0)
+    # Each edge as x = p + q * y.
+    p02, p01, p12 = x0 - s02 * y0, x0 - s01 * y0, x1 - s12 * y1
+    counts = (last - first + 1.0).astype(np.int64)
+    nonempty = np.flatnonzero(counts > 0)
+    counts = counts[nonempty]
+    if counts.size == 0:
+        out = np.full((height, width), fill_value, dtype=np.float64)
+        _fix_hull_edges(out, points, values, tri, flat)
+        return out
+    # Per half: its first row, the two edges (p, q) and its triangle's plane, gathered once.
+    n_tri = simplices.shape[0]
+    tri_of_half = nonempty % n_tri
+    params = np.stack(
+        [
+            first[nonempty],
+            np.concatenate([p02, p02])[nonempty],
+            np.concatenate([s02, s02])[nonempty],
+            np.concatenate([p01, p12])[nonempty],
+            np.concatenate([s01, s12])[nonempty],
+            a[tri_of_half] - fill_value,  # offset from the fill value (see the sums below)
+            b[tri_of_half],
+            c[tri_of_half],
+        ],
+        axis=1,
+    )
+    # One entry per (half, row) span.
+    offsets = np.cumsum(counts) - counts
+    half = np.repeat(np.arange(counts.size), counts)
+    span = params[half]  # (S, 8)
+    y = span[:, 0] + (np.arange(half.size) - offsets[half])
+    xa = span[:, 1] + span[:, 2] * y
+    xb = span[:, 3] + span[:, 4] * y
+    start = np.clip(np.ceil(np.minimum(xa, xb) - EDGE_EPS), 0.0, float(width))
+    stop = np.clip(np.ceil(np.maximum(xa, xb) - EDGE_EPS), 0.0, float(width))
+    # Empty spans (start == stop, at vertices) add and remove the same value: harmless.
+    slope = span[:, 6]
+    alpha = span[:, 5] + span[:, 7] * y
+    # Row-wise difference arrays, A (offset) and B (slope) stacked so that one bincount and one
+    # cumulative sum do both. A stop at column W falls past the row: it goes to a spare bin.
+    size = height * width
+    row_base = y.astype(np.int64) * width
+    i0 = row_base + start.astype(np.int64)
+    i1 = np.where(stop < width, row_base + stop.astype(np.int64), 2 * size)
+    i0[start >= width] = 2 * size
+    idx = torch.from_numpy(np.concatenate([i0, i1, i0 + size, np.minimum(i1 + size, 2 * size)]))
+    wts = torch.from_numpy(np.concatenate([alpha, -alpha, slope, -slope]))
+    diff = torch.bincount(idx, weights=wts, minlength=2 * size + 1)[: 2 * size]
+    diff = diff.view(2, height, width)
+    diff[0, :, 0] += fill_value  # the cumulative sum then starts every row at the fill value
+    acc = torch.cumsum(diff, dim=2)
+    u = torch.arange(width, dtype=torch.float64)
+    out = torch.addcmul(acc[0], acc[1], u).numpy()
+    _fix_hull_edges(out, points, values, tri, flat)
+    return out
+
+
+def _fix_hull_edges(
+    out: np.ndarray, points: np.ndarray, values: np.ndarray, tri: Delaunay, flat: np.ndarray
+) -> None:
+    """Write the pixels on the triangulation's outer edges (in place).
+
+    The nudge rule leaves pixels on right- and bottom-facing hull edges outside, but griddata
+    counts them inside; on such an edge the interpolant is the 1-D interpolation of its two end
+    knots. Edges next to zero-area triangles are treated the same way.
+
+    Args:
+        out: ``(H, W)`` map to update; points ``(N, 2)`` integer ``(u, v)``; values ``(N,)``;
+        tri: the triangulation; flat: ``(T,)`` zero-area triangles.
+    """
+    simplices, neighbors = tri.simplices, tri.neighbors
+    outer = neighbors < 0
+    if np.any(flat):
+        outer |= flat[np.maximum(neighbors, 0)] & (neighbors >= 0)
+    outer &= ~flat[:, None]
+    s_idx, k_idx = np.nonzero(outer)
+    # The edge opposite vertex k of triangle s joins vertices (k + 1) % 3 and (k + 2) % 3.
+    va = simplices[s_idx, (k_idx + 1) % 3]
+    vb = simplices[s_idx, (k_idx + 2) % 3]
+    pa, pb = points[va].astype(np.int64), points[vb].astype(np.int64)
+    delta = pb - pa
+    steps = np.gcd(np.abs(delta[:, 0]), np.abs(delta[:, 1]))  # lattice points on the edge - 1
+    edge = np.repeat(np.arange(steps.size), steps + 1)
+    offsets = np.cumsum(steps + 1) - (steps + 1)
+    i = np.arange(edge.size) - offsets[edge]
+    frac = i / steps[edge]
+    col = pa[edge, 0] + (delta[edge, 0] // steps[edge]) * i
+    row = pa[edge, 1] + (delta[edge, 1] // steps[edge]) * i
+    val = values[va][edge] * (1.0 - frac) + values[vb][edge] * frac
+    h, w = out.shape
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out[row[inside], col[inside]] = val[inside]
+
+
+def normalise_scaffold(raw: np.ndarray) -> np.ndarray:
+    """Min-max normalise a raw scale map to ``[0, 1]``.
+
+    A (nearly) constant map (range ``<= CONSTANT_TOL * max(1, |max|)``) becomes
+    :data:`CONSTANT_SCAFFOLD` everywhere.
+
+    Args:
+        raw: ``(H, W)`` map.
+
+    Returns:
+        ``(H, W)`` float64 map in ``[0, 1]``.
+    """
+    lo, hi = float(raw.min()), float(raw.max())
+    if hi - lo <= CONSTANT_TOL * max(1.0, abs(hi)):
+        return np.full_like(raw, CONSTANT_SCAFFOLD, dtype=np.float64)
+    return (raw - lo) / (hi - lo)
+
+
+def scale_scaffold(
+    aligned_inv: torch.Tensor,
+    sparse_depth: torch.Tensor,
+    valid: torch.Tensor,
+    min_depth: float = 0.1,
+    max_depth: float = 8.0,
+    fill_value: float = FILL_VALUE,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scale-map scaffold of a batch (VI-Depth's griddata scaffold, fast).
+
+    Knots are the valid sparse pixels with ``min_depth < depth < max_depth`` (the same rule and
+    defaults as :func:`vimd.alignment.global_align`); their values are
+    ``(1 / sparse_depth) / aligned_inv``.
+
+    Args:
+        aligned_inv: ``(B, 1, H, W)`` globally aligned inverse depth (1/m), positive.
+        sparse_depth: ``(B, 1, H, W)`` sparse metric depth (m), 0 where no point.
+        valid: ``(B, 1, H, W)`` bool validity of the sparse points.
+        min_depth, max_depth: open depth interval of usable knots (m).
+        fill_value: raw value outside the knots' convex hull.
+
+    Returns:
+        ``scaffold01 (B, 1, H, W)`` min-max normalised to ``[0, 1]`` (constant maps:
+        :data:`CONSTANT_SCAFFOLD`) and ``scaffold_raw (B, 1, H, W)`` the interpolated map, both
+        with ``aligned_inv``'s dtype and device.
+    """
+    if aligned_inv.ndim != 4 or aligned_inv.shape[1] != 1:
+        raise ValueError(f"aligned_inv must be (B, 1, H, W), got {tuple(aligned_inv.shape)}")
+    for name, t in (("sparse_depth", sparse_depth), ("valid", valid)):
+        if t.shape != aligned_inv.shape:
+            raise ValueError(
+                f"{name} has shape {tuple(t.shape)}, expected {tuple(aligned_inv.shape)} "
+                "like aligned_inv"
+            )
+    bsz, _, h, w = aligned_inv.shape
+    inv_np = aligned_inv.detach().to("cpu", torch.float64).numpy()
+    depth_np = sparse_depth.detach().to("cpu", torch.float64).numpy()
+    valid_np = valid.detach().to("cpu").numpy().astype(bool)
+    raw = np.empty((bsz, 1, h, w), dtype=np.float64)
+    norm = np.empty_like(raw)
+    for i in range(bsz):
+        points, rows, cols = scaffold_knots(depth_np[i, 0], valid_np[i, 0], min_depth, max_depth)
+        ga = inv_np[i, 0, rows, cols]
+        if not np.all(np.isfinite(ga) & (ga > 0)):
+            raise ValueError(
+                f"aligned_inv of sample {i} is not positive and finite at the sparse points "
+                f"(min {ga.min():.3g}); pass the clamped output of global_align"
+            )
+        knots = (1.0 / depth_np[i, 0, rows, cols]) / ga
+        raw[i, 0] = interpolate_linear(points, knots, h, w, fill_value)
+        norm[i, 0] = normalise_scaffold(raw[i, 0])
+    device, dtype = aligned_inv.device, aligned_inv.dtype
+    return (
+        torch.from_numpy(norm).to(device=device, dtype=dtype),
+        torch.from_numpy(raw).to(device=device, dtype=dtype),
+    )
