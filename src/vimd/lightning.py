@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import lightning as L
-import matplotlib
-import numpy as np
 import torch
 from torch import nn
 
@@ -47,29 +45,6 @@ class BatchOutput:
     scaffold: torch.Tensor
     scaffold_raw: torch.Tensor
     prediction: DepthPrediction
-
-
-def colorize(
-    x: torch.Tensor,
-    vmin: float,
-    vmax: float,
-    cmap: str = "magma_r",
-    mask: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Map a ``(H, W)`` (or ``(1, H, W)``) tensor through a matplotlib colormap.
-
-    Values are clipped to ``[vmin, vmax]``; pixels where ``mask`` is False are black.
-
-    Returns:
-        ``(3, H, W)`` float32 RGB in [0, 1] on the input's device.
-    """
-    arr = x.detach().float().reshape(x.shape[-2:]).cpu().numpy()
-    t = np.clip((arr - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
-    t = np.nan_to_num(t, nan=0.0)
-    rgb = matplotlib.colormaps[cmap](t)[..., :3].astype(np.float32)
-    if mask is not None:
-        rgb[~mask.detach().reshape(x.shape[-2:]).cpu().numpy().astype(bool)] = 0.0
-    return torch.from_numpy(rgb).permute(2, 0, 1).to(x.device)
 
 
 class DepthModule(L.LightningModule):
@@ -316,38 +291,34 @@ class DepthModule(L.LightningModule):
     # ------------------------------------------------------------------------------------------
     @torch.no_grad()
     def visual_batch(
-        self, batch: dict[str, Any], out: BatchOutput, index: int = 0
+        self, batch: dict[str, Any], out: BatchOutput, index: int = 0, error_range: float = 0.5
     ) -> dict[str, torch.Tensor]:
         """Dashboard images of sample ``index``: each ``(3, H, W)`` float RGB in [0, 1].
 
-        Keys: ``rgb``, ``prior`` (relative inverse depth, its own min-max, colours reversed so
-        near looks like near), ``ga``, ``prediction``, ``gt`` (black where invalid) - all
-        metric depths with the colormap ``magma_r`` over ONE range ``[eval_min_depth, d_max]``
-        (``d_max`` = largest valid GT depth, else ``eval_max_depth``) - ``scaffold``
-        (viridis, [0, 1]), ``error`` (``|pred - gt|`` in m, inferno over ``[0, d_max / 4]``,
-        black where no GT) and ``uncertainty`` (Laplace scale ``exp(log_var)`` in m, inferno
-        over ``[0, 98th percentile]``; only when the model predicts it).
+        Uses the project's one colour convention (:func:`vimd.logging_utils.depth_panels`):
+        ``rgb``, ``prior`` (relative, min-max), ``ga``, ``scaffold``, ``pred``, ``gt`` (all
+        metric depths on ONE range ``[eval_min_depth, eval_max_depth]`` with ``turbo``), ``error``
+        (``pred - gt`` on ``[-error_range, error_range]`` m) and ``uncertainty`` (the Laplace scale
+        ``b = exp(log_var) + eps`` in m; only when the model predicts it).
         """
-        gt = batch["gt_depth"][index, 0]
-        valid = batch["gt_valid"][index, 0].bool() & (gt > 0)
-        d_min = self.eval_min_depth
-        d_max = float(gt[valid].max()) if bool(valid.any()) else self.eval_max_depth
-        d_max = max(d_max, d_min + 1e-3)
-        pred_depth = 1.0 / out.prediction.final_inv_depth[index, 0]
-        rel = out.rel_inv[index, 0]
-        r_lo, r_hi = float(rel.min()), float(rel.max())
-        images = {
-            "rgb": batch["image"][index].detach().float().clamp(0, 1),
-            "prior": colorize(r_hi + r_lo - rel, r_lo, r_hi, "magma_r"),
-            "ga": colorize(1.0 / out.ga_inv[index, 0].clamp_min(1e-6), d_min, d_max),
-            "scaffold": colorize(out.scaffold[index, 0], 0.0, 1.0, "viridis"),
-            "prediction": colorize(pred_depth, d_min, d_max),
-            "gt": colorize(gt, d_min, d_max, mask=valid),
-            "error": colorize((pred_depth - gt).abs(), 0.0, d_max / 4, "inferno", mask=valid),
+        from vimd.logging_utils import depth_panels, inverse_to_depth
+
+        pred = out.prediction
+        sample: dict[str, Any] = {
+            "image": batch["image"][index],
+            "rel_inv": out.rel_inv[index],
+            "ga_depth": inverse_to_depth(out.ga_inv[index]),
+            "scaffold": out.scaffold[index],
+            "pred_depth": inverse_to_depth(pred.final_inv_depth[index]),
+            "gt_depth": batch["gt_depth"][index],
+            "gt_valid": batch["gt_valid"][index],
         }
-        log_var = out.prediction.final_log_var
-        if log_var is not None and self.uncertainty:
-            b = torch.exp(log_var[index, 0].float())
-            hi = float(torch.quantile(b.flatten()[:: max(b.numel() // 100000, 1)], 0.98))
-            images["uncertainty"] = colorize(b, 0.0, max(hi, 1e-6), "inferno")
-        return images
+        if pred.final_log_var is not None and self.uncertainty:
+            eps = float(getattr(self.loss, "eps", 0.0))
+            sample["uncertainty"] = torch.exp(pred.final_log_var[index].float()) + eps
+        tiles = depth_panels(sample, (self.eval_min_depth, self.eval_max_depth), error_range)
+        device = batch["image"].device
+        return {
+            k: torch.from_numpy(v).permute(2, 0, 1).float().div(255.0).to(device)
+            for k, v in tiles.items()
+        }

@@ -199,6 +199,7 @@ class VIMDRefiner(nn.Module):
             ``(B, 1, H_w, W_w)`` (``*_lowres``); see ``upsample_intermediate``.
         """
         iters = self.iterations if iters is None else iters
+        self._check_iters(iters)
         f_tgt = f_refs = T = None
         if iters > 0:
             r = self.num_refs
@@ -213,6 +214,14 @@ class VIMDRefiner(nn.Module):
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
         return self.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters)
+
+    def _check_iters(self, iters: int) -> None:
+        if iters < 0:
+            raise ValueError(f"VIMDRefiner: iters={iters} must be >= 0")
+        if iters > 0 and self.update is None:
+            raise ValueError(
+                f"VIMDRefiner: iters={iters} requested but the model was built with iterations=0"
+            )
 
     def cost_volume(
         self,
@@ -283,10 +292,7 @@ class VIMDRefiner(nn.Module):
             :class:`DepthPrediction` (see :meth:`forward`).
         """
         iters = self.iterations if iters is None else iters
-        if iters > 0 and self.update is None:
-            raise ValueError(
-                f"VIMDRefiner: iters={iters} requested but the model was built with iterations=0"
-            )
+        self._check_iters(iters)
         native_hw = (int(ga_inv.shape[-2]), int(ga_inv.shape[-1]))
         work_hw = self._work_hw(native_hw)
         lo, hi = self.inv_range
@@ -308,7 +314,7 @@ class VIMDRefiner(nn.Module):
         if iters > 0:
             assert f_tgt is not None and f_refs is not None and T_ref_tgt is not None
             feat_hw = (int(f_tgt.shape[-2]), int(f_tgt.shape[-1]))
-            K_feat = scale_intrinsics(scale_intrinsics(K, native_hw, work_hw), work_hw, feat_hw)
+            K_feat = self.feature_intrinsics(K, native_hw, work_hw, feat_hw)
             for _ in range(iters):
                 z_in = z.detach() if self.detach else z
                 # area = mean over each 4x4 block: the feature pixel's footprint.
@@ -330,6 +336,16 @@ class VIMDRefiner(nn.Module):
         return DepthPrediction(
             inv_depth=native, inv_depth_lowres=lowres, log_var=native_lv, log_var_lowres=log_vars
         )
+
+    @staticmethod
+    def feature_intrinsics(
+        K: torch.Tensor,
+        native_hw: tuple[int, int],
+        work_hw: tuple[int, int],
+        feat_hw: tuple[int, int],
+    ) -> torch.Tensor:
+        """``K (B, 3, 3)`` at the native size -> at the feature size (via the working size)."""
+        return scale_intrinsics(scale_intrinsics(K, native_hw, work_hw), work_hw, feat_hw)
 
     @staticmethod
     def _to_native(x: torch.Tensor, native_hw: tuple[int, int]) -> torch.Tensor:

@@ -1,0 +1,314 @@
+"""VIMD refiner, its parts and the GA model: shapes, ranges, gradients, options, geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vimd.geometry import relative_pose, scale_intrinsics
+from vimd.models.base import DepthPrediction
+from vimd.models.features import FeatureEncoder
+from vimd.models.ga import GlobalAlignmentModel
+from vimd.models.refiner import StreamingRefiner, VIMDRefiner
+from vimd.models.update import SepConvGRU
+
+H, W = 64, 96
+WORK = (32, 48)
+
+
+def make_inputs(b: int = 2, r: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random but plausible refiner inputs at 64x96 (GA depth 1-4 m, small baselines)."""
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[60.0, 0.0, W / 2 - 0.5], [0.0, 60.0, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(b, r, 1, 1)
+    T[..., :3, 3] = torch.randn(b, r, 3, generator=g) * 0.05
+    return {
+        "image": torch.rand(b, 3, H, W, generator=g),
+        "ga_inv": 1.0 / (1.0 + 3.0 * torch.rand(b, 1, H, W, generator=g)),
+        "scaffold": torch.rand(b, 1, H, W, generator=g),
+        "K": K.expand(b, 3, 3).clone(),
+        "ref_images": torch.rand(b, r, 3, H, W, generator=g),
+        "T_ref_tgt": T,
+    }
+
+
+def perturb_heads(model: VIMDRefiner, scale: float = 0.05) -> None:
+    """Give the zero-initialised output convs random weights (as after training)."""
+    g = torch.Generator().manual_seed(1)
+    heads = [model.init_head] + ([model.update.head] if model.update is not None else [])
+    with torch.no_grad():
+        for head in heads:
+            head.out.weight.copy_(torch.randn(head.out.weight.shape, generator=g) * scale)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},  # paper config
+        {"iterations": 0},
+        {"cost": "sqdiff"},
+        {"uncertainty": False},
+        {"detach": False, "num_refs": 1},
+        {"context_dim": 64, "proj_dim": 128, "hidden_dim": 96},
+        {"working_hw": None, "iterations": 1, "channels_last": False},
+    ],
+    ids=["paper", "no_gru", "sqdiff", "no_uncert", "no_detach_1ref", "code_sizes", "native"],
+)
+def test_refiner_shapes_range_finite(kwargs: dict) -> None:
+    kwargs = {"working_hw": WORK, **kwargs}
+    model = VIMDRefiner(**kwargs)
+    perturb_heads(model)
+    model.train()
+    pred = model(**make_inputs())
+    n = 1 + model.iterations
+    work = (H, W) if kwargs["working_hw"] is None else WORK
+    assert len(pred.inv_depth) == len(pred.inv_depth_lowres) == n
+    lo, hi = model.inv_range
+    for full, low in zip(pred.inv_depth, pred.inv_depth_lowres, strict=True):
+        assert full.shape == (2, 1, H, W) and low.shape == (2, 1, *work)
+        assert torch.isfinite(full).all() and torch.isfinite(low).all()
+        # Clamped after the bicubic upsampling: nothing leaves [1/Zmax, 1/Zmin].
+        assert full.min() >= lo - 1e-7 and full.max() <= hi + 1e-7
+    if model.uncertainty:
+        assert pred.log_var is not None and len(pred.log_var) == n
+        assert all(torch.isfinite(v).all() for v in pred.log_var)
+    else:
+        assert pred.log_var is None and pred.log_var_lowres is None
+
+
+def test_untrained_refiner_returns_ga() -> None:
+    """Zero-initialised heads: ds_init = ds = 1, so every prediction equals the input GA."""
+    model = VIMDRefiner(working_hw=None, iterations=2).eval()
+    x = make_inputs()
+    pred = model(**x)
+    torch.testing.assert_close(pred.final_inv_depth, x["ga_inv"])
+    torch.testing.assert_close(pred.inv_depth_lowres[0], x["ga_inv"])
+
+
+def test_inference_skips_intermediate_upsampling_same_final() -> None:
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=3)
+    perturb_heads(model)
+    model.eval()
+    x = make_inputs()
+    with torch.no_grad():
+        fast = model(**x)
+        model.upsample_intermediate = True
+        every = model(**x)
+    assert len(fast.inv_depth) == 1 and len(fast.inv_depth_lowres) == 4
+    assert len(every.inv_depth) == 4
+    torch.testing.assert_close(fast.final_inv_depth, every.final_inv_depth, rtol=0, atol=0)
+    torch.testing.assert_close(fast.final_log_var, every.final_log_var, rtol=0, atol=0)
+    # and the iterations actually change the depth (the heads are not zero any more)
+    assert (every.inv_depth[0] - every.inv_depth[-1]).abs().max() > 1e-4
+
+
+def test_channels_last_does_not_change_outputs() -> None:
+    torch.manual_seed(0)
+    a = VIMDRefiner(working_hw=WORK, iterations=2, channels_last=True)
+    b = VIMDRefiner(working_hw=WORK, iterations=2, channels_last=False)
+    perturb_heads(a)
+    b.load_state_dict(a.state_dict())
+    a.eval()
+    b.eval()
+    x = make_inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            a(**x).final_inv_depth, b(**x).final_inv_depth, atol=1e-5, rtol=1e-4
+        )
+
+
+def test_gradients_reach_every_parameter() -> None:
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=2)
+    perturb_heads(model)
+    # timm zero-initialises the last BN of every residual block (zero_init_last), which makes
+    # the branch's conv gradients exactly 0 at step 0; pretrained weights have non-zero ones.
+    with torch.no_grad():
+        for m in model.fnet.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.weight.fill_(1.0)
+    model.train()
+    pred = model(**make_inputs())
+    loss = sum(v.mean() for v in pred.inv_depth) + sum(v.mean() for v in pred.log_var)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not missing, f"no gradient for {missing}"
+
+
+def test_iteration_options_and_errors() -> None:
+    model = VIMDRefiner(working_hw=WORK, iterations=2).eval()
+    x = make_inputs()
+    with torch.no_grad():
+        assert len(model(**x, iters=0).inv_depth_lowres) == 1
+        assert len(model(**x, iters=4).inv_depth_lowres) == 5
+    no_gru = VIMDRefiner(working_hw=WORK, iterations=0)
+    assert no_gru.fnet is None and no_gru.update is None
+    with pytest.raises(ValueError, match="iterations=0"):
+        no_gru(**x, iters=1)
+    with pytest.raises(ValueError, match="num_refs=3"):
+        VIMDRefiner(working_hw=WORK, num_refs=3)(**x)
+    with pytest.raises(ValueError, match="cost"):
+        VIMDRefiner(cost="l2")  # type: ignore[arg-type]
+    with pytest.raises(FileNotFoundError, match="no_such_weights"):
+        FeatureEncoder(pretrained_path="/nonexistent/no_such_weights.pth")
+
+
+def test_feature_encoder_local_weights_roundtrip(tmp_path) -> None:
+    """A local weights file is loaded into the trunk (timm, weights_only); nothing downloads."""
+    import timm
+
+    full = timm.create_model("resnet18")
+    with torch.no_grad():
+        full.conv1.weight.fill_(0.123)
+    path = tmp_path / "resnet18_local.pth"
+    torch.save(full.state_dict(), path)
+    enc = FeatureEncoder(pretrained_path=str(path))
+    torch.testing.assert_close(enc.trunk.conv1.weight, full.conv1.weight)
+    assert enc(torch.rand(1, 3, 32, 48)).shape == (1, 64, 8, 12)
+
+
+def test_sepconvgru_fused_gates_match_separate_convs() -> None:
+    """The fused z/r conv is exactly the two-conv GRU of RAFT (same weights split in two)."""
+    torch.manual_seed(0)
+    gru = SepConvGRU(hidden_dim=8, input_dim=4)
+    h, x = torch.randn(1, 8, 6, 7), torch.randn(1, 4, 6, 7)
+
+    def step(h, x, zr, q):
+        wz, wr = zr.weight.chunk(2, 0)
+        bz, br = zr.bias.chunk(2, 0)
+        hx = torch.cat([h, x], 1)
+        pad = zr.padding
+        z = torch.sigmoid(torch.nn.functional.conv2d(hx, wz, bz, padding=pad))
+        r = torch.sigmoid(torch.nn.functional.conv2d(hx, wr, br, padding=pad))
+        qq = torch.tanh(q(torch.cat([r * h, x], 1)))
+        return (1 - z) * h + z * qq
+
+    ref = step(step(h, x, gru.zr_h, gru.q_h), x, gru.zr_v, gru.q_v)
+    torch.testing.assert_close(gru(h, x), ref)
+
+
+def test_parameter_budget_paper_config() -> None:
+    model = VIMDRefiner()
+    n = sum(p.numel() for p in model.parameters())
+    assert 2e6 < n <= 10e6, n
+    assert model.context.out.out_channels == 160  # 128 hidden + 32 context
+
+
+# ----------------------------------------------------------------------------------------------
+# geometry: on a rendered synthetic room with true poses the cost is minimal at the true depth
+# ----------------------------------------------------------------------------------------------
+
+
+def render_pair(hw: tuple[int, int] = (192, 256)) -> dict[str, np.ndarray]:
+    from vimd.synthetic.render import render
+    from vimd.synthetic.scene import random_scene
+    from vimd.synthetic.trajectory import look_at
+
+    h, w = hw
+    K = np.array([[0.8 * w, 0, w / 2 - 0.5], [0, 0.8 * w, h / 2 - 0.5], [0, 0, 1.0]])
+    scene = random_scene(3)
+    target = np.array([2.0, 0.3, 1.0])
+    poses = []
+    for pos in (
+        np.array([0.0, 0.0, 1.2]),
+        np.array([0.05, 0.25, 1.15]),
+        np.array([-0.1, -0.25, 1.3]),
+    ):
+        T = np.eye(4)
+        T[:3, :3] = look_at(pos, target)
+        T[:3, 3] = pos
+        poses.append(T)
+    rgbs, depths = zip(*(render(scene, K, T, h, w) for T in poses), strict=True)
+    return {"K": K, "poses": np.stack(poses), "rgb": np.stack(rgbs), "depth": np.stack(depths)}
+
+
+def test_cost_is_lowest_at_true_depth() -> None:
+    data = render_pair()
+    h, w = data["rgb"].shape[1:3]
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=(h, w), iterations=1).eval()
+    imgs = torch.from_numpy(data["rgb"]).permute(0, 3, 1, 2).float() / 255.0
+    K = torch.from_numpy(data["K"]).float()[None]
+    T = torch.stack(
+        [
+            torch.from_numpy(relative_pose(data["poses"][i], data["poses"][0])).float()
+            for i in (1, 2)
+        ]
+    )[None]  # (1, 2, 4, 4) target-to-reference
+    depth = torch.from_numpy(data["depth"][0]).float()[None, None]
+    with torch.no_grad():
+        feats = model.encode_images(model.prepare_image(imgs))  # (3, 64, h/4, w/4)
+        f_tgt, f_refs = feats[:1], feats[1:][None]
+        feat_hw = tuple(feats.shape[-2:])
+        K_feat = model.feature_intrinsics(K, (h, w), (h, w), feat_hw)
+        inv = torch.nn.functional.interpolate(1.0 / depth, size=feat_hw, mode="area")
+        costs = {s: model.cost_volume(f_tgt, f_refs, inv / s, K_feat, T) for s in (1.0, 0.8, 1.25)}
+    # pixels seen by both references at every hypothesis (cost 0 elsewhere means "invalid")
+    valid = (costs[1.0] > 0) & (costs[0.8] > 0) & (costs[1.25] > 0)
+    assert valid.float().mean() > 0.5
+    better = (costs[1.0] < costs[0.8]) & (costs[1.0] < costs[1.25])
+    frac = better[valid].float().mean().item()
+    assert frac > 0.7, f"true depth has the lowest cost at only {frac:.2f} of the pixels"
+    # and the sign convention of T matters: the inverted poses must do clearly worse
+    with torch.no_grad():
+        wrong = model.cost_volume(f_tgt, f_refs, inv, K_feat, torch.linalg.inv(T))
+    assert costs[1.0][valid].mean() < 0.8 * wrong[valid].mean()
+
+
+def test_feature_intrinsics_match_geometry_scaling() -> None:
+    K = torch.tensor([[[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]])
+    Kf = VIMDRefiner.feature_intrinsics(K, (480, 640), (288, 384), (72, 96))
+    torch.testing.assert_close(Kf, scale_intrinsics(K, (480, 640), (72, 96)))
+    torch.testing.assert_close(Kf[0, 0, 2], torch.tensor(47.5))  # centre stays the centre
+
+
+# ----------------------------------------------------------------------------------------------
+# streaming
+# ----------------------------------------------------------------------------------------------
+
+
+def test_streaming_encodes_each_frame_once_and_matches_batch_forward() -> None:
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=2, num_refs=2)
+    perturb_heads(model)
+    model.eval()
+    g = torch.Generator().manual_seed(5)
+    n = 5
+    frames = torch.rand(n, 1, 3, H, W, generator=g)
+    poses = torch.eye(4).repeat(n, 1, 1, 1)
+    poses[:, 0, 0, 3] = torch.arange(n) * 0.1
+    x = make_inputs(b=1)
+    stream = StreamingRefiner(model, cache_size=3)
+    preds = [stream.step(frames[i], x["ga_inv"], x["scaffold"], x["K"], poses[i]) for i in range(n)]
+    assert stream.num_encoded == n and len(stream.cache) == 3
+    # frame 4: references are frames 3 and 2 (most recent first); the batch path must agree
+    T = torch.stack([relative_pose(poses[j], poses[4]) for j in (3, 2)], dim=1)
+    with torch.no_grad():
+        ref = model(frames[4], x["ga_inv"], x["scaffold"], x["K"], frames[[3, 2], 0][None], T)
+    torch.testing.assert_close(preds[4].final_inv_depth, ref.final_inv_depth, atol=1e-5, rtol=1e-4)
+    # first frame has no reference and still gives a finite prediction
+    assert torch.isfinite(preds[0].final_inv_depth).all()
+    # revisiting a cached frame id does not re-encode it
+    stream.features(4, frames[4])
+    assert stream.num_encoded == n
+
+
+# ----------------------------------------------------------------------------------------------
+# GA model
+# ----------------------------------------------------------------------------------------------
+
+
+def test_ga_model_returns_clamped_ga_and_has_no_parameters() -> None:
+    model = GlobalAlignmentModel(min_depth=0.5, max_depth=2.0, working_hw=WORK)
+    x = make_inputs()
+    x["ga_inv"][0, 0, 0, 0] = 100.0
+    pred = model(**x)
+    assert isinstance(pred, DepthPrediction) and len(pred.inv_depth) == 1
+    assert pred.log_var is None
+    expected = x["ga_inv"].clamp(0.5, 2.0)
+    torch.testing.assert_close(pred.final_inv_depth, expected)
+    assert pred.inv_depth_lowres[0].shape == (2, 1, *WORK)
+    assert sum(p.numel() for p in model.parameters()) == 0
+    assert model.method_name == "ga"
