@@ -40,11 +40,11 @@ import numpy as np
 class PriorOptions:
     """Parameters of :func:`monocular_prior` (see the module docstring)."""
 
-    gamma_range: tuple[float, float] = (0.75, 1.25)
-    scale_field_std: float = 0.3
-    shift_field_std: float = 0.08
+    gamma_range: tuple[float, float] = (0.6, 1.5)
+    scale_field_std: float = 0.25
+    shift_field_std: float = 0.05
     grid: int = 4
-    blur_sigma: float = 0.008
+    blur_sigma: float = 0.01
     global_scale: tuple[float, float] = (0.5, 2.0)
     global_shift: tuple[float, float] = (0.0, 0.3)
     noise_std: float = 0.01

@@ -42,7 +42,7 @@ class TrajectoryOptions:
     max_roll_deg: float = 8.0
     height: tuple[float, float] = (0.9, 1.6)
     clearance: float = 0.45
-    min_view_distance: float = 1.5
+    min_view_distance: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("fps", "speed", "waypoint_interval", "clearance"):
@@ -87,8 +87,11 @@ def _anchor_points(scene: Scene, rng: np.random.Generator, n_random: int = 12) -
             c = np.array([*prim.center_xy, 0.5 * (prim.z0 + prim.z1)])  # type: ignore[attr-defined]
         pts.append(np.asarray(c, dtype=np.float64))
     for _ in range(n_random):
+        # A point just in front of a random wall, low enough that the floor is in view.
         q = rng.uniform(room.lo + 0.3, room.hi - 0.3)
-        q[2] = rng.uniform(0.3, min(1.6, room.hi[2] - 0.3))
+        axis, side = int(rng.integers(2)), int(rng.integers(2))
+        q[axis] = room.hi[axis] - 0.3 if side else room.lo[axis] + 0.3
+        q[2] = rng.uniform(0.1, min(1.2, room.hi[2] - 0.3))
         pts.append(q)
     return np.stack(pts)
 
@@ -131,7 +134,7 @@ def random_trajectory(
     lo[2], hi[2] = max(lo[2], opt.height[0]), min(hi[2], opt.height[1])
     times = t0 + np.arange(n_frames) / opt.fps
     for _ in range(max_attempts):
-        pos = [rng.uniform(lo * 0.5 + hi * 0.5 - 0.5, lo * 0.5 + hi * 0.5 + 0.5)]
+        pos = [rng.uniform(lo, hi)]
         heading = rng.normal(size=3)
         heading[2] *= 0.2
         for _k in range(n_way - 1):

@@ -19,15 +19,15 @@ from __future__ import annotations
 import contextlib
 import shutil
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from vimd.geometry import scale_intrinsics
-from vimd.synthetic.imu import ImuData, simulate_imu
+from vimd.geometry import NED_TO_OPENCV, pose_to_quat, scale_intrinsics
+from vimd.synthetic.imu import ImuData, fit_pose_splines, simulate_imu
 from vimd.synthetic.vio import track_sparse_points
 from vimd.synthetic.world import (
     SequenceData,
@@ -330,3 +330,275 @@ def _write_void_sequence(
         np.savetxt(seq_dir / "absolute_pose" / f"{ts}.txt", data.T_world_cam_vio[i])
         np.savetxt(seq_dir / "absolute_pose_gt" / f"{ts}.txt", data.T_world_cam[i])
         np.save(seq_dir / "relative_depth" / f"{ts}.npy", data.priors[i].astype(np.float32))
+
+
+# ---------------------------------------------------------------------------------------------
+# TartanAir
+# ---------------------------------------------------------------------------------------------
+
+TARTANAIR_IMU_HEADER = """synthetic TartanAir IMU (vimd.synthetic.writers.write_tartanair)
+IMU frame = the left camera's NED body frame (x forward, y right, z down), no offset
+world = NED (gravity +9.81 m/s^2 along +z): a level camera at rest reads a = (0, 0, -9.81)
+frame i (image_left/NNNNNN_left.png) was taken at t = i / fps with fps = {fps:g} Hz
+IMU rate {rate:g} Hz; noise: {noise}"""
+
+
+def tartanair_intrinsics(height: int, width: int) -> np.ndarray:
+    """TartanAir's pinhole ``fx = fy = cx = W / 2``, ``cy = H / 2`` (320/320/240 at 640x480)."""
+    return np.array([[width / 2, 0.0, width / 2], [0.0, width / 2, height / 2], [0.0, 0.0, 1.0]])
+
+
+def zup_to_tartanair_pose(T_world_cam: np.ndarray) -> np.ndarray:
+    """z-up world / OpenCV-camera poses ``(..., 4, 4)`` -> TartanAir NED world / NED-camera poses.
+
+    ``P = ZUP_TO_NED @ T @ M`` with ``M`` = :data:`vimd.geometry.NED_TO_OPENCV` (NED camera
+    coordinates -> OpenCV camera coordinates). Reading back with
+    :func:`vimd.geometry.ned_to_opencv` gives ``M @ ZUP_TO_NED @ T``: the same camera in the
+    axis-permuted NED world, in which gravity points along +y.
+    """
+    return ZUP_TO_NED @ np.asarray(T_world_cam, dtype=np.float64) @ NED_TO_OPENCV
+
+
+def write_tartanair(
+    root: Path,
+    *,
+    seed: int = 0,
+    envs: Sequence[str] = ("synthroom",),
+    difficulties: Sequence[str] = ("Easy",),
+    n_trajectories: int = 1,
+    n_frames: int = 12,
+    height: int = 480,
+    width: int = 640,
+    overwrite: bool = False,
+    progress: bool = False,
+    **world_kwargs: Any,
+) -> Path:
+    """Write a TartanAir v1 tree at ``root``.
+
+    Layout::
+
+        <env>/<Easy|Hard>/P00N/image_left/NNNNNN_left.png          RGB 8-bit
+                               depth_left/NNNNNN_left_depth.npy    float32 metres (H, W)
+                               pose_left.txt                       tx ty tz qx qy qz qw (NED)
+                               relative_depth/NNNNNN_left.npy      float32 monocular prior
+                               imu.txt                             IMU (header documents it)
+
+    Intrinsics :func:`tartanair_intrinsics`; poses :func:`zup_to_tartanair_pose`. "Hard"
+    trajectories move 1.6x faster with 1.5x larger view changes and twice the roll.
+
+    Returns:
+        ``root``.
+    """
+    _check_sizes(n_frames=n_frames, height=height, width=width, n_trajectories=n_trajectories)
+    if n_frames < 3:
+        raise ValueError(f"write_tartanair needs n_frames >= 3 for the IMU spline, got {n_frames}")
+    for diff in difficulties:
+        if diff not in ("Easy", "Hard"):
+            raise ValueError(f"TartanAir difficulty must be 'Easy' or 'Hard', got {diff!r}")
+    if not envs:
+        raise ValueError("write_tartanair needs at least one environment name")
+    opt = world_options(**world_kwargs)
+    root = Path(root)
+    _claim([root / env for env in envs], overwrite)
+    K = tartanair_intrinsics(height, width)
+    jobs = [(e, d, k) for e in envs for d in difficulties for k in range(n_trajectories)]
+    with _progress(progress, len(jobs) * n_frames, "TartanAir") as bar:
+        for env, diff, k in jobs:
+            seq_opt = opt
+            if diff == "Hard":
+                tr = opt.trajectory
+                hard = replace(
+                    tr,
+                    speed=tr.speed * 1.6,
+                    target_step=tr.target_step * 1.5,
+                    max_roll_deg=tr.max_roll_deg * 2.0,
+                )
+                seq_opt = replace(opt, trajectory=hard)
+            seq_seed = derive_seed(seed, "tartanair", env, diff, k)
+            data = generate_sequence(
+                seq_seed, n_frames, K, height, width, seq_opt, on_frame=lambda _: bar.advance()
+            )
+            out = root / env / diff / f"P{k:03d}"
+            for folder in ("image_left", "depth_left", "relative_depth"):
+                (out / folder).mkdir(parents=True, exist_ok=True)
+            for i in range(n_frames):
+                write_rgb(out / "image_left" / f"{i:06d}_left.png", data.images[i])
+                np.save(
+                    out / "depth_left" / f"{i:06d}_left_depth.npy",
+                    data.depths[i].astype(np.float32),
+                )
+                np.save(
+                    out / "relative_depth" / f"{i:06d}_left.npy", data.priors[i].astype(np.float32)
+                )
+            t, q = pose_to_quat(zup_to_tartanair_pose(data.T_world_cam))
+            np.savetxt(out / "pose_left.txt", np.column_stack([t, q]), fmt="%.10e")
+            # IMU frame = camera NED body frame: T_cam_imu = M (NED -> OpenCV camera axes).
+            imu = simulate_imu(
+                data.timestamps,
+                data.T_world_cam @ NED_TO_OPENCV,
+                opt.imu_rate,
+                opt.imu_noise,
+                opt.gravity,
+                derive_seed(seq_seed, "imu"),
+            )
+            write_imu_text(
+                out / "imu.txt",
+                imu,
+                TARTANAIR_IMU_HEADER.format(
+                    fps=opt.trajectory.fps, rate=opt.imu_rate, noise=opt.imu_noise
+                ),
+            )
+    return root
+
+
+# ---------------------------------------------------------------------------------------------
+# AR Table (ROS1 bag)
+# ---------------------------------------------------------------------------------------------
+
+
+def ar_table_intrinsics(height: int, width: int) -> np.ndarray:
+    """The AR Table colour intrinsics (848x480 Kalibr) scaled to ``(height, width)``."""
+    return np.asarray(scale_intrinsics(AR_TABLE_K, AR_TABLE_HW, (height, width)), dtype=np.float64)
+
+
+def write_bag(
+    path: Path,
+    *,
+    seed: int = 0,
+    n_frames: int = 12,
+    height: int = 480,
+    width: int = 640,
+    color_topic: str = "/d455/color/image_raw",
+    depth_topic: str = "/d455/depth/image_rect_raw",
+    imu_topic: str = "/d455/imu",
+    imu_rate: float = 400.0,
+    overwrite: bool = False,
+    progress: bool = False,
+    **world_kwargs: Any,
+) -> tuple[Path, Path]:
+    """Write an AR Table-like ROS1 bag and its ground-truth trajectory.
+
+    Bag contents (``rosbags``, ROS1 Noetic types):
+
+    * ``color_topic``: ``sensor_msgs/Image`` ``rgb8`` at the world's frame rate (default 30 Hz
+      here, like the D455 colour stream, unless ``fps`` is passed);
+    * ``depth_topic``: ``sensor_msgs/Image`` ``16UC1``, millimetres, registered to the colour
+      camera (same pixels and timestamps);
+    * ``imu_topic``: ``sensor_msgs/Imu`` at ``imu_rate`` Hz in the IMU frame, orientation unset
+      (``orientation_covariance[0] = -1``, as the RealSense driver does).
+
+    Camera model: :data:`AR_TABLE_K` scaled to ``(height, width)`` (:func:`ar_table_intrinsics`,
+    i.e. fx 416.852 * W/848 ...), no distortion. Camera-IMU extrinsic
+    :data:`AR_TABLE_T_CAM_IMU` (identity rotation, IMU at (-0.0275, -0.0031, -0.0236) m in the
+    camera frame), no camera-IMU time shift. The trajectory file
+    ``<stem>_groundtruth.txt`` holds ``# timestamp(s) tx ty tz qx qy qz qw``: the IMU pose
+    ``T_world_imu = T_world_cam @ T_cam_imu`` at 100 Hz in the z-up "mocap" world.
+
+    Returns:
+        ``(bag_path, trajectory_path)``.
+    """
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    _check_sizes(n_frames=n_frames, height=height, width=width)
+    if n_frames < 3:
+        raise ValueError(f"write_bag needs n_frames >= 3 for the IMU spline, got {n_frames}")
+    if imu_rate <= 0:
+        raise ValueError(f"imu_rate must be > 0, got {imu_rate}")
+    world_kwargs = (
+        {"fps": 30.0, **world_kwargs} if "trajectory" not in world_kwargs else world_kwargs
+    )
+    opt = world_options(**world_kwargs)
+    path = Path(path)
+    traj_path = path.with_name(f"{path.stem}_groundtruth.txt")
+    _claim([path, traj_path], overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    K = ar_table_intrinsics(height, width)
+    t0 = 1680000000.0
+    with _progress(progress, n_frames, "bag") as bar:
+        data = generate_sequence(
+            derive_seed(seed, "bag"),
+            n_frames,
+            K,
+            height,
+            width,
+            opt,
+            t0=t0,
+            on_frame=lambda _: bar.advance(),
+        )
+    T_world_imu = data.T_world_cam @ AR_TABLE_T_CAM_IMU
+    imu = simulate_imu(
+        data.timestamps,
+        T_world_imu,
+        imu_rate,
+        opt.imu_noise,
+        opt.gravity,
+        derive_seed(seed, "bag-imu"),
+    )
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Image = ts.types["sensor_msgs/msg/Image"]
+    Imu = ts.types["sensor_msgs/msg/Imu"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
+    Quaternion = ts.types["geometry_msgs/msg/Quaternion"]
+
+    def header(seq: int, t: float, frame: str) -> Any:
+        ns = int(round(t * 1e9))
+        return Header(seq=seq, stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+
+    with Writer(path) as writer:
+        c_color = writer.add_connection(color_topic, "sensor_msgs/msg/Image", typestore=ts)
+        c_depth = writer.add_connection(depth_topic, "sensor_msgs/msg/Image", typestore=ts)
+        c_imu = writer.add_connection(imu_topic, "sensor_msgs/msg/Imu", typestore=ts)
+        # Messages in time order, as a recorder would write them.
+        events: list[tuple[float, int, int]] = [(t, 0, i) for i, t in enumerate(data.timestamps)]
+        events += [(t, 1, k) for k, t in enumerate(imu.timestamps)]
+        events.sort()
+        cov = np.zeros(9)
+        no_orientation = np.r_[-1.0, np.zeros(8)]
+        for t, kind, i in events:
+            t_ns = int(round(t * 1e9))
+            if kind == 0:
+                rgb = np.ascontiguousarray(data.images[i])
+                msg = Image(
+                    header=header(i, t, "d455_color_optical_frame"),
+                    height=height,
+                    width=width,
+                    encoding="rgb8",
+                    is_bigendian=0,
+                    step=3 * width,
+                    data=rgb.reshape(-1),
+                )
+                writer.write(c_color, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+                depth_mm = np.clip(np.round(data.depths[i] * 1000.0), 0, 65535).astype("<u2")
+                msg = Image(
+                    header=header(i, t, "d455_color_optical_frame"),
+                    height=height,
+                    width=width,
+                    encoding="16UC1",
+                    is_bigendian=0,
+                    step=2 * width,
+                    data=np.frombuffer(depth_mm.tobytes(), dtype=np.uint8),
+                )
+                writer.write(c_depth, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+            else:
+                msg = Imu(
+                    header=header(i, t, "d455_imu_optical_frame"),
+                    orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=no_orientation,
+                    angular_velocity=Vector3(x=imu.gyro[i, 0], y=imu.gyro[i, 1], z=imu.gyro[i, 2]),
+                    angular_velocity_covariance=cov,
+                    linear_acceleration=Vector3(
+                        x=imu.accel[i, 0], y=imu.accel[i, 1], z=imu.accel[i, 2]
+                    ),
+                    linear_acceleration_covariance=cov,
+                )
+                writer.write(c_imu, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Imu"))
+    # Ground truth at 100 Hz from the same splines the IMU was simulated from.
+    pos, rot = fit_pose_splines(data.timestamps, T_world_imu)
+    n_gt = int(np.floor((data.timestamps[-1] - data.timestamps[0]) * 100.0 + 1e-9)) + 1
+    t_gt = data.timestamps[0] + np.arange(n_gt) / 100.0
+    rows = np.column_stack([t_gt, pos(t_gt), rot(t_gt).as_quat()])
+    np.savetxt(traj_path, rows, fmt="%.9f", header="timestamp(s) tx ty tz qx qy qz qw")
+    return path, traj_path
