@@ -161,14 +161,16 @@ def select_references(
                 used.add((d, k))
                 refs.append(chains[d][k - 1])
                 continue
-            alternatives = [
-                (-d, j) for j in range(1, len(chains[-d]) + 1) if (-d, j) not in used and fallback
-            ]
+            # Fallback: further frames in the same direction, then the other direction.
+            candidates = [(d, j) for j in range(k + 1, len(chains[d]) + 1)]
+            candidates += [(-d, j) for j in range(1, len(chains[-d]) + 1)]
+            alternatives = [c for c in candidates if c not in used] if fallback else []
             if not alternatives:
                 ok = False
                 break
             used.add(alternatives[0])
-            refs.append(chains[-d][alternatives[0][1] - 1])
+            alt_d, alt_k = alternatives[0]
+            refs.append(chains[alt_d][alt_k - 1])
         if ok:
             pairs.append((i, refs))
         else:
