@@ -12,6 +12,9 @@ model_checkpoint:
   save_last: true
   save_on_train_epoch_end: false
   verbose: false
+# Global RNG states in every checkpoint: `ckpt_path=last` continues the same shuffle/augmentation.
+rng_state:
+  _target_: vimd.callbacks.RNGStateCheckpoint
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

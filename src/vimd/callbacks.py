@@ -168,3 +168,53 @@ class DepthImageLogger(pl.Callback):
             return
         image, names = self._render(pl_module, batch)
         self._log(trainer, f"val/panels_{batch_idx}", image, " | ".join(names))
+
+
+class RNGStateCheckpoint(pl.Callback):
+    """Save the global RNG states (python, numpy, torch CPU/CUDA) in every checkpoint and
+    restore them on resume.
+
+    Lightning restores weights, optimizer, scheduler and loop counters, but not the global
+    generators: the shuffle order and augmentation draws after ``ckpt_path=last`` would then
+    differ from an uninterrupted run. States are stored as tensors and plain lists, so the
+    checkpoint still loads with ``weights_only=True``.
+    """
+
+    def state_dict(self) -> dict[str, Any]:
+        import random
+
+        np_state = np.random.get_state()
+        py_state = random.getstate()
+        state: dict[str, Any] = {
+            "torch": torch.get_rng_state(),
+            "numpy": {
+                "name": str(np_state[0]),
+                "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+                "pos": int(np_state[2]),
+                "has_gauss": int(np_state[3]),
+                "cached_gaussian": float(np_state[4]),
+            },
+            "python": [int(py_state[0]), [int(x) for x in py_state[1]], py_state[2]],
+        }
+        if torch.cuda.is_available():
+            state["cuda"] = torch.cuda.get_rng_state_all()
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        import random
+
+        torch.set_rng_state(state_dict["torch"])
+        n = state_dict["numpy"]
+        np.random.set_state(
+            (
+                n["name"],
+                n["keys"].numpy().astype(np.uint32),
+                n["pos"],
+                n["has_gauss"],
+                n["cached_gaussian"],
+            )
+        )
+        version, internal, gauss = state_dict["python"]
+        random.setstate((version, tuple(internal), gauss))
+        if "cuda" in state_dict and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state_dict["cuda"])

@@ -1,0 +1,182 @@
+"""`train(cfg)`: the training job behind ``python train.py`` (a plain function, so tests and
+sweepers call it directly).
+
+One job = one Hydra run directory (``paths.output_dir``)::
+
+    <run dir>/
+      .hydra/                 Hydra's composed config, overrides, hydra config
+      config_resolved.yaml    the config with every interpolation resolved
+      checkpoints/            last.ckpt and the best by val/model/imae
+      metrics.json|.md|.csv   the final test: {method: {reduction %: {metric: value}}}
+      images/                 dashboard panels (callbacks.image_logger.save_dir)
+      wandb/ or csv/          the logger's files
+
+Steps: seed -> instantiate data, model, callbacks, loggers, trainer -> fit (skipped for the
+parameter-free ``ga`` model) -> test with the best checkpoint (else the last, else the
+in-memory weights) -> write the metrics files and print the GA-vs-model table.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.loggers import Logger, WandbLogger
+from omegaconf import DictConfig, OmegaConf
+
+from vimd.evaluate import clean_metrics, print_results, reduction_key, write_metrics_files
+
+log = logging.getLogger(__name__)
+
+
+def ensure_hydra_config(cfg: DictConfig) -> None:
+    """Make ``${hydra:...}`` interpolations resolvable when ``cfg`` was composed outside
+    ``@hydra.main`` (the compose API of tests and notebooks)."""
+    if not HydraConfig.initialized() and "hydra" in cfg:
+        HydraConfig.instance().set_config(cfg)
+
+
+def instantiate_group(node: DictConfig | None, what: str) -> list[Any]:
+    """Instantiate every ``_target_`` entry of a config group node (callbacks, loggers)."""
+    if not node:
+        return []
+    if not isinstance(node, DictConfig):
+        raise TypeError(f"{what} config must be a mapping of name -> config, got {type(node)}")
+    out = []
+    for name, conf in node.items():
+        if isinstance(conf, DictConfig) and "_target_" in conf:
+            log.info("Instantiating %s <%s> (%s)", what, conf._target_, name)
+            out.append(instantiate(conf))
+    return out
+
+
+def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
+    """``None`` | ``last`` (-> ``<run dir>/checkpoints/last.ckpt``) | a run dir | a file."""
+    if ckpt_path is None or str(ckpt_path) == "":
+        return None
+    p = Path(str(ckpt_path))
+    if str(ckpt_path) == "last":
+        p = output_dir / "checkpoints" / "last.ckpt"
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"ckpt_path=last but {p} does not exist; resume with the old run dir: "
+                "`python train.py ckpt_path=last hydra.run.dir=<that run dir>`"
+            )
+    elif p.is_dir():
+        candidates = [p / "checkpoints" / "last.ckpt", p / "last.ckpt"]
+        found = [c for c in candidates if c.is_file()]
+        if not found:
+            raise FileNotFoundError(f"ckpt_path={p} is a directory without checkpoints/last.ckpt")
+        p = found[0]
+    elif not p.is_file():
+        raise FileNotFoundError(f"ckpt_path={p} does not exist")
+    return str(p)
+
+
+def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
+    """Write the config with all interpolations resolved (minus Hydra's own node)."""
+    container = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(container, dict)
+    container.pop("hydra", None)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    path = output_dir / "config_resolved.yaml"
+    path.write_text(OmegaConf.to_yaml(OmegaConf.create(container)))
+    return path
+
+
+def plain_config(cfg: DictConfig) -> dict[str, Any]:
+    """Resolved config as plain containers (for logger hyperparameters), without ``hydra``."""
+    container = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(container, dict)
+    container.pop("hydra", None)
+    return container
+
+
+def finish_wandb(loggers: list[Logger]) -> None:
+    """Close the W&B run so the next multirun job starts its own."""
+    if any(isinstance(lg, WandbLogger) for lg in loggers):
+        import wandb
+
+        wandb.finish()
+
+
+def test_checkpoint(callbacks: list[Callback]) -> str | None:
+    """Best checkpoint of the ModelCheckpoint callback, else its last, else ``None``."""
+    for cb in callbacks:
+        if isinstance(cb, ModelCheckpoint):
+            if cb.best_model_path and Path(cb.best_model_path).is_file():
+                return cb.best_model_path
+            if cb.last_model_path and Path(cb.last_model_path).is_file():
+                return cb.last_model_path
+    return None
+
+
+def collect_test_results(
+    model: L.LightningModule, reduction: float
+) -> dict[str, dict[str, dict[str, float]]]:
+    """``{method: {reduction: metrics}}`` of the module's last test epoch."""
+    per_method = model.test_results()
+    return {m: {reduction_key(reduction): clean_metrics(v)} for m, v in per_method.items()}
+
+
+def train(cfg: DictConfig) -> float | None:
+    """Train and test one configuration; returns the best ``val/model/imae`` (or, without
+    training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists."""
+    ensure_hydra_config(cfg)
+    output_dir = Path(cfg.paths.output_dir)
+    if cfg.get("seed") is not None:
+        L.seed_everything(int(cfg.seed), workers=True)
+
+    log.info("Instantiating datamodule <%s>", cfg.data._target_)
+    datamodule: L.LightningDataModule = instantiate(cfg.data)
+    log.info("Instantiating model <%s>", cfg.model._target_)
+    model: L.LightningModule = instantiate(cfg.model)
+    callbacks: list[Callback] = instantiate_group(cfg.get("callbacks"), "callback")
+    loggers: list[Logger] = instantiate_group(cfg.get("logger"), "logger")
+    trainer: L.Trainer = instantiate(
+        cfg.trainer, callbacks=callbacks, logger=loggers if loggers else False
+    )
+    save_resolved_config(cfg, output_dir)
+    for lg in loggers:
+        lg.log_hyperparams(plain_config(cfg))
+
+    method = getattr(model, "method_name", "model")
+    trainable = any(p.requires_grad for p in model.parameters()) and method != "ga"
+    result: float | None = None
+    try:
+        if trainable:
+            ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
+            trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+            score = next(
+                (
+                    cb.best_model_score
+                    for cb in callbacks
+                    if isinstance(cb, ModelCheckpoint) and cb.best_model_score is not None
+                ),
+                trainer.callback_metrics.get("val/model/imae"),
+            )
+            result = None if score is None else float(score)
+        else:
+            log.info("method %s has no trainable parameter: skipping fit", method)
+        if cfg.get("test", True):
+            if trainer.fast_dev_run:
+                ckpt = None  # fast_dev_run writes no checkpoint: test the in-memory weights
+            else:
+                ckpt = test_checkpoint(callbacks) if trainable else None
+            log.info("Testing with %s", ckpt or "the in-memory weights")
+            trainer.test(model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True)
+            if trainer.is_global_zero:
+                results = collect_test_results(model, float(getattr(datamodule, "reduction", 0)))
+                write_metrics_files(results, output_dir)
+                print_results(results, title=f"test: {method} vs GA ({output_dir})")
+            if result is None:
+                value = trainer.callback_metrics.get("test/model/imae")
+                result = None if value is None else float(value)
+    finally:
+        finish_wandb(loggers)
+    return result

@@ -1,0 +1,152 @@
+"""Every config option composes (train and eval), and the experiment-workflow groups
+(trainer, logger, callbacks) instantiate into working Lightning objects."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import lightning as L
+import pytest
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
+from lightning.pytorch.loggers import CSVLogger, WandbLogger
+from omegaconf import DictConfig
+
+from vimd.callbacks import DepthImageLogger, RNGStateCheckpoint
+from vimd.train import instantiate_group
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+GROUPS = ["data", "model", "model/backbone", "ablation", "trainer", "logger", "callbacks"]
+GROUPS += ["debug", "experiment"]
+CASES = [(g, o) for g in GROUPS for o in options(g)]
+
+
+def test_every_group_has_options() -> None:
+    for g in GROUPS:
+        assert options(g), f"conf/{g}/ has no options"
+    assert {"default", "cpu", "gpu", "ddp", "debug"} <= set(options("trainer"))
+    assert {"wandb", "csv", "none"} <= set(options("logger"))
+    assert {"default", "none"} <= set(options("callbacks"))
+    assert {"default", "fdr"} <= set(options("debug"))
+    assert {
+        "paper_void150",
+        "paper_tartanair",
+        "paper_artable_zeroshot",
+        "paper_reduction",
+        "paper_ablation",
+    } <= set(options("experiment"))
+
+
+@pytest.mark.parametrize("config_name", ["train", "eval"])
+@pytest.mark.parametrize(("group", "option"), CASES, ids=[f"{g}={o}" for g, o in CASES])
+def test_option_composes(
+    cfg_factory: Callable[..., DictConfig], config_name: str, group: str, option: str
+) -> None:
+    cfg = cfg_factory(config_name, [f"{group}={option}"])
+    assert cfg.data._target_.startswith("vimd.")
+    assert cfg.model._target_ == "vimd.lightning.DepthModule"
+    assert cfg.trainer._target_ == "lightning.pytorch.trainer.Trainer"
+    assert cfg.optim.lr > 0
+    choices = cfg.hydra.runtime.choices
+    if group not in ("experiment", "debug"):
+        assert choices[group] == option
+
+
+def test_experiments_carry_the_paper_hyperparameters(
+    cfg_factory: Callable[..., DictConfig],
+) -> None:
+    for name, lr in (("paper_void150", 1e-4), ("paper_tartanair", 1e-5)):
+        cfg = cfg_factory("train", [f"experiment={name}"])
+        assert cfg.model.optimizer._target_ == "torch.optim.AdamW"
+        assert cfg.model.optimizer.lr == pytest.approx(lr)
+        assert cfg.model.optimizer.weight_decay == pytest.approx(1e-3)
+        assert (cfg.model.scheduler.step_size, cfg.model.scheduler.gamma) == (8, 0.5)
+        assert cfg.trainer.max_epochs == 25 and cfg.data.batch_size == 8
+        assert list(cfg.model.backbone.input_hw) == [224, 384]
+        assert cfg.hydra.runtime.choices["model/backbone"] == "dpt_hybrid"
+    red = cfg_factory("eval", ["experiment=paper_reduction"])
+    assert list(red.eval.reduction) == [0, 10, 50, 80]
+    zs = cfg_factory("eval", ["experiment=paper_artable_zeroshot"])
+    assert list(zs.eval.iters) == [0, 3] and zs.data.sparse_outlier_m == pytest.approx(0.08)
+    abl = cfg_factory("train", ["experiment=paper_ablation"])
+    rows = str(abl.hydra.sweeper.params.ablation).split(",")
+    assert set(rows) <= set(options("ablation")) and len(rows) == 5
+    # A command-line choice wins over the experiment's defaults.
+    overridden = cfg_factory("train", ["experiment=paper_void150", "model=ga"])
+    assert overridden.model.method_name == "ga"
+
+
+def test_trainer_logger_callbacks_instantiate(
+    cfg_factory: Callable[..., DictConfig], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    cfg = cfg_factory("train", ["logger=wandb", "trainer=cpu"])
+    HydraConfig.instance().set_config(cfg)
+    # wandb is offline unless WANDB_MODE says otherwise
+    assert cfg.logger.wandb.mode == "offline" and cfg.logger.wandb.offline is False
+    monkeypatch.setenv("WANDB_MODE", "online")
+    assert cfg.logger.wandb.mode == "online"
+    monkeypatch.setenv("WANDB_MODE", "offline")
+
+    callbacks = instantiate_group(cfg.callbacks, "callback")
+    kinds = {type(c) for c in callbacks}
+    assert {
+        ModelCheckpoint,
+        LearningRateMonitor,
+        RichProgressBar,
+        DepthImageLogger,
+        RNGStateCheckpoint,
+    } <= kinds
+    ckpt = next(c for c in callbacks if isinstance(c, ModelCheckpoint))
+    assert ckpt.monitor == "val/model/imae" and ckpt.mode == "min" and ckpt.save_last
+    assert Path(ckpt.dirpath) == tmp_path / "run" / "checkpoints"
+    loggers = instantiate_group(cfg.logger, "logger")
+    assert isinstance(loggers[0], WandbLogger)
+    assert loggers[0]._wandb_init["mode"] == "offline"
+    csv_cfg = cfg_factory("train", ["logger=csv"])
+    assert isinstance(instantiate_group(csv_cfg.logger, "logger")[0], CSVLogger)
+    assert instantiate_group(cfg_factory("train", ["logger=none"]).logger, "logger") == []
+    assert instantiate_group(cfg_factory("eval").callbacks, "callback") == []
+
+    for option in ("default", "cpu", "debug"):
+        tcfg = cfg_factory("train", [f"trainer={option}"]).trainer
+        trainer = instantiate(tcfg, logger=False, callbacks=[], enable_progress_bar=False)
+        assert isinstance(trainer, L.Trainer)
+    ddp = cfg_factory("train", ["trainer=ddp"]).trainer
+    assert ddp.strategy == "ddp" and ddp.devices == 2 and ddp.sync_batchnorm
+    assert cfg_factory("train", ["debug=fdr"]).trainer.fast_dev_run is True
+
+
+def test_slurm_launcher_example_composes(cfg_factory: Callable[..., DictConfig]) -> None:
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    cfg = cfg_factory("train", ["hydra/launcher=slurm_example"])
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher")
+    assert launcher.gpus_per_node == 2 and launcher.tasks_per_node == 2
+
+
+def test_train_py_cfg_job_composes() -> None:
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    out = subprocess.run(
+        [sys.executable, "train.py", "--cfg", "job", "model=sml", "ablation=no_gru"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "_target_: vimd.lightning.DepthModule" in out.stdout
+    assert "iterations: 0" in out.stdout  # the no_gru ablation reached the model
