@@ -41,15 +41,21 @@ log = logging.getLogger(__name__)
 
 
 def interpolate_poses(
-    t_src: np.ndarray, T_src: np.ndarray, t_query: np.ndarray, source: str = "trajectory"
+    t_src: np.ndarray,
+    T_src: np.ndarray,
+    t_query: np.ndarray,
+    source: str = "trajectory",
+    tolerance: float = 1e-6,
 ) -> np.ndarray:
     """Poses ``(Q, 4, 4)`` at ``t_query (Q,)`` from ``T_src (N, 4, 4)`` at ``t_src (N,)``.
 
+    Query times up to ``tolerance`` seconds outside the span take the end pose.
+
     Raises:
-        DatasetError: a query time outside the trajectory's span (names ``source``).
+        DatasetError: a query time farther outside the trajectory's span (names ``source``).
     """
     t_query = np.asarray(t_query, dtype=np.float64)
-    eps = 1e-6
+    eps = tolerance
     outside = (t_query < t_src[0] - eps) | (t_query > t_src[-1] + eps)
     if outside.any():
         bad = t_query[outside]

@@ -44,7 +44,7 @@ from vimd.data.io import (
     write_depth_png,
     write_trajectory,
 )
-from vimd.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat, scale_intrinsics
+from vimd.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat
 
 log = logging.getLogger(__name__)
 
@@ -130,10 +130,14 @@ def trajectory_frames(traj: Path) -> tuple[list[Path], list[Path]]:
 def tartanair_intrinsics(
     image_hw: tuple[int, int], K: tuple[float, ...] = TARTANAIR_K
 ) -> np.ndarray:
-    """The fixed TartanAir intrinsics (given at 480x640) scaled to ``image_hw``."""
+    """The fixed TartanAir intrinsics (given at 480x640) for images of size ``image_hw``.
+
+    Other sizes scale proportionally (``fx * W / 640``, ``cx * W / 640``, ...), which is
+    TartanAir's own formula ``fx = cx = W / 2``, ``cy = H / 2`` for its 90-degree camera.
+    """
     fx, fy, cx, cy = K
-    K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-    return np.asarray(scale_intrinsics(K0, TARTANAIR_HW, image_hw))
+    sy, sx = image_hw[0] / TARTANAIR_HW[0], image_hw[1] / TARTANAIR_HW[1]
+    return np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]], dtype=np.float64)
 
 
 def index_tartanair(
