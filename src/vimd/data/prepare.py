@@ -1,0 +1,253 @@
+"""``vimd-prepare``: one-time dataset preparation.
+
+Subcommands::
+
+    vimd-prepare tartanair --root TARTANAIR --output PREPARED [--trajectories env/Easy/P000 ...]
+        Simulated 200 Hz IMU (paper noise), tracked sparse depth with the VIO error model and
+        VIO-like poses (or an OpenVINS run with --openvins-dir) per trajectory; layout in
+        vimd.data.tartanair. Idempotent: finished trajectories with the same options are skipped.
+    vimd-prepare openvins --frames IMAGE_DIR --output OUT [--trajectory traj.txt]
+                          [--depth-dir loop_depth/] [--layout prepared|void]
+        Import an OpenVINS trajectory (IMU poses + camera-IMU extrinsic) and/or its 16UC1 mm
+        sparse depth for any sequence (layouts in vimd.data.openvins).
+    vimd-prepare ar_table --root BAGS --cache-root CACHE [--sequences table1 ...]
+        Extract bags explicitly (the ar_table DataModule does it on first use otherwise).
+    vimd-prepare cache-depth ...
+        Precompute monocular priors (implemented in vimd.cache_depth).
+
+Exit status: 0 on success, 2 on a dataset error (the message names the file and problem).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vimd.data.io import DatasetError
+from vimd.geometry import pose_from_quat
+
+log = logging.getLogger("vimd.prepare")
+
+
+def _progress(items: list, description: str, enabled: bool):  # noqa: ANN202 - generator
+    """Iterate ``items`` with a rich progress bar (plain iteration when disabled)."""
+    if not enabled:
+        yield from items
+        return
+    from rich.progress import track
+
+    yield from track(items, description=description)
+
+
+def _extrinsic(translation: Sequence[float], rotation: Sequence[float]) -> np.ndarray:
+    return pose_from_quat(np.asarray(translation, float), np.asarray(rotation, float))
+
+
+def _add_error_model(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("VIO error model (vimd.synthetic.vio.VioErrorModel)")
+    g.add_argument("--n-points", type=int, default=150, help="sparse points per frame")
+    g.add_argument("--rel-noise", type=float, default=None, help="relative depth noise std")
+    g.add_argument("--jitter", type=float, default=None, help="per-frame relative jitter std")
+    g.add_argument("--outlier-fraction", type=float, default=None)
+    g.add_argument("--min-depth", type=float, default=None)
+    g.add_argument("--max-depth", type=float, default=None)
+
+
+def _error_model(args: argparse.Namespace) -> dict[str, float]:
+    keys = {
+        "rel_noise": args.rel_noise,
+        "jitter": args.jitter,
+        "outlier_fraction": args.outlier_fraction,
+        "min_depth": args.min_depth,
+        "max_depth": args.max_depth,
+    }
+    return {k: v for k, v in keys.items() if v is not None}
+
+
+def cmd_tartanair(args: argparse.Namespace) -> int:
+    from vimd.data.tartanair import find_trajectories, prepare_trajectory
+
+    found = find_trajectories(args.root)
+    ids = args.trajectories or sorted(found)
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise DatasetError(f"{args.root}: trajectories not found: {missing}")
+    imu_noise = {
+        k: v
+        for k, v in {
+            "accel_noise_density": args.accel_noise_density,
+            "accel_random_walk": args.accel_random_walk,
+            "gyro_noise_density": args.gyro_noise_density,
+            "gyro_random_walk": args.gyro_random_walk,
+        }.items()
+        if v is not None
+    }
+    T_cam_imu = _extrinsic(args.cam_imu_translation, args.cam_imu_rotation)
+    done = skipped = 0
+    for tid in _progress(ids, "TartanAir", not args.no_progress):
+        ov = None
+        if args.openvins_dir is not None:
+            ov = Path(args.openvins_dir) / tid / "traj_estimate.txt"
+            if not ov.is_file():
+                raise DatasetError(f"{ov}: OpenVINS trajectory missing for {tid}")
+        worked = prepare_trajectory(
+            found[tid],
+            Path(args.output) / tid,
+            fps=args.fps,
+            imu_rate=args.imu_rate,
+            imu_noise=imu_noise,
+            n_points=args.n_points,
+            error_model=_error_model(args),
+            openvins_trajectory=ov,
+            T_cam_imu=T_cam_imu if ov is not None else None,
+            seed=args.seed,
+            overwrite=args.overwrite,
+        )
+        done += worked
+        skipped += not worked
+    print(f"prepared {done} trajectories, skipped {skipped} already finished -> {args.output}")
+    return 0
+
+
+def cmd_openvins(args: argparse.Namespace) -> int:
+    from vimd.data.openvins import import_openvins
+
+    frames_dir = Path(args.frames)
+    frames = sorted(p for p in frames_dir.glob("*.png"))
+    if not frames:
+        raise DatasetError(f"{frames_dir}: no *.png frames")
+    if args.fps is None:
+        try:
+            frames.sort(key=lambda p: float(p.stem))
+        except ValueError as err:
+            raise DatasetError(f"{frames_dir}: frame names are not timestamps; pass --fps") from err
+    counts = import_openvins(
+        frames,
+        Path(args.output),
+        trajectory=Path(args.trajectory) if args.trajectory else None,
+        depth_dir=Path(args.depth_dir) if args.depth_dir else None,
+        fps=args.fps,
+        T_cam_imu=_extrinsic(args.cam_imu_translation, args.cam_imu_rotation),
+        time_shift=args.time_shift,
+        tolerance=args.tolerance,
+        layout=args.layout,
+        overwrite=args.overwrite,
+    )
+    print(f"imported {counts} -> {args.output}")
+    return 0
+
+
+def cmd_ar_table(args: argparse.Namespace) -> int:
+    from vimd.data.ar_table import ARTableDataModule
+
+    dm = ARTableDataModule(
+        root=args.root,
+        cache_root=args.cache_root,
+        sequences=args.sequences,
+        color_topic=args.color_topic,
+        depth_topic=args.depth_topic,
+        imu_topic=args.imu_topic,
+        time_shift=args.time_shift,
+        window_s=None if args.window_s <= 0 else args.window_s,
+        n_points=args.n_points,
+        error_model=_error_model(args),
+    )
+    for seq in _progress(dm.all_sequences(), "AR Table", not args.no_progress):
+        dm.sequences = [seq]
+        dm.prepare_data()
+        print(f"{seq}: {dm.cache_dir_for(seq)}")
+    return 0
+
+
+def cmd_cache_depth(argv: list[str]) -> int:
+    # Imported lazily: the backbone stack (timm, weights) is only needed for this subcommand.
+    from vimd.cache_depth import main as cache_depth_main
+
+    result = cache_depth_main(argv)
+    return int(result or 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vimd-prepare", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("tartanair", help="simulate IMU, sparse depth and VIO poses")
+    t.add_argument("--root", required=True, help="TartanAir folder (<env>/<Easy|Hard>/P*)")
+    t.add_argument("--output", required=True, help="preparation output folder")
+    t.add_argument("--trajectories", nargs="*", default=None, help="ids env/Easy/P000 (all)")
+    t.add_argument("--fps", type=float, default=10.0, help="assumed frame rate (Hz)")
+    t.add_argument("--imu-rate", type=float, default=200.0)
+    t.add_argument("--accel-noise-density", type=float, default=None)
+    t.add_argument("--accel-random-walk", type=float, default=None)
+    t.add_argument("--gyro-noise-density", type=float, default=None)
+    t.add_argument("--gyro-random-walk", type=float, default=None)
+    t.add_argument("--openvins-dir", default=None, help="<dir>/<id>/traj_estimate.txt to import")
+    _add_extrinsic(t)
+    _add_error_model(t)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--overwrite", action="store_true")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_tartanair)
+
+    o = sub.add_parser("openvins", help="import an OpenVINS trajectory and/or sparse depth")
+    o.add_argument("--frames", required=True, help="the sequence's image folder")
+    o.add_argument("--output", required=True)
+    o.add_argument("--trajectory", default=None, help="timestamp tx ty tz qx qy qz qw (IMU)")
+    o.add_argument("--depth-dir", default=None, help="loop_depth 16UC1 mm PNGs <timestamp>.png")
+    o.add_argument("--fps", type=float, default=None, help="frame names are indices at this rate")
+    o.add_argument("--time-shift", type=float, default=0.0, help="t_imu = t_cam + shift")
+    o.add_argument("--tolerance", type=float, default=0.005, help="depth matching (s)")
+    o.add_argument("--layout", choices=["prepared", "void"], default="prepared")
+    o.add_argument("--overwrite", action="store_true")
+    _add_extrinsic(o)
+    o.set_defaults(func=cmd_openvins)
+
+    a = sub.add_parser("ar_table", help="extract AR Table bags into the cache")
+    a.add_argument("--root", required=True)
+    a.add_argument("--cache-root", required=True)
+    a.add_argument("--sequences", nargs="*", default=None)
+    a.add_argument("--color-topic", default="/d455/color/image_raw")
+    a.add_argument("--depth-topic", default="/d455/depth/image_rect_raw")
+    a.add_argument("--imu-topic", default="/d455/imu")
+    a.add_argument("--time-shift", type=float, default=0.002524)
+    a.add_argument("--window-s", type=float, default=60.0, help="<= 0: whole bag")
+    a.add_argument("--no-progress", action="store_true")
+    _add_error_model(a)
+    a.set_defaults(func=cmd_ar_table)
+
+    sub.add_parser("cache-depth", help="precompute monocular priors (vimd.cache_depth)")
+    return parser
+
+
+def _add_extrinsic(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cam-imu-translation", type=float, nargs=3, default=[0.0, 0.0, 0.0])
+    p.add_argument(
+        "--cam-imu-rotation",
+        type=float,
+        nargs=4,
+        default=[0.0, 0.0, 0.0, 1.0],
+        help="T_cam_imu rotation quaternion x y z w",
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``vimd-prepare``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if argv and argv[0] == "cache-depth":
+        return cmd_cache_depth(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except DatasetError as err:
+        print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
