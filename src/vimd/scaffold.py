@@ -229,7 +229,13 @@ def _rasterise(
     diff[0, :, 0] += fill_value  # the cumulative sum then starts every row at the fill value
     acc = torch.cumsum(diff, dim=2)
     u = torch.arange(width, dtype=torch.float64)
-    out = torch.addcmul(acc[0], acc[1], u).numpy()
+    values_t = torch.addcmul(acc[0], acc[1], u)
+    # Left of a row's first span the sums are exactly the fill value; right of its last span
+    # they are the fill value up to rounding of the added and removed planes: reset them.
+    row_stop = np.zeros(height)
+    np.maximum.at(row_stop, y.astype(np.int64), stop)
+    values_t.masked_fill_(u[None, :] >= torch.from_numpy(row_stop)[:, None], fill_value)
+    out = values_t.numpy()
     _fix_hull_edges(out, points, values, tri, flat)
     return out
 
