@@ -1,0 +1,220 @@
+"""``vimd-export``: the refiner (``model.net``) to ONNX with a fixed number of iterations.
+
+The exported graph takes the refiner's inputs at a fixed ``(H, W)`` and batch size and
+returns the final inverse depth and log-variance (zeros for models without an uncertainty
+head)::
+
+    image (B,3,H,W), ga_inv (B,1,H,W), scaffold (B,1,H,W), K (B,3,3),
+    ref_images (B,R,3,H,W), T_ref_tgt (B,R,4,4)  ->  inv_depth (B,1,H,W), log_var (B,1,H,W)
+
+The backbone, GA and scaffold stay outside (they run once per frame in any deployment). The
+export is checked against PyTorch with onnxruntime on a synthetic input and the max abs error
+is printed. Feature warping uses ``grid_sample``, which ONNX has from opset 16.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+INPUT_NAMES = ("image", "ga_inv", "scaffold", "K", "ref_images", "T_ref_tgt")
+OUTPUT_NAMES = ("inv_depth", "log_var")
+MIN_OPSET = 16
+
+
+def inverse_3x3(A: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse (adjugate / determinant) of ``(..., 3, 3)`` matrices.
+
+    ONNX has no matrix inverse; this one exports as plain arithmetic.
+    """
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
+    g, h, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    co = torch.stack(
+        [
+            torch.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+            torch.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+            torch.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
+        ],
+        -2,
+    )
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return co / det[..., None, None]
+
+
+@contextlib.contextmanager
+def onnx_friendly_inverse() -> Iterator[None]:
+    """Route ``torch.linalg.inv`` of 3x3 matrices (the intrinsics in
+    ``vimd.geometry.backproject``) through :func:`inverse_3x3` while exporting."""
+    original = torch.linalg.inv
+
+    def inv(A: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        if A.shape[-2:] == (3, 3) and not args and not kwargs:
+            return inverse_3x3(A)
+        return original(A, *args, **kwargs)
+
+    torch.linalg.inv = inv
+    try:
+        yield
+    finally:
+        torch.linalg.inv = original
+
+
+class RefinerExport(nn.Module):
+    """The refiner with ``iters`` fixed, returning plain tensors (ONNX has no dataclasses)."""
+
+    def __init__(self, net: nn.Module, iters: int) -> None:
+        super().__init__()
+        self.net = net
+        self.iters = int(iters)
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        ref_images: torch.Tensor,
+        T_ref_tgt: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shapes as in the module docstring; returns ``(inv_depth, log_var)``, ``(B,1,H,W)``."""
+        pred = self.net(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=self.iters)
+        inv = pred.final_inv_depth
+        log_var = pred.final_log_var
+        return inv, (torch.zeros_like(inv) if log_var is None else log_var)
+
+
+def example_inputs(
+    batch: int = 1, height: int = 96, width: int = 128, refs: int = 2, seed: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """A plausible synthetic input: depth 0.5-4 m, a pinhole K, references 5 cm to the side."""
+    g = torch.Generator().manual_seed(seed)
+    image = torch.rand(batch, 3, height, width, generator=g)
+    depth = 0.5 + 3.5 * torch.rand(batch, 1, height, width, generator=g)
+    ga_inv = 1.0 / depth
+    scaffold = torch.rand(batch, 1, height, width, generator=g)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    K = K.expand(batch, 3, 3).clone()
+    ref_images = torch.rand(batch, refs, 3, height, width, generator=g)
+    T = torch.eye(4).expand(batch, refs, 4, 4).clone()
+    for r in range(refs):
+        T[:, r, 0, 3] = 0.05 * (1 if r % 2 == 0 else -1)
+    return image, ga_inv, scaffold, K, ref_images, T
+
+
+def export_onnx(
+    net: nn.Module,
+    path: str | Path,
+    iters: int = 3,
+    height: int = 96,
+    width: int = 128,
+    batch: int = 1,
+    refs: int = 2,
+    opset: int = 17,
+) -> Path:
+    """Export ``net`` with ``iters`` refinement iterations to ``path`` (ONNX, ``opset``)."""
+    if opset < MIN_OPSET:
+        raise ValueError(f"opset {opset} < {MIN_OPSET}: ONNX GridSample needs opset >= 16")
+    wrapper = RefinerExport(net, iters).eval()
+    inputs = example_inputs(batch, height, width, refs)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad(), onnx_friendly_inverse():
+        torch.onnx.export(
+            wrapper,
+            inputs,
+            str(path),
+            input_names=list(INPUT_NAMES),
+            output_names=list(OUTPUT_NAMES),
+            opset_version=opset,
+            dynamo=False,
+        )
+    return path
+
+
+def check_onnx(
+    net: nn.Module,
+    path: str | Path,
+    iters: int = 3,
+    height: int = 96,
+    width: int = 128,
+    batch: int = 1,
+    refs: int = 2,
+    seed: int = 1,
+) -> dict[str, float]:
+    """Max abs difference of onnxruntime vs PyTorch on a fresh input, per output."""
+    import onnxruntime as ort
+
+    wrapper = RefinerExport(net, iters).eval()
+    inputs = example_inputs(batch, height, width, refs, seed=seed)
+    with torch.no_grad():
+        expected = [t.numpy() for t in wrapper(*inputs)]
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {name: t.numpy() for name, t in zip(INPUT_NAMES, inputs, strict=True)}
+    got = sess.run(list(OUTPUT_NAMES), feed)
+    out = {}
+    for name, e, o in zip(OUTPUT_NAMES, expected, got, strict=True):
+        if o.shape != e.shape:
+            raise ValueError(f"{path}: ONNX output {name} has shape {o.shape}, expected {e.shape}")
+        if not np.isfinite(o).all():
+            raise FloatingPointError(f"{path}: ONNX output {name} holds NaN/inf")
+        out[name] = float(np.max(np.abs(o - e)))
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``vimd-export``."""
+    from vimd.inference import load_model
+
+    p = argparse.ArgumentParser(
+        prog="vimd-export",
+        description="Export a vimd run's refiner to ONNX with fixed iterations and check it "
+        "against PyTorch with onnxruntime.",
+    )
+    p.add_argument("--checkpoint", type=Path, required=True, help="Lightning .ckpt of a run")
+    p.add_argument("--config", type=Path, default=None, help="run config (default: from the run)")
+    p.add_argument("--out", type=Path, required=True, help="output .onnx file")
+    p.add_argument("--iters", type=int, default=3, help="refinement iterations baked in")
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--refs", type=int, default=2, help="number of reference images")
+    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
+    args = p.parse_args(argv)
+    try:
+        module = load_model(args.checkpoint, args.config)
+        net = module.net.eval()
+        path = export_onnx(
+            net, args.out, args.iters, args.height, args.width, args.batch, args.refs, args.opset
+        )
+    except (FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
+        print(f"vimd-export: {e}", file=sys.stderr)
+        return 2
+    print(f"vimd-export: wrote {path} ({path.stat().st_size / 1e6:.1f} MB, opset {args.opset})")
+    if not args.no_check:
+        try:
+            errors = check_onnx(
+                net, path, args.iters, args.height, args.width, args.batch, args.refs
+            )
+        except ImportError:
+            print("vimd-export: onnxruntime is not installed; skipped the check")
+            return 0
+        for name, err in errors.items():
+            print(f"vimd-export: max abs error onnxruntime vs PyTorch, {name}: {err:.3e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

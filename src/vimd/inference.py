@@ -1,0 +1,378 @@
+"""`vimd.predict(...)` and the ``vimd-infer`` CLI: dense metric depth for a sequence.
+
+Input (detected from the path):
+
+* a **VOID-like sequence folder**: ``image/*.png``, ``sparse_depth/*.png`` (m x 256),
+  ``validity_map/*.png`` (optional), ``absolute_pose/*.txt`` (camera-to-world), ``K.txt``,
+  ``ground_truth/*.png`` (optional), ``relative_depth/*.npy`` (optional cached prior);
+* a **TartanAir trajectory** folder (``image_left/``, ``pose_left.txt``) with its
+  ``vimd-prepare tartanair`` output (``--prepared-root``);
+* a **ROS bag** (``*.bag``), read by ``vimd.data``'s AR Table reader when available.
+
+Model: a Lightning checkpoint of a vimd run; the model config is read from the run dir
+(``config_resolved.yaml`` written by ``train.py``, or ``--config``). ``--model ga`` needs no
+checkpoint.
+
+Output per target frame ``<name>`` (the image file stem):
+``depth/<name>.png`` (16-bit, metres x 256, 0 = none, as VOID), ``depth_npy/<name>.npy``
+(float32 metres), ``uncertainty/<name>.npy`` (float32 Laplace scale in metres, models with an
+uncertainty head) and ``preview/<name>.jpg`` (RGB | depth | uncertainty on fixed ranges).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+
+from vimd.data.base import Frame, MultiViewDataset, ViewOptions
+from vimd.data.io import DatasetError, read_intrinsics, read_pose
+from vimd.data.sample import collate_samples
+from vimd.logging_utils import colorize, image_to_uint8, stack_rows, tile_row
+
+log = logging.getLogger(__name__)
+
+PNG_SCALE = 256.0
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+@dataclass
+class PredictedFrame:
+    """Files written for one target frame."""
+
+    name: str
+    depth_png: Path
+    depth_npy: Path
+    uncertainty_npy: Path | None
+    preview: Path | None
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------
+
+
+def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
+    """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (sorted by name).
+
+    Frames without ``ground_truth/`` are given their sparse map in the ground-truth slot: the
+    loader needs a depth there and inference never reads it (no metrics, no outlier filter).
+    """
+    root = Path(folder)
+    images = sorted((root / "image").glob("*.png"))
+    if not images:
+        raise DatasetError(f"{root / 'image'}: no *.png images (is {root} a VOID sequence?)")
+    k_path = root / "K.txt"
+    if not k_path.is_file():
+        raise DatasetError(f"{k_path}: missing intrinsics of the VOID-like sequence {root}")
+    K = read_intrinsics(k_path)
+    frames = []
+    for img in images:
+        sparse = root / "sparse_depth" / img.name
+        pose = root / "absolute_pose" / f"{img.stem}.txt"
+        for p in (sparse, pose):
+            if not p.is_file():
+                raise DatasetError(f"{p}: missing file for image {img}")
+        validity = root / "validity_map" / img.name
+        gt = root / "ground_truth" / img.name
+        frames.append(
+            Frame(
+                sequence=root.name,
+                timestamp=img.stem,
+                image=str(img),
+                gt=str(gt if gt.is_file() else sparse),
+                gt_kind="png256",
+                sparse=str(sparse),
+                sparse_kind="png256",
+                validity=str(validity) if validity.is_file() else None,
+                K=K,
+                pose=read_pose(pose),
+                rel_depth=str(root / "relative_depth" / f"{img.stem}.npy"),
+            )
+        )
+    return {root.name: frames}
+
+
+def index_tartanair_trajectory(
+    folder: str | Path, prepared_root: str | Path | None
+) -> dict[str, list[Frame]]:
+    """Index one TartanAir trajectory ``<root>/<env>/<Easy|Hard>/<P000>`` with its prepared
+    sparse depth and VIO poses under ``prepared_root``."""
+    from vimd.data.tartanair import index_tartanair
+
+    traj = Path(folder).resolve()
+    if len(traj.parts) < 4:
+        raise DatasetError(f"{traj}: expected <root>/<env>/<Easy|Hard>/<P...> for TartanAir")
+    root = traj.parents[2]
+    tid = "/".join(traj.parts[-3:])
+    return index_tartanair(root, prepared_root, [tid])
+
+
+def index_bag(path: str | Path, **kwargs: Any) -> dict[str, list[Frame]]:
+    """Index a ROS bag with ``vimd.data``'s AR Table reader (``index_bag`` there)."""
+    try:
+        from vimd.data import artable  # type: ignore[attr-defined]
+    except ImportError as e:  # pragma: no cover - depends on the data package's progress
+        raise DatasetError(
+            f"{path}: reading bags needs vimd.data.artable, which this installation lacks"
+        ) from e
+    if not hasattr(artable, "index_bag"):  # pragma: no cover
+        raise DatasetError(f"{path}: vimd.data.artable has no index_bag(path) reader")
+    return artable.index_bag(path, **kwargs)
+
+
+def detect_input(path: str | Path) -> str:
+    """``void`` | ``tartanair`` | ``bag`` for an input path, with a clear error otherwise."""
+    p = Path(path)
+    if p.is_file() and p.suffix == ".bag":
+        return "bag"
+    if (p / "image").is_dir() and (p / "K.txt").is_file():
+        return "void"
+    if (p / "image_left").is_dir() and (p / "pose_left.txt").is_file():
+        return "tartanair"
+    raise DatasetError(
+        f"{p}: not a VOID-like sequence (image/ + K.txt), a TartanAir trajectory "
+        "(image_left/ + pose_left.txt) or a .bag file"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------
+
+
+def find_run_config(checkpoint: str | Path) -> Path:
+    """The resolved config of the run a checkpoint belongs to (``<run>/checkpoints/x.ckpt``)."""
+    ckpt = Path(checkpoint)
+    for run in (ckpt.parent.parent, ckpt.parent):
+        for name in ("config_resolved.yaml", ".hydra/config.yaml"):
+            if (run / name).is_file():
+                return run / name
+    raise FileNotFoundError(
+        f"no config_resolved.yaml next to {ckpt} (looked in {ckpt.parent.parent} and "
+        f"{ckpt.parent}); pass --config <run dir>/config_resolved.yaml"
+    )
+
+
+def load_model(
+    checkpoint: str | Path | None,
+    config: str | Path | DictConfig | None = None,
+    overrides: Sequence[str] = (),
+    model: str | None = None,
+) -> torch.nn.Module:
+    """Instantiate ``DepthModule`` from a run config and load the checkpoint's weights.
+
+    Args:
+        checkpoint: Lightning ``.ckpt`` (``None`` only with ``model="ga"``).
+        config: a full run config (file or DictConfig) with a ``model`` node; default: the
+            checkpoint's run dir.
+        overrides: dotlist applied to the config (``model.iterations=0``).
+        model: ``"ga"`` to build the parameter-free GA model from ``conf/model/ga.yaml``.
+    """
+    from vimd.evaluate import load_checkpoint_weights
+
+    if isinstance(config, DictConfig):
+        cfg = config
+    elif config is not None:
+        cfg = OmegaConf.load(config)
+    elif model == "ga":
+        cfg = OmegaConf.create({"model": OmegaConf.load(CONF_DIR / "model" / "ga.yaml")})
+        backbone = OmegaConf.load(CONF_DIR / "model" / "backbone" / "precomputed.yaml")
+        cfg.model.pop("defaults", None)
+        cfg.model.backbone = backbone
+        cfg.optim = {"lr": 0.0}
+    elif checkpoint is not None:
+        cfg = OmegaConf.load(find_run_config(checkpoint))
+    else:
+        raise ValueError("load_model: give a checkpoint (or model='ga')")
+    if overrides:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    if "model" not in cfg:
+        raise KeyError(f"config {config or checkpoint} has no 'model' node")
+    module = instantiate(cfg.model)
+    if checkpoint is not None:
+        load_checkpoint_weights(module, checkpoint)
+    elif any(p.requires_grad for p in module.parameters()) and model != "ga":
+        raise ValueError("a trainable model needs a checkpoint")
+    return module.eval()
+
+
+# --------------------------------------------------------------------------------------------
+# Prediction
+# --------------------------------------------------------------------------------------------
+
+
+def write_depth_png(path: Path, depth_m: np.ndarray) -> None:
+    """16-bit PNG with value = round(metres x 256) (VOID's encoding; 0 = no depth)."""
+    v = np.round(np.nan_to_num(depth_m, nan=0.0) * PNG_SCALE)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.clip(v, 0, 65535).astype(np.uint16)):
+        raise OSError(f"cannot write {path}")
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+@torch.no_grad()
+def predict(
+    input_path: str | Path,
+    checkpoint: str | Path | None,
+    out_dir: str | Path,
+    *,
+    config: str | Path | DictConfig | None = None,
+    overrides: Sequence[str] = (),
+    model: str | None = None,
+    prepared_root: str | Path | None = None,
+    height: int | None = None,
+    width: int | None = None,
+    iters: int | None = None,
+    batch_size: int = 1,
+    device: str | torch.device | None = None,
+    depth_range: tuple[float, float] = (0.2, 5.0),
+    previews: bool = True,
+    progress: bool = True,
+) -> list[PredictedFrame]:
+    """Predict dense metric depth (and uncertainty) for every frame of a sequence.
+
+    Args:
+        input_path: VOID-like sequence folder, TartanAir trajectory or ``.bag``.
+        checkpoint: Lightning checkpoint of a vimd/sml run (``None`` with ``model="ga"``).
+        out_dir: output folder (``depth/``, ``depth_npy/``, ``uncertainty/``, ``preview/``).
+        config, overrides, model: see :func:`load_model`.
+        prepared_root: TartanAir preparation output (sparse depth, VIO poses).
+        height, width: resize inputs (``None``: native); outputs are at this size.
+        iters: refinement iterations (``None``: the model's).
+        depth_range: colour range of the previews (m).
+
+    Returns:
+        one :class:`PredictedFrame` per target frame, in input order.
+    """
+    kind = detect_input(input_path)
+    if kind == "void":
+        sequences = index_void_sequence(input_path)
+    elif kind == "tartanair":
+        sequences = index_tartanair_trajectory(input_path, prepared_root)
+    else:
+        sequences = index_bag(input_path)
+    dataset = MultiViewDataset(
+        sequences,
+        dataset=f"infer:{kind}",
+        min_translation=0.0,
+        targets="all",
+        reference_fallback=True,
+        options=ViewOptions(height=height, width=width, load_relative_depth="auto"),
+    )
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
+    dev = (
+        torch.device(device)
+        if device
+        else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    )
+    module = load_model(checkpoint, config, overrides, model).to(dev)
+    eps = float(getattr(getattr(module, "loss", None), "eps", 1e-3))
+    out = Path(out_dir)
+    results: list[PredictedFrame] = []
+
+    from rich.progress import track
+
+    batches = track(loader, description=f"vimd-infer {Path(input_path).name}", disable=not progress)
+    for batch in batches:
+        batch = _to_device(batch, dev)
+        res = module.forward_batch(batch, iters=iters)
+        depth = (1.0 / res.prediction.final_inv_depth).float().cpu().numpy()[:, 0]
+        log_var = res.prediction.final_log_var
+        unc = None
+        if log_var is not None:
+            unc = (torch.exp(log_var.float()) + eps).cpu().numpy()[:, 0]
+        if not np.isfinite(depth).all():
+            raise FloatingPointError(
+                f"non-finite depth predicted for {batch['meta']['image_path']}"
+            )
+        for b, img_path in enumerate(batch["meta"]["image_path"]):
+            name = Path(img_path).stem
+            png = out / "depth" / f"{name}.png"
+            npy = out / "depth_npy" / f"{name}.npy"
+            write_depth_png(png, depth[b])
+            npy.parent.mkdir(parents=True, exist_ok=True)
+            np.save(npy, depth[b].astype(np.float32))
+            unc_path = None
+            if unc is not None:
+                unc_path = out / "uncertainty" / f"{name}.npy"
+                unc_path.parent.mkdir(parents=True, exist_ok=True)
+                np.save(unc_path, unc[b].astype(np.float32))
+            prev = None
+            if previews:
+                tiles = {
+                    "rgb": image_to_uint8(batch["image"][b]),
+                    "depth": colorize(depth[b], depth_range[0], depth_range[1], "turbo"),
+                }
+                if unc is not None:
+                    tiles["uncertainty"] = colorize(unc[b], 0.0, 0.5, "magma")
+                prev = out / "preview" / f"{name}.jpg"
+                prev.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(prev), stack_rows([tile_row(tiles)])[..., ::-1])
+            results.append(PredictedFrame(name, png, npy, unc_path, prev))
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``vimd-infer``."""
+    p = argparse.ArgumentParser(
+        prog="vimd-infer",
+        description="Dense metric depth for a VOID-like folder, a TartanAir trajectory or a bag.",
+    )
+    p.add_argument("--input", required=True, type=Path, help="sequence folder or .bag")
+    p.add_argument("--checkpoint", type=Path, default=None, help="Lightning .ckpt of a vimd run")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--config", type=Path, default=None, help="run config (default: from the run)")
+    p.add_argument("--model", choices=["ga"], default=None, help="ga: no checkpoint needed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--prepared-root", type=Path, default=None, help="TartanAir preparation dir")
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--iters", type=int, default=None, help="refinement iterations")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    p.add_argument("--no-preview", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.checkpoint is None and args.model != "ga":
+        p.error("--checkpoint is required (or --model ga)")
+    try:
+        frames = predict(
+            args.input,
+            args.checkpoint,
+            args.out,
+            config=args.config,
+            overrides=args.overrides,
+            model=args.model,
+            prepared_root=args.prepared_root,
+            height=args.height,
+            width=args.width,
+            iters=args.iters,
+            batch_size=args.batch_size,
+            device=args.device,
+            previews=not args.no_preview,
+            progress=not args.quiet,
+        )
+    except (DatasetError, FileNotFoundError, KeyError, ValueError) as e:
+        print(f"vimd-infer: {e}", file=sys.stderr)
+        return 2
+    print(f"vimd-infer: wrote {len(frames)} frames to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
