@@ -171,7 +171,12 @@ class DepthModule(L.LightningModule):
         sparse_valid = batch["sparse_valid"].bool() & (sparse > self.sparse_min_depth)
         sparse_valid &= sparse < self.sparse_max_depth
         ga_inv = global_align(
-            rel_inv, sparse, sparse_valid, min_depth=self.min_depth, max_depth=self.max_depth
+            rel_inv,
+            sparse,
+            sparse_valid,
+            min_depth=self.sparse_min_depth,
+            max_depth=self.sparse_max_depth,
+            clamp_depth=(self.min_depth, self.max_depth),
         )[0]
         scaffold, scaffold_raw = scale_scaffold(
             ga_inv.detach(),

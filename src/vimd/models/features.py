@@ -77,8 +77,10 @@ class FeatureEncoder(nn.Module):
         self.reduce16 = nn.Conv2d(c16, decoder_dim, 1)
         self.lateral8 = nn.Conv2d(c8, decoder_dim, 1)
         self.fuse8 = conv_relu(decoder_dim, decoder_dim)
-        self.fuse4 = conv_relu(decoder_dim + c4, decoder_dim)
-        self.out = nn.Conv2d(decoder_dim, out_dim, 3, padding=1)
+        # At stride 4 a 1x1 conv merges [decoder, layer1] before the 3x3 output conv: a 3x3
+        # there would cost ~2 GFLOP per 288x384 image for little receptive field.
+        self.fuse4 = conv_relu(decoder_dim + c4, out_dim, kernel=1)
+        self.out = nn.Conv2d(out_dim, out_dim, 3, padding=1)
         self.out_dim = out_dim
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
