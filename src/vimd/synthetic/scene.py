@@ -96,7 +96,8 @@ class Texture:
     Attributes:
         color_a, color_b: ``(3,)`` RGB in [0, 1].
         pattern: ``"checker"`` (3-D checkerboard), ``"tiles"`` (checker with dark grout lines),
-            ``"stripes"`` (plaid of bands along ``direction`` and a second direction) or ``"noise"`` (thresholded blotches).
+            ``"stripes"`` (plaid of bands along ``direction`` and a second direction) or
+            ``"noise"`` (thresholded blotches).
         cell: pattern period in metres.
         noise_scale: coarsest value-noise cell in metres.
         noise_amount: how strongly the noise darkens/brightens (0 = none).
@@ -201,6 +202,20 @@ def _slab(
     return tmin.max(axis=1), tmax.min(axis=1)
 
 
+def _bounding_sphere_hits(
+    origin: np.ndarray, dirs: np.ndarray, center: np.ndarray, radius: float
+) -> np.ndarray:
+    """Mask ``(N,)`` of rays that meet the sphere ``(center, radius)`` in front of the origin.
+
+    Used to cull rays before the more expensive exact tests of boxes and cylinders.
+    """
+    oc = origin - center
+    a = np.einsum("ij,ij->i", dirs, dirs)
+    b = dirs @ oc
+    disc = b * b - a * (oc @ oc - radius * radius)
+    return (disc >= 0) & (-b + np.sqrt(np.maximum(disc, 0.0)) > 0)
+
+
 @dataclass
 class Room(Primitive):
     """The inside of the axis-aligned box ``[lo, hi]``: floor, ceiling and four walls.
@@ -275,11 +290,18 @@ class Box(Primitive):
         return (points - self.center[None]) @ self.R
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        t = np.full(dirs.shape[0], np.inf)
+        cand = _bounding_sphere_hits(
+            origin, dirs, self.center, float(np.linalg.norm(self.half)) + 1e-6
+        )
+        if not np.any(cand):
+            return t
         o = (origin - self.center) @ self.R
-        d = dirs @ self.R
+        d = dirs[cand] @ self.R
         t_near, t_far = _slab(o, d, -self.half, self.half)
         hit = (t_near <= t_far) & (t_near > EPS)
-        return np.where(hit, t_near, np.inf)
+        t[cand] = np.where(hit, t_near, np.inf)
+        return t
 
     def normal(self, points: np.ndarray) -> np.ndarray:
         local = self._to_local(points) / self.half[None]
@@ -342,10 +364,20 @@ class Cylinder(Primitive):
         self.center_xy = np.asarray(self.center_xy, dtype=np.float64)
         if self.radius <= 0 or self.z1 <= self.z0:
             raise ValueError(
-                f"Cylinder needs radius > 0 and z1 > z0, got r={self.radius}, z=[{self.z0}, {self.z1}]"
+                f"Cylinder needs radius > 0 and z1 > z0, got r={self.radius}, "
+                f"z=[{self.z0}, {self.z1}]"
             )
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        t = np.full(dirs.shape[0], np.inf)
+        center = np.array([*self.center_xy, 0.5 * (self.z0 + self.z1)])
+        bound = float(np.hypot(self.radius, 0.5 * (self.z1 - self.z0))) + 1e-6
+        cand = _bounding_sphere_hits(origin, dirs, center, bound)
+        if np.any(cand):
+            t[cand] = self._intersect_exact(origin, dirs[cand])
+        return t
+
+    def _intersect_exact(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         ox, oy = origin[0] - self.center_xy[0], origin[1] - self.center_xy[1]
         dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
         a = dx * dx + dy * dy

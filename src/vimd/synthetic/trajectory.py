@@ -37,8 +37,8 @@ class TrajectoryOptions:
 
     fps: float = 10.0
     speed: float = 0.7
-    waypoint_interval: float = 0.8
-    target_step: float = 0.8
+    waypoint_interval: float = 1.0
+    target_step: float = 0.6
     max_roll_deg: float = 8.0
     height: tuple[float, float] = (0.9, 1.6)
     clearance: float = 0.45
@@ -51,7 +51,7 @@ class TrajectoryOptions:
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
-    """Rotation ``(3, 3)`` camera-to-world of an OpenCV camera at ``position`` looking at ``target``.
+    """Camera-to-world rotation ``(3, 3)`` of an OpenCV camera at ``position`` facing ``target``.
 
     Columns are the camera x (right), y (down), z (forward) axes in the z-up world.
     """
@@ -126,8 +126,11 @@ def random_trajectory(
     rng = np.random.default_rng(seed)
     room = scene.room
     duration = max((n_frames - 1) / opt.fps, 1e-3)
-    n_way = max(4, int(np.ceil(duration / opt.waypoint_interval)) + 1)
-    way_t = t0 + np.linspace(-0.1 * duration, 1.1 * duration, n_way)  # margins: no end effects
+    # Waypoints every waypoint_interval seconds (independent of the sequence length, so short
+    # sequences are not squeezed into fast motion), with half an interval of margin each side
+    # so that the spline end conditions do not show in the frames.
+    n_way = max(3, int(np.ceil(duration / opt.waypoint_interval)) + 2)
+    way_t = t0 - 0.5 * opt.waypoint_interval + opt.waypoint_interval * np.arange(n_way)
     step = opt.speed * (way_t[1] - way_t[0])
     lo = room.lo + opt.clearance
     hi = room.hi - opt.clearance

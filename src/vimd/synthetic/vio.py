@@ -74,7 +74,7 @@ class VioErrorModel:
     def apply(
         self, depth: np.ndarray, z: np.ndarray, factor: np.ndarray, rng: np.random.Generator
     ) -> np.ndarray:
-        """Noisy depth ``(n,)`` from true depth ``(n,)`` and per-landmark draws ``z``, ``factor``."""
+        """Noisy depth ``(n,)`` from true depth ``(n,)`` and the per-landmark ``z``, ``factor``."""
         sigma = self.rel_noise * (1.0 + depth / self.noise_growth_depth)
         noisy = depth * (1.0 + sigma * z + self.jitter * rng.normal(size=depth.shape)) * factor
         return np.maximum(noisy, 1e-3)
@@ -95,6 +95,8 @@ def track_sparse_points(
     min_distance: float | None = None,
     quality_level: float = 0.001,
     fb_threshold: float = 1.0,
+    K: np.ndarray | None = None,
+    T_world_cam: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sparse VIO-like depth maps from tracked corners.
 
@@ -109,6 +111,11 @@ def track_sparse_points(
             ``n_points`` so that the requested count fits).
         quality_level: Shi-Tomasi quality level relative to the strongest corner.
         fb_threshold: forward-backward KLT error in pixels above which a track is dropped.
+        K: ``(3, 3)`` intrinsics; with ``T_world_cam`` enables gyro-aided tracking.
+        T_world_cam: ``(N, 4, 4)`` camera poses. When given (with ``K``), each KLT search starts
+            at the rotation-compensated position ``K R_{i,i-1} K^-1 p`` (as gyro-aided VIO
+            front ends do), so only the translational parallax is left to the tracker; only
+            the relative *rotation* is used, never the depth.
 
     Returns:
         ``sparse (N, H, W) float32`` metric depth (0 where no point) and ``valid (N, H, W) bool``.
@@ -134,6 +141,18 @@ def track_sparse_points(
         "maxLevel": 2,
         "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
     }
+    H_rot: np.ndarray | None = None
+    if (K is None) != (T_world_cam is None):
+        raise ValueError("track_sparse_points: pass both K and T_world_cam, or neither")
+    if K is not None and T_world_cam is not None:
+        Kd = np.asarray(K, dtype=np.float64)
+        R = np.asarray(T_world_cam, dtype=np.float64)[:, :3, :3]
+        if R.shape[0] != n:
+            raise ValueError(f"track_sparse_points: {R.shape[0]} poses for {n} frames")
+        H_rot = np.zeros((n, 3, 3))
+        for i in range(1, n):
+            # Pixels of frame i-1 under pure rotation into frame i: K R_i^T R_{i-1} K^-1.
+            H_rot[i] = Kd @ R[i].T @ R[i - 1] @ np.linalg.inv(Kd)
     pts = np.zeros((0, 2), np.float32)
     z_lm = np.zeros(0)
     f_lm = np.zeros(0)
@@ -142,7 +161,14 @@ def track_sparse_points(
         gray = _to_gray(images[i])
         if prev_gray is not None and len(pts):
             p0 = pts.reshape(-1, 1, 2)
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, p0, None, **lk)
+            if H_rot is not None:
+                guess = np.c_[pts, np.ones(len(pts))] @ H_rot[i].T
+                init = (guess[:, :2] / guess[:, 2:3]).astype(np.float32).reshape(-1, 1, 2)
+                p1, st, _ = cv2.calcOpticalFlowPyrLK(
+                    prev_gray, gray, p0, init, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk
+                )
+            else:
+                p1, st, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, p0, None, **lk)
             pb, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p1, None, **lk)
             fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
             keep = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < fb_threshold)

@@ -173,7 +173,8 @@ def _claim(paths: Sequence[Path], overwrite: bool) -> None:
     existing = [p for p in paths if p.exists()]
     if existing and not overwrite:
         raise FileExistsError(
-            f"{existing[0]} already exists; pass overwrite=True (vimd-synth --overwrite) to replace it"
+            f"{existing[0]} already exists; pass overwrite=True (vimd-synth --overwrite) "
+            "to replace it"
         )
     for p in existing:
         if p.is_dir():
@@ -282,6 +283,8 @@ def write_void(
                     d,
                     opt.vio_error,
                     seed=derive_seed(seq_seed, "sparse", d),
+                    K=data.K,
+                    T_world_cam=data.T_world_cam,
                 )
                 rel_seq = f"void_{d}/data/{name}"
                 _write_void_sequence(root / rel_seq, data, stamps, sparse, valid, imu)
