@@ -485,6 +485,12 @@ class ARTableDataModule(VimdDataModule):
             K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
             K = np.asarray(scale_intrinsics(K0, self.calibration_hw, hw))
             check_intrinsics(K, f"{d} (configured AR Table intrinsics)")
+            # Priors next to the extracted frames, or <relative_depth_root>/<seq>/relative_depth.
+            rel_dir = (
+                d / "relative_depth"
+                if self.relative_depth_root is None
+                else Path(self.relative_depth_root) / seq / "relative_depth"
+            )
             out[seq] = [
                 Frame(
                     sequence=seq,
@@ -497,7 +503,7 @@ class ARTableDataModule(VimdDataModule):
                     K=K,
                     pose=meta["T_world_cam"][i],
                     pose_gt=meta["T_world_cam_gt"][i],
-                    rel_depth=str(d / "relative_depth" / f"{n[:-4]}.npy"),
+                    rel_depth=str(rel_dir / f"{n[:-4]}.npy"),
                 )
                 for i, (n, dn) in enumerate(zip(names, depth_names, strict=True))
             ]

@@ -79,13 +79,13 @@ def split_trajectories(
     """Deterministic train/test split of trajectory ids, stratified by difficulty.
 
     Within each difficulty the sorted ids are permuted with ``seed`` and the first
-    ``round(train_fraction * n)`` go to train (at least one to each split when ``n >= 2``).
+    ``floor(train_fraction * n + 0.5)`` go to train (at least one to each split when ``n >= 2``).
     """
     train, test = [], []
     for diff in sorted({i.split("/")[1] for i in ids}):
         group = sorted(i for i in ids if i.split("/")[1] == diff)
         order = np.random.default_rng(seed).permutation(len(group))
-        n_train = int(round(train_fraction * len(group)))
+        n_train = int(np.floor(train_fraction * len(group) + 0.5))  # round half up
         if len(group) >= 2:
             n_train = min(max(n_train, 1), len(group) - 1)
         train += [group[k] for k in order[:n_train]]
@@ -148,8 +148,13 @@ def index_tartanair(
     intrinsics: tuple[float, ...] = TARTANAIR_K,
     use_gt_poses: bool = False,
     fps: float = 10.0,
+    relative_depth_root: str | Path | None = None,
 ) -> dict[str, list[Frame]]:
-    """Index trajectories (ids ``env/Easy/P000``) with their preparation output."""
+    """Index trajectories (ids ``env/Easy/P000``) with their preparation output.
+
+    Priors are read from ``<traj>/relative_depth/<stem>.npy``, or with ``relative_depth_root``
+    from ``<relative_depth_root>/<env>/<Easy|Hard>/P000/relative_depth/<stem>.npy``.
+    """
     found = find_trajectories(root)
     out: dict[str, list[Frame]] = {}
     for tid in trajectories:
@@ -183,6 +188,11 @@ def index_tartanair(
                 )
             for i, T in enumerate(poses):
                 check_pose(T, f"{prep / 'pose_vio.txt'} row {i}")
+        rel_dir = (
+            traj / "relative_depth"
+            if relative_depth_root is None
+            else Path(relative_depth_root) / tid / "relative_depth"
+        )
         frames = []
         for i, (img, dep) in enumerate(zip(images, depths, strict=True)):
             sparse = prep / "sparse_depth" / f"{img.stem}.png"
@@ -200,7 +210,7 @@ def index_tartanair(
                     K=K,
                     pose=poses[i],
                     pose_gt=poses_gt[i],
-                    rel_depth=str(traj / "relative_depth" / f"{img.stem}.npy"),
+                    rel_depth=str(rel_dir / f"{img.stem}.npy"),
                 )
             )
         out[tid] = frames
@@ -410,4 +420,5 @@ class TartanAirDataModule(VimdDataModule):
             intrinsics=self.intrinsics,
             use_gt_poses=self.use_gt_poses,
             fps=self.fps,
+            relative_depth_root=self.relative_depth_root,
         )
