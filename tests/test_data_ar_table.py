@@ -1,0 +1,181 @@
+"""AR Table DataModule on ROS1 bags written by `vimd.synthetic.writers.write_bag` (rosbags)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
+from vimd.data.io import DatasetError, read_trajectory
+from vimd.data.prepare import main as prepare_main
+from vimd.geometry import invert_pose
+from vimd.synthetic.writers import AR_TABLE_T_CAM_IMU, ar_table_intrinsics, write_bag
+
+H, W = 48, 84
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("ar_table")
+    write_bag(root / "table1.bag", seed=0, n_frames=12, height=H, width=W)
+    return root
+
+
+def make_dm(root: Path, cache: Path, **kw: object) -> ARTableDataModule:
+    # The synthetic bag has no camera-IMU time shift (the real calibration: 2.5 ms).
+    opts: dict[str, object] = {"time_shift": 0.0, "min_translation": 0.02, "batch_size": 4}
+    opts.update(kw)
+    return ARTableDataModule(root=str(root), cache_root=str(cache), **opts)
+
+
+def test_extracted_samples_match_ground_truth(bags: Path, tmp_path: Path) -> None:
+    from test_data_void import photometric_error
+
+    dm = make_dm(bags, tmp_path / "cache", pose_source="gt", min_translation=0.05)
+    dm.prepare_data()
+    batch = next(iter(dm.test_dataloader()))
+    K = torch.from_numpy(ar_table_intrinsics(H, W)).float()
+    torch.testing.assert_close(batch["K"][0], K)
+    err, base = photometric_error(batch)
+    assert err < 0.6 * base, (err, base)
+    # A 3 cm pose error is clearly visible: the extracted poses are the right ones.
+    shifted = dict(batch)
+    shifted["T_ref_tgt_gt"] = batch["T_ref_tgt_gt"].clone()
+    shifted["T_ref_tgt_gt"][..., 0, 3] += 0.03
+    assert err < 0.8 * photometric_error(shifted)[0]
+    torch.testing.assert_close(batch["T_ref_tgt"], batch["T_ref_tgt_gt"])
+    # Ground-truth camera poses are T_world_imu @ inv(T_cam_imu) of the trajectory file.
+    ds = dm.datasets["test"]
+    tgt, _ = ds.items[0]
+    t_gt, T_imu = read_trajectory(bags / "table1_groundtruth.txt")
+    k = int(np.argmin(np.abs(t_gt - float(tgt.timestamp))))
+    assert abs(t_gt[k] - float(tgt.timestamp)) < 1e-3  # a GT sample at the frame time
+    np.testing.assert_allclose(tgt.pose_gt, T_imu[k] @ invert_pose(AR_TABLE_T_CAM_IMU), atol=2e-3)
+    # Depth is 16UC1 millimetres: metres with 1 mm resolution, valid in (0.2, 5).
+    s = ds[0]
+    d = s["gt_depth"][s["gt_valid"]]
+    assert torch.allclose(d * 1000, torch.round(d * 1000), atol=1e-2)
+    assert int(s["sparse_valid"].sum()) > 20
+
+
+def test_extraction_cached_by_content_and_options(bags: Path, tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    dm = make_dm(bags, cache)
+    dm.prepare_data()
+    out = dm.cache_dir_for("table1")
+    stamp = (out / "extract.json").stat().st_mtime_ns
+    make_dm(bags, cache).prepare_data()
+    assert (out / "extract.json").stat().st_mtime_ns == stamp  # never re-extracted
+    assert make_dm(bags, cache, window_s=0.2).cache_dir_for("table1") != out
+    # A different bag under the same name gets a new key.
+    other = tmp_path / "other"
+    other.mkdir()
+    write_bag(other / "table1.bag", seed=1, n_frames=12, height=H, width=W)
+    assert bag_fingerprint(other / "table1.bag") != bag_fingerprint(bags / "table1.bag")
+    assert make_dm(other, cache).cache_dir_for("table1").name != out.name
+
+
+def test_window_limits_frames(bags: Path, tmp_path: Path) -> None:
+    dm = make_dm(bags, tmp_path / "cache", window_s=0.2, eval_targets="all")
+    dm.prepare_data()
+    dm.setup("test")
+    times = sorted(float(f.timestamp) for f, _ in dm.datasets["test"].items)
+    assert times[-1] - times[0] <= 0.2 + 1e-6 and len(times) == 7  # 30 Hz: frames 0..6
+
+
+def test_sparse_outlier_filter(bags: Path, tmp_path: Path) -> None:
+    errs = {"outlier_fraction": 0.3, "outlier_range": [1.5, 2.0]}
+    noisy = make_dm(bags, tmp_path / "c", error_model=errs, sparse_outlier_m=None)
+    noisy.prepare_data()
+    filt = make_dm(bags, tmp_path / "c", error_model=errs, sparse_outlier_m=0.08)
+    noisy.setup("test")
+    filt.setup("test")
+    a, b = noisy.datasets["test"][0], filt.datasets["test"][0]
+
+    def err(s: dict) -> torch.Tensor:
+        m = s["sparse_valid"] & s["gt_valid"]
+        return (s["sparse_depth"][m] - s["gt_depth"][m]).abs()
+
+    assert err(a).max() > 0.3 and err(b).max() <= 0.08 + 1e-6
+    assert 0 < int(b["sparse_valid"].sum()) < int(a["sparse_valid"].sum())
+
+
+def test_missing_topic_names_bag_and_topics(bags: Path, tmp_path: Path) -> None:
+    dm = make_dm(bags, tmp_path / "cache", depth_topic="/d455/aligned_depth_to_color/image_raw")
+    with pytest.raises(
+        DatasetError, match=r"table1.bag: no depth topic '/d455/aligned.*the bag has"
+    ):
+        dm.prepare_data()
+
+
+def test_missing_trajectory_and_no_train_split(bags: Path, tmp_path: Path) -> None:
+    root = tmp_path / "bags"
+    root.mkdir()
+    shutil.copy(bags / "table1.bag", root / "table1.bag")
+    with pytest.raises(DatasetError, match="table1_groundtruth.txt: missing input"):
+        make_dm(root, tmp_path / "cache").prepare_data()
+    dm = make_dm(bags, tmp_path / "cache")
+    dm.prepare_data()
+    with pytest.raises(DatasetError, match="no 'train' sequences"):
+        dm.setup("fit")
+
+
+def test_prepare_cli_extracts(bags: Path, tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    assert (
+        prepare_main(
+            [
+                "ar_table",
+                "--root",
+                str(bags),
+                "--cache-root",
+                str(cache),
+                "--time-shift",
+                "0",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert len(list(cache.glob("table1-*/extract.json"))) == 1
+    assert (
+        prepare_main(
+            [
+                "ar_table",
+                "--root",
+                str(bags),
+                "--cache-root",
+                str(cache),
+                "--imu-topic",
+                "/nope",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
+
+
+def test_hydra_config(cfg_factory, bags: Path) -> None:  # noqa: ANN001
+    from hydra.utils import instantiate
+
+    cfg = cfg_factory(
+        "eval",
+        [
+            "data=ar_table",
+            f"data.root={bags}",
+            "data.time_shift=0.0",
+            "data.num_workers=0",
+            "data.min_translation=0.02",
+        ],
+    )
+    dm = instantiate(cfg.data)
+    assert isinstance(dm, ARTableDataModule) and dm.options.sparse_outlier_m == 0.08
+    assert str(dm.cache_root).startswith(cfg.paths.cache_dir)
+    dm.prepare_data()
+    dm.setup("test")
+    s = dm.datasets["test"][0]
+    assert s["image"].shape == (3, H, W) and torch.isfinite(s["sparse_depth"]).all()
