@@ -122,7 +122,10 @@ class DepthModule(L.LightningModule):
         self.metrics = nn.ModuleDict(
             {
                 f"{stage}_{method}": DepthMetrics(
-                    min_depth=eval_min_depth, max_depth=eval_max_depth
+                    min_gt=eval_min_depth,
+                    max_gt=eval_max_depth,
+                    min_pred=min_depth,
+                    max_pred=max_depth,
                 )
                 for stage in ("val", "test")
                 for method in METRIC_METHODS
@@ -257,9 +260,10 @@ class DepthModule(L.LightningModule):
             metric = self.metrics[f"{stage}_{method}"]
             values = metric.compute()
             for key, value in values.items():
-                if key == "n_images":
+                if key in ("n_images", "n_empty"):
                     continue
-                self.log(f"{stage}/{method}/{key}", value, sync_dist=True)
+                # already reduced over ranks by the metric; sync_dist averages equal values
+                self.log(f"{stage}/{method}/{key}", value.float(), sync_dist=True)
             name = "ga" if method == "ga" else self.method_name
             results[name] = {k: float(v) for k, v in values.items()}
             metric.reset()

@@ -1,0 +1,253 @@
+"""DepthModule: the composed model configs, forward_batch, losses/metrics logging, optimizers."""
+
+from __future__ import annotations
+
+import math
+from contextlib import nullcontext
+
+import lightning as L
+import pytest
+import torch
+from hydra.utils import instantiate
+from omegaconf import open_dict
+from torch.utils.data import DataLoader
+
+from vimd.data.sample import collate_samples
+from vimd.lightning import BatchOutput, DepthModule
+from vimd.models.refiner import VIMDRefiner
+
+H, W = 48, 64
+ABLATIONS = [
+    "lowres_l1",
+    "fullres_l1",
+    "fullres_gru_l1",
+    "full",
+    "gaussian",
+    "no_gru",
+    "no_fullres",
+    "no_uncert",
+]
+
+
+def make_samples(n: int = 4, seed: int = 0) -> list[dict]:
+    """Samples of a tilted plane; the prior is an exact affine map of the true inverse depth."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.arange(H, dtype=torch.float32).view(1, H, 1).expand(1, H, W)
+    samples = []
+    for i in range(n):
+        gt = 1.0 + 0.02 * v + 0.3 * i  # 1.0 .. 2.9 m
+        sparse_valid = torch.rand(1, H, W, generator=g) < 0.05
+        T = torch.eye(4).repeat(2, 1, 1)
+        T[0, 0, 3], T[1, 0, 3] = 0.1, -0.1
+        samples.append(
+            {
+                "image": torch.rand(3, H, W, generator=g),
+                "rel_depth": 3.0 / gt + 0.2,  # relative inverse depth: scale 3, shift 0.2
+                "sparse_depth": torch.where(sparse_valid, gt, torch.zeros_like(gt)),
+                "sparse_valid": sparse_valid,
+                "gt_depth": gt,
+                "gt_valid": torch.ones_like(gt, dtype=torch.bool),
+                "K": torch.tensor([[50.0, 0, W / 2 - 0.5], [0, 50.0, H / 2 - 0.5], [0, 0, 1]]),
+                "ref_images": torch.rand(2, 3, H, W, generator=g),
+                "T_ref_tgt": T,
+                "meta": {
+                    "dataset": "plane",
+                    "sequence": "s0",
+                    "timestamp": str(i),
+                    "image_path": f"plane/s0/image/{i}.png",
+                },
+            }
+        )
+    return samples
+
+
+def make_batch(n: int = 2) -> dict:
+    return collate_samples(make_samples(n))
+
+
+def build(cfg_factory, overrides: list[str]) -> DepthModule:
+    cfg = cfg_factory("train", overrides)
+    with open_dict(cfg):
+        if "working_hw" in cfg.model.net:
+            cfg.model.net.working_hw = [32, 64] if cfg.model.method_name == "sml" else [24, 32]
+    torch.manual_seed(0)
+    return instantiate(cfg.model)
+
+
+def randomise_zero_inits(module: DepthModule) -> None:
+    """Zero-initialised heads / BN gammas (timm zero_init_last) block gradients at step 0."""
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for m in module.net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d) and m.weight.requires_grad:
+                m.weight.fill_(1.0)
+        if isinstance(module.net, VIMDRefiner):
+            heads = [module.net.init_head] + (
+                [module.net.update.head] if module.net.update is not None else []
+            )
+            for head in heads:
+                head.out.weight.copy_(torch.randn(head.out.weight.shape, generator=g) * 0.05)
+
+
+def test_global_alignment_recovers_affine_prior(cfg_factory) -> None:
+    module = build(cfg_factory, ["model=ga"]).eval()
+    batch = make_batch()
+    out = module.forward_batch(batch)
+    assert isinstance(out, BatchOutput)
+    torch.testing.assert_close(out.ga_inv, 1.0 / batch["gt_depth"], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out.prediction.final_inv_depth, out.ga_inv)
+    assert out.scaffold.shape == (2, 1, H, W) and out.scaffold_raw.shape == (2, 1, H, W)
+    assert module.method_name == "ga"
+
+
+@pytest.mark.parametrize("ablation", ABLATIONS)
+def test_vimd_ablations_compose_and_run(cfg_factory, ablation: str) -> None:
+    module = build(cfg_factory, [f"ablation={ablation}"])
+    module.train()
+    batch = make_batch()
+    loss, out = module.model_step(batch, "train")
+    iters = module.iterations
+    assert module.net.iterations == iters
+    assert len(out.prediction.inv_depth) == 1 + iters
+    assert (out.prediction.log_var is not None) == module.uncertainty
+    assert out.prediction.final_inv_depth.shape == (2, 1, H, W)
+    assert torch.isfinite(loss.total) and len(loss.per_prediction) == 1 + iters
+    expected_kind = {"lowres_l1": "l1", "fullres_l1": "l1", "fullres_gru_l1": "l1"}.get(
+        ablation, {"gaussian": "gaussian", "no_uncert": "l1"}.get(ablation, "laplace")
+    )
+    assert module.loss.kind == expected_kind
+    assert module.loss.supervision == ("low" if ablation in ("lowres_l1", "no_fullres") else "full")
+
+
+@pytest.mark.parametrize("model", ["sml", "ga"])
+@pytest.mark.parametrize("ablation", ["full", "lowres_l1"])
+def test_baselines_compose_with_ablations(cfg_factory, model: str, ablation: str) -> None:
+    module = build(cfg_factory, [f"model={model}", f"ablation={ablation}"])
+    module.train()
+    with pytest.warns(UserWarning, match="falling back") if ablation == "full" else nullcontext():
+        loss, out = module.model_step(make_batch(), "train")
+    assert torch.isfinite(loss.total)
+    assert out.prediction.final_inv_depth.shape == (2, 1, H, W)
+    assert module.method_name == model
+
+
+def test_gradients_reach_model_not_frozen_backbone(cfg_factory) -> None:
+    module = build(
+        cfg_factory,
+        [
+            "model/backbone=timm_dpt",
+            "model.backbone.encoder=resnet18",
+            "model.backbone.features=32",
+            "model.backbone.input_hw=[32,64]",
+            "model.iterations=1",
+        ],
+    )
+    randomise_zero_inits(module)
+    module.train()
+    assert not module.backbone.training  # frozen backbones stay in eval mode
+    loss, _ = module.model_step(make_batch(), "train")
+    loss.total.backward()
+    assert all(not p.requires_grad and p.grad is None for p in module.backbone.parameters())
+    trainable = [(n, p) for n, p in module.net.named_parameters() if p.requires_grad]
+    missing = [n for n, p in trainable if p.grad is None or p.grad.abs().sum() == 0]
+    assert trainable and not missing, missing
+
+
+def test_configure_optimizers_from_config(cfg_factory) -> None:
+    module = build(cfg_factory, ["data=void"])
+    conf = module.configure_optimizers()
+    opt = conf["optimizer"]
+    assert isinstance(opt, torch.optim.AdamW)
+    group = opt.param_groups[0]
+    assert group["lr"] == pytest.approx(1e-4) and group["weight_decay"] == pytest.approx(1e-3)
+    assert tuple(group["betas"]) == (0.9, 0.999)
+    sched = conf["lr_scheduler"]
+    assert sched["interval"] == "epoch"
+    assert sched["scheduler"].step_size == 8 and sched["scheduler"].gamma == 0.5
+    n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
+    assert n_opt == sum(p.numel() for p in module.parameters() if p.requires_grad)
+    assert build(cfg_factory, ["model=ga"]).configure_optimizers() is None
+
+
+def test_nan_prediction_raises_with_image_paths(cfg_factory) -> None:
+    module = build(cfg_factory, ["model=ga"])
+    batch = make_batch()
+    batch["rel_depth"][0, 0, 0, 0] = float("nan")
+    with pytest.raises((FloatingPointError, ValueError), match="plane/s0/image/0.png|NaN"):
+        module.model_step(batch, "train")
+
+
+def test_nan_loss_raises_with_meta(cfg_factory, monkeypatch) -> None:
+    module = build(cfg_factory, ["model=ga"])
+    from vimd.models.losses import LossOutput
+
+    def nan_loss(*args: object, **kwargs: object) -> LossOutput:
+        return LossOutput(torch.tensor(float("nan")), [torch.tensor(float("nan"))], [1.0])
+
+    monkeypatch.setattr(module.loss, "forward", nan_loss)
+    with pytest.raises(FloatingPointError, match="plane/s0/image/1.png"):
+        module.model_step(make_batch(), "train")
+
+
+def test_fit_validate_test_and_results(cfg_factory, tmp_path) -> None:
+    module = build(cfg_factory, ["model.iterations=1"])
+    loader = DataLoader(make_samples(4), batch_size=2, collate_fn=collate_samples)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=2,
+        limit_val_batches=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
+    before = {n: p.detach().clone() for n, p in module.net.named_parameters()}
+    trainer.fit(module, loader, loader)
+    changed = any(not torch.equal(before[n], p) for n, p in module.net.named_parameters())
+    assert changed
+    logged = trainer.callback_metrics
+    for key in ("train/loss", "train/loss_iter0", "train/loss_iter1", "val/loss", "val/model/imae"):
+        assert key in logged, sorted(logged)
+    assert "val/ga/imae" in logged and torch.isfinite(logged["val/model/imae"])
+    trainer.test(module, loader, verbose=False)
+    results = module.test_results()
+    assert set(results) == {"ga", "vimd"}
+    assert results["ga"]["n_images"] == 4 and results["vimd"]["n_images"] == 4
+    # the prior is exact up to an affine map: GA is (almost) perfect on the plane
+    assert results["ga"]["imae"] < 1.0  # 1/km
+
+
+def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
+    module = build(cfg_factory, ["model=ga", "ablation=fullres_l1"])
+    loader = DataLoader(make_samples(2), batch_size=2, collate_fn=collate_samples)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+        max_steps=1,
+    )
+    trainer.fit(module, loader)  # nothing to train: must not crash
+    trainer.test(module, loader, verbose=False)
+    res = module.test_results()
+    assert set(res) == {"ga"} | {module.method_name}
+    assert res["ga"]["n_images"] == 2 and math.isfinite(res["ga"]["imae"])
+    assert res["ga"]["imae"] < 1.0  # exact affine prior
+
+
+def test_visual_batch(cfg_factory) -> None:
+    module = build(cfg_factory, []).eval()
+    randomise_zero_inits(module)
+    batch = make_batch()
+    out = module.forward_batch(batch)
+    images = module.visual_batch(batch, out)
+    assert {"rgb", "prior", "ga", "scaffold", "pred", "gt", "error", "uncertainty"} <= set(images)
+    for img in images.values():
+        assert img.shape == (3, H, W) and img.min() >= 0 and img.max() <= 1
+    # one colour scale for all metric depths: identical depth maps give identical images
+    same = BatchOutput(out.rel_inv, out.ga_inv, out.scaffold, out.scaffold_raw, out.prediction)
+    same.prediction.inv_depth[-1] = out.ga_inv
+    assert torch.equal(module.visual_batch(batch, same)["pred"], images["ga"])
