@@ -23,7 +23,13 @@ from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory
 from vimd.synthetic.vio import VioDriftModel, VioErrorModel, track_sparse_points, vio_poses
 from vimd.synthetic.world import SequenceData, WorldOptions, generate_sequence, world_options
-from vimd.synthetic.writers import DemoWorldConfig, demo_dataset_options, write_void
+from vimd.synthetic.writers import (
+    DemoWorldConfig,
+    demo_dataset_options,
+    write_bag,
+    write_tartanair,
+    write_void,
+)
 
 __all__ = [
     "DemoWorldConfig",
@@ -49,5 +55,7 @@ __all__ = [
     "track_sparse_points",
     "vio_poses",
     "world_options",
+    "write_bag",
+    "write_tartanair",
     "write_void",
 ]
