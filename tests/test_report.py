@@ -61,7 +61,12 @@ def sweep(tmp_path: Path) -> Path:
                 [f"ablation={abl}", f"seed={seed}"],
                 {
                     "seed": seed,
-                    "ablation": {"full_res": fr, "gru": gru, "uncertainty": unc, "loss": loss},
+                    # the keys conf/ablation/*.yaml set
+                    "model": {
+                        "iterations": 3 if gru else 0,
+                        "uncertainty": unc,
+                        "loss": {"kind": loss, "supervision": "full" if fr else "low"},
+                    },
                 },
                 {"ablation": abl, "model": "vimd"},
             )
@@ -164,7 +169,7 @@ def test_custom_switch_paths(sweep: Path, tmp_path: Path) -> None:
         sweep,
         tmp_path / "r2",
         tables=("ablation",),
-        switches={"Warp": ("ablation.gru",), "Missing": ("no.such.key",)},
+        switches={"Warp": ("model.iterations",), "Missing": ("no.such.key",)},
     )
     header = written["ablation_md"].read_text().splitlines()[2]
     assert "Warp" in header and "Missing" in header

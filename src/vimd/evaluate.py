@@ -54,7 +54,7 @@ def clean_metrics(vals: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in vals.items():
         v = float(v.item() if isinstance(v, torch.Tensor) else v)
-        out[k] = int(round(v)) if k == "n_images" else v
+        out[k] = int(round(v)) if k in ("n_images", "n_empty") else v
     return out
 
 
@@ -98,7 +98,8 @@ def print_results(results: Results, title: str = "test metrics") -> None:
         reductions += [r for r in per_red if r not in reductions]
     for red in reductions:
         methods = [m for m in results if red in results[m]]
-        table = Table(title=f"{title} | reduction {red} %", title_justify="left")
+        console.print(f"[bold]{title}[/bold] | sparse point reduction {red} %")
+        table = Table()
         table.add_column("metric")
         for m in methods:
             table.add_column(m, justify="right")

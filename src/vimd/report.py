@@ -46,21 +46,13 @@ METHOD_LABELS = {"ga": "GA", "sml": "SML", "vimd": "Ours"}
 # Where each ablation switch of Tab. IV lives in a run's resolved config: the first path that
 # exists wins. `--switch NAME=dotted.path` adds or replaces one.
 DEFAULT_SWITCHES: dict[str, tuple[str, ...]] = {
-    "Full-res": (
-        "ablation.full_res",
-        "model.loss.full_res",
-        "model.full_res_supervision",
-        "model.net.full_res",
-    ),
-    "GRU": ("ablation.gru", "model.net.use_gru", "model.net.gru", "model.use_gru"),
-    "Uncert.": (
-        "ablation.uncertainty",
-        "model.net.uncertainty",
-        "model.net.predict_uncertainty",
-        "model.uncertainty",
-    ),
+    # conf/ablation/*.yaml set model.loss.supervision (full | low), model.iterations (0 = no
+    # GRU refinement) and model.uncertainty; the ablation.* keys are for hand-made configs.
+    "Full-res": ("model.loss.supervision", "ablation.full_res"),
+    "GRU": ("model.iterations", "ablation.gru"),
+    "Uncert.": ("model.uncertainty", "ablation.uncertainty"),
 }
-LOSS_PATHS: tuple[str, ...] = ("ablation.loss", "model.loss.kind", "model.loss.name", "model.loss")
+LOSS_PATHS: tuple[str, ...] = ("model.loss.kind", "ablation.loss")
 CHECK, CROSS, UNKNOWN = "✓", "✗", "?"
 
 
@@ -184,9 +176,9 @@ def _switch_mark(value: Any) -> str:
         return CHECK if value else CROSS
     if isinstance(value, str):
         low = value.lower()
-        if low in ("true", "yes", "on", "1"):
+        if low in ("true", "yes", "on", "1", "full"):
             return CHECK
-        if low in ("false", "no", "off", "0", "none", "null", ""):
+        if low in ("false", "no", "off", "0", "none", "null", "", "low"):
             return CROSS
     return UNKNOWN
 

@@ -1,0 +1,164 @@
+"""End-to-end training runs on the tiny synthetic world: the default run, checkpoints and
+metrics files, exact resume after a crash, and a multirun over every ablation."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import lightning.pytorch as pl
+import pytest
+import torch
+from omegaconf import OmegaConf, open_dict
+from test_train_utils import METRIC_KEYS, compose, read_metrics, tiny, trained_run
+
+from vimd.train import resolve_ckpt_path, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The default config (model=vimd, data=synthetic, ablation=full), fit + test."""
+    run = trained_run(tmp_path_factory)
+    metrics = read_metrics(run)
+    assert set(metrics) == {"ga", "vimd"}
+    for method in metrics:
+        assert list(metrics[method]) == ["0"]
+        assert set(metrics[method]["0"]) >= METRIC_KEYS
+        assert metrics[method]["0"]["n_images"] > 0
+    assert (run / "metrics.md").read_text().count("|") > 10
+    assert (run / "metrics.csv").read_text().startswith("method,reduction %,mae")
+    resolved = OmegaConf.load(run / "config_resolved.yaml")
+    assert resolved.model.method_name == "vimd" and "${" not in OmegaConf.to_yaml(resolved)
+    ckpts = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
+    assert "last.ckpt" in ckpts and any(p.startswith("epoch_000") for p in ckpts)
+    # Checkpoints hold only tensors and primitives: they load with weights_only=True.
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
+    assert ckpt["global_step"] == 2 and "state_dict" in ckpt and ckpt["optimizer_states"]
+    # Panels were written every step and at validation, all the same size.
+    images = sorted((run / "images").glob("*.png"))
+    assert any("train_panels" in p.name for p in images)
+    assert any("val_panels_0" in p.name for p in images)
+    shapes = {cv2.imread(str(p)).shape for p in images}
+    assert len(shapes) == 1 and next(iter(shapes))[1] > 4 * 64
+
+
+def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) -> None:
+    tmp = tmp_path_factory.mktemp("fdr")
+    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr"], tmp)
+    assert cfg.trainer.fast_dev_run is True
+    train(cfg)
+    assert set(read_metrics(Path(cfg.paths.output_dir))) == {"ga", "vimd"}
+
+    tmp2 = tmp_path_factory.mktemp("ga")
+    cfg = compose("train", [*tiny(tmp_path_factory), "model=ga"], tmp2)
+    train(cfg)
+    run = Path(cfg.paths.output_dir)
+    metrics = read_metrics(run)
+    # GA as "the model" equals the GA baseline computed in the same pass.
+    for k in ("mae", "rmse", "imae"):
+        assert metrics["ga"]["0"][k] == pytest.approx(next(iter(metrics.values()))["0"][k])
+    assert not (run / "checkpoints").exists() or not list((run / "checkpoints").glob("*.ckpt"))
+
+
+def test_resolve_ckpt_path_errors(tmp_path: Path) -> None:
+    assert resolve_ckpt_path(None, tmp_path) is None
+    with pytest.raises(FileNotFoundError, match="hydra.run.dir"):
+        resolve_ckpt_path("last", tmp_path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        resolve_ckpt_path(str(tmp_path / "nope.ckpt"), tmp_path)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
+    assert resolve_ckpt_path(str(tmp_path), tmp_path).endswith("last.ckpt")
+
+
+class CrashAtEpoch(pl.Callback):
+    """Simulates a killed job: raises at the first training batch of ``epoch``."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:  # type: ignore[no-untyped-def]
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError("simulated kill")
+
+
+@pytest.mark.slow
+def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> None:
+    overrides = [
+        *tiny(tmp_path_factory),
+        "trainer.max_epochs=2",
+        "trainer.deterministic=true",
+        "callbacks.image_logger.every_n_steps=0",
+        "callbacks.image_logger.val_batches=0",
+    ]
+    ref_tmp = tmp_path_factory.mktemp("uninterrupted")
+    ref = compose("train", overrides, ref_tmp)
+    train(ref)
+    expected = read_metrics(Path(ref.paths.output_dir))
+
+    tmp = tmp_path_factory.mktemp("killed")
+    cfg = compose("train", overrides, tmp)
+    with open_dict(cfg):
+        cfg.callbacks.crash = {"_target_": "test_train.CrashAtEpoch", "epoch": 1}
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(cfg)
+    run = Path(cfg.paths.output_dir)
+    assert not (run / "metrics.json").exists()
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 0
+
+    resumed = compose("train", [*overrides, "ckpt_path=last"], tmp)
+    train(resumed)
+    got = read_metrics(run)
+    final = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    ref_final = torch.load(
+        Path(ref.paths.output_dir) / "checkpoints" / "last.ckpt", weights_only=True
+    )
+    assert final["global_step"] == ref_final["global_step"] == 4
+    for k, v in ref_final["state_dict"].items():
+        torch.testing.assert_close(final["state_dict"][k], v, msg=f"weight {k} differs")
+    assert final["lr_schedulers"] == ref_final["lr_schedulers"]
+    for method, per_red in expected.items():
+        for k, v in per_red["0"].items():
+            assert got[method]["0"][k] == pytest.approx(v, rel=1e-6), (method, k)
+
+
+@pytest.mark.slow
+def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """`python train.py -m ablation=glob(*)`: one job and run dir per ablation; vimd-report
+    aggregates them."""
+    sweep = tmp_path_factory.mktemp("sweep")
+    n_ablations = len(list((REPO / "conf" / "ablation").glob("*.yaml")))
+    cmd = [
+        sys.executable,
+        "train.py",
+        "-m",
+        "ablation=glob(*)",
+        *tiny(tmp_path_factory),
+        "debug=fdr",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.log_dir={sweep / 'logs'}",
+        f"paths.cache_dir={sweep / 'cache'}",
+    ]
+    env = dict(os.environ, WANDB_MODE="offline", HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="2")
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 0, res.stderr[-4000:]
+    runs = sorted(p.parent for p in sweep.glob("*/metrics.json"))
+    assert len(runs) == n_ablations
+    names = {json.dumps(sorted(read_metrics(r))) for r in runs}
+    assert names == {json.dumps(["ga", "vimd"])}
+    from vimd.report import write_report
+
+    written = write_report(sweep, tables=("ablation",))
+    rows = [
+        line for line in written["ablation_md"].read_text().splitlines() if line.startswith("| ")
+    ]
+    assert len(rows) == 1 + n_ablations  # header + one row per ablation
+    full = next(r for r in rows if r.startswith("| full |"))
+    assert full.rstrip().endswith("| ✓ | ✓ | ✓ | 1 |")
+    lowres = next(r for r in rows if r.startswith("| lowres_l1 |"))
+    assert lowres.rstrip().endswith("| ✗ | ✗ | ✗ | 1 |")

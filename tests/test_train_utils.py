@@ -1,0 +1,75 @@
+"""Shared helpers of the workflow tests (train/eval/infer/export/notebooks): tiny overrides and
+one tiny trained run per test session, reused by every test that needs a checkpoint."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+from conftest import compose_config
+from omegaconf import DictConfig
+
+# 48x64 synthetic world, 2 train + 1 test sequences of 8 frames; the refiner works at the same
+# size, so a step costs well under a second on 2 cores.
+TINY_DATA = [
+    "data.generation.height=48",
+    "data.generation.width=64",
+    "data.generation.n_frames=8",
+    "data.generation.n_train_sequences=2",
+    "data.generation.n_test_sequences=1",
+    "data.generation.progress=false",
+    "data.batch_size=2",
+    "data.num_workers=0",
+]
+TINY_MODEL = ["model.net.working_hw=[48,64]"]
+TINY_TRAINER = [
+    "trainer=cpu",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=1",
+    "trainer.limit_test_batches=2",
+    "trainer.num_sanity_val_steps=0",
+    "trainer.enable_model_summary=false",
+    "logger=none",
+    "callbacks.image_logger.every_n_steps=1",
+]
+METRIC_KEYS = {"mae", "rmse", "absrel", "imae", "irmse", "iabsrel", "n_images"}
+
+_SESSION: dict[str, Path] = {}
+
+
+def shared_data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One generated synthetic world per session (generation is deterministic and cached)."""
+    if "data" not in _SESSION:
+        _SESSION["data"] = tmp_path_factory.mktemp("synthetic")
+    return _SESSION["data"]
+
+
+def tiny(tmp_path_factory: pytest.TempPathFactory, trainer: bool = True) -> list[str]:
+    """Overrides for a tiny run reading the session's synthetic world."""
+    root = shared_data_root(tmp_path_factory)
+    out = [*TINY_DATA, f"data.root={root}", *TINY_MODEL]
+    return out + (TINY_TRAINER if trainer else [])
+
+
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Train the default model once (1 epoch, 2 steps) and return its run dir."""
+    if "run" not in _SESSION:
+        from vimd.train import train
+
+        run_root = tmp_path_factory.mktemp("trained")
+        cfg = compose_config("train", tiny(tmp_path_factory), run_root)
+        train(cfg)
+        _SESSION["run"] = Path(cfg.paths.output_dir)
+    return _SESSION["run"]
+
+
+def read_metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def compose(config_name: str, overrides: list[str], tmp: Path) -> DictConfig:
+    os.environ.setdefault("WANDB_MODE", "offline")
+    return compose_config(config_name, overrides, tmp)
