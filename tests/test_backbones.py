@@ -101,6 +101,11 @@ def tiny_timm(**kw: object) -> TimmDPTBackbone:
     return TimmDPTBackbone(**args)  # type: ignore[arg-type]
 
 
+def test_timm_dpt_default_levels_are_the_last_four() -> None:
+    bb = TimmDPTBackbone(encoder="resnet18", features=16, input_hw=(64, 96))
+    assert bb.reductions == [4, 8, 16, 32] and bb.channels == [64, 128, 256, 512]
+
+
 def test_timm_dpt_shapes_channels_from_feature_info() -> None:
     torch.manual_seed(0)
     bb = tiny_timm()
@@ -240,22 +245,30 @@ def test_resize_pos_embed() -> None:
 
 
 def test_dpt_hybrid_loads_official_layout_strictly(dpt: DPTHybridBackbone, tmp_path: Path) -> None:
-    """A file with exactly the listed keys (``module.``-wrapped, head dropped) loads strictly."""
+    """A file with exactly the listed keys loads strictly; so does a ``module.``-wrapped one
+    without the unused classifier head."""
     names = {k for k, _, _ in read_reference("dpt_hybrid_state_dict.txt")}
     saved = {k: v.clone() for k, v in dpt.state_dict().items()}
     assert set(saved) == names
-    wrapped = {
-        f"module.{k}": v for k, v in saved.items() if not k.startswith("pretrained.model.head.")
-    }
+    probes = (dpt.scratch.output_conv[4].weight, dpt.pretrained.model.blocks[3].attn.qkv.bias)
     path = tmp_path / "dpt_hybrid-midas-501f0c75.pt"
-    torch.save(wrapped, path)
-    del wrapped
-    with torch.no_grad():
-        for p in (dpt.scratch.output_conv[4].weight, dpt.pretrained.model.blocks[3].attn.qkv.bias):
-            p.add_(1.0)
-    dpt.load_weights(path)
-    for k, v in dpt.state_dict().items():
-        assert torch.equal(v, saved[k]), k
+    for variant in ("exact", "wrapped"):
+        if variant == "exact":
+            obj = saved
+        else:
+            obj = {
+                f"module.{k}": v
+                for k, v in saved.items()
+                if not k.startswith("pretrained.model.head.")
+            }
+        torch.save(obj, path)
+        del obj
+        with torch.no_grad():
+            for p in probes:
+                p.add_(1.0)
+        dpt.load_weights(path)
+        for k, v in dpt.state_dict().items():
+            assert torch.equal(v, saved[k]), (variant, k)
     # One key short (not the tolerated head) -> named in the error.
     bad = {k: v for k, v in saved.items() if k != "scratch.layer1_rn.weight"}
     bad["scratch.extra.weight"] = torch.zeros(1)
