@@ -19,11 +19,12 @@ found by *scan-line rasterisation* of the triangles, vectorised in numpy:
    infinitesimal ``d > 0`` (a fill rule: rows ``y_top <= y < y_bottom`` and columns
    ``x_left <= x < x_right``), so the triangles partition the hull's pixels exactly, without
    overlaps at shared edges;
-3. each span adds its triangle's plane ``v = a + b x + c y`` restricted to its row
-   (``alpha + b x``) to the pixels it covers, as ``+(alpha - fill, b)`` at its first pixel and
-   ``-(alpha - fill, b)`` one past its last, in row-wise difference arrays (one
-   ``torch.bincount``); a cumulative sum along each row gives per pixel ``A, B`` and the value
-   ``fill + A + B x`` (``fill`` outside every span);
+3. along its row, each span's piece of its triangle's plane ``v = a + b x + c y`` (minus the
+   fill value) is linear in ``x``; its second differences are four numbers at columns
+   ``start, start + 1, stop, stop + 1``. One ``torch.bincount`` sums them over all spans into
+   a per-row second-difference image, and two cumulative sums along the rows rebuild the
+   piecewise-linear map (the fill value where no span lies); right of a row's last span, the
+   rounding left by the cumulative sums is reset to the exact fill value;
 4. the fill rule leaves out pixels on right- and bottom-facing hull edges, which griddata counts
    as inside: every lattice point on an outer edge is written with the 1-D interpolation of the
    edge's two end knots (the interpolant's value there).
@@ -187,53 +188,51 @@ def _rasterise(
         out = np.full((height, width), fill_value, dtype=np.float64)
         _fix_hull_edges(out, points, values, tri, flat)
         return out
-    # Per half: its first row, the two edges (p, q) and its triangle's plane, gathered once.
-    n_tri = simplices.shape[0]
-    tri_of_half = nonempty % n_tri
+    # Per half: first row minus its offset among the spans, its two edges x = p + q y, and its
+    # triangle's plane (offset by the fill value); np.repeat expands them to one row per span.
+    tri_of_half = nonempty % simplices.shape[0]
+    offsets = np.cumsum(counts) - counts
     params = np.stack(
         [
-            first[nonempty],
+            first[nonempty] - offsets,
             np.concatenate([p02, p02])[nonempty],
             np.concatenate([s02, s02])[nonempty],
             np.concatenate([p01, p12])[nonempty],
             np.concatenate([s01, s12])[nonempty],
-            a[tri_of_half] - fill_value,  # offset from the fill value (see the sums below)
+            a[tri_of_half] - fill_value,
             b[tri_of_half],
             c[tri_of_half],
-        ],
-        axis=1,
+        ]
     )
-    # One entry per (half, row) span.
-    offsets = np.cumsum(counts) - counts
-    half = np.repeat(np.arange(counts.size), counts)
-    span = params[half]  # (S, 8)
-    y = span[:, 0] + (np.arange(half.size) - offsets[half])
-    xa = span[:, 1] + span[:, 2] * y
-    xb = span[:, 3] + span[:, 4] * y
+    span = np.repeat(params, counts, axis=1)  # (8, S): one column per (half, row) span
+    y = span[0] + np.arange(span.shape[1])
+    xa = span[1] + span[2] * y
+    xb = span[3] + span[4] * y
     start = np.clip(np.ceil(np.minimum(xa, xb) - EDGE_EPS), 0.0, float(width))
     stop = np.clip(np.ceil(np.maximum(xa, xb) - EDGE_EPS), 0.0, float(width))
-    # Empty spans (start == stop, at vertices) add and remove the same value: harmless.
-    slope = span[:, 6]
-    alpha = span[:, 5] + span[:, 7] * y
-    # Row-wise difference arrays, A (offset) and B (slope) stacked so that one bincount and one
-    # cumulative sum do both. A stop at column W falls past the row: it goes to a spare bin.
+    slope = span[6]
+    alpha = span[5] + span[7] * y  # the plane minus the fill value along row y: alpha + slope x
+    v_start = alpha + slope * start
+    v_stop = alpha + slope * stop
+    # Second differences along the row of the span's linear piece on [start, stop): two
+    # cumulative sums rebuild it. Empty spans (start == stop, at vertices) cancel out. Entries
+    # at columns >= W only affect pixels past the row's end: they go to a spare bin.
     size = height * width
-    row_base = y.astype(np.int64) * width
-    i0 = row_base + start.astype(np.int64)
-    i1 = np.where(stop < width, row_base + stop.astype(np.int64), 2 * size)
-    i0[start >= width] = 2 * size
-    idx = torch.from_numpy(np.concatenate([i0, i1, i0 + size, np.minimum(i1 + size, 2 * size)]))
-    wts = torch.from_numpy(np.concatenate([alpha, -alpha, slope, -slope]))
-    diff = torch.bincount(idx, weights=wts, minlength=2 * size + 1)[: 2 * size]
-    diff = diff.view(2, height, width)
-    diff[0, :, 0] += fill_value  # the cumulative sum then starts every row at the fill value
-    acc = torch.cumsum(diff, dim=2)
-    u = torch.arange(width, dtype=torch.float64)
-    values_t = torch.addcmul(acc[0], acc[1], u)
+    cols = np.stack([start, start + 1.0, stop, stop + 1.0]).astype(np.int64)  # (4, S)
+    idx = y.astype(np.int64) * width + cols
+    idx[cols >= width] = size
+    wts = np.stack([v_start, slope - v_start, -v_stop, v_stop - slope])
+    diff = torch.bincount(
+        torch.from_numpy(idx.ravel()), weights=torch.from_numpy(wts.ravel()), minlength=size + 1
+    )[:size].view(height, width)
+    diff[:, 0] += fill_value  # the constant fill value: +fill at column 0, -fill at column 1
+    diff[:, 1] -= fill_value
+    values_t = torch.cumsum(torch.cumsum(diff, dim=1), dim=1)
     # Left of a row's first span the sums are exactly the fill value; right of its last span
-    # they are the fill value up to rounding of the added and removed planes: reset them.
+    # they are the fill value up to rounding of the added and removed pieces: reset them.
     row_stop = np.zeros(height)
     np.maximum.at(row_stop, y.astype(np.int64), stop)
+    u = torch.arange(width, dtype=torch.float64)
     values_t.masked_fill_(u[None, :] >= torch.from_numpy(row_stop)[:, None], fill_value)
     out = values_t.numpy()
     _fix_hull_edges(out, points, values, tri, flat)
