@@ -33,13 +33,15 @@ def main() -> None:
     root = args.out or Path(tempfile.mkdtemp(prefix="vimd_bench_synth_")) / "void_release"
     opts = demo_dataset_options()
     n_frames = (opts["n_train_sequences"] + opts["n_test_sequences"]) * opts["n_frames"]
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     write_void(root, overwrite=args.out is not None, **opts)
     elapsed = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     print(
         f"demo dataset: {opts['n_train_sequences']}+{opts['n_test_sequences']} sequences x "
         f"{opts['n_frames']} frames at {opts['height']}x{opts['width']}, densities "
-        f"{opts['densities']}: {elapsed:.1f} s ({1000 * elapsed / n_frames:.0f} ms/frame)"
+        f"{opts['densities']}: {elapsed:.1f} s wall, {cpu:.1f} s CPU "
+        f"({1000 * elapsed / n_frames:.0f} ms/frame wall)"
     )
     density = opts["densities"][0]
     lines = (root / f"void_{density}" / "test_image.txt").read_text().split()

@@ -13,12 +13,13 @@ from vimd.synthetic.writers import void_intrinsics
 
 H, W = 96, 128
 
-# Thresholds stated for the default prior (measured: mean rel. iMAE ~0.14, mean Pearson ~0.77
-# on rendered rooms; see vimd.synthetic.prior).
-MIN_MEAN_REL_IMAE = 0.10
+# Thresholds stated for the default prior. Measured on these 12 frames: mean rel. iMAE 0.169
+# (min 0.129), mean Pearson 0.82, mean Spearman 0.83; on the 144 demo frames (bench_synth.py)
+# mean rel. iMAE 0.150, mean Pearson 0.73.
+MIN_MEAN_REL_IMAE = 0.12
 MIN_FRAME_REL_IMAE = 0.05
-MIN_MEAN_PEARSON = 0.6
-MIN_MEAN_SPEARMAN = 0.6
+MIN_MEAN_PEARSON = 0.7
+MIN_MEAN_SPEARMAN = 0.7
 
 
 @pytest.fixture(scope="module")

@@ -19,15 +19,30 @@ import numpy as np
 
 from vimd.synthetic.scene import Scene
 
+_RAY_CACHE: dict[tuple[bytes, int, int], np.ndarray] = {}
+
 
 def camera_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Camera-frame ray directions ``(H*W, 3)`` with unit z for every pixel centre (row-major)."""
+    """Camera-frame ray directions ``(H*W, 3)`` with unit z for every pixel centre (row-major).
+
+    Cached per ``(K, H, W)`` (a sequence renders many frames with one camera); treat the result
+    as read-only.
+    """
+    key = (np.asarray(K, dtype=np.float64).tobytes(), int(height), int(width))
+    cached = _RAY_CACHE.get(key)
+    if cached is not None:
+        return cached
+    if len(_RAY_CACHE) > 8:
+        _RAY_CACHE.clear()
     v, u = np.meshgrid(
         np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij"
     )
     pix = np.stack([u.ravel(), v.ravel(), np.ones(height * width)], axis=0)
-    rays = np.linalg.solve(np.asarray(K, dtype=np.float64), pix).T
-    return rays / rays[:, 2:3]
+    rays = (np.linalg.inv(np.asarray(K, dtype=np.float64)) @ pix).T
+    rays = rays / rays[:, 2:3]
+    rays.setflags(write=False)
+    _RAY_CACHE[key] = rays
+    return rays
 
 
 def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -154,7 +154,7 @@ class Texture:
         m = m[:, None]
         base = self.color_a[None] * (1.0 - m) + self.color_b[None] * m
         base = np.where(m < 0, self.color_a[None] * 0.25, base)
-        n = value_noise(p, self.noise_scale, self.seed)
+        n = value_noise(p, self.noise_scale, self.seed, octaves=2)
         mod = 1.0 + self.noise_amount * (2.0 * n - 1.0)
         return np.clip(base * mod[:, None], 0.0, 1.0)
 

@@ -70,8 +70,8 @@ VOID_LIST_KEYS = {
 class DemoWorldConfig:
     """The default demo dataset that the ``synthetic`` DataModule generates on first use.
 
-    ``write_void(root, **DemoWorldConfig().as_kwargs())`` takes about 20-30 s on two cores
-    (``benchmarks/bench_synth.py`` prints the time).
+    ``write_void(root, **DemoWorldConfig().as_kwargs())`` takes about 15 s of CPU time (35-45 s
+    wall-clock on two busy shared cores); ``benchmarks/bench_synth.py`` prints the time.
     """
 
     seed: int = 0
