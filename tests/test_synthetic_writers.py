@@ -343,3 +343,36 @@ def test_demo_options_are_the_documented_defaults() -> None:
         "width": 320,
         "densities": (150,),
     }
+
+
+def test_camera_imu_extrinsic_is_configurable(tmp_path: Path) -> None:
+    T_ci = np.eye(4)
+    T_ci[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    T_ci[:3, 3] = [0.05, 0.0, -0.02]
+    _, traj = write_bag(tmp_path / "x.bag", seed=5, n_frames=3, height=H, width=W, T_cam_imu=T_ci)
+    data = generate_sequence(
+        derive_seed(5, "bag"),
+        3,
+        ar_table_intrinsics(H, W),
+        H,
+        W,
+        world_options(fps=30.0),
+        t0=1680000000.0,
+    )
+    gt = np.loadtxt(traj)
+    np.testing.assert_allclose(
+        pose_from_quat(gt[0, 1:4], gt[0, 4:8]), data.T_world_cam[0] @ T_ci, atol=1e-7
+    )
+    root = write_void(
+        tmp_path / "v",
+        n_train_sequences=1,
+        n_test_sequences=0,
+        n_frames=3,
+        height=H,
+        width=W,
+        T_cam_imu=T_ci,
+    )
+    header = (root / "void_150" / "data" / "synth_train_000" / "imu.txt").read_text()
+    assert "T_cam_imu (row-major 4x4): " + " ".join(f"{v:.6g}" for v in T_ci.ravel()) in header
+    with pytest.raises(ValueError, match="T_cam_imu"):
+        write_bag(tmp_path / "y.bag", n_frames=3, height=H, width=W, T_cam_imu=np.ones((4, 4)))

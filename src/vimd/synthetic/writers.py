@@ -26,7 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vimd.geometry import NED_TO_OPENCV, pose_to_quat, scale_intrinsics
+from vimd.geometry import NED_TO_OPENCV, is_rigid, pose_to_quat, scale_intrinsics
 from vimd.synthetic.imu import ImuData, fit_pose_splines, simulate_imu
 from vimd.synthetic.vio import track_sparse_points
 from vimd.synthetic.world import (
@@ -183,6 +183,16 @@ def _claim(paths: Sequence[Path], overwrite: bool) -> None:
             p.unlink()
 
 
+def _extrinsic(T: np.ndarray | Sequence[Sequence[float]] | None, default: np.ndarray) -> np.ndarray:
+    """A validated 4x4 camera-IMU extrinsic (``default`` when ``None``)."""
+    if T is None:
+        return default.copy()
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not is_rigid(T):
+        raise ValueError(f"T_cam_imu must be a 4x4 rigid transform, got {T.tolist()}")
+    return T
+
+
 def _check_sizes(**sizes: int) -> None:
     for name, value in sizes.items():
         if int(value) < 1:
@@ -211,6 +221,7 @@ def write_void(
     densities: tuple[int, ...] = (150,),
     overwrite: bool = False,
     progress: bool = False,
+    T_cam_imu: np.ndarray | None = None,
     **world_kwargs: Any,
 ) -> Path:
     """Write a VOID release tree at ``root`` (the ``void_release`` folder).
@@ -233,7 +244,8 @@ def write_void(
     ``t0 + i / fps`` written with four decimals like ``1552097915.5257``. Images, ground truth
     and poses are identical for all densities; only the sparse points differ. Intrinsics: the
     VOID calibration scaled to ``(height, width)`` (no distortion). With ``vio_drift=None`` the
-    VIO poses equal the truth.
+    VIO poses equal the truth. ``T_cam_imu`` (4x4, default identity) places the IMU of
+    ``imu.txt`` in the camera frame (``T_world_imu = T_world_cam @ T_cam_imu``).
 
     Returns:
         ``root``.
@@ -248,6 +260,7 @@ def write_void(
     if not densities or min(densities) < 1:
         raise ValueError(f"densities must be positive point counts, got {densities}")
     opt = world_options(**world_kwargs)
+    T_ci = _extrinsic(T_cam_imu, np.eye(4))
     root = Path(root)
     _claim([root / f"void_{d}" for d in densities], overwrite)
     K = void_intrinsics(height, width)
@@ -270,7 +283,7 @@ def write_void(
                 raise ValueError(f"fps={opt.trajectory.fps} too high for 4-decimal VOID timestamps")
             imu = simulate_imu(
                 data.timestamps,
-                data.T_world_cam,
+                data.T_world_cam @ T_ci,
                 opt.imu_rate,
                 opt.imu_noise,
                 opt.gravity,
@@ -287,7 +300,9 @@ def write_void(
                     T_world_cam=data.T_world_cam,
                 )
                 rel_seq = f"void_{d}/data/{name}"
-                _write_void_sequence(root / rel_seq, data, stamps, sparse, valid, imu)
+                _write_void_sequence(
+                    root / rel_seq, data, stamps, sparse, valid, imu, T_ci, opt.gravity
+                )
                 for ts in stamps:
                     entry = lists[(d, split)]
                     for key, folder in VOID_LIST_KEYS.items():
@@ -312,6 +327,8 @@ def _write_void_sequence(
     sparse: np.ndarray,
     valid: np.ndarray,
     imu: ImuData,
+    T_cam_imu: np.ndarray,
+    gravity: float,
 ) -> None:
     for folder in (*VOID_FOLDERS, "absolute_pose_gt", "relative_depth"):
         (seq_dir / folder).mkdir(parents=True, exist_ok=True)
@@ -319,8 +336,10 @@ def _write_void_sequence(
     write_imu_text(
         seq_dir / "imu.txt",
         imu,
-        "synthetic IMU (vimd.synthetic); IMU frame = camera frame (OpenCV axes: x right, y down,\n"
-        "z forward), z-up world, gravity 9.81 m/s^2 along world -z; timestamps match image/<ts>",
+        "synthetic IMU (vimd.synthetic); IMU axes: T_cam_imu below (identity = the camera's\n"
+        f"OpenCV axes: x right, y down, z forward); z-up world, gravity {gravity:g} m/s^2 along\n"
+        "world -z; timestamps match image/<ts>\n"
+        "T_cam_imu (row-major 4x4): " + " ".join(f"{v:.6g}" for v in T_cam_imu.ravel()),
     )
     for i, ts in enumerate(stamps):
         write_rgb(seq_dir / "image" / f"{ts}.png", data.images[i])
@@ -477,6 +496,7 @@ def write_bag(
     imu_rate: float = 400.0,
     overwrite: bool = False,
     progress: bool = False,
+    T_cam_imu: np.ndarray | None = None,
     **world_kwargs: Any,
 ) -> tuple[Path, Path]:
     """Write an AR Table-like ROS1 bag and its ground-truth trajectory.
@@ -491,7 +511,7 @@ def write_bag(
       (``orientation_covariance[0] = -1``, as the RealSense driver does).
 
     Camera model: :data:`AR_TABLE_K` scaled to ``(height, width)`` (:func:`ar_table_intrinsics`,
-    i.e. fx 416.852 * W/848 ...), no distortion. Camera-IMU extrinsic
+    i.e. fx 416.852 * W/848 ...), no distortion. Camera-IMU extrinsic ``T_cam_imu``, default
     :data:`AR_TABLE_T_CAM_IMU` (identity rotation, IMU at (-0.0275, -0.0031, -0.0236) m in the
     camera frame), no camera-IMU time shift. The trajectory file
     ``<stem>_groundtruth.txt`` holds ``# timestamp(s) tx ty tz qx qy qz qw``: the IMU pose
@@ -512,6 +532,7 @@ def write_bag(
         {"fps": 30.0, **world_kwargs} if "trajectory" not in world_kwargs else world_kwargs
     )
     opt = world_options(**world_kwargs)
+    T_ci = _extrinsic(T_cam_imu, AR_TABLE_T_CAM_IMU)
     path = Path(path)
     traj_path = path.with_name(f"{path.stem}_groundtruth.txt")
     _claim([path, traj_path], overwrite)
@@ -529,7 +550,7 @@ def write_bag(
             t0=t0,
             on_frame=lambda _: bar.advance(),
         )
-    T_world_imu = data.T_world_cam @ AR_TABLE_T_CAM_IMU
+    T_world_imu = data.T_world_cam @ T_ci
     imu = simulate_imu(
         data.timestamps,
         T_world_imu,
