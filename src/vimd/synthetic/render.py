@@ -107,7 +107,7 @@ def render(
             dist2 = np.einsum("ij,ij->i", to_light, to_light)
             lam = np.maximum(np.einsum("ij,ij->i", n, to_light) / np.sqrt(dist2), 0.0)
             shade += (lam / (1.0 + light.falloff * dist2))[:, None] * light.color[None]
-        color[sel] = prim.albedo(p) * shade
+        color[sel] = prim.albedo(p, n) * shade
     rgb = (
         (np.clip(color, 0.0, 1.0) ** (1 / 1.2) * 255.0).reshape(height, width, 3).astype(np.float32)
     )

@@ -124,8 +124,12 @@ class Texture:
         if self.cell <= 0:
             raise ValueError(f"Texture.cell must be > 0, got {self.cell}")
 
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """Albedo ``(N, 3)`` in [0, 1] at world points ``(N, 3)``."""
+    def __call__(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """Albedo ``(N, 3)`` in [0, 1] at world points ``(N, 3)``.
+
+        ``normals (N, 3)`` (optional) let the ``tiles`` pattern draw grout lines only along the
+        surface's own directions.
+        """
         p = points + self.offset
         # Tiny bias keeps points lying exactly on a cell boundary (axis-aligned walls at
         # integer multiples of the cell) from flickering between the two colours.
@@ -135,9 +139,16 @@ class Texture:
         elif self.pattern == "tiles":
             m = ((q[:, 0] + q[:, 1] + q[:, 2]) & 1).astype(np.float64) * 0.6 + 0.2
             frac = p / self.cell - np.floor(p / self.cell)
-            # Grout: near a cell border along at least two axes' worth of tangent directions.
+            # Grout: near a cell border along a direction that runs along the surface. The
+            # axis most aligned with the normal crosses the surface, so it is ignored; without
+            # normals only crossings of two borders are marked.
             near = np.minimum(frac, 1.0 - frac) < 0.04
-            grout = near.sum(axis=1) >= 2
+            if normals is not None:
+                across = np.argmax(np.abs(normals), axis=1)
+                near[np.arange(len(near)), across] = False
+                grout = near.any(axis=1)
+            else:
+                grout = near.sum(axis=1) >= 2
             m = np.where(grout, -0.6, m)
         elif self.pattern == "stripes":
             # Two crossing band families (plaid): single bands would have no corners.
@@ -182,9 +193,9 @@ class Primitive:
         (positive in free space), used to keep cameras away from surfaces."""
         raise NotImplementedError
 
-    def albedo(self, points: np.ndarray) -> np.ndarray:
-        """RGB reflectance ``(N, 3)`` at surface points ``(N, 3)``."""
-        return self.texture(points)
+    def albedo(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """RGB reflectance ``(N, 3)`` at surface points ``(N, 3)`` (normals ``(N, 3)`` optional)."""
+        return self.texture(points, normals)
 
 
 def _slab(
@@ -259,13 +270,13 @@ class Room(Primitive):
             (points - self.lo[None]).min(axis=1), (self.hi[None] - points).min(axis=1)
         )
 
-    def albedo(self, points: np.ndarray) -> np.ndarray:
+    def albedo(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
         face = self.face_index(points)
         out = np.empty((points.shape[0], 3))
         for k, tex in enumerate(self.textures):
             sel = face == k
             if np.any(sel):
-                out[sel] = tex(points[sel])
+                out[sel] = tex(points[sel], None if normals is None else normals[sel])
         return out
 
 
