@@ -33,7 +33,6 @@ TINY_TRAINER = [
     "trainer.num_sanity_val_steps=0",
     "trainer.enable_model_summary=false",
     "logger=none",
-    "callbacks.image_logger.every_n_steps=1",
 ]
 METRIC_KEYS = {"mae", "rmse", "absrel", "imae", "irmse", "iabsrel", "n_images"}
 
@@ -60,7 +59,8 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
         from vimd.train import train
 
         run_root = tmp_path_factory.mktemp("trained")
-        cfg = compose_config("train", tiny(tmp_path_factory), run_root)
+        overrides = [*tiny(tmp_path_factory), "callbacks.image_logger.every_n_steps=1"]
+        cfg = compose_config("train", overrides, run_root)
         train(cfg)
         _SESSION["run"] = Path(cfg.paths.output_dir)
     return _SESSION["run"]

@@ -259,12 +259,13 @@ def run_evaluation(
                     # GA uses neither iterations nor poses: one entry per reduction.
                     key = "ga" if m == "ga" else method_key(m, it, noise)
                     results.setdefault(key, {})[reduction_key(red)] = clean_metrics(vals)
-    model.iterations = default_iters
-    datamodule.set_pose_noise(0.0, 0.0)
-    datamodule.set_reduction(reductions[0])
-
     unc_summary = None
     if ev.get("uncertainty", True) and method != "ga" and getattr(model, "uncertainty", True):
+        # At the first setting of every list: the entry the summary is attached to.
+        it0 = None if iters_list[0] is None else int(iters_list[0])
+        model.iterations = default_iters if it0 is None else it0
+        datamodule.set_pose_noise(*noises[0])
+        datamodule.set_reduction(reductions[0])
         limit = cfg.trainer.get("limit_test_batches")
         max_batches = int(limit) if isinstance(limit, int) and limit > 0 else None
         evaluator = uncertainty_quality(
@@ -272,14 +273,16 @@ def run_evaluation(
         )
         if evaluator is not None:
             unc_summary = evaluator.compute()
-            key = method_key(method, None, (0.0, 0.0))
-            if key in results and reduction_key(reductions[0]) in results[key]:
-                results[key][reduction_key(reductions[0])].update(
-                    {
-                        k: unc_summary[k]
-                        for k in ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse", "ece")
-                    }
-                )
+            entry = results[method_key(method, it0, noises[0])][reduction_key(reductions[0])]
+            entry.update(
+                {
+                    k: unc_summary[k]
+                    for k in ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse", "ece")
+                }
+            )
+    model.iterations = default_iters
+    datamodule.set_pose_noise(0.0, 0.0)
+    datamodule.set_reduction(base_red)
     return results, unc_summary
 
 
