@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -152,12 +153,20 @@ class SequenceData:
 
 
 def derive_seed(*parts: int | str) -> int:
-    """A stable 31-bit seed from integers and strings (independent of PYTHONHASHSEED)."""
-    ints = [
-        p if isinstance(p, int) else int.from_bytes(p.encode()[:16].ljust(16, b"\0"), "little")
-        for p in parts
-    ]
-    return int(np.random.SeedSequence([abs(i) for i in ints]).generate_state(1)[0] & 0x7FFFFFFF)
+    """A stable 31-bit seed from integers and strings (independent of PYTHONHASHSEED).
+
+    Strings enter through SHA-256 (so long names that share a prefix, such as TartanAir's
+    ``abandonedfactory`` and ``abandonedfactory_night``, get different seeds); negative
+    integers are mapped to odd numbers so that ``-1`` and ``1`` differ.
+    """
+    ints: list[int] = []
+    for p in parts:
+        if isinstance(p, str):
+            ints.append(int.from_bytes(hashlib.sha256(p.encode()).digest()[:8], "little"))
+        else:
+            i = int(p)
+            ints.append(2 * i if i >= 0 else -2 * i - 1)
+    return int(np.random.SeedSequence(ints).generate_state(1)[0] & 0x7FFFFFFF)
 
 
 def generate_sequence(
