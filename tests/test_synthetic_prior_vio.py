@@ -16,7 +16,7 @@ H, W = 96, 128
 # Thresholds stated for the default prior, over 8 rendered sequences x 3 frames. Measured here:
 # mean rel. iMAE 0.146 (min 0.088), mean Pearson 0.74, mean Spearman 0.69 (other seed sets:
 # 0.17-0.18 / 0.78-0.83 / 0.73-0.77); on the 144 demo frames (bench_synth.py) mean rel. iMAE
-# 0.15 and mean Pearson 0.73.
+# 0.166 and mean Pearson 0.80.
 MIN_MEAN_REL_IMAE = 0.12
 MIN_FRAME_REL_IMAE = 0.05
 MIN_MEAN_PEARSON = 0.65

@@ -24,11 +24,11 @@ before the blur so that the output is finite everywhere. The output is ``float32
 positive for the default ranges, larger = nearer.
 
 With the defaults the best dense global scale+shift fit of the prior to ``1/d`` (0.2-5 m)
-leaves an inverse-depth MAE of about 15 % of the mean inverse depth (mean 0.150 over the 144
-frames of the demo dataset, min 0.07, max 0.29), while the Pearson correlation with ``1/d`` is
-0.73 on average (higher in cluttered views; near 0 only for views filled by a single plane,
-where the true inverse depth hardly varies). ``tests/test_synthetic_prior_vio.py`` states the
-thresholds; ``benchmarks/bench_synth.py`` prints the figures.
+leaves an inverse-depth MAE of about 15-18 % of the mean inverse depth (mean 0.166 over the
+144 frames of the demo dataset, min 0.08, max 0.29), while the Pearson correlation with ``1/d``
+is about 0.8 on average (lower only for views filled by one plane, where the true inverse depth
+hardly varies). ``tests/test_synthetic_prior_vio.py`` states the thresholds;
+``benchmarks/bench_synth.py`` prints the figures.
 """
 
 from __future__ import annotations
