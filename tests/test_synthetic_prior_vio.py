@@ -143,3 +143,5 @@ def test_world_options_accept_shortcuts_and_reject_unknown_keys() -> None:
         world_options(not_an_option=1)
     with pytest.raises(TypeError, match="bogus"):
         world_options(prior={"bogus": 1})
+    with pytest.raises(ValueError, match="room_length"):
+        world_options(room_length=(6.0, 4.0))

@@ -485,6 +485,27 @@ class SceneOptions:
     ambient: tuple[float, float] = (0.25, 0.45)
     texture_cell: tuple[float, float] = (0.08, 0.35)
 
+    def __post_init__(self) -> None:
+        for f in (
+            "room_length",
+            "room_width",
+            "room_height",
+            "n_objects",
+            "object_size",
+            "n_lights",
+            "ambient",
+            "texture_cell",
+        ):
+            lo, hi = getattr(self, f)
+            if not 0 <= lo <= hi:
+                raise ValueError(
+                    f"SceneOptions.{f} must be a range 0 <= low <= high, got {(lo, hi)}"
+                )
+        if self.room_length[0] < 2.0 or self.room_width[0] < 2.0 or self.room_height[0] < 2.0:
+            raise ValueError("SceneOptions: rooms must be at least 2 m in every direction")
+        if self.n_lights[0] < 1:
+            raise ValueError(f"SceneOptions.n_lights needs at least one light, got {self.n_lights}")
+
 
 def _random_texture(rng: np.random.Generator, cell: tuple[float, float]) -> Texture:
     hue_a = rng.uniform(0.15, 0.95, size=3)
