@@ -1,0 +1,67 @@
+"""vimd-infer on a VOID-like sequence of the synthetic world: readable 16-bit PNG / .npy depth,
+uncertainty and previews; GA without a checkpoint; clear errors for bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_train_utils import shared_data_root, trained_run
+
+from vimd.inference import detect_input, main, predict
+
+
+def _test_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    trained_run(tmp_path_factory)  # generates the synthetic world as a side effect
+    seqs = sorted(shared_data_root(tmp_path_factory).glob("*/void_release/void_*/data/*test*"))
+    assert seqs, "the synthetic world has no test sequence"
+    return seqs[0]
+
+
+def test_vimd_infer_writes_readable_outputs(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    seq = _test_sequence(tmp_path_factory)
+    assert detect_input(seq) == "void"
+    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    out = tmp_path / "pred"
+    assert main(["--input", str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
+    n_images = len(list((seq / "image").glob("*.png")))
+    pngs = sorted((out / "depth").glob("*.png"))
+    assert len(pngs) == n_images
+    for png in pngs[:3]:
+        raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        assert raw.dtype == np.uint16 and raw.shape == (48, 64)
+        depth = np.load(out / "depth_npy" / f"{png.stem}.npy")
+        assert depth.dtype == np.float32 and depth.shape == raw.shape
+        # value / 256 is the depth in metres, to the PNG's quantisation
+        np.testing.assert_allclose(raw / 256.0, depth, atol=0.5 / 256 + 1e-6)
+        assert depth.min() >= 0.1 - 1e-5 and depth.max() <= 8.0 + 1e-4
+        unc = np.load(out / "uncertainty" / f"{png.stem}.npy")
+        assert unc.shape == raw.shape and (unc > 0).all() and np.isfinite(unc).all()
+        prev = cv2.imread(str(out / "preview" / f"{png.stem}.jpg"))
+        assert prev is not None and prev.shape[1] > 3 * 64
+
+
+def test_ga_inference_needs_no_checkpoint(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    seq = _test_sequence(tmp_path_factory)
+    frames = predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
+    assert frames and all(f.uncertainty_npy is None and f.preview is None for f in frames)
+    d = np.load(frames[0].depth_npy)
+    # GA depth of the synthetic world lies in its room-sized range, not at a clamp.
+    assert 0.2 < float(np.median(d)) < 8.0
+
+
+def test_bad_inputs_are_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--input", str(tmp_path), "--model", "ga", "--out", str(tmp_path / "o")]) == 2
+    assert "not a VOID-like sequence" in capsys.readouterr().err
+    (tmp_path / "image").mkdir()
+    (tmp_path / "K.txt").write_text("1 0 0\n0 1 0\n0 0 1\n")
+    assert main(["--input", str(tmp_path), "--model", "ga", "--out", str(tmp_path / "o")]) == 2
+    assert "no *.png images" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--input", str(tmp_path), "--out", str(tmp_path / "o")])  # no checkpoint
