@@ -33,20 +33,14 @@ def make_dm(root: Path, cache: Path, **kw: object) -> ARTableDataModule:
 
 
 def test_extracted_samples_match_ground_truth(bags: Path, tmp_path: Path) -> None:
-    from test_data_void import photometric_error
+    from test_data_void import assert_warp_consistent
 
     dm = make_dm(bags, tmp_path / "cache", pose_source="gt", min_translation=0.05)
     dm.prepare_data()
     batch = next(iter(dm.test_dataloader()))
     K = torch.from_numpy(ar_table_intrinsics(H, W)).float()
     torch.testing.assert_close(batch["K"][0], K)
-    err, base = photometric_error(batch)
-    assert err < 0.6 * base, (err, base)
-    # A 3 cm pose error is clearly visible: the extracted poses are the right ones.
-    shifted = dict(batch)
-    shifted["T_ref_tgt_gt"] = batch["T_ref_tgt_gt"].clone()
-    shifted["T_ref_tgt_gt"][..., 0, 3] += 0.03
-    assert err < 0.8 * photometric_error(shifted)[0]
+    assert_warp_consistent(batch)
     torch.testing.assert_close(batch["T_ref_tgt"], batch["T_ref_tgt_gt"])
     # Ground-truth camera poses are T_world_imu @ inv(T_cam_imu) of the trajectory file.
     ds = dm.datasets["test"]

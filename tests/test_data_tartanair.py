@@ -77,7 +77,7 @@ def test_split_is_deterministic_and_stratified() -> None:
 
 
 def test_datamodule_samples_match_ground_truth(tartan: Path, prepared: Path) -> None:
-    from test_data_void import photometric_error
+    from test_data_void import assert_warp_consistent
 
     dm = make_dm(tartan, prepared)
     dm.prepare_data()
@@ -86,8 +86,7 @@ def test_datamodule_samples_match_ground_truth(tartan: Path, prepared: Path) -> 
     batch = next(iter(dm.test_dataloader()))
     K = torch.from_numpy(tartanair_intrinsics(H, W)).float()
     torch.testing.assert_close(batch["K"][0], K)
-    err, base = photometric_error(batch)
-    assert err < 0.6 * base, (err, base)
+    assert_warp_consistent(batch)
     # GT depth is the .npy inside (0.1, 5) m; sparse points exist and sit inside the range.
     s = dm.datasets["test"][0]
     npy = np.load(

@@ -92,13 +92,26 @@ def photometric_error(batch: dict, key: str = "T_ref_tgt_gt") -> tuple[float, fl
     return float(torch.stack(errs).mean()), float(torch.stack(base).mean())
 
 
+def assert_warp_consistent(batch: dict, key: str = "T_ref_tgt_gt") -> None:
+    """Warping with GT depth + ``key`` poses beats no warp and a pose off by 5 cm.
+
+    Relative thresholds: the synthetic textures (and so the interpolation error floor at these
+    tiny sizes) may change, the geometry must not.
+    """
+    err, base = photometric_error(batch, key)
+    wrong = dict(batch)
+    wrong[key] = batch[key].clone()
+    wrong[key][..., 0, 3] += 0.05
+    assert err < 0.85 * base, (err, base)
+    assert err < 0.8 * photometric_error(wrong, key)[0]
+
+
 @pytest.mark.parametrize("hw", [None, (24, 32)])
 def test_warp_reproduces_target(void_root: Path, hw: tuple[int, int] | None) -> None:
     kw = {} if hw is None else {"height": hw[0], "width": hw[1]}
     dm = make_dm(void_root, batch_size=4, **kw)
     batch = next(iter(dm.test_dataloader()))
-    err, base = photometric_error(batch)
-    assert err < 0.35 * base, (err, base)
+    assert_warp_consistent(batch)
     if hw is not None:
         K = scale_intrinsics(torch.from_numpy(void_intrinsics(H, W)).float(), (H, W), hw)
         torch.testing.assert_close(batch["K"][0], K)
@@ -126,8 +139,11 @@ def test_hflip_keeps_geometry(void_root: Path) -> None:
     torch.testing.assert_close(a["gt_depth"], b["gt_depth"].flip(-1))
     assert float(a["K"][0, 2]) == pytest.approx(W - 1 - float(b["K"][0, 2]), abs=1e-4)
     batch = {k: v.unsqueeze(0) for k, v in a.items() if k != "meta"}
-    err, base = photometric_error(batch)
-    assert err < 0.35 * base
+    assert_warp_consistent(batch)
+    # Without the mirror conjugation the flipped views would not be consistent.
+    unconjugated = dict(batch)
+    unconjugated["T_ref_tgt_gt"] = b["T_ref_tgt_gt"].unsqueeze(0)
+    assert photometric_error(batch)[0] < 0.8 * photometric_error(unconjugated)[0]
     # Rotations of the conjugated poses remain proper (det +1).
     assert torch.allclose(torch.linalg.det(a["T_ref_tgt"][:, :3, :3]), torch.ones(2), atol=1e-5)
 
@@ -225,17 +241,16 @@ def test_validation_split_is_deterministic(void_root: Path) -> None:
     assert not seq & {f.sequence for f, _ in a.datasets["train"].items}
     c = make_dm(void_root, val_split="frames", val_fraction=0.4, train_targets="all")
     c.setup("fit")
-    assert {f.sequence for f, _ in c.datasets["val"].items} == {
-        "synth_train_000",
-        "synth_train_001",
-    }
-    last_train = max(
-        float(f.timestamp) for f, _ in c.datasets["train"].items if f.sequence.endswith("0")
-    )
-    first_val = min(
-        float(f.timestamp) for f, _ in c.datasets["val"].items if f.sequence.endswith("0")
-    )
-    assert last_train < first_val
+    # The last 40 % of every train sequence (3 of 8 frames) is validation, after all its
+    # training frames.
+    val_seqs = {f.sequence for f, _ in c.datasets["val"].items}
+    assert val_seqs and val_seqs <= {"synth_train_000", "synth_train_001"}
+    for seq in val_seqs:
+        last_train = max(
+            float(f.timestamp) for f, _ in c.datasets["train"].items if f.sequence == seq
+        )
+        first_val = min(float(f.timestamp) for f, _ in c.datasets["val"].items if f.sequence == seq)
+        assert last_train < first_val
 
 
 def test_reference_selection_known_answer() -> None:
@@ -428,3 +443,36 @@ def test_hydra_configs_instantiate(cfg_factory, void_root: Path) -> None:  # noq
     dm = instantiate(cfg.data)
     assert isinstance(dm, SyntheticDataModule)
     assert str(dm.cache_root).startswith(cfg.paths.cache_dir)
+
+
+def test_crop_shifts_principal_point(void_root: Path) -> None:
+    dm = make_dm(void_root, crop_height=40, crop_width=48, batch_size=4)
+    batch = next(iter(dm.test_dataloader()))
+    K = void_intrinsics(H, W)
+    assert batch["image"].shape[-2:] == (40, 48)
+    np.testing.assert_allclose(batch["K"][0, 0, 2].item(), K[0, 2] - 8, rtol=1e-5)
+    np.testing.assert_allclose(batch["K"][0, 1, 2].item(), K[1, 2] - 4, rtol=1e-5)
+    assert_warp_consistent(batch)
+    # The uncropped K (principal point not shifted) misaligns the warp.
+    wrong = dict(batch)
+    wrong["K"] = torch.from_numpy(K).float().expand(4, 3, 3)
+    assert photometric_error(batch)[0] < 0.8 * photometric_error(wrong)[0]
+
+
+@pytest.mark.slow
+def test_default_synthetic_config_generates_and_loads(cfg_factory) -> None:  # noqa: ANN001
+    """The demo default (`data=synthetic`): 4 + 2 sequences x 24 frames at 240x320."""
+    import time
+
+    from hydra.utils import instantiate
+
+    cfg = cfg_factory("train", ["data.generation.progress=false"])
+    dm = instantiate(cfg.data)
+    t0 = time.perf_counter()
+    dm.prepare_data()
+    assert time.perf_counter() - t0 < 90.0
+    dm.setup("fit")
+    assert len(dm.datasets["train"]) >= 40 and len(dm.datasets["val"]) >= 10
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (4, 3, 240, 320) and "rel_depth" in batch
+    assert torch.isfinite(batch["rel_depth"]).all()

@@ -47,7 +47,7 @@ from vimd.data.io import (
     DepthKind,
     read_depth,
     read_relative_depth,
-    read_rgb,
+    read_rgb_u8,
     read_validity,
 )
 from vimd.data.sample import collate_samples
@@ -335,11 +335,12 @@ class MultiViewDataset(Dataset):
     def _load(self, index: int) -> dict[str, Any]:
         opt = self.options
         tgt, refs = self.items[index]
-        image = read_rgb(tgt.image)
+        # Colour stays uint8 until the end: decoding, cropping and resizing are 4x cheaper.
+        image = read_rgb_u8(tgt.image)
         hw = image.shape[:2]
         ref_images = []
         for ref in refs:
-            img = read_rgb(ref.image)
+            img = read_rgb_u8(ref.image)
             if img.shape != image.shape:
                 raise DatasetError(
                     f"{ref.image}: reference image size {img.shape[:2]} differs from target "
@@ -427,7 +428,7 @@ class MultiViewDataset(Dataset):
             if have_gt_poses
             else None
         )
-        views = np.stack([image, *ref_images])  # (1 + R, H, W, 3)
+        views = np.stack([image, *ref_images])  # (1 + R, H, W, 3) uint8, target first
 
         if self.augment is not None:
             rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, ()).item()))
@@ -449,21 +450,21 @@ class MultiViewDataset(Dataset):
             )
             T_rel = tf.perturb_poses(T_rel, self.pose_noise[0], self.pose_noise[1], rng)
 
-        def chw(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).contiguous()
-
         def one(a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(dtype).unsqueeze(0)
 
-        views = np.ascontiguousarray(views, dtype=np.float32)
+        # (1 + R, 3, H, W) float in [0, 1] in one numpy pass (several times faster here than
+        # torch's uint8 -> float conversion).
+        chw = np.multiply(views.transpose(0, 3, 1, 2), np.float32(1.0 / 255.0), dtype=np.float32)
+        views_t = torch.from_numpy(chw)
         sample: dict[str, Any] = {
-            "image": chw(views[0]),
+            "image": views_t[0],
             "sparse_depth": one(sparse),
             "sparse_valid": one(sparse_valid, torch.bool),
             "gt_depth": one(gt),
             "gt_valid": one(gt_valid, torch.bool),
             "K": torch.from_numpy(K.astype(np.float32)),
-            "ref_images": torch.stack([chw(v) for v in views[1:]]),
+            "ref_images": views_t[1:],
             "T_ref_tgt": torch.from_numpy(T_rel.astype(np.float32)),
             "meta": {
                 "dataset": self.dataset,

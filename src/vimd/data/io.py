@@ -87,6 +87,25 @@ def read_rgb(path: str | os.PathLike[str]) -> np.ndarray:
     return data.astype(np.float32) / scale
 
 
+def read_rgb_u8(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a colour image as ``(H, W, 3)`` uint8 RGB (16-bit images keep their top 8 bits).
+
+    Grey images are replicated to three channels and an alpha channel is dropped.
+    """
+    data = read_png(path)
+    if data.dtype == np.uint16:
+        data = (data >> 8).astype(np.uint8)
+    elif data.dtype != np.uint8:
+        raise DatasetError(f"{path}: unsupported image dtype {data.dtype} (expected 8 or 16 bit)")
+    if data.ndim == 2:
+        return np.repeat(data[:, :, None], 3, axis=2)
+    if data.ndim == 3 and data.shape[2] == 4:
+        return cv2.cvtColor(data, cv2.COLOR_BGRA2RGB)
+    if data.ndim == 3 and data.shape[2] == 3:
+        return cv2.cvtColor(data, cv2.COLOR_BGR2RGB)
+    raise DatasetError(f"{path}: unsupported image shape {data.shape}")
+
+
 def read_depth(path: str | os.PathLike[str], kind: DepthKind) -> np.ndarray:
     """Read a depth map as ``(H, W)`` float32 metres (0 or non-finite where there is no value).
 
