@@ -213,7 +213,7 @@ def load_sml_checkpoint(
     ``num_batches_tracked`` counters are tolerated. A layer1 saved without the activation slot
     (``layer1.2`` = stage 0) is renumbered to the 5-slot layout.
     """
-    what = f"SML checkpoint (model.net.checkpoint={path})"
+    what = "SML checkpoint (model.net.checkpoint)"
     obj = load_weights_file(path, what=what, allow_pickle=allow_pickle)
     sd = extract_state_dict(obj, source=str(path), lightning_prefix="model.")
     sd = strip_common_prefix(sd, ("module.", "net."))

@@ -161,7 +161,10 @@ class DPTHybridBackbone(DepthBackbone):
         ``{"optimizer", "model"}`` wrapper, and absent ``pretrained.model.head.*`` (the unused
         ImageNet classifier, dropped by some converters). Anything else is reported.
         """
-        what = f"DPT-Hybrid checkpoint (model/backbone=dpt_hybrid weights_path={path})"
+        what = (
+            "DPT-Hybrid checkpoint dpt_hybrid-midas-501f0c75.pt (set model.backbone.weights_path "
+            "or $VIMD_WEIGHTS_DIR)"
+        )
         obj = load_weights_file(path, what=what, allow_pickle=allow_pickle)
         sd = extract_state_dict(obj, source=str(path), lightning_prefix=None)
         sd = strip_common_prefix(sd, ("module.", "model."))
