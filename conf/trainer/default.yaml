@@ -4,6 +4,8 @@ _target_: lightning.pytorch.trainer.Trainer
 
 default_root_dir: ${paths.output_dir}
 accelerator: auto
+# auto | ddp | ddp_spawn | ... (trainer=ddp sets ddp for multi-GPU)
+strategy: auto
 devices: 1
 num_nodes: 1
 precision: 32-true
