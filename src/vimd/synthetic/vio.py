@@ -93,7 +93,7 @@ def track_sparse_points(
     error_model: VioErrorModel | None = None,
     seed: int = 0,
     min_distance: float | None = None,
-    quality_level: float = 0.001,
+    quality_level: float = 1e-4,
     fb_threshold: float = 1.0,
     K: np.ndarray | None = None,
     T_world_cam: np.ndarray | None = None,
@@ -132,8 +132,9 @@ def track_sparse_points(
     rng = np.random.default_rng(seed)
     n, h, w = depths.shape
     if min_distance is None:
-        # Spacing that lets n_points corners fit with room to spare (x0.5 area packing).
-        min_distance = float(np.clip(np.sqrt(0.5 * h * w / n_points), 2.0, 40.0))
+        # Spacing that lets n_points corners fit with room to spare (a quarter of the area
+        # per point; tighter spacing than that clusters points on the strongest texture).
+        min_distance = float(np.clip(np.sqrt(0.25 * h * w / n_points), 2.0, 40.0))
     sparse = np.zeros((n, h, w), np.float32)
     valid = np.zeros((n, h, w), bool)
     lk = {
