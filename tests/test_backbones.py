@@ -293,3 +293,18 @@ def test_dpt_hybrid_token_path_equals_timm(dpt: DPTHybridBackbone) -> None:
         for h in hooks:
             h.remove()
     torch.testing.assert_close(vit.norm(tokens[11]), expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("hw", [(288, 384), (384, 512), (224, 384), (960, 1280)])
+def test_resize_bicubic_matches_opencv_inter_cubic(hw: tuple[int, int]) -> None:
+    """torch bicubic (align_corners=False) is the OpenCV INTER_CUBIC the references use."""
+    import cv2
+    import numpy as np
+
+    from vimd.models.backbones.preprocess import resize_bicubic
+
+    a = np.random.default_rng(0).random((480, 640)).astype(np.float32)
+    expected = cv2.resize(a, (hw[1], hw[0]), interpolation=cv2.INTER_CUBIC)
+    got = resize_bicubic(torch.from_numpy(a)[None, None], hw)[0, 0].numpy()
+    # OpenCV uses fixed-point coefficients when downscaling: agreement to 1e-4 of the range.
+    np.testing.assert_allclose(got, expected, atol=1e-4, rtol=0)
