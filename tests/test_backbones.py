@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import timm
 import torch
@@ -18,7 +20,7 @@ from vimd.models.backbones import (
     TimmDPTBackbone,
 )
 from vimd.models.backbones.dpt_hybrid import resize_pos_embed
-from vimd.models.backbones.preprocess import ImagePreprocessor, compute_resize
+from vimd.models.backbones.preprocess import ImagePreprocessor, compute_resize, resize_bicubic
 from vimd.models.weights import count_parameters
 
 # shared/ lies beside the checkout (here and in CI).
@@ -298,11 +300,6 @@ def test_dpt_hybrid_token_path_equals_timm(dpt: DPTHybridBackbone) -> None:
 @pytest.mark.parametrize("hw", [(288, 384), (384, 512), (224, 384), (960, 1280)])
 def test_resize_bicubic_matches_opencv_inter_cubic(hw: tuple[int, int]) -> None:
     """torch bicubic (align_corners=False) is the OpenCV INTER_CUBIC the references use."""
-    import cv2
-    import numpy as np
-
-    from vimd.models.backbones.preprocess import resize_bicubic
-
     a = np.random.default_rng(0).random((480, 640)).astype(np.float32)
     expected = cv2.resize(a, (hw[1], hw[0]), interpolation=cv2.INTER_CUBIC)
     got = resize_bicubic(torch.from_numpy(a)[None, None], hw)[0, 0].numpy()
