@@ -3,7 +3,7 @@
 Fixtures are written in the real formats by the ``vimd.synthetic`` writers into a temporary
 folder (VOID layout for ``void``/``synthetic``; TartanAir tree + ``vimd-prepare tartanair``;
 an AR Table-like ROS1 bag, extracted once). Each measurement iterates the training loader
-(augmentations on) after one warm-up batch and reports samples per second and milliseconds
+(augmentations on) after one warm-up epoch and reports samples per second and milliseconds
 per batch, so it can be compared with the training step time ("a training step must not wait
 on data": the loader's ms/batch divided by the workers must stay below the step time).
 
@@ -69,7 +69,7 @@ def make_datamodules(root: Path, batch_size: int, workers: int) -> dict[str, obj
     common = {
         "batch_size": batch_size,
         "num_workers": workers,
-        "persistent_workers": False,
+        "persistent_workers": True,  # as the real configs: start-up paid once, not per epoch
         "min_translation": 0.02,
         "train_targets": "all",
         "val_split": "none",
@@ -101,7 +101,8 @@ def measure(dm: object, epochs: int) -> tuple[float, float, int]:
     dm.prepare_data()  # type: ignore[attr-defined]
     dm.setup("fit")  # type: ignore[attr-defined]
     loader = dm.train_dataloader()  # type: ignore[attr-defined]
-    next(iter(loader))  # warm-up: worker start-up and first decode are not throughput
+    for _ in loader:  # warm-up epoch: worker start-up and first decodes are not throughput
+        pass
     n = batches = 0
     t0 = time.perf_counter()
     for _ in range(epochs):
@@ -117,14 +118,16 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=10, help="frames per sequence")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-    parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--root", default=None, help="keep/reuse the fixtures in this folder")
     args = parser.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="vimd_bench_data_") as tmp:
-        root = Path(tmp)
-        build_fixtures(root, args.frames, (args.height, args.width))
+        root = Path(args.root) if args.root else Path(tmp)
+        if not (root / "bags").is_dir():
+            build_fixtures(root, args.frames, (args.height, args.width))
         print(f"\n{'datamodule':<16}{'workers':>8}{'samples':>9}{'samples/s':>11}{'ms/batch':>10}")
         for workers in args.workers:
             for name, dm in make_datamodules(root, args.batch_size, workers).items():
