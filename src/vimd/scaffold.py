@@ -45,6 +45,9 @@ Degenerate inputs (documented behaviour):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 from scipy.spatial import Delaunay, QhullError
@@ -57,6 +60,26 @@ CONSTANT_SCAFFOLD = 0.5
 CONSTANT_TOL = 1e-9
 # Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
 FILL_VALUE = 1.0
+
+
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """Run the enclosed torch ops on one intra-op thread, then restore the setting.
+
+    The rasteriser's bincount and cumulative sums are memory-bound and gain little from a
+    second thread, but OpenMP's spin-waiting makes them 10-20x slower when the cores are shared
+    with other processes (measured on the 2-core development machine). With OpenMP the setting
+    is per calling thread, so other threads are not affected.
+    """
+    previous = torch.get_num_threads()
+    if previous == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def scaffold_knots(
@@ -222,18 +245,21 @@ def _rasterise(
     idx = y.astype(np.int64) * width + cols
     idx[cols >= width] = size
     wts = np.stack([v_start, slope - v_start, -v_stop, v_stop - slope])
-    diff = torch.bincount(
-        torch.from_numpy(idx.ravel()), weights=torch.from_numpy(wts.ravel()), minlength=size + 1
-    )[:size].view(height, width)
-    diff[:, 0] += fill_value  # the constant fill value: +fill at column 0, -fill at column 1
-    diff[:, 1] -= fill_value
-    values_t = torch.cumsum(torch.cumsum(diff, dim=1), dim=1)
     # Left of a row's first span the sums are exactly the fill value; right of its last span
     # they are the fill value up to rounding of the added and removed pieces: reset them.
     row_stop = np.zeros(height)
     np.maximum.at(row_stop, y.astype(np.int64), stop)
-    u = torch.arange(width, dtype=torch.float64)
-    values_t.masked_fill_(u[None, :] >= torch.from_numpy(row_stop)[:, None], fill_value)
+    with _one_torch_thread():
+        diff = torch.bincount(
+            torch.from_numpy(idx.ravel()),
+            weights=torch.from_numpy(wts.ravel()),
+            minlength=size + 1,
+        )[:size].view(height, width)
+        diff[:, 0] += fill_value  # the constant fill value: +fill at column 0, -fill at column 1
+        diff[:, 1] -= fill_value
+        values_t = torch.cumsum(torch.cumsum(diff, dim=1), dim=1)
+        u = torch.arange(width, dtype=torch.float64)
+        values_t.masked_fill_(u[None, :] >= torch.from_numpy(row_stop)[:, None], fill_value)
     out = values_t.numpy()
     _fix_hull_edges(out, points, values, tri, flat)
     return out
@@ -328,21 +354,35 @@ def scale_scaffold(
                 f"{name} has shape {tuple(t.shape)}, expected {tuple(aligned_inv.shape)} "
                 "like aligned_inv"
             )
+    with _one_torch_thread():
+        return _scale_scaffold(aligned_inv, sparse_depth, valid, min_depth, max_depth, fill_value)
+
+
+def _scale_scaffold(
+    aligned_inv: torch.Tensor,
+    sparse_depth: torch.Tensor,
+    valid: torch.Tensor,
+    min_depth: float,
+    max_depth: float,
+    fill_value: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`scale_scaffold` after its checks (same arguments and shapes)."""
     bsz, _, h, w = aligned_inv.shape
-    inv_np = aligned_inv.detach().to("cpu", torch.float64).numpy()
-    depth_np = sparse_depth.detach().to("cpu", torch.float64).numpy()
-    valid_np = valid.detach().to("cpu").numpy().astype(bool)
+    # Views of CPU tensors (no copies); knot values are taken in float64 below.
+    inv_np = aligned_inv.detach().cpu().numpy()
+    depth_np = sparse_depth.detach().cpu().numpy()
+    valid_np = valid.detach().cpu().numpy().astype(bool, copy=False)
     raw = np.empty((bsz, 1, h, w), dtype=np.float64)
     norm = np.empty_like(raw)
     for i in range(bsz):
         points, rows, cols = scaffold_knots(depth_np[i, 0], valid_np[i, 0], min_depth, max_depth)
-        ga = inv_np[i, 0, rows, cols]
+        ga = inv_np[i, 0, rows, cols].astype(np.float64)
         if not np.all(np.isfinite(ga) & (ga > 0)):
             raise ValueError(
                 f"aligned_inv of sample {i} is not positive and finite at the sparse points "
                 f"(min {ga.min():.3g}); pass the clamped output of global_align"
             )
-        knots = (1.0 / depth_np[i, 0, rows, cols]) / ga
+        knots = (1.0 / depth_np[i, 0, rows, cols].astype(np.float64)) / ga
         raw[i, 0] = interpolate_linear(points, knots, h, w, fill_value)
         norm[i, 0] = normalise_scaffold(raw[i, 0])
     device, dtype = aligned_inv.device, aligned_inv.dtype
