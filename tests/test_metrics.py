@@ -21,8 +21,7 @@ PRED = _img([[1.1, 1.5, 0.05], [9.0, 9.0, 9.0]])
 
 def test_hand_computed_values() -> None:
     m = compute_depth_metrics(PRED, GT)
-    # Evaluated pairs (pred, gt): (1.1, 1), (1.5, 2), (0.1, 4).
-    err = [0.1, 0.5, 3.9]
+    # Evaluated pairs (pred, gt): (1.1, 1), (1.5, 2), (0.1, 4); errors 0.1, 0.5, 3.9 m.
     ierr = [1 / 1.1 - 1.0, 1 / 1.5 - 0.5, 1 / 0.1 - 1 / 4]
     expected = {
         "mae": 1000 * (0.1 + 0.5 + 3.9) / 3,  # 1500 mm
@@ -38,7 +37,6 @@ def test_hand_computed_values() -> None:
         assert m[key].item() == pytest.approx(value, rel=1e-12), key
     assert m["mae"].item() == pytest.approx(1500.0)
     assert m["absrel"].item() == pytest.approx(1.325 / 3)
-    assert sum(err) == pytest.approx(4.5)
 
 
 def test_perfect_prediction_is_zero_and_ranges_are_arguments() -> None:
