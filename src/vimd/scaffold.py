@@ -212,7 +212,7 @@ def _rasterise(
         _fix_hull_edges(out, points, values, tri, flat)
         return out
     # Per half: first row minus its offset among the spans, its two edges x = p + q y, and its
-    # triangle's plane (offset by the fill value); np.repeat expands them to one row per span.
+    # triangle's plane (offset by the fill value); they are expanded to one column per span.
     tri_of_half = nonempty % simplices.shape[0]
     offsets = np.cumsum(counts) - counts
     params = np.stack(
@@ -227,7 +227,8 @@ def _rasterise(
             c[tri_of_half],
         ]
     )
-    span = np.repeat(params, counts, axis=1)  # (8, S): one column per (half, row) span
+    # (8, S): one column per (half, row) span (a gather along axis 1 is faster than repeat).
+    span = np.take(params, np.repeat(np.arange(counts.size), counts), axis=1)
     y = span[0] + np.arange(span.shape[1])
     xa = span[1] + span[2] * y
     xb = span[3] + span[4] * y
@@ -241,7 +242,8 @@ def _rasterise(
     # cumulative sums rebuild it. Empty spans (start == stop, at vertices) cancel out. Entries
     # at columns >= W only affect pixels past the row's end: they go to a spare bin.
     size = height * width
-    cols = np.stack([start, start + 1.0, stop, stop + 1.0]).astype(np.int64)  # (4, S)
+    start_i, stop_i = start.astype(np.int64), stop.astype(np.int64)
+    cols = np.stack([start_i, start_i + 1, stop_i, stop_i + 1])  # (4, S)
     idx = y.astype(np.int64) * width + cols
     idx[cols >= width] = size
     wts = np.stack([v_start, slope - v_start, -v_stop, v_stop - slope])
