@@ -30,7 +30,10 @@ def options(group: str) -> list[str]:
 
 GROUPS = ["data", "model", "model/backbone", "ablation", "trainer", "logger", "callbacks"]
 GROUPS += ["debug", "experiment"]
-CASES = [(g, o) for g in GROUPS for o in options(g)]
+# Every option with train.yaml; with eval.yaml the groups an evaluation changes (the others
+# are the same files, so composing them twice would only cost time).
+CASES = [("train", g, o) for g in GROUPS for o in options(g)]
+CASES += [("eval", g, o) for g in ("data", "model", "experiment") for o in options(g)]
 
 
 def test_every_group_has_options() -> None:
@@ -49,8 +52,9 @@ def test_every_group_has_options() -> None:
     } <= set(options("experiment"))
 
 
-@pytest.mark.parametrize("config_name", ["train", "eval"])
-@pytest.mark.parametrize(("group", "option"), CASES, ids=[f"{g}={o}" for g, o in CASES])
+@pytest.mark.parametrize(
+    ("config_name", "group", "option"), CASES, ids=[f"{c}:{g}={o}" for c, g, o in CASES]
+)
 def test_option_composes(
     cfg_factory: Callable[..., DictConfig], config_name: str, group: str, option: str
 ) -> None:

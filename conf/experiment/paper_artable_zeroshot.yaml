@@ -4,9 +4,9 @@
 #   python eval.py experiment=paper_artable_zeroshot ckpt_path=<paper_tartanair run>/checkpoints/last.ckpt
 #   python eval.py experiment=paper_artable_zeroshot model=sml ckpt_path=<sml tartanair run>/...
 #   python eval.py experiment=paper_artable_zeroshot model=ga
-# Pick the sequence with data.sequences=[table1] (one run per table keeps the rows apart).
+# One run per table keeps the rows apart: add data.sequences=[table1] (or [table2]).
 defaults:
-  - override /data: artable
+  - override /data: ar_table
   - override /model: vimd
   - override /model/backbone: dpt_hybrid
 
