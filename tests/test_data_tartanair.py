@@ -240,7 +240,16 @@ def test_openvins_trajectory_round_trip(tartan: Path, tmp_path: Path) -> None:
     )
     _, T_back = read_trajectory(out / "pose_vio.txt")
     np.testing.assert_allclose(T_back, T_cam, atol=1e-6)
-    # The same through the TartanAir preparation: VIO poses = the imported ones.
+    # The same through the TartanAir preparation: VIO poses = the imported ones, and the
+    # loop_depth images (16UC1 mm, named by time i / fps) become the sparse depth.
+    loop = ov.parent / "loop_depth"
+    loop.mkdir()
+    expected = {}
+    for i in range(len(T_cam)):
+        mm = np.zeros((H, W), np.uint16)
+        mm[5 + i, 7 : 7 + i + 1] = 1000 + 10 * i
+        cv2.imwrite(str(loop / f"{i / FPS:.6f}.png"), mm)
+        expected[f"{i:06d}_left"] = mm
     prep = tmp_path / "prep"
     assert (
         prepare_main(
@@ -265,6 +274,9 @@ def test_openvins_trajectory_round_trip(tartan: Path, tmp_path: Path) -> None:
     )
     _, T_vio = read_trajectory(prep / tid / "pose_vio.txt")
     np.testing.assert_allclose(T_vio, T_cam, atol=1e-6)
+    for stem, mm in expected.items():
+        got = cv2.imread(str(prep / tid / "sparse_depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_allclose(got / 256.0, mm / 1000.0, atol=1 / 512)
 
 
 def test_openvins_sparse_depth_import_void_layout(tmp_path: Path) -> None:

@@ -476,3 +476,15 @@ def test_default_synthetic_config_generates_and_loads(cfg_factory) -> None:  # n
     batch = next(iter(dm.train_dataloader()))
     assert batch["image"].shape == (4, 3, 240, 320) and "rel_depth" in batch
     assert torch.isfinite(batch["rel_depth"]).all()
+
+
+def test_workers_give_identical_eval_batches(void_root: Path) -> None:
+    """Seeded reduction and pose noise do not depend on the worker process (pickling works)."""
+    batches = []
+    for workers in (0, 2):
+        dm = make_dm(void_root, num_workers=workers, batch_size=4, reduction=50.0)
+        dm.set_pose_noise(0.05, 2.0)
+        batches.append(list(dm.test_dataloader()))
+    for a, b in zip(*batches, strict=True):
+        for key in ("image", "sparse_valid", "sparse_depth", "T_ref_tgt", "gt_depth"):
+            torch.testing.assert_close(a[key], b[key])

@@ -90,11 +90,14 @@ def cmd_tartanair(args: argparse.Namespace) -> int:
     T_cam_imu = _extrinsic(args.cam_imu_translation, args.cam_imu_rotation)
     done = skipped = 0
     for tid in _progress(ids, "TartanAir", not args.no_progress):
-        ov = None
+        ov = ov_depth = None
         if args.openvins_dir is not None:
+            # <openvins_dir>/<id>/traj_estimate.txt (required), loop_depth/ (optional).
             ov = Path(args.openvins_dir) / tid / "traj_estimate.txt"
             if not ov.is_file():
                 raise DatasetError(f"{ov}: OpenVINS trajectory missing for {tid}")
+            if (ov.parent / "loop_depth").is_dir():
+                ov_depth = ov.parent / "loop_depth"
         worked = prepare_trajectory(
             found[tid],
             Path(args.output) / tid,
@@ -104,6 +107,7 @@ def cmd_tartanair(args: argparse.Namespace) -> int:
             n_points=args.n_points,
             error_model=_error_model(args),
             openvins_trajectory=ov,
+            openvins_depth_dir=ov_depth,
             T_cam_imu=T_cam_imu if ov is not None else None,
             seed=args.seed,
             overwrite=args.overwrite,
@@ -186,7 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--accel-random-walk", type=float, default=None)
     t.add_argument("--gyro-noise-density", type=float, default=None)
     t.add_argument("--gyro-random-walk", type=float, default=None)
-    t.add_argument("--openvins-dir", default=None, help="<dir>/<id>/traj_estimate.txt to import")
+    t.add_argument(
+        "--openvins-dir",
+        default=None,
+        help="import <dir>/<id>/traj_estimate.txt (and loop_depth/ when present) per trajectory",
+    )
     _add_extrinsic(t)
     _add_error_model(t)
     t.add_argument("--seed", type=int, default=0)

@@ -16,6 +16,8 @@ Preparation output (``prepared_root`` mirrors the trajectory ids ``<env>/<Easy|H
         sparse_depth/000000_left.png   # 16-bit PNG, metres = value / 256, 0 = no point
         pose_vio.txt             # timestamp tx ty tz qx qy qz qw, camera-to-world, OpenCV
                                  #   camera axes (simulated drift, or an imported OpenVINS run)
+        (sparse_depth/ comes from tracked corners + the VIO error model, or from an imported
+        OpenVINS loop_depth/ folder: ``vimd-prepare tartanair --openvins-dir``)
         prepare.json             # the options used; written last (marks completion)
 
 Frame ``i`` has timestamp ``i / fps`` (TartanAir has none). Ground-truth poses are converted
@@ -233,6 +235,7 @@ def prepare_trajectory(
     error_model: dict[str, Any] | None = None,
     drift_model: dict[str, float] | None = None,
     openvins_trajectory: Path | None = None,
+    openvins_depth_dir: Path | None = None,
     T_cam_imu: np.ndarray | None = None,
     seed: int = 0,
     chunk: int = 256,
@@ -250,6 +253,8 @@ def prepare_trajectory(
         error_model: :class:`vimd.synthetic.vio.VioErrorModel` fields.
         drift_model: :class:`vimd.synthetic.vio.VioDriftModel` fields.
         openvins_trajectory: an OpenVINS ``traj_estimate`` to use instead of simulated drift.
+        openvins_depth_dir: OpenVINS ``loop_depth`` 16UC1 mm images (named by timestamp
+            ``i / fps``) to use instead of tracked sparse depth.
         T_cam_imu: camera-IMU extrinsic for the OpenVINS import (default identity).
         seed: seed of noise, tracking errors and drift.
         chunk: frames tracked per chunk (bounds memory; tracks restart between chunks).
@@ -270,6 +275,7 @@ def prepare_trajectory(
         "error_model": error_model or {},
         "drift_model": drift_model or {},
         "openvins_trajectory": str(openvins_trajectory) if openvins_trajectory else None,
+        "openvins_depth_dir": str(openvins_depth_dir) if openvins_depth_dir else None,
         "seed": seed,
         "chunk": chunk,
     }
@@ -307,7 +313,15 @@ def prepare_trajectory(
     )
     model = VioErrorModel(**(error_model or {}))
     sparse_dir = out_dir / "sparse_depth"
-    for start in range(0, len(images), chunk):
+    if openvins_depth_dir is not None:
+        from vimd.data.openvins import import_openvins
+
+        counts = import_openvins(
+            images, out_dir, depth_dir=Path(openvins_depth_dir), fps=fps, overwrite=True
+        )
+        if counts["depth_missing"]:
+            log.warning("%s: %d frames without OpenVINS depth", traj, counts["depth_missing"])
+    for start in range(0, len(images) if openvins_depth_dir is None else 0, chunk):
         idx = range(start, min(start + chunk, len(images)))
         rgb = np.stack([np.round(read_rgb(images[i]) * 255).astype(np.uint8) for i in idx])
         gt = np.stack([read_depth(depths[i], "npy") for i in idx])
