@@ -488,3 +488,9 @@ def test_workers_give_identical_eval_batches(void_root: Path) -> None:
     for a, b in zip(*batches, strict=True):
         for key in ("image", "sparse_valid", "sparse_depth", "T_ref_tgt", "gt_depth"):
             torch.testing.assert_close(a[key], b[key])
+
+
+def test_no_validation_split_is_skipped_not_an_error(void_root: Path) -> None:
+    dm = make_dm(void_root, val_fraction=0.0)
+    assert dm.val_dataloader() == []
+    assert len(dm.train_dataloader().dataset) > 0

@@ -718,6 +718,17 @@ class VimdDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader | list:
         if self.val_split == "none":
             return []
+        if "val" not in self.datasets:
+            self.setup("validate")
+        if "val" not in self.datasets:
+            # e.g. a single training sequence with val_split=sequence: nothing to hold out.
+            log.warning(
+                "%s: no validation split (val_split=%s, val_fraction=%s); validation is skipped",
+                self.name,
+                self.val_split,
+                self.val_fraction,
+            )
+            return []
         return self._loader("val", shuffle=False)
 
     def test_dataloader(self, reduction: float | None = None) -> DataLoader:
