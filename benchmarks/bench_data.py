@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from vimd.data.base import VimdDataModule
+
 
 def build_fixtures(root: Path, frames: int, hw: tuple[int, int]) -> None:
     """Write the VOID, TartanAir (+ preparation) and AR Table fixtures under ``root``."""
@@ -61,7 +63,7 @@ def build_fixtures(root: Path, frames: int, hw: tuple[int, int]) -> None:
     print(f"fixtures written in {time.perf_counter() - t0:.1f} s under {root}")
 
 
-def make_datamodules(root: Path, batch_size: int, workers: int) -> dict[str, object]:
+def make_datamodules(root: Path, batch_size: int, workers: int) -> dict[str, VimdDataModule]:
     from vimd.data.ar_table import ARTableDataModule
     from vimd.data.tartanair import TartanAirDataModule
     from vimd.data.void import VoidDataModule
@@ -96,11 +98,11 @@ def make_datamodules(root: Path, batch_size: int, workers: int) -> dict[str, obj
     }
 
 
-def measure(dm: object, epochs: int) -> tuple[float, float, int]:
+def measure(dm: VimdDataModule, epochs: int) -> tuple[float, float, int]:
     """``(samples/s, ms/batch, samples)`` over ``epochs`` passes of the train loader."""
-    dm.prepare_data()  # type: ignore[attr-defined]
-    dm.setup("fit")  # type: ignore[attr-defined]
-    loader = dm.train_dataloader()  # type: ignore[attr-defined]
+    dm.prepare_data()
+    dm.setup("fit")
+    loader = dm.train_dataloader()
     for _ in loader:  # warm-up epoch: worker start-up and first decodes are not throughput
         pass
     n = batches = 0

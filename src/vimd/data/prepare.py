@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,7 @@ from vimd.geometry import pose_from_quat
 log = logging.getLogger("vimd.prepare")
 
 
-def _progress(items: list, description: str, enabled: bool):  # noqa: ANN202 - generator
+def _progress(items: list[str], description: str, enabled: bool) -> Iterator[str]:
     """Iterate ``items`` with a rich progress bar (plain iteration when disabled)."""
     if not enabled:
         yield from items
