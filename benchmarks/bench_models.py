@@ -150,7 +150,8 @@ def main(argv: list[str] | None = None) -> None:
 
     print()
     print(
-        f"CPU: {args.threads} threads, batch 1, 480x640 native, 288x384 working, median of {args.runs}"
+        f"CPU: {args.threads} threads, batch 1, 480x640 native, 288x384 working, "
+        f"median of {args.runs}"
     )
     print("| model | params (M) | fp32 MB | GFLOP | ms |")
     print("|---|---:|---:|---:|---:|")
