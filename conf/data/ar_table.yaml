@@ -14,6 +14,8 @@ data:
   gt_pattern: "{sequence}_groundtruth.txt"
   gt_root: null
   color_topic: /d455/color/image_raw
+  # Depth must be registered to the colour camera (same size and pixels): prefer an aligned
+  # topic such as /d455/aligned_depth_to_color/image_raw where a bag has one.
   depth_topic: /d455/depth/image_rect_raw
   imu_topic: /d455/imu
   # Colour camera (Kalibr): fx fy cx cy at calibration_hw, scaled to the image size.

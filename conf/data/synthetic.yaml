@@ -30,6 +30,7 @@ data:
   pin_memory: false
   # Reference offsets in the keyframe index and its motion threshold (metres).
   references: [-1, 1]
+  # 0.05 m (VOID: 0.10): the short demo sequences then keep most frames as keyframes.
   min_translation: 0.05
   # Skip targets whose references are farther than this (null = off).
   max_translation: null
