@@ -494,3 +494,17 @@ def test_no_validation_split_is_skipped_not_an_error(void_root: Path) -> None:
     dm = make_dm(void_root, val_fraction=0.0)
     assert dm.val_dataloader() == []
     assert len(dm.train_dataloader().dataset) > 0
+
+
+def test_reduction_independent_of_dataset_location(void_root: Path, void_copy: Path) -> None:
+    a, b = make_dm(void_root, reduction=50.0), make_dm(void_copy, reduction=50.0)
+    a.setup("test")
+    b.setup("test")
+    torch.testing.assert_close(
+        a.datasets["test"][3]["sparse_valid"], b.datasets["test"][3]["sparse_valid"]
+    )
+    c = make_dm(void_root, reduction=50.0, reduction_seed=1)
+    c.setup("test")
+    assert not torch.equal(
+        a.datasets["test"][3]["sparse_valid"], c.datasets["test"][3]["sparse_valid"]
+    )

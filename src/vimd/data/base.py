@@ -417,7 +417,9 @@ class MultiViewDataset(Dataset):
                 hw = out_hw
 
         if self.reduction > 0:
-            seed = tf.stable_seed(self.reduction_seed, self.reduction, tgt.image)
+            # Seeded by sequence and timestamp, not the path: the same points are dropped
+            # wherever the dataset is stored.
+            seed = tf.stable_seed(self.reduction_seed, self.reduction, tgt.sequence, tgt.timestamp)
             sparse_valid = tf.reduce_sparse(sparse_valid, self.reduction, seed)
             sparse = np.where(sparse_valid, sparse, 0.0).astype(np.float32)
 
@@ -446,7 +448,7 @@ class MultiViewDataset(Dataset):
             )
         if self.pose_noise[0] > 0 or self.pose_noise[1] > 0:
             rng = np.random.default_rng(
-                tf.stable_seed(self.noise_seed, *self.pose_noise, tgt.image)
+                tf.stable_seed(self.noise_seed, *self.pose_noise, tgt.sequence, tgt.timestamp)
             )
             T_rel = tf.perturb_poses(T_rel, self.pose_noise[0], self.pose_noise[1], rng)
 
