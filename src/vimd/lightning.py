@@ -11,6 +11,9 @@
 Logged keys: ``train/loss``, ``train/loss_iter{i}`` (``i = 0`` the initial prediction),
 ``{val,test}/loss`` and ``{val,test}/{ga|model}/{metric}`` (e.g. ``val/model/imae``, the
 checkpoint monitor). GA metrics are computed in the same pass, so every table has its GA row.
+In eval mode the refiner upsamples only its final prediction (``upsample_intermediate=False``),
+so ``{val,test}/loss`` with full-resolution supervision is the loss of the final prediction,
+while ``train/loss`` is the gamma-weighted sequence loss.
 
 A ``ga`` model has no trainable parameter: :meth:`configure_optimizers` returns ``None`` and
 :meth:`training_step` returns ``None`` (Lightning skips the step), so an accidental
