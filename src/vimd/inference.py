@@ -119,17 +119,27 @@ def index_tartanair_trajectory(
     return index_tartanair(root, prepared_root, [tid])
 
 
-def index_bag(path: str | Path, **kwargs: Any) -> dict[str, list[Frame]]:
-    """Index a ROS bag with ``vimd.data``'s AR Table reader (``index_bag`` there)."""
-    try:
-        from vimd.data import artable  # type: ignore[attr-defined]
-    except ImportError as e:  # pragma: no cover - depends on the data package's progress
-        raise DatasetError(
-            f"{path}: reading bags needs vimd.data.artable, which this installation lacks"
-        ) from e
-    if not hasattr(artable, "index_bag"):  # pragma: no cover
-        raise DatasetError(f"{path}: vimd.data.artable has no index_bag(path) reader")
-    return artable.index_bag(path, **kwargs)
+def index_bag(path: str | Path, cache_root: str | Path, **options: Any) -> dict[str, list[Frame]]:
+    """Index an AR Table-style ROS bag: extract it (cached) with
+    :class:`vimd.data.ar_table.ARTableDataModule` and return its frames.
+
+    The bag's ground-truth trajectory ``<stem>_groundtruth.txt`` must sit next to it (the
+    extraction simulates sparse VIO depth and poses from it); ``options`` are further
+    ``ARTableDataModule`` arguments (topics, intrinsics, ``window_s``...).
+    """
+    from vimd.data.ar_table import ARTableDataModule
+
+    bag = Path(path).resolve()
+    options.setdefault("window_s", None)  # inference: the whole bag, not the paper's minute
+    dm = ARTableDataModule(
+        root=str(bag.parent),
+        cache_root=str(cache_root),
+        sequences=[bag.stem],
+        bag_pattern="{sequence}" + bag.suffix,
+        **options,
+    )
+    dm.prepare_data()
+    return dm.index_split("test")
 
 
 def detect_input(path: str | Path) -> str:
@@ -265,7 +275,7 @@ def predict(
     elif kind == "tartanair":
         sequences = index_tartanair_trajectory(input_path, prepared_root)
     else:
-        sequences = index_bag(input_path)
+        sequences = index_bag(input_path, Path(out_dir) / ".bag_cache")
     dataset = MultiViewDataset(
         sequences,
         dataset=f"infer:{kind}",
