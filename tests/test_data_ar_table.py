@@ -79,6 +79,14 @@ def test_window_limits_frames(bags: Path, tmp_path: Path) -> None:
     dm.setup("test")
     times = sorted(float(f.timestamp) for f, _ in dm.datasets["test"].items)
     assert times[-1] - times[0] <= 0.2 + 1e-6 and len(times) == 7  # 30 Hz: frames 0..6
+    late = make_dm(
+        bags, tmp_path / "cache", window_start_s=0.15, window_s=0.1, min_translation=0.001
+    )
+    late.prepare_data()
+    late.setup("test")
+    late_times = sorted(float(f.timestamp) for f, _ in late.datasets["test"].items)
+    assert len(late_times) == 3  # frames 5, 6, 7 at 1/30 s spacing lie in [0.15, 0.25] s
+    assert late_times[0] - times[0] == pytest.approx(5 / 30, abs=1e-4)
 
 
 def test_sparse_outlier_filter(bags: Path, tmp_path: Path) -> None:

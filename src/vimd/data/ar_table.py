@@ -206,20 +206,24 @@ def extract_sequence(
                     f"{bag}: no {role} topic {topic!r}; the bag has {sorted(topics)}"
                 )
         conns = [topics[color_topic], topics[depth_topic], topics[imu_topic]]
-        t_first: float | None = None
-        for conn, t_ns, raw in reader.messages(connections=conns):
+        # The window starts at the first colour frame's stamp (+ window_start_s).
+        first = next(iter(reader.messages(connections=[topics[color_topic]])), None)
+        if first is None:
+            raise DatasetError(f"{bag}: colour topic {color_topic!r} has no messages")
+        t_first = _stamp(reader.deserialize(first[2], first[0].msgtype), first[1])
+        # Read only the window (plus 2 s margins, in bag record time) so a one-minute window
+        # of a 16 GB bag does not decompress the whole file; exact limits use header stamps.
+        start = first[1] + int((window_start_s - 2.0) * 1e9)
+        stop = None if window_s is None else start + int((window_s + 4.0) * 1e9)
+        lo = t_first + window_start_s
+        hi = np.inf if window_s is None else lo + window_s
+        for conn, t_ns, raw in reader.messages(connections=conns, start=start, stop=stop):
             msg = reader.deserialize(raw, conn.msgtype)
             t = _stamp(msg, t_ns)
             if conn.topic == imu_topic:
                 w, a = msg.angular_velocity, msg.linear_acceleration
                 imu_rows.append([t, w.x, w.y, w.z, a.x, a.y, a.z])
                 continue
-            if t_first is None and conn.topic == color_topic:
-                t_first = t
-            if t_first is None:
-                continue
-            lo = t_first + window_start_s
-            hi = np.inf if window_s is None else lo + window_s
             if not (lo - depth_tolerance <= t <= hi + depth_tolerance):
                 continue
             arr, enc = decode_image(msg, f"{bag}:{conn.topic}")
