@@ -181,3 +181,38 @@ def test_hydra_config(cfg_factory, bags: Path) -> None:  # noqa: ANN001
     dm.setup("test")
     s = dm.datasets["test"][0]
     assert s["image"].shape == (3, H, W) and torch.isfinite(s["sparse_depth"]).all()
+
+
+def test_openvins_sources(bags: Path, tmp_path: Path) -> None:
+    """Sparse depth and poses imported from an OpenVINS run instead of simulated."""
+    import cv2
+
+    ref = make_dm(bags, tmp_path / "c0", pose_source="gt")
+    ref.prepare_data()
+    times = np.load(ref.cache_dir_for("table1") / "frames.npz")["timestamps"]
+    ov = tmp_path / "openvins" / "table1"
+    (ov / "loop_depth").mkdir(parents=True)
+    # The GT trajectory doubles as the VIO estimate (both are IMU poses).
+    shutil.copy(bags / "table1_groundtruth.txt", ov / "traj_estimate.txt")
+    for i, t in enumerate(times):
+        mm = np.zeros((H, W), np.uint16)
+        mm[10, 10 + i] = 1500 + i
+        mm[20, 30] = 2500
+        cv2.imwrite(str(ov / "loop_depth" / f"{t:.6f}.png"), mm)
+    dm = make_dm(
+        bags,
+        tmp_path / "c1",
+        sparse_source="openvins",
+        pose_source="openvins",
+        openvins_dir=str(tmp_path / "openvins"),
+        sparse_min_depth=0.2,
+    )
+    dm.prepare_data()
+    dm.setup("test")
+    s = dm.datasets["test"][0]
+    tgt, _ = dm.datasets["test"].items[0]
+    i = int(np.argmin(np.abs(times - float(tgt.timestamp))))
+    v, u = np.nonzero(s["sparse_valid"][0].numpy())
+    assert sorted(zip(v.tolist(), u.tolist(), strict=True)) == [(10, 10 + i), (20, 30)]
+    assert s["sparse_depth"][0, 10, 10 + i].item() == pytest.approx((1500 + i) / 1000, abs=1 / 512)
+    torch.testing.assert_close(s["T_ref_tgt"], s["T_ref_tgt_gt"], atol=1e-5, rtol=0)

@@ -429,3 +429,13 @@ def test_hydra_config(cfg_factory, tartan: Path, prepared: Path) -> None:  # noq
     assert isinstance(dm, TartanAirDataModule) and dm.max_translation == 0.8
     dm.setup("test")
     assert len(dm.datasets["test"]) > 0
+
+
+def test_auto_prepare(tartan: Path, tmp_path: Path) -> None:
+    dm = make_dm(tartan, tmp_path / "auto", auto_prepare=True, prepare={"n_points": 40})
+    dm.prepare_data()
+    for tid in find_trajectories(tartan):
+        assert (tmp_path / "auto" / tid / "prepare.json").is_file()
+    dm.setup("fit")
+    s = dm.datasets["train"][0]
+    assert 0 < int(s["sparse_valid"].sum()) <= 40
