@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -260,7 +261,12 @@ class SyntheticDataModule(VoidDataModule):
         return self.cache_root / self.key
 
     def prepare_data(self) -> None:
-        """Generate the VOID tree unless a complete one with the same options exists."""
+        """Generate the VOID tree unless a complete one with the same options exists.
+
+        The tree is written into a private temporary folder and renamed into place when
+        complete, so concurrent processes (two test runs, several jobs of a sweep) never read a
+        half-written tree; the loser of a race discards its copy.
+        """
         marker = self.tree_dir / ".vimd_complete.json"
         if marker.is_file():
             return
@@ -268,23 +274,27 @@ class SyntheticDataModule(VoidDataModule):
 
         if self.tree_dir.exists():
             log.warning("%s: incomplete synthetic tree, regenerating", self.tree_dir)
-            shutil.rmtree(self.tree_dir)
-        self.tree_dir.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(self.tree_dir, ignore_errors=True)
+        tmp = self.cache_root / f".{self.key}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
         log.info("generating the synthetic VOID tree in %s (%s)", self.tree_dir, self.generation)
-        written = Path(
-            write_void(self.tree_dir / "void_release", overwrite=True, **self.generation)
-        )
-        self.root = str(written)
-        marker.write_text(
-            json.dumps({"generation": self.generation, "root": str(written)}, default=str)
-        )
+        try:
+            write_void(tmp / "void_release", overwrite=True, **self.generation)
+            (tmp / ".vimd_complete.json").write_text(
+                json.dumps({"generation": self.generation}, default=str)
+            )
+            try:
+                os.rename(tmp, self.tree_dir)
+            except OSError:
+                if not marker.is_file():  # not a lost race: a real error
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
         super().prepare_data()
 
     def index_split(self, split: str) -> dict[str, list[Frame]]:
-        marker = self.tree_dir / ".vimd_complete.json"
-        if marker.is_file():
-            self.root = json.loads(marker.read_text())["root"]
-        elif not Path(self.root).exists():
+        if not (self.tree_dir / ".vimd_complete.json").is_file():
             raise DatasetError(
                 f"{self.tree_dir}: synthetic data not generated yet; call prepare_data() first"
             )
