@@ -11,8 +11,8 @@ the 288x384 working size with native 480x640 output, DPT-Hybrid at its own input
 ``torch.utils.flop_counter.FlopCounterMode`` (2 FLOP per multiply-add; convolutions, matmuls
 and their kin only - grid_sample, interpolation and elementwise ops are not counted).
 
-Streaming: a :class:`vimd.models.refiner.StreamingRefiner` over a sequence of frames, so each
-frame's feature map is computed once and reused as a reference (ms per frame, median).
+Streaming: a :class:`vimd.models.refiner.StreamingRefiner` (BatchNorm folded) over a sequence of
+frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
 
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
 and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.6 x 716 ms,
@@ -54,8 +54,8 @@ def inputs(batch: int = 1, refs: int = 2, seed: int = 0) -> dict[str, torch.Tens
     }
 
 
-def time_ms(fn: Callable[[], Any], runs: int, warmup: int) -> float:
-    """Median wall time of ``fn`` in milliseconds."""
+def time_ms(fn: Callable[[], Any], runs: int, warmup: int) -> tuple[float, float]:
+    """Median and minimum wall time of ``fn`` in milliseconds (the minimum shows the noise)."""
     with torch.inference_mode():
         for _ in range(warmup):
             fn()
@@ -64,7 +64,7 @@ def time_ms(fn: Callable[[], Any], runs: int, warmup: int) -> float:
             t0 = time.perf_counter()
             fn()
             times.append((time.perf_counter() - t0) * 1000.0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def gflop(fn: Callable[[], Any]) -> float:
@@ -81,8 +81,8 @@ def size(model: nn.Module) -> tuple[float, float]:
     return n / 1e6, nbytes / 2**20
 
 
-def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> float:
-    """Median ms per frame of a StreamingRefiner over ``frames`` frames (after ``warmup``)."""
+def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
+    """Median and minimum ms per frame of a StreamingRefiner over ``frames`` frames."""
     from vimd.models.refiner import StreamingRefiner
 
     x = inputs()
@@ -98,7 +98,7 @@ def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> float:
             stream.step(images[i % 4], x["ga_inv"], x["scaffold"], x["K"], pose)
             if i >= warmup:
                 times.append((time.perf_counter() - t0) * 1000.0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,19 +115,21 @@ def main(argv: list[str] | None = None) -> None:
     from vimd.models.sml import SMLModel
 
     x = inputs()
-    rows: list[tuple[str, float, float, float, float]] = []
+    rows: list[tuple[str, float, float, float, float, float]] = []
 
     def run(name: str, model: nn.Module, call: Callable[[], Any]) -> float:
         model.eval()
         params, mb = size(model)
         flops = gflop(call)
-        ms = time_ms(call, args.runs, args.warmup)
-        rows.append((name, params, mb, flops, ms))
-        print(f"  {name}: {ms:.1f} ms", flush=True)
+        ms, ms_min = time_ms(call, args.runs, args.warmup)
+        rows.append((name, params, mb, flops, ms, ms_min))
+        print(f"  {name}: {ms:.1f} ms (min {ms_min:.1f})", flush=True)
         return ms
 
     vimd = VIMDRefiner()
     ms_vimd = run("vimd (paper, 3 it, 2 refs)", vimd, lambda: vimd(**x))
+    vimd_fused = vimd.fused_for_inference()
+    run("vimd (paper, BN folded)", vimd_fused, lambda: vimd_fused(**x))
     vimd0 = VIMDRefiner(iterations=0)
     run("vimd 0 iterations", vimd0, lambda: vimd0(**x))
     if not args.quick:
@@ -146,18 +148,18 @@ def main(argv: list[str] | None = None) -> None:
         image = x["image"]
         run("dpt_hybrid (384x512 input)", dpt, lambda: dpt(image))
 
-    stream_ms = bench_streaming(vimd, frames=args.runs, warmup=args.warmup)
+    stream_ms, stream_min = bench_streaming(vimd, frames=args.runs, warmup=args.warmup)
 
     print()
     print(
         f"CPU: {args.threads} threads, batch 1, 480x640 native, 288x384 working, "
         f"median of {args.runs}"
     )
-    print("| model | params (M) | fp32 MB | GFLOP | ms |")
-    print("|---|---:|---:|---:|---:|")
-    for name, params, mb, flops, ms in rows:
-        print(f"| {name} | {params:.2f} | {mb:.1f} | {flops:.1f} | {ms:.1f} |")
-    print(f"| vimd streaming (features cached) | | | | {stream_ms:.1f} ms/frame |")
+    print("| model | params (M) | fp32 MB | GFLOP | median ms | min ms |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, params, mb, flops, ms, ms_min in rows:
+        print(f"| {name} | {params:.2f} | {mb:.1f} | {flops:.1f} | {ms:.1f} | {ms_min:.1f} |")
+    print(f"| vimd streaming, per frame | | | | {stream_ms:.1f} | {stream_min:.1f} |")
     print()
     print(f"ratio vimd / sml: {ms_vimd / ms_sml:.2f}")
     print(

@@ -119,6 +119,27 @@ def test_channels_last_does_not_change_outputs() -> None:
         )
 
 
+def test_batchnorm_folding_keeps_outputs() -> None:
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=2)
+    perturb_heads(model)
+    with torch.no_grad():  # non-trivial BN statistics, as after training
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+    model.eval()
+    fused = model.fused_for_inference()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) > 10  # copy only
+    x = make_inputs()
+    with torch.no_grad():
+        a, b = model(**x), fused(**x)
+    torch.testing.assert_close(b.final_inv_depth, a.final_inv_depth, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(b.final_log_var, a.final_log_var, atol=1e-4, rtol=1e-4)
+
+
 def test_gradients_reach_every_parameter() -> None:
     torch.manual_seed(0)
     model = VIMDRefiner(working_hw=WORK, iterations=2)

@@ -16,6 +16,7 @@ exactly (ds = 1): training starts from the baseline it must beat.
 
 from __future__ import annotations
 
+import copy
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Literal
@@ -42,6 +43,36 @@ def resize(x: torch.Tensor, size: tuple[int, int], mode: ResizeMode = "bicubic")
         return F.interpolate(x, size=size, mode="area")
     shrink = size[0] < x.shape[-2] or size[1] < x.shape[-1]
     return F.interpolate(x, size=size, mode=mode, align_corners=False, antialias=shrink)
+
+
+def fold_batchnorm(module: nn.Module) -> None:
+    """Fold eval-mode ``BatchNorm2d`` layers into the ``Conv2d`` feeding them, in place.
+
+    Handles the two patterns of our encoders: ``Sequential(conv, bn, ...)`` and the attribute
+    pairs ``conv1/bn1``, ``conv2/bn2`` (timm BasicBlock) and ``conv1/norm1``, ``conv2/norm2``
+    (our ResidualBlock); the folded BatchNorm becomes ``Identity``.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for child in module.children():
+        fold_batchnorm(child)
+    if isinstance(module, nn.Sequential):
+        names = list(module._modules)
+        for a, b in zip(names, names[1:], strict=False):
+            conv, bn = module._modules[a], module._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                module._modules[a] = fuse_conv_bn_eval(conv.eval(), bn.eval())
+                module._modules[b] = nn.Identity()
+    for conv_name, bn_name in (
+        ("conv1", "bn1"),
+        ("conv2", "bn2"),
+        ("conv1", "norm1"),
+        ("conv2", "norm2"),
+    ):
+        conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            setattr(module, conv_name, fuse_conv_bn_eval(conv.eval(), bn.eval()))
+            setattr(module, bn_name, nn.Identity())
 
 
 class VIMDRefiner(nn.Module):
@@ -337,6 +368,18 @@ class VIMDRefiner(nn.Module):
             inv_depth=native, inv_depth_lowres=lowres, log_var=native_lv, log_var_lowres=log_vars
         )
 
+    def fused_for_inference(self) -> VIMDRefiner:
+        """An eval-mode copy with every BatchNorm folded into the convolution before it.
+
+        Same outputs up to float rounding, fewer memory passes per frame (inference only: the
+        copy cannot be trained). Used by the benchmark and :class:`StreamingRefiner`.
+        """
+        model = copy.deepcopy(self).eval()
+        fold_batchnorm(model)
+        if model.channels_last:
+            model.to(memory_format=torch.channels_last)
+        return model
+
     @staticmethod
     def feature_intrinsics(
         K: torch.Tensor,
@@ -367,6 +410,8 @@ class StreamingRefiner:
         cache_size: past frames kept.
         num_refs: references per frame (``None``: ``refiner.num_refs``).
         min_baseline: preferred minimum camera distance (m) between target and reference.
+        fuse: run a BatchNorm-folded copy (:meth:`VIMDRefiner.fused_for_inference`; later
+            weight changes of ``refiner`` are then not seen) instead of ``refiner`` itself.
     """
 
     def __init__(
@@ -375,10 +420,11 @@ class StreamingRefiner:
         cache_size: int = 8,
         num_refs: int | None = None,
         min_baseline: float = 0.0,
+        fuse: bool = True,
     ) -> None:
         if refiner.fnet is None:
             raise ValueError("StreamingRefiner needs a refiner with iterations > 0")
-        self.refiner = refiner.eval()
+        self.refiner = refiner.fused_for_inference() if fuse else refiner.eval()
         self.cache_size = max(int(cache_size), 1)
         self.num_refs = refiner.num_refs if num_refs is None else num_refs
         self.min_baseline = min_baseline
