@@ -5,6 +5,7 @@ DPT-Hybrid (123 M parameters) is built once per module; its forwards run at 224x
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -12,6 +13,8 @@ import numpy as np
 import pytest
 import timm
 import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig
 from safetensors.torch import save_file
 
 from vimd.models.backbones import (
@@ -305,3 +308,27 @@ def test_resize_bicubic_matches_opencv_inter_cubic(hw: tuple[int, int]) -> None:
     got = resize_bicubic(torch.from_numpy(a)[None, None], hw)[0, 0].numpy()
     # OpenCV uses fixed-point coefficients when downscaling: agreement to 1e-4 of the range.
     np.testing.assert_allclose(got, expected, atol=1e-4, rtol=0)
+
+
+def test_backbone_configs_compose_and_instantiate(cfg_factory: Callable[..., DictConfig]) -> None:
+    """Every ``model/backbone`` option composes into the train config and builds its class."""
+    cfg = cfg_factory("train", ["model/backbone=dpt_hybrid"])
+    bb = cfg.model.backbone
+    assert bb._target_ == "vimd.models.backbones.DPTHybridBackbone"
+    assert bb.weights_path.endswith("weights/dpt_hybrid-midas-501f0c75.pt")
+    assert bb.resize_method == "minimal" and bb.input_hw is None and not bb.train_backbone
+    assert isinstance(instantiate(cfg_factory("train").model.backbone), PrecomputedBackbone)
+    cfg = cfg_factory(
+        "train",
+        [
+            "model=sml",
+            "model/backbone=timm_dpt",
+            "model.backbone.encoder=resnet18",
+            "model.backbone.features=16",
+            "model.backbone.input_hw=[64,96]",
+            "model.backbone.train_backbone=true",
+        ],
+    )
+    timm_bb = instantiate(cfg.model.backbone)
+    assert isinstance(timm_bb, TimmDPTBackbone) and timm_bb.trainable
+    assert timm_bb.preprocess.input_hw == (64, 96) and timm_bb.reductions == [4, 8, 16, 32]
