@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -122,3 +123,45 @@ def test_depth_metrics_merge_equals_single_process() -> None:
     per_image = compute_depth_metrics(pred, gt)
     assert a["rmse"].item() == pytest.approx(per_image["rmse"].mean().item(), rel=1e-12)
     assert b["n_images"].item() == 6
+
+
+def _ddp_worker(rank: int, world: int, init_file: str, out_file: str) -> None:
+    """One rank: update with its half of the images, compute (torchmetrics syncs the states)."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        gt, pred = _ddp_data()
+        metric = DepthMetrics()
+        metric.update(pred[rank::world], gt[rank::world])
+        out = metric.compute()
+        if rank == 0:
+            torch.save({k: v.cpu() for k, v in out.items()}, out_file)
+    finally:
+        dist.destroy_process_group()
+
+
+def _ddp_data() -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    gt = 0.3 + 4.5 * torch.rand(5, 1, 6, 7, generator=g, dtype=torch.float64)
+    gt[3] = 0.0  # one image without valid GT, on rank 1
+    pred = gt * (1 + 0.3 * torch.rand(gt.shape, generator=g, dtype=torch.float64)) + 0.05
+    return gt, pred
+
+
+@pytest.mark.slow
+def test_depth_metrics_real_ddp_two_processes(tmp_path: Path) -> None:
+    """Two gloo processes with uneven shards (3 and 2 images, one empty) give the single-process
+    means: the sum states are reduced across ranks."""
+    import torch.multiprocessing as mp
+
+    out_file = tmp_path / "ddp.pt"
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=True)
+    ddp = torch.load(out_file, weights_only=True)
+    gt, pred = _ddp_data()
+    single = DepthMetrics()
+    single.update(pred, gt)
+    ref = single.compute()
+    assert ddp["n_images"].item() == 4 and ddp["n_empty"].item() == 1
+    for key in METRIC_KEYS:
+        assert ddp[key].item() == pytest.approx(ref[key].item(), rel=1e-12)
