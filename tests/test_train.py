@@ -49,10 +49,16 @@ def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> Non
 
 def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) -> None:
     tmp = tmp_path_factory.mktemp("fdr")
-    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr"], tmp)
+    # debug=fdr would pick logger=none; the command line's logger=wandb wins (offline).
+    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr", "logger=wandb"], tmp)
     assert cfg.trainer.fast_dev_run is True
     train(cfg)
-    assert set(read_metrics(Path(cfg.paths.output_dir))) == {"ga", "vimd"}
+    run = Path(cfg.paths.output_dir)
+    assert set(read_metrics(run)) == {"ga", "vimd"}
+    # The offline W&B run holds the scalars and the validation panels.
+    (wandb_run,) = list((run / "wandb").glob("offline-run-*"))
+    panels = list((wandb_run / "files" / "media" / "images").rglob("*.png"))
+    assert panels and all(cv2.imread(str(p)) is not None for p in panels)
 
     tmp2 = tmp_path_factory.mktemp("ga")
     cfg = compose("train", [*tiny(tmp_path_factory), "model=ga"], tmp2)

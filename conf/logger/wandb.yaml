@@ -4,7 +4,8 @@ wandb:
   _target_: lightning.pytorch.loggers.wandb.WandbLogger
   project: ${oc.env:WANDB_PROJECT,vimd}
   entity: ${oc.env:WANDB_ENTITY,null}
-  name: ${task_name}/${hydra:job.override_dirname}
+  # e.g. "train[ablation=no_gru,seed=1]" in a sweep, "train[]" for a plain run
+  name: ${task_name}[${hydra:job.override_dirname}]
   group: ${task_name}
   tags: ${tags}
   save_dir: ${paths.output_dir}

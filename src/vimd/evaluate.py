@@ -40,6 +40,8 @@ from vimd.uncertainty import (
 log = logging.getLogger(__name__)
 
 METRIC_KEYS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
+# Units of vimd.metrics: depth errors in mm, inverse-depth errors in 1/km (the paper's).
+METRIC_UNITS = {"mae": "mm", "rmse": "mm", "imae": "1/km", "irmse": "1/km"}
 Results = dict[str, dict[str, dict[str, Any]]]
 
 
@@ -101,6 +103,7 @@ def print_results(results: Results, title: str = "test metrics") -> None:
         console.print(f"[bold]{title}[/bold] | sparse point reduction {red} %")
         table = Table()
         table.add_column("metric")
+        table.add_column("unit")
         for m in methods:
             table.add_column(m, justify="right")
         others = [m for m in methods if m != "ga"]
@@ -113,8 +116,9 @@ def print_results(results: Results, title: str = "test metrics") -> None:
             if "ga" in methods and others:
                 ga, mo = results["ga"][red].get(k), results[others[0]][red].get(k)
                 cells.append(f"{100.0 * (mo - ga) / ga:+.1f} %" if ga and mo is not None else "-")
-            table.add_row(k, *cells)
-        table.add_row("n_images", *[str(results[m][red].get("n_images", "-")) for m in methods])
+            table.add_row(k, METRIC_UNITS.get(k, ""), *cells)
+        n_images = [str(results[m][red].get("n_images", "-")) for m in methods]
+        table.add_row("n_images", "", *n_images)
         console.print(table)
 
 
