@@ -44,6 +44,7 @@ net:
   upsample_intermediate: false
   channels_last: true
   input_resize: bicubic   # bicubic | bilinear | area
+  head_dim: 16            # 32 = research code
 
 loss:
   _target_: vimd.models.losses.DepthLoss

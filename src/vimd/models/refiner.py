@@ -104,6 +104,9 @@ class VIMDRefiner(nn.Module):
             lists hold all; the final prediction is identical either way.
         channels_last: run the convolutions in NHWC (faster oneDNN convs on CPU).
         input_resize: interpolation of images and depth planes to the working size.
+        head_dim: channels of the output heads at stride 2 and at the working resolution (the
+            research code used 32; 16 halves the heads' cost - 2 instead of 4 GFLOP each at
+            288x384 - where they run at full working resolution).
     """
 
     method_name = "vimd"
@@ -132,6 +135,7 @@ class VIMDRefiner(nn.Module):
         upsample_intermediate: bool = False,
         channels_last: bool = True,
         input_resize: ResizeMode = "bicubic",
+        head_dim: int = 16,
     ) -> None:
         super().__init__()
         if iterations < 0:
@@ -159,13 +163,15 @@ class VIMDRefiner(nn.Module):
         self.input_resize = input_resize
 
         self.context = ContextEncoder(2, hidden_dim, context_dim, norm=context_norm)
-        self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1)
+        self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1, head_dim)
         self.fnet: FeatureEncoder | None = None
         self.update: UpdateBlock | None = None
         if iterations > 0:
             self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
             cost_dim = 1 if cost == "cosine" else feature_dim
-            self.update = UpdateBlock(cost_dim, hidden_dim, context_dim, proj_dim, uncertainty)
+            self.update = UpdateBlock(
+                cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim
+            )
         # Zero-initialised output layers: ds_init = ReLU(1 + 0) = 1 and ds = 1 + 0.5 tanh(0) = 1,
         # so the untrained refiner reproduces Z_GA and training starts from the GA baseline.
         heads = [self.init_head] + ([self.update.head] if self.update is not None else [])
