@@ -142,9 +142,10 @@ def test_constant_map_and_too_few_points_documented_constant() -> None:
     valid = torch.zeros(1, 1, H, W, dtype=torch.bool)
     valid[0, 0, [0, 0, -1, -1], [0, -1, 0, -1]] = True
     sparse = torch.where(valid, torch.full_like(aligned, 2.0), 0.0)
-    scaffold01, raw = scale_scaffold(aligned, sparse, valid)
-    assert torch.allclose(raw, torch.ones_like(raw), atol=1e-12)
-    assert torch.all(scaffold01 == CONSTANT_SCAFFOLD)
+    for dtype in (torch.float64, torch.float32):
+        scaffold01, raw = scale_scaffold(aligned.to(dtype), sparse.to(dtype), valid)
+        assert torch.allclose(raw, torch.ones_like(raw), atol=1e-12)
+        assert torch.all(scaffold01 == CONSTANT_SCAFFOLD) and scaffold01.dtype == dtype
 
 
 def test_bad_inputs_raise() -> None:

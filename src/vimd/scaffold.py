@@ -99,10 +99,13 @@ def scaffold_knots(
         ``points (N, 2)`` float64 ``(u, v)`` = (column, row), in row-major order (the order of
         ``np.nonzero``; Delaunay ties depend on it), and the integer ``rows (N,)``, ``cols (N,)``.
     """
-    depth = np.asarray(sparse_depth, dtype=np.float64)
-    mask = np.asarray(valid, dtype=bool) & np.isfinite(depth) & (depth > min_depth)
-    mask &= depth < max_depth
-    rows, cols = np.nonzero(mask)
+    depth = np.asarray(sparse_depth)
+    # Compare in float64 whatever the map's dtype (the rule global_align applies); NaN and inf
+    # fail one of the two strict tests.
+    mask = np.greater(depth, np.float64(min_depth))
+    mask &= np.less(depth, np.float64(max_depth))
+    mask &= np.asarray(valid, dtype=bool)
+    rows, cols = np.divmod(np.flatnonzero(mask), depth.shape[1])
     points = np.stack([cols, rows], axis=1).astype(np.float64)
     return points, rows, cols
 
@@ -304,22 +307,29 @@ def _fix_hull_edges(
     out[row[inside], col[inside]] = val[inside]
 
 
-def normalise_scaffold(raw: np.ndarray) -> np.ndarray:
-    """Min-max normalise a raw scale map to ``[0, 1]``.
+def normalise_scaffold(raw: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Min-max normalise one raw scale map to ``[0, 1]``.
 
-    A (nearly) constant map (range ``<= CONSTANT_TOL * max(1, |max|)``) becomes
-    :data:`CONSTANT_SCAFFOLD` everywhere.
+    A (nearly) constant map, range ``<= tol * max(1, |max|)`` with ``tol`` the larger of
+    :data:`CONSTANT_TOL` and 8 ulps of the dtype, becomes :data:`CONSTANT_SCAFFOLD` everywhere.
 
     Args:
-        raw: ``(H, W)`` map.
+        raw: ``(H, W)`` floating-point map.
+        out: optional ``(H, W)`` tensor to write into.
 
     Returns:
-        ``(H, W)`` float64 map in ``[0, 1]``.
+        ``(H, W)`` map in ``[0, 1]`` (``out`` when given); the minimum maps to exactly 0 and the
+        maximum to exactly 1.
     """
-    lo, hi = float(raw.min()), float(raw.max())
-    if hi - lo <= CONSTANT_TOL * max(1.0, abs(hi)):
-        return np.full_like(raw, CONSTANT_SCAFFOLD, dtype=np.float64)
-    return (raw - lo) / (hi - lo)
+    if out is None:
+        out = torch.empty_like(raw)
+    lo, hi = torch.aminmax(raw)
+    tol = max(CONSTANT_TOL, 8.0 * torch.finfo(raw.dtype).eps) * max(1.0, abs(float(hi)))
+    if float(hi - lo) <= tol:
+        return out.fill_(CONSTANT_SCAFFOLD)
+    # A division (not a multiplication by the reciprocal) keeps the result inside [0, 1].
+    torch.sub(raw, lo, out=out)
+    return out.div_(hi - lo)
 
 
 def scale_scaffold(
@@ -374,8 +384,8 @@ def _scale_scaffold(
     inv_np = aligned_inv.detach().cpu().numpy()
     depth_np = sparse_depth.detach().cpu().numpy()
     valid_np = valid.detach().cpu().numpy().astype(bool, copy=False)
-    raw = np.empty((bsz, 1, h, w), dtype=np.float64)
-    norm = np.empty_like(raw)
+    raw = torch.empty((bsz, 1, h, w), dtype=aligned_inv.dtype)
+    norm = torch.empty_like(raw)
     for i in range(bsz):
         points, rows, cols = scaffold_knots(depth_np[i, 0], valid_np[i, 0], min_depth, max_depth)
         ga = inv_np[i, 0, rows, cols].astype(np.float64)
@@ -385,10 +395,7 @@ def _scale_scaffold(
                 f"(min {ga.min():.3g}); pass the clamped output of global_align"
             )
         knots = (1.0 / depth_np[i, 0, rows, cols].astype(np.float64)) / ga
-        raw[i, 0] = interpolate_linear(points, knots, h, w, fill_value)
-        norm[i, 0] = normalise_scaffold(raw[i, 0])
-    device, dtype = aligned_inv.device, aligned_inv.dtype
-    return (
-        torch.from_numpy(norm).to(device=device, dtype=dtype),
-        torch.from_numpy(raw).to(device=device, dtype=dtype),
-    )
+        raw[i, 0].copy_(torch.from_numpy(interpolate_linear(points, knots, h, w, fill_value)))
+        normalise_scaffold(raw[i, 0], out=norm[i, 0])
+    device = aligned_inv.device
+    return norm.to(device), raw.to(device)
