@@ -3,7 +3,7 @@
 The refiner starts as an exact copy of GA (zero-initialised output layers), so any gain over GA
 on the held-out test room (a room never seen in training) is learned. Setting: 48x64 frames,
 3 training rooms x 16 frames, the ``fullres_gru_l1`` ablation with 1 GRU iteration, 40 AdamW
-steps of batch 4 at lr 2e-3, seed 0. Measured: GA iMAE 89.21 1/km, vimd 70.99 1/km (20.4 %
+steps of batch 4 at lr 2e-3, seed 0. Measured: GA iMAE 89.21 1/km, vimd 71.16 1/km (20.2 %
 lower); the test asks for ``MIN_GAIN`` = 10 %. About 130 s of CPU time (2 threads).
 """
 
