@@ -36,7 +36,7 @@ def test_ddp_two_cpu_processes_match_one(tmp_path_factory: pytest.TempPathFactor
     assert "distributed_backend=gloo" in log and "Starting with 2 processes" in log
     assert set(ddp) == set(single) == {"ga"}
     n = single["ga"]["0"]["n_images"]
-    # 8 test frames split evenly over 2 ranks: no sample is duplicated by the sampler.
+    # 12 test frames split evenly over 2 ranks: no sample is duplicated by the sampler.
     assert n % 2 == 0 and ddp["ga"]["0"]["n_images"] == n
     for k, v in single["ga"]["0"].items():
         assert ddp["ga"]["0"][k] == pytest.approx(v, rel=1e-5), k

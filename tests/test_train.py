@@ -45,20 +45,18 @@ def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> Non
     assert any("val_panels_0" in p.name for p in images)
     shapes = {cv2.imread(str(p)).shape for p in images}
     assert len(shapes) == 1 and next(iter(shapes))[1] > 4 * 64
+    # The offline W&B run (logger=wandb) holds the same panels as media files.
+    (wandb_run,) = list((run / "wandb").glob("offline-run-*"))
+    panels = list((wandb_run / "files" / "media" / "images").rglob("*.png"))
+    assert panels and all(cv2.imread(str(p)) is not None for p in panels)
 
 
 def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) -> None:
     tmp = tmp_path_factory.mktemp("fdr")
-    # debug=fdr would pick logger=none; the command line's logger=wandb wins (offline).
-    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr", "logger=wandb"], tmp)
+    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr"], tmp)
     assert cfg.trainer.fast_dev_run is True
     train(cfg)
-    run = Path(cfg.paths.output_dir)
-    assert set(read_metrics(run)) == {"ga", "vimd"}
-    # The offline W&B run holds the scalars and the validation panels.
-    (wandb_run,) = list((run / "wandb").glob("offline-run-*"))
-    panels = list((wandb_run / "files" / "media" / "images").rglob("*.png"))
-    assert panels and all(cv2.imread(str(p)) is not None for p in panels)
+    assert set(read_metrics(Path(cfg.paths.output_dir))) == {"ga", "vimd"}
 
     tmp2 = tmp_path_factory.mktemp("ga")
     cfg = compose("train", [*tiny(tmp_path_factory), "model=ga"], tmp2)
@@ -93,6 +91,15 @@ class CrashAtEpoch(pl.Callback):
             raise RuntimeError("simulated kill")
 
 
+class CountTrainBatches(pl.Callback):
+    """Counts the training batches a run executes (class-level, read by the test)."""
+
+    count = 0
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:  # type: ignore[no-untyped-def]
+        CountTrainBatches.count += 1
+
+
 @pytest.mark.slow
 def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> None:
     overrides = [
@@ -118,7 +125,11 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPat
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 0
 
     resumed = compose("train", [*overrides, "ckpt_path=last"], tmp)
+    with open_dict(resumed):
+        resumed.callbacks.count = {"_target_": "test_train.CountTrainBatches"}
+    CountTrainBatches.count = 0
     train(resumed)
+    assert CountTrainBatches.count == 2  # only epoch 1 ran: it resumed, not restarted
     got = read_metrics(run)
     final = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     ref_final = torch.load(
@@ -153,8 +164,9 @@ def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) 
     env = dict(os.environ, WANDB_MODE="offline", HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="2")
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stderr[-4000:]
-    runs = sorted(p.parent for p in sweep.glob("*/metrics.json"))
-    assert len(runs) == n_ablations
+    # One run dir per job (job dirs are named after the overrides, which may nest folders).
+    runs = sorted(p.parent for p in sweep.rglob("metrics.json"))
+    assert len(runs) == n_ablations == len(set(runs))
     names = {json.dumps(sorted(read_metrics(r))) for r in runs}
     assert names == {json.dumps(["ga", "vimd"])}
     from vimd.report import write_report

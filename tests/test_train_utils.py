@@ -11,12 +11,12 @@ import pytest
 from conftest import compose_config
 from omegaconf import DictConfig
 
-# 48x64 synthetic world, 2 train + 1 test sequences of 8 frames; the refiner works at the same
-# size, so a step costs well under a second on 2 cores.
+# 48x64 synthetic world: 2 train sequences (one is held out for validation) + 1 test sequence
+# of 12 frames; the refiner works at the same size, so a step costs well under a second.
 TINY_DATA = [
     "data.generation.height=48",
     "data.generation.width=64",
-    "data.generation.n_frames=8",
+    "data.generation.n_frames=12",
     "data.generation.n_train_sequences=2",
     "data.generation.n_test_sequences=1",
     "data.generation.progress=false",
@@ -59,7 +59,11 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
         from vimd.train import train
 
         run_root = tmp_path_factory.mktemp("trained")
-        overrides = [*tiny(tmp_path_factory), "callbacks.image_logger.every_n_steps=1"]
+        overrides = [
+            *tiny(tmp_path_factory),
+            "callbacks.image_logger.every_n_steps=1",
+            "logger=wandb",  # offline (WANDB_MODE unset or offline in tests)
+        ]
         cfg = compose_config("train", overrides, run_root)
         train(cfg)
         _SESSION["run"] = Path(cfg.paths.output_dir)

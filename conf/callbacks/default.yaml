@@ -10,7 +10,9 @@ model_checkpoint:
   mode: min
   save_top_k: 1
   save_last: true
-  save_on_train_epoch_end: false
+  # Saved at the end of the training epoch (after its validation): a resumed run then starts
+  # the next epoch instead of re-entering the finished one (exact resume).
+  save_on_train_epoch_end: true
   verbose: false
 # Global RNG states in every checkpoint: `ckpt_path=last` continues the same shuffle/augmentation.
 rng_state:
