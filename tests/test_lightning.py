@@ -231,6 +231,10 @@ def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
         max_steps=1,
     )
     trainer.fit(module, loader)  # nothing to train: must not crash
+    trainer.validate(module, loader, verbose=False)
+    assert (
+        "val/ga/imae" in trainer.callback_metrics and "val/model/imae" in trainer.callback_metrics
+    )
     trainer.test(module, loader, verbose=False)
     res = module.test_results()
     assert set(res) == {"ga"} | {module.method_name}
