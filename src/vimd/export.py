@@ -191,10 +191,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--refs", type=int, default=2, help="number of reference images")
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
     args = p.parse_args(argv)
     try:
-        module = load_model(args.checkpoint, args.config)
+        module = load_model(args.checkpoint, args.config, args.overrides)
         net = module.net.eval()
         path = export_onnx(
             net, args.out, args.iters, args.height, args.width, args.batch, args.refs, args.opset
