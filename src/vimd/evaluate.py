@@ -21,7 +21,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -344,12 +344,3 @@ def evaluate(cfg: DictConfig) -> Results:
 
         finish_wandb(loggers)
     return results
-
-
-def metric_columns(results: Results) -> Sequence[str]:
-    """The metric keys present in every entry (for notebooks)."""
-    keys = None
-    for per_red in results.values():
-        for vals in per_red.values():
-            keys = set(vals) if keys is None else keys & set(vals)
-    return [k for k in METRIC_KEYS if keys and k in keys]
