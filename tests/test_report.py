@@ -90,9 +90,13 @@ def sweep(tmp_path: Path) -> Path:
     return root
 
 
-def test_find_runs_reads_overrides_and_choices(sweep: Path) -> None:
+def test_find_runs_reads_overrides_and_choices(sweep: Path, tmp_path: Path) -> None:
     runs = find_runs(sweep)
     assert len(runs) == 7
+    hidden = tmp_path / ".hidden_parent"
+    sweep.rename(hidden)  # a sweep below a dot-folder is still found
+    assert len(find_runs(hidden)) == 7
+    hidden.rename(sweep)
     assert sorted({r.ablation for r in runs}) == ["full", "lowres_l1", "no_gru"]
     assert {r.seed for r in runs if r.ablation == "no_gru"} == {"1", "2"}
 

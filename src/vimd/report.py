@@ -125,7 +125,10 @@ def find_runs(sweep_dir: str | Path) -> list[Run]:
         raise FileNotFoundError(f"sweep dir {root} does not exist or is not a directory")
     runs = []
     for mpath in sorted(root.rglob("metrics.json")):
-        if any(part.startswith(".") or part in ("wandb", "report") for part in mpath.parts):
+        # Skip W&B/Hydra internals and earlier reports (relative to the sweep dir, so a sweep
+        # inside a hidden folder such as ~/.cache still works).
+        rel_parts = mpath.relative_to(root).parts[:-1]
+        if any(part.startswith(".") or part in ("wandb", "report") for part in rel_parts):
             continue
         run_dir = mpath.parent
         hydra_dir = run_dir / ".hydra"
