@@ -1,4 +1,7 @@
-"""Evaluate a checkpoint (or `model=ga`) on a test split: `python eval.py ckpt_path=... data=void`."""
+"""Evaluate a checkpoint (or `model=ga`) on a test split.
+
+`python eval.py ckpt_path=... data=void`
+"""
 
 import hydra
 from omegaconf import DictConfig

@@ -75,7 +75,9 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return (rays * depth.reshape(b, 1, h * w)).reshape(b, 3, h, w)
 
 
-def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+def project(
+    points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Project camera-frame points to pixels.
 
     Args:
@@ -137,7 +139,9 @@ def warp(
     gx = 2.0 * u / max(w - 1, 1) - 1.0
     gy = 2.0 * v / max(h - 1, 1) - 1.0
     grid = torch.stack([gx, gy], dim=-1).to(features_ref.dtype)
-    warped = F.grid_sample(features_ref, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(
+        features_ref, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+    )
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     valid = (inside & (z[:, 0] > min_depth)).unsqueeze(1).to(features_ref.dtype)
     return warped, valid
@@ -160,7 +164,7 @@ def pose_from_quat(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray
 
 
 def pose_to_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split pose(s) ``(..., 4, 4)`` into translation ``(..., 3)`` and quaternion xyzw ``(..., 4)``."""
+    """Split pose(s) ``(..., 4, 4)`` into translation ``(..., 3)`` and xyzw quaternion ``(..., 4)``."""
     T = np.asarray(T, dtype=np.float64)
     batch = T.shape[:-2]
     quat = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(*batch, 4)
@@ -199,7 +203,8 @@ def invert_pose(T: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
 def relative_pose(
     T_world_ref: np.ndarray | torch.Tensor, T_world_tgt: np.ndarray | torch.Tensor
 ) -> np.ndarray | torch.Tensor:
-    """``T_ref_tgt = inv(T_world_ref) @ T_world_tgt``: maps target-camera points into the reference."""
+    """``T_ref_tgt = inv(T_world_ref) @ T_world_tgt``: maps target-camera points into the
+    reference camera."""
     return invert_pose(T_world_ref) @ T_world_tgt
 
 
