@@ -164,7 +164,8 @@ def pose_from_quat(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray
 
 
 def pose_to_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split pose(s) ``(..., 4, 4)`` into translation ``(..., 3)`` and xyzw quaternion ``(..., 4)``."""
+    """Split pose(s) ``(..., 4, 4)`` into translation ``(..., 3)`` and quaternion ``(..., 4)``
+    (scalar-last, xyzw)."""
     T = np.asarray(T, dtype=np.float64)
     batch = T.shape[:-2]
     quat = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(*batch, 4)
