@@ -48,8 +48,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import cv2
 import numpy as np
 import torch
+from numba import njit
 from scipy.spatial import Delaunay, QhullError
 
 # Tolerance (pixels) for a pixel centre lying on a triangle edge; see the module docstring.
@@ -60,6 +62,15 @@ CONSTANT_SCAFFOLD = 0.5
 CONSTANT_TOL = 1e-9
 # Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
 FILL_VALUE = 1.0
+# Largest knot coordinate span (pixels) for the OpenCV path: incircle determinants of integer
+# coordinate differences below 2^12 are exact in float64 (below 2^52).
+_MAX_EXACT_SPAN = 4096
+# Distance (pixels) from the knots' bounding box to cv2.Subdiv2D's three virtual outer vertices'
+# box: far enough that they rarely spoil a hull triangle (the check then falls back to Qhull).
+_SUBDIV_MARGIN = 1 << 20
+# Relative margin of the strict incircle test: near-ties (|det| below it, relative to the
+# determinant's magnitude bound) go to Qhull, whose floating-point merging might break them.
+_INCIRCLE_MARGIN = 1e-10
 
 
 @contextmanager
@@ -134,177 +145,259 @@ def interpolate_linear(
         ``(height, width)`` float64 map.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    values = np.asarray(values, dtype=np.float64)
+    values = np.ascontiguousarray(values, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2 or values.shape != (points.shape[0],):
         raise ValueError(
             f"interpolate_linear needs points (N, 2) and values (N,), got {points.shape} "
             f"and {values.shape}"
         )
     if not (np.all(np.isfinite(points)) and np.all(np.isfinite(values))):
-        raise ValueError("interpolate_linear got non-finite knot positions or values")
+        raise ValueError("interpolate_linear needs finite knot positions and values")
     if not np.array_equal(points, np.round(points)):
         # The exact on-edge test relies on knots at pixel centres (see the module docstring).
         raise ValueError("interpolate_linear needs integer pixel positions (u, v) as knots")
-    out_fill = np.full((height, width), fill_value, dtype=np.float64)
-    if points.shape[0] < 3:
-        return out_fill
-    try:
-        # Default options: the triangulation LinearNDInterpolator (griddata) builds.
-        tri = Delaunay(points)
-    except QhullError:  # all knots collinear (or coincident): no triangle exists
-        return out_fill
-    return _rasterise(points, values, tri, height, width, fill_value)
-
-
-def _rasterise(
-    points: np.ndarray,
-    values: np.ndarray,
-    tri: Delaunay,
-    height: int,
-    width: int,
-    fill_value: float,
-) -> np.ndarray:
-    """Scan-line rasterisation of the triangles' planes; see the module docstring.
-
-    Args:
-        points: ``(N, 2)`` integer-valued ``(u, v)``; values ``(N,)``; tri: their triangulation.
-
-    Returns:
-        ``(height, width)`` float64 map.
-    """
-    simplices = tri.simplices
-    px = points[simplices, 0]  # (T, 3)
-    py = points[simplices, 1]
-    pv = values[simplices]
-    # Plane v = a + b x + c y through the three vertices (Cramer's rule on the edge vectors).
-    dx1, dy1, dv1 = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pv[:, 1] - pv[:, 0]
-    dx2, dy2, dv2 = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pv[:, 2] - pv[:, 0]
-    det = dx1 * dy2 - dy1 * dx2
-    # Zero-area triangles (collinear knots) own no pixel; their edges are fixed up below.
-    flat = det == 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        b = (dv1 * dy2 - dv2 * dy1) / det
-        c = (dx1 * dv2 - dx2 * dv1) / det
-    a = pv[:, 0] - b * px[:, 0] - c * py[:, 0]
-
-    # Sort each triangle's vertices by row: y0 <= y1 <= y2 (integers).
-    order = np.argsort(py, axis=1, kind="stable")
-    xs = np.take_along_axis(px, order, axis=1)
-    ys = np.take_along_axis(py, order, axis=1)
-    x0, x1, x2 = xs[:, 0], xs[:, 1], xs[:, 2]
-    y0, y1, y2 = ys[:, 0], ys[:, 1], ys[:, 2]
-    # A pixel belongs to the triangle containing the pixel centre nudged by (d, d^2), d -> 0+:
-    # rows y0 <= y < y1 (lower half, edges 0-2 and 0-1) and y1 <= y < y2 (upper half, edges
-    # 0-2 and 1-2), and in a row the columns xl <= x < xr. This partitions the hull exactly.
-    first = np.concatenate([y0, y1])
-    last = np.concatenate([y1, y2]) - 1.0
-    first = np.maximum(first, 0.0)
-    last = np.minimum(last, float(height - 1))
-    last[np.concatenate([flat, flat])] = -1.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s02 = np.where(y2 > y0, (x2 - x0) / (y2 - y0), 0.0)
-        s01 = np.where(y1 > y0, (x1 - x0) / (y1 - y0), 0.0)
-        s12 = np.where(y2 > y1, (x2 - x1) / (y2 - y1), 0.0)
-    # Each edge as x = p + q * y.
-    p02, p01, p12 = x0 - s02 * y0, x0 - s01 * y0, x1 - s12 * y1
-    counts = (last - first + 1.0).astype(np.int64)
-    nonempty = np.flatnonzero(counts > 0)
-    counts = counts[nonempty]
-    if counts.size == 0:
-        out = np.full((height, width), fill_value, dtype=np.float64)
-        _fix_hull_edges(out, points, values, tri, flat)
-        return out
-    # Per half: first row minus its offset among the spans, its two edges x = p + q y, and its
-    # triangle's plane (offset by the fill value); they are expanded to one column per span.
-    tri_of_half = nonempty % simplices.shape[0]
-    offsets = np.cumsum(counts) - counts
-    params = np.stack(
-        [
-            first[nonempty] - offsets,
-            np.concatenate([p02, p02])[nonempty],
-            np.concatenate([s02, s02])[nonempty],
-            np.concatenate([p01, p12])[nonempty],
-            np.concatenate([s01, s12])[nonempty],
-            a[tri_of_half] - fill_value,
-            b[tri_of_half],
-            c[tri_of_half],
-        ]
-    )
-    # (8, S): one column per (half, row) span (a gather along axis 1 is faster than repeat).
-    span = np.take(params, np.repeat(np.arange(counts.size), counts), axis=1)
-    y = span[0] + np.arange(span.shape[1])
-    xa = span[1] + span[2] * y
-    xb = span[3] + span[4] * y
-    start = np.clip(np.ceil(np.minimum(xa, xb) - EDGE_EPS), 0.0, float(width))
-    stop = np.clip(np.ceil(np.maximum(xa, xb) - EDGE_EPS), 0.0, float(width))
-    slope = span[6]
-    alpha = span[5] + span[7] * y  # the plane minus the fill value along row y: alpha + slope x
-    v_start = alpha + slope * start
-    v_stop = alpha + slope * stop
-    # Second differences along the row of the span's linear piece on [start, stop): two
-    # cumulative sums rebuild it. Empty spans (start == stop, at vertices) cancel out. Entries
-    # at columns >= W only affect pixels past the row's end: they go to a spare bin.
-    size = height * width
-    start_i, stop_i = start.astype(np.int64), stop.astype(np.int64)
-    cols = np.stack([start_i, start_i + 1, stop_i, stop_i + 1])  # (4, S)
-    idx = y.astype(np.int64) * width + cols
-    idx[cols >= width] = size
-    wts = np.stack([v_start, slope - v_start, -v_stop, v_stop - slope])
-    # Left of a row's first span the sums are exactly the fill value; right of its last span
-    # they are the fill value up to rounding of the added and removed pieces: reset them.
-    row_stop = np.zeros(height)
-    np.maximum.at(row_stop, y.astype(np.int64), stop)
-    with _one_torch_thread():
-        diff = torch.bincount(
-            torch.from_numpy(idx.ravel()),
-            weights=torch.from_numpy(wts.ravel()),
-            minlength=size + 1,
-        )[:size].view(height, width)
-        diff[:, 0] += fill_value  # the constant fill value: +fill at column 0, -fill at column 1
-        diff[:, 1] -= fill_value
-        values_t = torch.cumsum(torch.cumsum(diff, dim=1), dim=1)
-        u = torch.arange(width, dtype=torch.float64)
-        values_t.masked_fill_(u[None, :] >= torch.from_numpy(row_stop)[:, None], fill_value)
-    out = values_t.numpy()
-    _fix_hull_edges(out, points, values, tri, flat)
+    out = np.full((height, width), fill_value, dtype=np.float64)
+    simplices, _ = _triangulate(points)
+    if simplices is not None:
+        _raster_kernel(
+            np.ascontiguousarray(points[:, 0]),
+            np.ascontiguousarray(points[:, 1]),
+            values,
+            np.ascontiguousarray(simplices, dtype=np.int64),
+            EDGE_EPS,
+            out,
+        )
     return out
 
 
-def _fix_hull_edges(
-    out: np.ndarray, points: np.ndarray, values: np.ndarray, tri: Delaunay, flat: np.ndarray
-) -> None:
-    """Write the pixels on the triangulation's outer edges (in place).
-
-    The nudge rule leaves pixels on right- and bottom-facing hull edges outside, but griddata
-    counts them inside; on such an edge the interpolant is the 1-D interpolation of its two end
-    knots. Edges next to zero-area triangles are treated the same way.
+def _triangulate(points: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The Delaunay triangulation griddata uses, and which way it was found.
 
     Args:
-        out: ``(H, W)`` map to update; points ``(N, 2)`` integer ``(u, v)``; values ``(N,)``;
-        tri: the triangulation; flat: ``(T,)`` zero-area triangles.
+        points: ``(N, 2)`` float64 integer-valued ``(u, v)``.
+
+    Returns:
+        ``simplices (T, 3)`` vertex indices (``None`` when the knots cannot be triangulated)
+        and the path: ``"opencv"`` (verified unique Delaunay triangulation from
+        ``cv2.Subdiv2D``), ``"qhull"`` (scipy's :class:`~scipy.spatial.Delaunay`, griddata's
+        own triangulation, ties broken identically) or ``"none"``.
     """
-    simplices, neighbors = tri.simplices, tri.neighbors
-    outer = neighbors < 0
-    if np.any(flat):
-        outer |= flat[np.maximum(neighbors, 0)] & (neighbors >= 0)
-    outer &= ~flat[:, None]
-    s_idx, k_idx = np.nonzero(outer)
-    # The edge opposite vertex k of triangle s joins vertices (k + 1) % 3 and (k + 2) % 3.
-    va = simplices[s_idx, (k_idx + 1) % 3]
-    vb = simplices[s_idx, (k_idx + 2) % 3]
-    pa, pb = points[va].astype(np.int64), points[vb].astype(np.int64)
-    delta = pb - pa
-    steps = np.gcd(np.abs(delta[:, 0]), np.abs(delta[:, 1]))  # lattice points on the edge - 1
-    edge = np.repeat(np.arange(steps.size), steps + 1)
-    offsets = np.cumsum(steps + 1) - (steps + 1)
-    i = np.arange(edge.size) - offsets[edge]
-    frac = i / steps[edge]
-    col = pa[edge, 0] + (delta[edge, 0] // steps[edge]) * i
-    row = pa[edge, 1] + (delta[edge, 1] // steps[edge]) * i
-    val = values[va][edge] * (1.0 - frac) + values[vb][edge] * frac
-    h, w = out.shape
-    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    out[row[inside], col[inside]] = val[inside]
+    if points.shape[0] < 3:
+        return None, "none"
+    simplices = _opencv_delaunay(points)
+    if simplices is not None:
+        return simplices, "opencv"
+    try:
+        # Default options: the triangulation LinearNDInterpolator (griddata) builds.
+        return Delaunay(points).simplices, "qhull"
+    except QhullError:  # all knots collinear (or coincident): no triangle exists
+        return None, "none"
+
+
+def _opencv_delaunay(points: np.ndarray) -> np.ndarray | None:
+    """Delaunay triangulation by ``cv2.Subdiv2D``, verified to be the unique one, else ``None``.
+
+    The triangles are accepted only when, in exact integer arithmetic (float64 products of
+    coordinate differences below 2^12 are exact), they provably form the unique Delaunay
+    triangulation of the distinct knots, which is then the one Qhull (griddata) builds:
+
+    * every triangle has positive area (after orienting it counter-clockwise);
+    * no directed edge repeats; the edges without a reverse twin are exactly the edges of the
+      strict convex hull (OpenCV's hull, its turns checked non-zero), and the triangle count is
+      ``2 N - 2 - h`` with every knot a vertex; with the total area equal to the hull's, the
+      covering number is 1 everywhere, so the triangles tile the hull;
+    * every interior edge is strictly locally Delaunay with a relative margin
+      (:data:`_INCIRCLE_MARGIN`, so that near-ties Qhull might resolve differently go to Qhull);
+      by the Delaunay lemma every circumcircle is then empty, so the triangulation is unique.
+
+    Knots on the hull's edges (collinear), exact ties (cocircular knots, where Qhull's choice
+    depends on its insertion order), duplicates, coordinate spans over 4096 pixels and any
+    failed check give ``None``.
+    """
+    n = points.shape[0]
+    ipts = points.astype(np.int64)
+    lo = ipts.min(axis=0)
+    span = ipts.max(axis=0) - lo
+    if span.max() > _MAX_EXACT_SPAN or span.min() == 0:
+        return None
+    rel = ipts - lo
+    keys = rel[:, 1] * (span[0] + 1) + rel[:, 0]
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    if np.any(sorted_keys[1:] == sorted_keys[:-1]):  # duplicate knots
+        return None
+    subdiv = cv2.Subdiv2D(
+        (
+            -_SUBDIV_MARGIN,
+            -_SUBDIV_MARGIN,
+            int(span[0]) + 2 * _SUBDIV_MARGIN + 1,
+            int(span[1]) + 2 * _SUBDIV_MARGIN + 1,
+        )
+    )
+    subdiv.insert(rel.astype(np.float32))
+    # (T', 6) float32 rows x0 y0 x1 y1 x2 y2 (an empty tuple when there is none).
+    tri_xy = np.asarray(subdiv.getTriangleList(), dtype=np.float32).reshape(-1, 6)
+    if tri_xy.shape[0] == 0:
+        return None
+    tri_x, tri_y = tri_xy[:, 0::2], tri_xy[:, 1::2]
+    real = np.all((tri_x >= 0) & (tri_x <= span[0]) & (tri_y >= 0) & (tri_y <= span[1]), axis=1)
+    tri_x = tri_x[real].astype(np.int64)
+    tri_y = tri_y[real].astype(np.int64)
+    t_count = tri_x.shape[0]
+    # Knot index of every triangle corner.
+    corner_keys = tri_y * (span[0] + 1) + tri_x
+    pos = np.minimum(np.searchsorted(sorted_keys, corner_keys), n - 1)
+    if not np.array_equal(sorted_keys[pos], corner_keys):
+        return None
+    simplices = order[pos]
+    if np.bincount(simplices.ravel(), minlength=n).min() == 0:  # a knot is no vertex
+        return None
+    # Orientation (twice the signed area), exact in float64.
+    relf = rel.astype(np.float64)
+    p = relf[simplices]  # (T, 3, 2)
+    e1 = p[:, 1] - p[:, 0]
+    e2 = p[:, 2] - p[:, 0]
+    area2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    if np.any(area2 == 0.0):
+        return None
+    flip = area2 < 0.0
+    simplices[flip] = simplices[flip][:, [0, 2, 1]]
+    area2 = np.abs(area2)
+    # Strict convex hull, counter-clockwise in the same orientation as the triangles.
+    hull = cv2.convexHull(rel.astype(np.int32), returnPoints=False).ravel().astype(np.int64)
+    h = hull.size
+    if h < 3 or t_count != 2 * n - 2 - h:
+        return None
+    hp = relf[hull]
+    hn = np.roll(hp, -1, axis=0)
+    turn = (hn[:, 0] - hp[:, 0]) * (np.roll(hn, -1, axis=0)[:, 1] - hn[:, 1]) - (
+        hn[:, 1] - hp[:, 1]
+    ) * (np.roll(hn, -1, axis=0)[:, 0] - hn[:, 0])
+    if not (np.all(turn > 0.0) or np.all(turn < 0.0)):
+        return None
+    if turn[0] < 0.0:
+        hull = hull[::-1]
+        hp = hp[::-1]
+        hn = np.roll(hp, -1, axis=0)
+    hull_area2 = float(np.sum(hp[:, 0] * hn[:, 1] - hp[:, 1] * hn[:, 0]))
+    if float(area2.sum()) != hull_area2:
+        return None
+    # Directed edges k: a = s[:, k] -> b = s[:, k + 1], opposite vertex c = s[:, k + 2].
+    a = simplices.T.ravel()
+    b = simplices[:, [1, 2, 0]].T.ravel()
+    c = simplices[:, [2, 0, 1]].T.ravel()
+    ekeys = a * n + b
+    eorder = np.argsort(ekeys)
+    esorted = ekeys[eorder]
+    if np.any(esorted[1:] == esorted[:-1]):
+        return None
+    rkeys = b * n + a
+    rpos = np.minimum(np.searchsorted(esorted, rkeys), esorted.size - 1)
+    twin = esorted[rpos] == rkeys
+    hull_keys = np.sort(hull * n + np.roll(hull, -1))
+    boundary = ekeys[~twin]
+    if boundary.size != h or not np.array_equal(np.sort(boundary), hull_keys):
+        return None
+    # Incircle test of every interior edge: the twin's opposite vertex d must lie strictly
+    # outside the circumcircle of (a, b, c), counter-clockwise.
+    d = c[eorder[rpos[twin]]]
+    pa, pb, pc, pd = relf[a[twin]], relf[b[twin]], relf[c[twin]], relf[d]
+    ad, bd, cd = pa - pd, pb - pd, pc - pd
+    la = ad[:, 0] ** 2 + ad[:, 1] ** 2
+    lb = bd[:, 0] ** 2 + bd[:, 1] ** 2
+    lc = cd[:, 0] ** 2 + cd[:, 1] ** 2
+    bc = bd[:, 0] * cd[:, 1] - bd[:, 1] * cd[:, 0]
+    ca = cd[:, 0] * ad[:, 1] - cd[:, 1] * ad[:, 0]
+    ab = ad[:, 0] * bd[:, 1] - ad[:, 1] * bd[:, 0]
+    incircle = la * bc + lb * ca + lc * ab
+    bound = la * np.abs(bc) + lb * np.abs(ca) + lc * np.abs(ab)
+    if np.any(incircle >= -_INCIRCLE_MARGIN * bound):
+        return None
+    return simplices
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _raster_row(
+    out: np.ndarray, y: int, xa: float, xb: float, base: float, slope: float, eps: float, width: int
+) -> None:  # pragma: no cover - compiled by numba
+    """Write ``base + slope * x`` at the columns of row ``y`` between ``xa`` and ``xb`` (closed,
+    within ``eps``)."""
+    lo = min(xa, xb) - eps
+    hi = max(xa, xb) + eps
+    # ceil and floor by truncation towards zero (faster than the libm calls).
+    start = int(lo)
+    if start < lo:
+        start += 1
+    stop = int(hi)
+    if stop > hi:
+        stop -= 1
+    start = max(start, 0)
+    stop = min(stop, width - 1)
+    row = out[y]
+    for x in range(start, stop + 1):
+        row[x] = base + slope * x
+
+
+@njit(cache=True, nogil=True)
+def _raster_kernel(
+    px: np.ndarray,
+    py: np.ndarray,
+    pv: np.ndarray,
+    simplices: np.ndarray,
+    eps: float,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled by numba (exercised by every interpolation test)
+    """Scan-line rasterisation of the triangles' planes into ``out`` (in place).
+
+    Every pixel centre inside a triangle or on its closed boundary (within ``eps`` pixels) gets
+    the triangle's plane ``v = a + b x + c y``; pixels on edges shared by two triangles get
+    either plane (they agree there up to rounding). Zero-area triangles are skipped; the pixels
+    of triangle vertices get the knot values exactly.
+    """
+    height, width = out.shape
+    for t in range(simplices.shape[0]):
+        i0, i1, i2 = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+        dx1, dy1, dv1 = px[i1] - px[i0], py[i1] - py[i0], pv[i1] - pv[i0]
+        dx2, dy2, dv2 = px[i2] - px[i0], py[i2] - py[i0], pv[i2] - pv[i0]
+        det = dx1 * dy2 - dy1 * dx2
+        if det == 0.0:
+            continue
+        b = (dv1 * dy2 - dv2 * dy1) / det
+        c = (dx1 * dv2 - dx2 * dv1) / det
+        a = pv[i0] - b * px[i0] - c * py[i0]
+        # Vertices sorted by row: (xa, ya) top, (xb, yb) middle, (xc, yc) bottom.
+        xa, ya, xb, yb, xc, yc = px[i0], py[i0], px[i1], py[i1], px[i2], py[i2]
+        if yb < ya:
+            xa, ya, xb, yb = xb, yb, xa, ya
+        if yc < yb:
+            xb, yb, xc, yc = xc, yc, xb, yb
+            if yb < ya:
+                xa, ya, xb, yb = xb, yb, xa, ya
+        # Edges as x = x0 + s (y - y0); one division per edge (rounding ~1e-13 px << eps).
+        s_long = (xc - xa) / (yc - ya)
+        y_last = min(int(yc), height - 1)
+        if yb > ya:  # upper half, rows ya <= y < yb: edges a-c and a-b
+            s_short = (xb - xa) / (yb - ya)
+            for y in range(max(int(ya), 0), min(int(yb) - 1, y_last) + 1):
+                x_long = xa + s_long * (y - ya)
+                x_short = xa + s_short * (y - ya)
+                _raster_row(out, y, x_long, x_short, a + c * y, b, eps, width)
+        # Lower half, rows yb <= y <= yc: edges a-c and b-c (or the bottom edge b-c itself).
+        s_short = (xc - xb) / (yc - yb) if yc > yb else 0.0
+        for y in range(max(int(yb), 0), y_last + 1):
+            x_long = xa + s_long * (y - ya)
+            x_short = xb + s_short * (y - yb)
+            _raster_row(out, y, x_long, x_short, a + c * y, b, eps, width)
+    for t in range(simplices.shape[0]):
+        i0, i1, i2 = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+        det = (px[i1] - px[i0]) * (py[i2] - py[i0]) - (py[i1] - py[i0]) * (px[i2] - px[i0])
+        if det == 0.0:
+            continue
+        for k in range(3):
+            i = simplices[t, k]
+            u, v = int(px[i]), int(py[i])
+            if 0 <= u < width and 0 <= v < height:
+                out[v, u] = pv[i]
 
 
 def normalise_scaffold(raw: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
