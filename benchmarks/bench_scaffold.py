@@ -5,8 +5,10 @@ interpolation by :func:`vimd.scaffold.interpolate_linear` ("ours"), by
 ``scipy.interpolate.griddata(method="linear", fill_value=1.0)``, their ratio, the share of
 ours spent in scipy's Delaunay triangulation (which both use), the end-to-end
 :func:`vimd.scaffold.scale_scaffold` on torch tensors, and the largest difference between the
-two maps. Times are the median and the minimum over ``--repeats`` runs (the minimum is the
-figure least disturbed by other processes on a shared machine).
+two maps, and which triangulation path was taken (see :func:`vimd.scaffold._triangulate`).
+Times are the median and the minimum over ``--repeats`` runs (the minimum is the figure least
+disturbed by other processes on a shared machine). The first call, which compiles the numba
+rasteriser (or loads it from numba's cache), is timed separately and reported above the table.
 
 Usage: ``python benchmarks/bench_scaffold.py [--repeats 30] [--points 150 500 1500]``
 """
@@ -22,7 +24,7 @@ import torch
 from scipy.interpolate import griddata
 from scipy.spatial import Delaunay
 
-from vimd.scaffold import interpolate_linear, scaffold_knots, scale_scaffold
+from vimd.scaffold import _triangulate, interpolate_linear, scaffold_knots, scale_scaffold
 
 
 def _times_ms(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -47,10 +49,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     h, w = args.height, args.width
     rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    interpolate_linear(np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]]), np.ones(3), 8, 8)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    print(f"first call (numba compile or cache load, not in the table): {first_ms:.0f} ms")
     print(f"scale scaffold at {h}x{w}, torch threads {torch.get_num_threads()}; ms median (min)")
     header = (
         f"{'points':>6} | {'ours':>15} | {'griddata':>15} | {'ratio':>11} | "
-        f"{'delaunay':>8} | {'scale_scaffold':>15} | max |diff|"
+        f"{'delaunay':>8} | {'scale_scaffold':>15} | {'max |diff|':>10} | path"
     )
     print(header)
     print("-" * len(header))
@@ -82,10 +88,12 @@ def _bench_one(
     tri_med, _ = _times_ms(lambda: Delaunay(points), repeats)
     e2e_med, e2e_min = _times_ms(lambda: scale_scaffold(t_aligned, t_depth, t_valid), repeats)
     diff = float(np.abs(interpolate_linear(points, knots, h, w) - reference()).max())
+    path = _triangulate(points)[1]
     return (
         f"{n:>6} | {ours_med:6.2f} ({ours_min:6.2f}) | {grid_med:6.2f} ({grid_min:6.2f}) | "
         f"{grid_med / ours_med:4.1f}x ({grid_min / ours_min:4.1f}x) | "
-        f"{100 * tri_med / ours_med:7.0f}% | {e2e_med:6.2f} ({e2e_min:6.2f}) | {diff:.1e}"
+        f"{100 * tri_med / ours_med:7.0f}% | {e2e_med:6.2f} ({e2e_min:6.2f}) | {diff:10.1e} | "
+        f"{path}"
     )
 
 

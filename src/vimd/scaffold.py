@@ -11,23 +11,20 @@ to ``[0, 1]`` per image.
 tens of milliseconds per 480x640 image. Here the triangulation is the same (scipy's
 :class:`~scipy.spatial.Delaunay` with griddata's default Qhull options on the same points in the
 same order, so even ties between cocircular knots are broken identically), but pixels are
-found by *scan-line rasterisation* of the triangles, vectorised in numpy:
+found by *scan-line rasterisation* of the triangles, compiled with numba
+(:func:`_raster_kernel`): every triangle is split at its middle vertex into two halves bounded
+by two straight edges, and along every integer row crossing a half its plane
+``v = a + b x + c y`` is written at the columns between the two edges, boundary included. Pixels
+on an edge shared by two triangles get either plane (equal up to rounding), pixels on hull edges
+are inside (as in griddata), and the knot pixels get the knot values exactly.
 
-1. every triangle is split at its middle vertex into two halves bounded by two straight edges;
-   every integer row crossing a half gives one span of columns;
-2. a pixel belongs to the triangle that contains its centre nudged by ``(d, d^2)`` for an
-   infinitesimal ``d > 0`` (a fill rule: rows ``y_top <= y < y_bottom`` and columns
-   ``x_left <= x < x_right``), so the triangles partition the hull's pixels exactly, without
-   overlaps at shared edges;
-3. along its row, each span's piece of its triangle's plane ``v = a + b x + c y`` (minus the
-   fill value) is linear in ``x``; its second differences are four numbers at columns
-   ``start, start + 1, stop, stop + 1``. One ``torch.bincount`` sums them over all spans into
-   a per-row second-difference image, and two cumulative sums along the rows rebuild the
-   piecewise-linear map (the fill value where no span lies); right of a row's last span, the
-   rounding left by the cumulative sums is reset to the exact fill value;
-4. the fill rule leaves out pixels on right- and bottom-facing hull edges, which griddata counts
-   as inside: every lattice point on an outer edge is written with the 1-D interpolation of the
-   edge's two end knots (the interpolant's value there).
+Why Qhull and not a faster triangulator: integer knots are often exactly cocircular (at 1500
+random knots in 480x640 every one of 40 random images had such ties), and which diagonal Qhull
+picks in a tie depends on its internal construction order, which no cheap rule reproduces; the
+two diagonals of a tied quadrilateral interpolate differently. A ``cv2.Subdiv2D``
+triangulation verified exactly to be the unique Delaunay one was tried (1.9 ms + verification
+vs 4.1 ms for Qhull at 1500 knots) and dropped: it applied to none of those images, and at 150
+knots, where ties are rare, the verification cost more than Qhull.
 
 Knots live on the integer pixel grid (sparse depth maps), so edge crossings of a row are
 rationals with denominators below the image height: an integer pixel that is not on an edge
@@ -48,7 +45,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-import cv2
 import numpy as np
 import torch
 from numba import njit
@@ -62,25 +58,16 @@ CONSTANT_SCAFFOLD = 0.5
 CONSTANT_TOL = 1e-9
 # Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
 FILL_VALUE = 1.0
-# Largest knot coordinate span (pixels) for the OpenCV path: incircle determinants of integer
-# coordinate differences below 2^12 are exact in float64 (below 2^52).
-_MAX_EXACT_SPAN = 4096
-# Distance (pixels) from the knots' bounding box to cv2.Subdiv2D's three virtual outer vertices'
-# box: far enough that they rarely spoil a hull triangle (the check then falls back to Qhull).
-_SUBDIV_MARGIN = 1 << 20
-# Relative margin of the strict incircle test: near-ties (|det| below it, relative to the
-# determinant's magnitude bound) go to Qhull, whose floating-point merging might break them.
-_INCIRCLE_MARGIN = 1e-10
 
 
 @contextmanager
 def _one_torch_thread() -> Iterator[None]:
     """Run the enclosed torch ops on one intra-op thread, then restore the setting.
 
-    The rasteriser's bincount and cumulative sums are memory-bound and gain little from a
-    second thread, but OpenMP's spin-waiting makes them 10-20x slower when the cores are shared
-    with other processes (measured on the 2-core development machine). With OpenMP the setting
-    is per calling thread, so other threads are not affected.
+    The per-image torch ops (copies, min-max normalisation) are memory-bound and gain little
+    from a second thread, but OpenMP's spin-waiting makes them 10-20x slower when the cores are
+    shared with other processes (measured on the 2-core development machine). With OpenMP the
+    setting is per calling thread, so other threads are not affected.
     """
     previous = torch.get_num_threads()
     if previous == 1:
@@ -178,142 +165,18 @@ def _triangulate(points: np.ndarray) -> tuple[np.ndarray | None, str]:
 
     Returns:
         ``simplices (T, 3)`` vertex indices (``None`` when the knots cannot be triangulated)
-        and the path: ``"opencv"`` (verified unique Delaunay triangulation from
-        ``cv2.Subdiv2D``), ``"qhull"`` (scipy's :class:`~scipy.spatial.Delaunay`, griddata's
-        own triangulation, ties broken identically) or ``"none"``.
+        and the path taken: ``"qhull"`` (scipy's :class:`~scipy.spatial.Delaunay` with
+        griddata's default options on the same points in the same order, so ties between
+        cocircular knots are broken identically) or ``"none"`` (fewer than 3 knots, or all
+        collinear / coincident).
     """
     if points.shape[0] < 3:
         return None, "none"
-    simplices = _opencv_delaunay(points)
-    if simplices is not None:
-        return simplices, "opencv"
     try:
         # Default options: the triangulation LinearNDInterpolator (griddata) builds.
         return Delaunay(points).simplices, "qhull"
     except QhullError:  # all knots collinear (or coincident): no triangle exists
         return None, "none"
-
-
-def _opencv_delaunay(points: np.ndarray) -> np.ndarray | None:
-    """Delaunay triangulation by ``cv2.Subdiv2D``, verified to be the unique one, else ``None``.
-
-    The triangles are accepted only when, in exact integer arithmetic (float64 products of
-    coordinate differences below 2^12 are exact), they provably form the unique Delaunay
-    triangulation of the distinct knots, which is then the one Qhull (griddata) builds:
-
-    * every triangle has positive area (after orienting it counter-clockwise);
-    * no directed edge repeats; the edges without a reverse twin are exactly the edges of the
-      strict convex hull (OpenCV's hull, its turns checked non-zero), and the triangle count is
-      ``2 N - 2 - h`` with every knot a vertex; with the total area equal to the hull's, the
-      covering number is 1 everywhere, so the triangles tile the hull;
-    * every interior edge is strictly locally Delaunay with a relative margin
-      (:data:`_INCIRCLE_MARGIN`, so that near-ties Qhull might resolve differently go to Qhull);
-      by the Delaunay lemma every circumcircle is then empty, so the triangulation is unique.
-
-    Knots on the hull's edges (collinear), exact ties (cocircular knots, where Qhull's choice
-    depends on its insertion order), duplicates, coordinate spans over 4096 pixels and any
-    failed check give ``None``.
-    """
-    n = points.shape[0]
-    ipts = points.astype(np.int64)
-    lo = ipts.min(axis=0)
-    span = ipts.max(axis=0) - lo
-    if span.max() > _MAX_EXACT_SPAN or span.min() == 0:
-        return None
-    rel = ipts - lo
-    keys = rel[:, 1] * (span[0] + 1) + rel[:, 0]
-    order = np.argsort(keys)
-    sorted_keys = keys[order]
-    if np.any(sorted_keys[1:] == sorted_keys[:-1]):  # duplicate knots
-        return None
-    subdiv = cv2.Subdiv2D(
-        (
-            -_SUBDIV_MARGIN,
-            -_SUBDIV_MARGIN,
-            int(span[0]) + 2 * _SUBDIV_MARGIN + 1,
-            int(span[1]) + 2 * _SUBDIV_MARGIN + 1,
-        )
-    )
-    subdiv.insert(rel.astype(np.float32))
-    # (T', 6) float32 rows x0 y0 x1 y1 x2 y2 (an empty tuple when there is none).
-    tri_xy = np.asarray(subdiv.getTriangleList(), dtype=np.float32).reshape(-1, 6)
-    if tri_xy.shape[0] == 0:
-        return None
-    tri_x, tri_y = tri_xy[:, 0::2], tri_xy[:, 1::2]
-    real = np.all((tri_x >= 0) & (tri_x <= span[0]) & (tri_y >= 0) & (tri_y <= span[1]), axis=1)
-    tri_x = tri_x[real].astype(np.int64)
-    tri_y = tri_y[real].astype(np.int64)
-    t_count = tri_x.shape[0]
-    # Knot index of every triangle corner.
-    corner_keys = tri_y * (span[0] + 1) + tri_x
-    pos = np.minimum(np.searchsorted(sorted_keys, corner_keys), n - 1)
-    if not np.array_equal(sorted_keys[pos], corner_keys):
-        return None
-    simplices = order[pos]
-    if np.bincount(simplices.ravel(), minlength=n).min() == 0:  # a knot is no vertex
-        return None
-    # Orientation (twice the signed area), exact in float64.
-    relf = rel.astype(np.float64)
-    p = relf[simplices]  # (T, 3, 2)
-    e1 = p[:, 1] - p[:, 0]
-    e2 = p[:, 2] - p[:, 0]
-    area2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    if np.any(area2 == 0.0):
-        return None
-    flip = area2 < 0.0
-    simplices[flip] = simplices[flip][:, [0, 2, 1]]
-    area2 = np.abs(area2)
-    # Strict convex hull, counter-clockwise in the same orientation as the triangles.
-    hull = cv2.convexHull(rel.astype(np.int32), returnPoints=False).ravel().astype(np.int64)
-    h = hull.size
-    if h < 3 or t_count != 2 * n - 2 - h:
-        return None
-    hp = relf[hull]
-    hn = np.roll(hp, -1, axis=0)
-    turn = (hn[:, 0] - hp[:, 0]) * (np.roll(hn, -1, axis=0)[:, 1] - hn[:, 1]) - (
-        hn[:, 1] - hp[:, 1]
-    ) * (np.roll(hn, -1, axis=0)[:, 0] - hn[:, 0])
-    if not (np.all(turn > 0.0) or np.all(turn < 0.0)):
-        return None
-    if turn[0] < 0.0:
-        hull = hull[::-1]
-        hp = hp[::-1]
-        hn = np.roll(hp, -1, axis=0)
-    hull_area2 = float(np.sum(hp[:, 0] * hn[:, 1] - hp[:, 1] * hn[:, 0]))
-    if float(area2.sum()) != hull_area2:
-        return None
-    # Directed edges k: a = s[:, k] -> b = s[:, k + 1], opposite vertex c = s[:, k + 2].
-    a = simplices.T.ravel()
-    b = simplices[:, [1, 2, 0]].T.ravel()
-    c = simplices[:, [2, 0, 1]].T.ravel()
-    ekeys = a * n + b
-    eorder = np.argsort(ekeys)
-    esorted = ekeys[eorder]
-    if np.any(esorted[1:] == esorted[:-1]):
-        return None
-    rkeys = b * n + a
-    rpos = np.minimum(np.searchsorted(esorted, rkeys), esorted.size - 1)
-    twin = esorted[rpos] == rkeys
-    hull_keys = np.sort(hull * n + np.roll(hull, -1))
-    boundary = ekeys[~twin]
-    if boundary.size != h or not np.array_equal(np.sort(boundary), hull_keys):
-        return None
-    # Incircle test of every interior edge: the twin's opposite vertex d must lie strictly
-    # outside the circumcircle of (a, b, c), counter-clockwise.
-    d = c[eorder[rpos[twin]]]
-    pa, pb, pc, pd = relf[a[twin]], relf[b[twin]], relf[c[twin]], relf[d]
-    ad, bd, cd = pa - pd, pb - pd, pc - pd
-    la = ad[:, 0] ** 2 + ad[:, 1] ** 2
-    lb = bd[:, 0] ** 2 + bd[:, 1] ** 2
-    lc = cd[:, 0] ** 2 + cd[:, 1] ** 2
-    bc = bd[:, 0] * cd[:, 1] - bd[:, 1] * cd[:, 0]
-    ca = cd[:, 0] * ad[:, 1] - cd[:, 1] * ad[:, 0]
-    ab = ad[:, 0] * bd[:, 1] - ad[:, 1] * bd[:, 0]
-    incircle = la * bc + lb * ca + lc * ab
-    bound = la * np.abs(bc) + lb * np.abs(ca) + lc * np.abs(ab)
-    if np.any(incircle >= -_INCIRCLE_MARGIN * bound):
-        return None
-    return simplices
 
 
 @njit(cache=True, nogil=True, inline="always")
