@@ -10,6 +10,7 @@ from scipy.interpolate import griddata
 from vimd.scaffold import (
     CONSTANT_SCAFFOLD,
     FILL_VALUE,
+    _triangulate,
     interpolate_linear,
     scaffold_knots,
     scale_scaffold,
@@ -60,6 +61,45 @@ def test_equals_griddata_on_hull_edges_and_vertices() -> None:
     assert ours[17, 40] == pytest.approx(0.5 + (3.0 - 0.5) * 12 / 25)
     assert ours[17, 41] == 1.0
     assert ours[5, 5] == 2.0 and ours[30, 40] == 3.0
+
+
+def test_cocircular_ties_are_broken_like_griddata() -> None:
+    """Cocircular knots (rectangles of a lattice; the 16 integer points of a circle, with and
+    without its centre) with values far from coplanar: the diagonals of a tied polygon
+    interpolate very differently, so only Qhull's own tie-breaking matches griddata."""
+    v, u = np.mgrid[4:44:9, 3:60:11]
+    lattice = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    dv, du = np.mgrid[-8:9, -8:9]
+    on_circle = du**2 + dv**2 == 65  # 65 = 1 + 64 = 16 + 49: 16 lattice points
+    ring = np.stack([32 + du[on_circle], 22 + dv[on_circle]], axis=1).astype(np.float64)
+    assert len(ring) == 16
+    for points in (lattice, np.concatenate([ring, [[32.0, 22.0]]]), ring):
+        values = np.random.default_rng(len(points)).uniform(0.2, 5.0, size=len(points))
+        ours = interpolate_linear(points, values, H, W)
+        np.testing.assert_allclose(ours, _griddata(points, values, H, W), atol=1e-9)
+
+
+def test_knots_outside_the_grid() -> None:
+    """Knots may lie outside the output grid (negative or beyond the size); triangles are
+    clipped to it."""
+    rng = np.random.default_rng(8)
+    points = np.stack(
+        [rng.integers(-30, W + 30, size=80), rng.integers(-20, H + 20, size=80)], axis=1
+    ).astype(np.float64)
+    points = np.unique(points, axis=0)
+    values = rng.uniform(0.5, 2.0, size=len(points))
+    np.testing.assert_allclose(
+        interpolate_linear(points, values, H, W), _griddata(points, values, H, W), atol=1e-9
+    )
+
+
+def test_triangulation_path() -> None:
+    """Qhull (griddata's triangulation) for triangulable knots, none for degenerate ones."""
+    rng = np.random.default_rng(9)
+    simplices, path = _triangulate(_random_points(50, H, W, rng))
+    assert path == "qhull" and simplices.ndim == 2 and simplices.shape[1] == 3
+    for pts in ([[3, 4], [10, 20]], [[0, 0], [5, 5], [10, 10]], [[1, 1], [1, 1], [1, 1]]):
+        assert _triangulate(np.array(pts, dtype=np.float64)) == (None, "none")
 
 
 def test_known_plane_is_reproduced() -> None:
