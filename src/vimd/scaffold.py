@@ -139,7 +139,7 @@ def interpolate_linear(
             f"and {values.shape}"
         )
     if not (np.all(np.isfinite(points)) and np.all(np.isfinite(values))):
-        raise ValueError("interpolate_linear needs finite knot positions and values")
+        raise ValueError("interpolate_linear got non-finite knot positions or values")
     if not np.array_equal(points, np.round(points)):
         # The exact on-edge test relies on knots at pixel centres (see the module docstring).
         raise ValueError("interpolate_linear needs integer pixel positions (u, v) as knots")
@@ -185,17 +185,8 @@ def _raster_row(
 ) -> None:  # pragma: no cover - compiled by numba
     """Write ``base + slope * x`` at the columns of row ``y`` between ``xa`` and ``xb`` (closed,
     within ``eps``)."""
-    lo = min(xa, xb) - eps
-    hi = max(xa, xb) + eps
-    # ceil and floor by truncation towards zero (faster than the libm calls).
-    start = int(lo)
-    if start < lo:
-        start += 1
-    stop = int(hi)
-    if stop > hi:
-        stop -= 1
-    start = max(start, 0)
-    stop = min(stop, width - 1)
+    start = max(int(np.ceil(min(xa, xb) - eps)), 0)
+    stop = min(int(np.floor(max(xa, xb) + eps)), width - 1)
     row = out[y]
     for x in range(start, stop + 1):
         row[x] = base + slope * x
