@@ -2,11 +2,12 @@
 # Entry config of `python eval.py ckpt_path=... data=...`.
 defaults:
   - _self_
-  - data: synthetic
   - model: vimd
   - ablation: full
   - trainer: default
   - logger: none
+  # data after model and trainer: a dataset may size both (the synthetic demo does).
+  - data: synthetic
   - callbacks: none
   - paths: default
   - hydra: default
@@ -17,3 +18,14 @@ task_name: eval
 seed: 42
 ckpt_path: null
 tags: [eval]
+
+# The test protocol. Every list entry is one test pass; metrics.json gets one entry per setting.
+eval:
+  # Percent of valid sparse points removed (paper Tab. II: [0, 10, 50, 80]); null = data.reduction.
+  reduction: null
+  # Reference-pose noise levels, [[translation_m, rotation_deg], ...].
+  pose_noise: [[0.0, 0.0]]
+  # Refinement iterations at test time (paper Tab. V: [0, 3]); null = the model's.
+  iters: null
+  # Sparsification / AUSE and calibration of the log-variance head (models that have one).
+  uncertainty: true

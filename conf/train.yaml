@@ -2,10 +2,11 @@
 # Entry config of `python train.py`. Every group is a Hydra option: `python train.py model=sml data=void`.
 defaults:
   - _self_
-  - data: synthetic
   - model: vimd
   - ablation: full
   - trainer: default
+  # data after model and trainer: a dataset may size both (the synthetic demo does).
+  - data: synthetic
   - logger: wandb
   - callbacks: default
   - paths: default

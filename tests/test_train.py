@@ -180,3 +180,24 @@ def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) 
     assert full.rstrip().endswith("| ✓ | ✓ | ✓ | 1 |")
     lowres = next(r for r in rows if r.startswith("| lowres_l1 |"))
     assert lowres.rstrip().endswith("| ✗ | ✗ | ✗ | 1 |")
+
+
+def test_last_checkpoint_follows_every_epoch(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """With lr 0 the validation metric never improves after epoch 0, yet last.ckpt must hold
+    the final epoch (so `ckpt_path=last` resumes from the latest state, not the best one)."""
+    tmp = tmp_path_factory.mktemp("last_ckpt")
+    overrides = [
+        *tiny(tmp_path_factory),
+        "trainer.max_epochs=3",
+        "optim.lr=0.0",
+        "test=false",
+        "callbacks.image_logger.every_n_steps=0",
+        "callbacks.image_logger.val_batches=0",
+    ]
+    cfg = compose("train", overrides, tmp)
+    train(cfg)
+    ckpt_dir = Path(cfg.paths.output_dir) / "checkpoints"
+    last = torch.load(ckpt_dir / "last.ckpt", weights_only=True, map_location="cpu")
+    assert last["epoch"] == 2 and last["global_step"] == 6
+    (best,) = [p for p in ckpt_dir.glob("epoch_*.ckpt")]
+    assert best.name.startswith("epoch_000")  # no later epoch improved on it

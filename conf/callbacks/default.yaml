@@ -9,10 +9,24 @@ model_checkpoint:
   monitor: val/model/imae
   mode: min
   save_top_k: 1
-  save_last: true
+  # last.ckpt comes from `last_checkpoint` below: Lightning's save_last on this callback only
+  # refreshes last.ckpt in epochs whose metric improved, which would make `ckpt_path=last`
+  # resume from the best epoch instead of the latest.
+  save_last: false
   # Saved at the end of the training epoch (after its validation): a resumed run then starts
   # the next epoch instead of re-entering the finished one (exact resume).
   save_on_train_epoch_end: true
+  verbose: false
+# checkpoints/last.ckpt after every training epoch, whatever the validation metric did.
+last_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  monitor: null
+  save_top_k: 1
+  save_last: false
+  save_on_train_epoch_end: true
+  enable_version_counter: false
   verbose: false
 # Global RNG states in every checkpoint: `ckpt_path=last` continues the same shuffle/augmentation.
 rng_state:

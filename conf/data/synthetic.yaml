@@ -71,5 +71,17 @@ data:
   val_split: sequence
   val_fraction: 0.1
   seed: 0
+# The demo run (`python train.py` = `make demo`): sized for a 2-core CPU (about 3 min of
+# training). Command-line overrides and trainer=... options still win over these values.
 optim:
-  lr: 1.0e-4
+  # A short run: 10x the VOID rate (1e-4); the StepLR schedule halves it every 8 epochs.
+  lr: 1.0e-3
+trainer:
+  max_epochs: 12
+  num_sanity_val_steps: 0
+  log_every_n_steps: 5
+model:
+  net:
+    # 240x320 frames: half resolution for the networks (multiples of 32 for the SML encoder;
+    # K is scaled per axis); supervision stays at the native 240x320.
+    working_hw: [128, 160]

@@ -9,7 +9,24 @@ job:
   chdir: false
   config:
     override_dirname:
-      exclude_keys: [ckpt_path, hydra.run.dir, hydra.sweep.dir, paths.log_dir]
+      # Paths would put '/' into folder names (nested, colliding run dirs): leave them out.
+      exclude_keys:
+        - ckpt_path
+        - hydra.run.dir
+        - hydra.sweep.dir
+        - hydra.launcher.submitit_folder
+        - paths.root_dir
+        - paths.data_dir
+        - paths.cache_dir
+        - paths.log_dir
+        - paths.weights_dir
+        - data.root
+        - data.prepared_root
+        - data.relative_depth_root
+        - model.backbone.weights_path
+        - model.net.checkpoint
+        - model.net.pretrained_path
+        - model.net.pretrained_encoder
 job_logging:
   handlers:
     file:

@@ -5,4 +5,17 @@ Pipeline, one module per box: data (`vimd.data`) -> depth backbone (`vimd.models
 (`vimd.models.refiner`) -> loss (`vimd.models.losses`) and metrics (`vimd.metrics`).
 """
 
+from typing import Any
+
 __version__ = "0.1.0"
+
+
+def predict(*args: Any, **kwargs: Any) -> Any:
+    """Dense metric depth for a sequence: see :func:`vimd.inference.predict` (imported lazily so
+    ``import vimd`` stays light)."""
+    from vimd.inference import predict as _predict
+
+    return _predict(*args, **kwargs)
+
+
+__all__ = ["__version__", "predict"]
