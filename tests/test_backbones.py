@@ -26,15 +26,13 @@ from vimd.models.backbones.dpt_hybrid import resize_pos_embed
 from vimd.models.backbones.preprocess import ImagePreprocessor, compute_resize, resize_bicubic
 from vimd.models.weights import count_parameters
 
-# shared/ lies beside the checkout (here and in CI).
-REF_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
+# Copies of ../shared/reference/*_state_dict.txt (the official checkpoints' key listings).
+REF_DIR = Path(__file__).resolve().parent / "data"
 
 
 def read_reference(name: str) -> list[tuple[str, str, str]]:
     """``[(key, shape, dtype)]`` of a reference state-dict listing, in file order."""
     path = REF_DIR / name
-    if not path.is_file():
-        pytest.skip(f"reference listing {path} not available")
     rows = []
     for line in path.read_text().splitlines():
         if line.startswith("#") or not line.strip():

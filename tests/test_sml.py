@@ -26,15 +26,14 @@ from vimd.models.weights import (
     strip_common_prefix,
 )
 
-REF_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
+# Copies of ../shared/reference/*_state_dict.txt (the official checkpoints' key listings).
+REF_DIR = Path(__file__).resolve().parent / "data"
 NATIVE = (48, 64)
 WORK = (64, 96)  # small working size for CPU tests (the default is 288x384)
 
 
 def reference_rows() -> list[tuple[str, str, str]]:
     path = REF_DIR / "sml_state_dict.txt"
-    if not path.is_file():
-        pytest.skip(f"reference listing {path} not available")
     return [
         tuple(line.split("\t"))  # type: ignore[misc]
         for line in path.read_text().splitlines()
