@@ -114,8 +114,11 @@ def test_trainer_logger_callbacks_instantiate(
         RNGStateCheckpoint,
     } <= kinds
     ckpt = next(c for c in callbacks if isinstance(c, ModelCheckpoint))
-    assert ckpt.monitor == "val/model/imae" and ckpt.mode == "min" and ckpt.save_last
+    assert ckpt.monitor == "val/model/imae" and ckpt.mode == "min"
     assert Path(ckpt.dirpath) == tmp_path / "run" / "checkpoints"
+    # last.ckpt comes from its own every-epoch callback (not the monitored one's save_last).
+    last = [c for c in callbacks if isinstance(c, ModelCheckpoint) and c.filename == "last"]
+    assert len(last) == 1 and last[0].monitor is None and last[0].dirpath == ckpt.dirpath
     loggers = instantiate_group(cfg.logger, "logger")
     assert isinstance(loggers[0], WandbLogger)
     assert loggers[0]._wandb_init["mode"] == "offline"

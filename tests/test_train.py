@@ -164,7 +164,7 @@ def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) 
     env = dict(os.environ, WANDB_MODE="offline", HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="2")
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
     assert res.returncode == 0, res.stderr[-4000:]
-    # One run dir per job (job dirs are named after the overrides, which may nest folders).
+    # One run dir per job (numbered job folders below the sweep dir).
     runs = sorted(p.parent for p in sweep.rglob("metrics.json"))
     assert len(runs) == n_ablations == len(set(runs))
     names = {json.dumps(sorted(read_metrics(r))) for r in runs}

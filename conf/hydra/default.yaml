@@ -1,15 +1,17 @@
-# Run directories carry microseconds (%f) and the job's overrides, so jobs started in the same
-# second never share a folder.
+# Run and sweep directories carry microseconds (%f), so jobs started in the same second never
+# share a folder; multirun jobs get numbered sub-folders.
 run:
   dir: ${paths.log_dir}/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S_%f}
 sweep:
   dir: ${paths.log_dir}/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S_%f}
-  subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # One folder per job, by number: override lists make names longer than a file name may be
+  # (each job's overrides are in <job>/.hydra/overrides.yaml, which vimd-report reads).
+  subdir: ${hydra.job.num}
 job:
   chdir: false
   config:
     override_dirname:
-      # Paths would put '/' into folder names (nested, colliding run dirs): leave them out.
+      # override_dirname names W&B runs; paths would only make those names unreadable.
       exclude_keys:
         - ckpt_path
         - hydra.run.dir
