@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_train_utils import shared_data_root, trained_run
 
+import vimd
 from vimd.inference import detect_input, main, predict
 
 
@@ -49,7 +50,8 @@ def test_ga_inference_needs_no_checkpoint(
     tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
 ) -> None:
     seq = _test_sequence(tmp_path_factory)
-    frames = predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
+    # Through the package-level API users call (`vimd.predict` -> `vimd.inference.predict`).
+    frames = vimd.predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
     assert frames and all(f.uncertainty_npy is None and f.preview is None for f in frames)
     d = np.load(frames[0].depth_npy)
     # GA depth of the synthetic world lies in its room-sized range, not at a clamp.
