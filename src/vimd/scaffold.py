@@ -42,9 +42,6 @@ Degenerate inputs (documented behaviour):
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import numpy as np
 import torch
 from numba import njit
@@ -58,26 +55,6 @@ CONSTANT_SCAFFOLD = 0.5
 CONSTANT_TOL = 1e-9
 # Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
 FILL_VALUE = 1.0
-
-
-@contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    """Run the enclosed torch ops on one intra-op thread, then restore the setting.
-
-    The per-image torch ops (copies, min-max normalisation) are memory-bound and gain little
-    from a second thread, but OpenMP's spin-waiting makes them 10-20x slower when the cores are
-    shared with other processes (measured on the 2-core development machine). With OpenMP the
-    setting is per calling thread, so other threads are not affected.
-    """
-    previous = torch.get_num_threads()
-    if previous == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def scaffold_knots(
@@ -313,19 +290,6 @@ def scale_scaffold(
                 f"{name} has shape {tuple(t.shape)}, expected {tuple(aligned_inv.shape)} "
                 "like aligned_inv"
             )
-    with _one_torch_thread():
-        return _scale_scaffold(aligned_inv, sparse_depth, valid, min_depth, max_depth, fill_value)
-
-
-def _scale_scaffold(
-    aligned_inv: torch.Tensor,
-    sparse_depth: torch.Tensor,
-    valid: torch.Tensor,
-    min_depth: float,
-    max_depth: float,
-    fill_value: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`scale_scaffold` after its checks (same arguments and shapes)."""
     bsz, _, h, w = aligned_inv.shape
     # Views of CPU tensors (no copies); knot values are taken in float64 below.
     inv_np = aligned_inv.detach().cpu().numpy()

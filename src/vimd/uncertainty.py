@@ -300,6 +300,16 @@ def _agg_figure() -> Any:
     return plt
 
 
+def _save_figure(plt: Any, fig: Any, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close ``fig``; returns the PNG path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_sparsification(
     curves: dict[str, np.ndarray] | dict[str, list[float]],
     path: str | Path,
@@ -320,12 +330,7 @@ def plot_sparsification(
     ax.set_title(title or f"sparsification ({metric.upper()})")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_figure(plt, fig, path)
 
 
 def plot_calibration(
@@ -349,9 +354,4 @@ def plot_calibration(
     ax.set_title(title or f"calibration (ECE {np.mean(np.abs(o - e)):.3f})")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_figure(plt, fig, path)

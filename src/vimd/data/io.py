@@ -106,6 +106,16 @@ def read_rgb_u8(path: str | os.PathLike[str]) -> np.ndarray:
     raise DatasetError(f"{path}: unsupported image shape {data.shape}")
 
 
+def _load_npy(path: Path, what: str) -> np.ndarray:
+    """``np.load`` without pickles; a missing or corrupt file raises a DatasetError naming it."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError as err:
+        raise DatasetError(f"{path}: {what} file not found") from err
+    except ValueError as err:
+        raise DatasetError(f"{path}: corrupt {what} .npy ({err})") from err
+
+
 def read_depth(path: str | os.PathLike[str], kind: DepthKind) -> np.ndarray:
     """Read a depth map as ``(H, W)`` float32 metres (0 or non-finite where there is no value).
 
@@ -125,13 +135,7 @@ def read_depth(path: str | os.PathLike[str], kind: DepthKind) -> np.ndarray:
             )
         return data.astype(np.float32) / (256.0 if kind == "png256" else 1000.0)
     if kind == "npy":
-        try:
-            data = np.load(path, allow_pickle=False)
-        except FileNotFoundError as err:
-            raise DatasetError(f"{path}: file not found") from err
-        except ValueError as err:
-            raise DatasetError(f"{path}: corrupt .npy depth file ({err})") from err
-        data = np.squeeze(np.asarray(data))
+        data = np.squeeze(np.asarray(_load_npy(Path(path), "depth")))
         if data.ndim != 2 or not np.issubdtype(data.dtype, np.floating):
             raise DatasetError(
                 f"{path}: expected a 2-D float depth array, got {data.dtype} {data.shape}"
@@ -160,13 +164,7 @@ def read_validity(path: str | os.PathLike[str]) -> np.ndarray:
 def read_relative_depth(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a precomputed monocular prior ``.npy`` as ``(H, W)`` float32; it must be finite."""
     path = Path(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-    except FileNotFoundError as err:
-        raise DatasetError(f"{path}: relative depth file not found") from err
-    except ValueError as err:
-        raise DatasetError(f"{path}: corrupt relative depth .npy ({err})") from err
-    data = np.squeeze(np.asarray(data, dtype=np.float32))
+    data = np.squeeze(np.asarray(_load_npy(path, "relative depth"), dtype=np.float32))
     if data.ndim != 2:
         raise DatasetError(f"{path}: relative depth must be (H, W) or (1, H, W), got {data.shape}")
     if not np.all(np.isfinite(data)):
