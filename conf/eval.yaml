@@ -3,7 +3,7 @@
 defaults:
   - _self_
   - model: vimd
-  - ablation: full
+  - ablation: null
   - trainer: default
   - logger: none
   # data after model and trainer: a dataset may size both (the synthetic demo does).

@@ -3,7 +3,8 @@
 defaults:
   - _self_
   - model: vimd
-  - ablation: full
+  # An ablation applies only when named (`ablation=no_gru`): each model config owns its defaults.
+  - ablation: null
   - trainer: default
   # data after model and trainer: a dataset may size both (the synthetic demo does).
   - data: synthetic
@@ -11,7 +12,11 @@ defaults:
   - callbacks: default
   - paths: default
   - hydra: default
-  - experiment: null
+  # The experiment named like the dataset, when there is one: `python train.py` (data=synthetic)
+  # runs conf/experiment/synthetic.yaml, the demo's sizing (= experiment=demo). A dataset without
+  # one (data=void) trains with the paper's schedule of conf/trainer/default.yaml; any
+  # `experiment=...` on the command line replaces it.
+  - optional experiment: ${data}
   - debug: null
 
 task_name: train

@@ -157,3 +157,32 @@ def test_train_py_cfg_job_composes() -> None:
     assert out.returncode == 0, out.stderr[-3000:]
     assert "_target_: vimd.lightning.DepthModule" in out.stdout
     assert "iterations: 0" in out.stdout  # the no_gru ablation reached the model
+
+
+def test_model_configs_own_their_defaults(cfg_factory: Callable[..., DictConfig]) -> None:
+    """No ablation applies unless named: model=sml keeps its own loss and iterations."""
+    sml = cfg_factory("train", ["model=sml"])
+    assert sml.model.loss.kind == "l1" and sml.model.iterations == 0
+    assert cfg_factory("train", []).model.loss.kind == "laplace"
+    named = cfg_factory("train", ["model=sml", "ablation=full"])
+    assert named.model.loss.kind == "laplace"  # an ablation named on the command line applies
+
+
+def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConfig]) -> None:
+    """`python train.py` is the demo; another dataset gets the paper's schedule, not the demo's."""
+    demo = cfg_factory("train", [])
+    assert demo.data._target_.endswith("SyntheticDataModule")
+    assert (demo.trainer.max_epochs, demo.optim.lr) == (4, 1.0e-3)
+    assert list(demo.model.net.working_hw) == [128, 160]
+    explicit = cfg_factory("train", ["experiment=demo"])
+    assert explicit.data._target_.endswith("SyntheticDataModule")
+    assert explicit.trainer.max_epochs == 4
+    void = cfg_factory("train", ["data=void"])
+    assert (void.trainer.max_epochs, void.optim.lr) == (25, 1.0e-4)
+    assert list(void.model.net.working_hw) == [288, 384]
+    # The data config sets only data (and the paper's per-dataset rate).
+    synthetic = (CONF / "data" / "synthetic.yaml").read_text()
+    assert "trainer:" not in synthetic and "working_hw" not in synthetic
+    # Training pose noise is off by default in every dataset config.
+    for name in ("synthetic", "void", "tartanair", "ar_table"):
+        assert cfg_factory("train", [f"data={name}"]).data.augmentation.pose_noise is False

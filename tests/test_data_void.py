@@ -129,7 +129,6 @@ def test_warp_reproduces_target(void_root: Path, hw: tuple[int, int] | None) -> 
 
 def test_hflip_keeps_geometry(void_root: Path) -> None:
     aug = {"brightness": 0, "contrast": 0, "saturation": 0, "gamma": 0, "hflip_prob": 1.0}
-    aug |= {"pose_translation": 0, "pose_rotation_deg": 0}
     dm = make_dm(void_root, augmentation=aug, val_split="none")
     dm.setup("fit")
     plain = make_dm(void_root, augmentation={"enabled": False}, val_split="none")
@@ -149,7 +148,7 @@ def test_hflip_keeps_geometry(void_root: Path) -> None:
 
 
 def test_train_augmentation_perturbs_reference_poses(void_root: Path) -> None:
-    aug = {"hflip_prob": 0.0, "pose_translation": 0.1, "pose_rotation_deg": 5.0}
+    aug = {"hflip_prob": 0.0, "pose_noise": True}
     dm = make_dm(void_root, augmentation=aug, val_split="none")
     dm.setup("fit")
     torch.manual_seed(0)
@@ -158,9 +157,22 @@ def test_train_augmentation_perturbs_reference_poses(void_root: Path) -> None:
     for r, ref in enumerate(refs):
         clean = relative_pose(ref.pose, tgt.pose)
         delta = np.linalg.inv(clean) @ s["T_ref_tgt"][r].double().numpy()
-        assert 1e-6 < np.linalg.norm(delta[:3, 3]) <= 0.1 + 1e-5
+        # Default size when switched on: real VIO keyframe-to-keyframe error (1 cm / 0.3 deg).
+        assert 1e-6 < np.linalg.norm(delta[:3, 3]) <= 0.01 + 1e-6
         angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
-        assert angle <= 5.0 + 1e-3
+        assert angle <= 0.3 + 1e-4
+
+
+def test_train_augmentation_keeps_reference_poses_by_default(void_root: Path) -> None:
+    """Pose noise is off unless asked for: the training poses are the VIO poses as read."""
+    dm = make_dm(void_root, augmentation={"hflip_prob": 0.0}, val_split="none")
+    dm.setup("fit")
+    torch.manual_seed(0)
+    s = dm.datasets["train"][0]
+    tgt, refs = dm.datasets["train"].items[0]
+    for r, ref in enumerate(refs):
+        clean = relative_pose(ref.pose, tgt.pose)
+        np.testing.assert_allclose(s["T_ref_tgt"][r].double().numpy(), clean, atol=1e-5)
 
 
 def test_reduction_and_pose_noise_are_seeded(void_root: Path) -> None:

@@ -53,9 +53,11 @@ data:
     gamma: 0.1
     # Geometry-consistent flip (K cx' = W-1-cx, poses mirror-conjugated).
     hflip_prob: 0.5
-    # Reference-pose perturbation up to this translation/rotation (VIO drift).
-    pose_translation: 0.10
-    pose_rotation_deg: 5.0
+    # Reference-pose perturbation (off, as in the paper); when on, up to this translation (m) /
+    # rotation (deg): the size of real VIO relative-pose error between keyframes.
+    pose_noise: false
+    pose_translation: 0.01
+    pose_rotation_deg: 0.3
   sparse_min_depth: 0.2
   sparse_max_depth: 5.0
   gt_min_depth: 0.2
@@ -71,20 +73,6 @@ data:
   val_split: sequence
   val_fraction: 0.1
   seed: 0
-# The demo run (`python train.py` = `make demo`): sized for a 2-core CPU (about 1 min of
-# training). This file comes after the trainer group, so these values also apply with
-# trainer=...; command-line overrides (`trainer.max_epochs=25`) win over them.
+# The paper's VOID rate; the demo (conf/experiment/synthetic.yaml) trains 10x faster.
 optim:
-  # A short run: 10x the VOID rate (1e-4); the StepLR schedule halves it every 8 epochs.
-  lr: 1.0e-3
-trainer:
-  # Longer runs overfit the 4 training rooms (measured: 12 epochs end 0.6 % worse than GA in
-  # held-out iMAE at the best validation epoch, 4 epochs 5.9 % better).
-  max_epochs: 4
-  num_sanity_val_steps: 0
-  log_every_n_steps: 5
-model:
-  net:
-    # 240x320 frames: half resolution for the networks (multiples of 32 for the SML encoder;
-    # K is scaled per axis); supervision stays at the native 240x320.
-    working_hw: [128, 160]
+  lr: 1.0e-4

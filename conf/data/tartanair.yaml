@@ -60,9 +60,11 @@ data:
     gamma: 0.1
     # Geometry-consistent flip (K cx' = W-1-cx, poses mirror-conjugated).
     hflip_prob: 0.5
-    # Reference-pose perturbation up to this translation/rotation (VIO drift).
-    pose_translation: 0.10
-    pose_rotation_deg: 5.0
+    # Reference-pose perturbation (off, as in the paper); when on, up to this translation (m) /
+    # rotation (deg): the size of real VIO relative-pose error between keyframes.
+    pose_noise: false
+    pose_translation: 0.01
+    pose_rotation_deg: 0.3
   sparse_min_depth: 0.1
   sparse_max_depth: 5.0
   # The VIMD research code used 0.1-5 m on TartanAir; sky (huge/non-finite) is masked.

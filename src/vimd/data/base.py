@@ -443,9 +443,10 @@ class MultiViewDataset(Dataset):
                 K = tf.hflip_intrinsics(K, hw[1])
                 T_rel = tf.hflip_pose(T_rel)
                 T_rel_gt = None if T_rel_gt is None else tf.hflip_pose(T_rel_gt)
-            T_rel = tf.perturb_poses(
-                T_rel, self.augment.pose_translation, self.augment.pose_rotation_deg, rng
-            )
+            if self.augment.pose_noise:
+                T_rel = tf.perturb_poses(
+                    T_rel, self.augment.pose_translation, self.augment.pose_rotation_deg, rng
+                )
         if self.pose_noise[0] > 0 or self.pose_noise[1] > 0:
             rng = np.random.default_rng(
                 tf.stable_seed(self.noise_seed, *self.pose_noise, tgt.sequence, tgt.timestamp)

@@ -145,8 +145,12 @@ class AugmentConfig:
         saturation: blend with the grey image by a factor in ``[1 - s, 1 + s]``.
         gamma: raise to a power in ``[1 - g, 1 + g]``.
         hflip_prob: probability of a geometry-consistent horizontal flip.
-        pose_translation: reference-pose perturbation up to this many metres (VIO drift).
-        pose_rotation_deg: ... and up to this many degrees.
+        pose_noise: perturb the reference poses (off by default, as in the paper: the research
+            code computed such noise but trained on the VIO poses as they are).
+        pose_translation: with ``pose_noise``, perturbation up to this many metres. The default
+            (1 cm) is the size of real VIO relative-pose error between keyframes; noise far
+            above it (e.g. 0.10 m) drowns the depth signal of a 0.10 m keyframe baseline.
+        pose_rotation_deg: ... and up to this many degrees (default 0.3).
     """
 
     brightness: float = 0.2
@@ -154,8 +158,9 @@ class AugmentConfig:
     saturation: float = 0.2
     gamma: float = 0.1
     hflip_prob: float = 0.5
-    pose_translation: float = 0.10
-    pose_rotation_deg: float = 5.0
+    pose_noise: bool = False
+    pose_translation: float = 0.01
+    pose_rotation_deg: float = 0.3
 
 
 def photometric(views: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
