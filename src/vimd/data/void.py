@@ -251,8 +251,9 @@ class SyntheticDataModule(VoidDataModule):
     @property
     def key(self) -> str:
         """Hash of the generation options (the cache key)."""
-        # ``progress`` only changes the console output, not the data.
-        options = {k: v for k, v in self.generation.items() if k != "progress"}
+        # ``progress`` only changes the console output and ``workers`` only the speed (the
+        # tree is the same for any worker count), not the data.
+        options = {k: v for k, v in self.generation.items() if k not in ("progress", "workers")}
         blob = json.dumps(options, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -19,6 +19,23 @@ The model, applied to the true inverse depth ``q = 1 / d`` (``d`` the metric z-d
    ``c = shift * mean(q)``, ``shift`` uniform in ``global_shift`` (arbitrary units like DPT's).
 6. **Noise**: i.i.d. Gaussian with std ``noise_std * mean(q)``.
 
+Further error families, all off by default (so the default prior is unchanged) and drawn from a
+second random stream so that switching one on never changes the draws of steps 1-6. They are
+applied after step 3, before the blur, in this order:
+
+* **Detail scale field** ``q <- q * exp(detail_field_std * s'(x, y))`` with a finer lattice
+  ``detail_grid`` (a second frequency band, e.g. 12-24 cells across).
+* **Planar tilt** ``q <- q + tilt * mean(q) * (x cos(a) + y sin(a))`` with ``x, y`` in [-1, 1]
+  across the image and a random direction ``a``: a plane in inverse depth, which a *global*
+  scale+shift cannot remove (the residual after the global fit is linear in the pixel
+  coordinates), like a network that misjudges the camera's pitch.
+* **Texture copy** ``q <- q * exp(texture_copy * g(x, y))``, ``g`` the high-passed,
+  unit-std image luminance (needs ``image``): the prior mistakes albedo edges for depth
+  edges, as monocular networks do on posters and tiled floors.
+* **Edge bleeding**: a grey dilation of ``q`` with a disc of radius ``edge_bleed * width``
+  pixels, so near surfaces grow into the background across depth edges (the foreground
+  fattening of networks trained at a lower resolution).
+
 Invalid pixels of the input depth (``d <= 0`` or non-finite) are filled from their neighbours
 before the blur so that the output is finite everywhere. The output is ``float32 (H, W)``,
 positive for the default ranges, larger = nearer.
@@ -51,13 +68,30 @@ class PriorOptions:
     global_scale: tuple[float, float] = (0.5, 2.0)
     global_shift: tuple[float, float] = (0.0, 0.3)
     noise_std: float = 0.01
+    detail_field_std: float = 0.0
+    detail_grid: int = 16
+    tilt: float = 0.0
+    texture_copy: float = 0.0
+    edge_bleed: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.grid < 2:
-            raise ValueError(f"PriorOptions.grid must be >= 2, got {self.grid}")
+        if self.grid < 2 or self.detail_grid < 2:
+            raise ValueError(
+                f"PriorOptions.grid and detail_grid must be >= 2, got {self.grid}, "
+                f"{self.detail_grid}"
+            )
         if min(self.global_scale) <= 0:
             raise ValueError(f"PriorOptions.global_scale must be positive, got {self.global_scale}")
-        for name in ("scale_field_std", "shift_field_std", "blur_sigma", "noise_std"):
+        for name in (
+            "scale_field_std",
+            "shift_field_std",
+            "blur_sigma",
+            "noise_std",
+            "detail_field_std",
+            "tilt",
+            "texture_copy",
+            "edge_bleed",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"PriorOptions.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -91,10 +125,49 @@ def _fill_invalid(inv: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def monocular_prior(
-    depth: np.ndarray, seed: int, options: PriorOptions | None = None
+def _extra_errors(
+    q: np.ndarray, opt: PriorOptions, seed: int, image: np.ndarray | None
 ) -> np.ndarray:
-    """Relative inverse depth ``(H, W) float32`` from metric depth ``(H, W)`` (see module doc)."""
+    """The optional error families (detail field, tilt, texture copy, edge bleeding)."""
+    if not (opt.detail_field_std or opt.tilt or opt.texture_copy or opt.edge_bleed):
+        return q
+    # A second stream: the draws of the default steps stay the same whatever is switched on.
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    h, w = q.shape
+    if opt.detail_field_std > 0:
+        q = q * np.exp(opt.detail_field_std * smooth_field(h, w, opt.detail_grid, rng))
+    if opt.tilt > 0:
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        y, x = np.meshgrid(np.linspace(-1, 1, h), np.linspace(-1, 1, w), indexing="ij")
+        mean = q.mean()
+        q = q + opt.tilt * mean * (np.cos(angle) * x + np.sin(angle) * y)
+        # A strong tilt would push far regions through infinity (q < 0): floor it instead.
+        q = np.maximum(q, 0.05 * mean)
+    if opt.texture_copy > 0:
+        if image is None:
+            raise ValueError("PriorOptions.texture_copy needs the image (monocular_prior(image=))")
+        img = np.asarray(image, dtype=np.float32)
+        gray = img.mean(axis=2) if img.ndim == 3 else img
+        high = gray - cv2.GaussianBlur(gray, (0, 0), max(1.0, 0.02 * w))
+        high = np.clip(high / (high.std() + 1e-6), -3.0, 3.0).astype(np.float64)
+        q = q * np.exp(opt.texture_copy * high)
+    radius = int(round(opt.edge_bleed * w))
+    if radius >= 1:
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        q = cv2.dilate(q, disc)
+    return q
+
+
+def monocular_prior(
+    depth: np.ndarray,
+    seed: int,
+    options: PriorOptions | None = None,
+    image: np.ndarray | None = None,
+) -> np.ndarray:
+    """Relative inverse depth ``(H, W) float32`` from metric depth ``(H, W)`` (see module doc).
+
+    ``image`` (``(H, W, 3)`` or ``(H, W)``) is needed only by ``texture_copy``.
+    """
     opt = options or PriorOptions()
     depth = np.asarray(depth, dtype=np.float64)
     if depth.ndim != 2:
@@ -109,6 +182,7 @@ def monocular_prior(
     q = inv**gamma
     q = q * np.exp(opt.scale_field_std * smooth_field(h, w, opt.grid, rng))
     q = q + opt.shift_field_std * q.mean() * smooth_field(h, w, opt.grid, rng)
+    q = _extra_errors(q, opt, seed, image)
     sigma = opt.blur_sigma * w
     if sigma > 0.1:
         q = cv2.GaussianBlur(q, (0, 0), sigma)

@@ -70,6 +70,8 @@ def render(
     height: int,
     width: int,
     antialias: float = 0.6,
+    exposure: float = 1.0,
+    gamma: float = 1.2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render one view.
 
@@ -79,6 +81,8 @@ def render(
         T_world_cam: ``(4, 4)`` camera-to-world pose (OpenCV camera axes).
         height, width: image size in pixels.
         antialias: Gaussian blur sigma in pixels applied to the RGB image (0 = none).
+        exposure: gain on the linear radiance before clipping (under/over-exposure).
+        gamma: display gamma of the 8-bit encoding (``value = radiance ** (1 / gamma)``).
 
     Returns:
         ``rgb (H, W, 3) uint8`` and ``depth (H, W) float32`` z-depth in metres (0 where a ray
@@ -90,6 +94,8 @@ def render(
         raise ValueError(f"render needs K (3, 3) and T_world_cam (4, 4), got {K.shape}, {T.shape}")
     if height <= 0 or width <= 0:
         raise ValueError(f"render needs a positive image size, got {height}x{width}")
+    if exposure <= 0 or gamma <= 0:
+        raise ValueError(f"render needs exposure > 0 and gamma > 0, got {exposure}, {gamma}")
     R, origin = T[:3, :3], T[:3, 3]
     dirs = camera_rays(K, height, width) @ R.T
     t, index = cast(scene, origin, dirs)
@@ -108,8 +114,12 @@ def render(
             lam = np.maximum(np.einsum("ij,ij->i", n, to_light) / np.sqrt(dist2), 0.0)
             shade += (lam / (1.0 + light.falloff * dist2))[:, None] * light.color[None]
         color[sel] = prim.albedo(p, n) * shade
+    if exposure != 1.0:
+        color = color * exposure
     rgb = (
-        (np.clip(color, 0.0, 1.0) ** (1 / 1.2) * 255.0).reshape(height, width, 3).astype(np.float32)
+        (np.clip(color, 0.0, 1.0) ** (1 / gamma) * 255.0)
+        .reshape(height, width, 3)
+        .astype(np.float32)
     )
     if antialias > 0:
         rgb = cv2.GaussianBlur(rgb, (0, 0), antialias)

@@ -7,6 +7,15 @@ random roll. Positions are interpolated with a cubic spline (``scipy.interpolate
 and orientations with ``scipy.spatial.transform.RotationSpline``, so the motion is C2 in
 position and smooth in rotation, as needed for IMU simulation. Poses are camera-to-world
 ``T_world_cam`` with OpenCV camera axes in a z-up world.
+
+Options beyond the smooth walk (off by default, so the default paths are unchanged; their
+draws come from a second random stream):
+
+* ``rotation_segments``: the probability that a waypoint interval is *rotation-dominant*: the
+  camera moves only 10 % of its step while the view turns three times as far, as when a user
+  pans across a scene (little parallax: the case where the multi-view cost says least).
+* ``shake_translation`` / ``shake_rotation_deg``: hand shake, a per-frame random offset in the
+  camera frame, low-passed over about two frames (std of the offset in metres / degrees).
 """
 
 from __future__ import annotations
@@ -43,11 +52,21 @@ class TrajectoryOptions:
     height: tuple[float, float] = (0.9, 1.6)
     clearance: float = 0.45
     min_view_distance: float = 2.0
+    rotation_segments: float = 0.0
+    shake_translation: float = 0.0
+    shake_rotation_deg: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("fps", "speed", "waypoint_interval", "clearance"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrajectoryOptions.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.rotation_segments <= 1.0:
+            raise ValueError(
+                "TrajectoryOptions.rotation_segments must be in [0, 1], got "
+                f"{self.rotation_segments}"
+            )
+        if self.shake_translation < 0 or self.shake_rotation_deg < 0:
+            raise ValueError("TrajectoryOptions: shake amplitudes must be >= 0")
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
@@ -96,6 +115,25 @@ def _anchor_points(scene: Scene, rng: np.random.Generator, n_random: int = 12) -
     return np.stack(pts)
 
 
+def _shake(poses: np.ndarray, opt: TrajectoryOptions, rng: np.random.Generator) -> np.ndarray:
+    """Apply hand shake (see the module docstring) to ``(N, 4, 4)`` poses; no-op when off."""
+    if opt.shake_translation <= 0 and opt.shake_rotation_deg <= 0:
+        return poses
+    n = len(poses)
+    white = rng.normal(size=(n + 2, 6))
+    # Three-tap low-pass, rescaled to unit std: shake is correlated over a couple of frames.
+    smooth = (white[:-2] + 2.0 * white[1:-1] + white[2:]) / np.sqrt(6.0)
+    out = poses.copy()
+    for i in range(n):
+        E = np.eye(4)
+        E[:3, :3] = Rotation.from_rotvec(
+            smooth[i, 3:] * np.deg2rad(opt.shake_rotation_deg)
+        ).as_matrix()
+        E[:3, 3] = smooth[i, :3] * opt.shake_translation
+        out[i] = poses[i] @ E
+    return out
+
+
 def random_trajectory(
     scene: Scene,
     n_frames: int,
@@ -134,20 +172,32 @@ def random_trajectory(
     step = opt.speed * (way_t[1] - way_t[0])
     lo = room.lo + opt.clearance
     hi = room.hi - opt.clearance
-    lo[2], hi[2] = max(lo[2], opt.height[0]), min(hi[2], opt.height[1])
+    if scene.camera_box is None:
+        lo[2], hi[2] = max(lo[2], opt.height[0]), min(hi[2], opt.height[1])
+    else:  # e.g. in front of a cluttered desk: the scene says where the camera belongs
+        lo, hi = np.maximum(lo, scene.camera_box[0]), np.minimum(hi, scene.camera_box[1])
+        hi = np.maximum(hi, lo + 1e-3)
     times = t0 + np.arange(n_frames) / opt.fps
+    extra = np.random.default_rng([int(seed), 0x5EED])
     for _ in range(max_attempts):
+        turning = (
+            extra.random(n_way) < opt.rotation_segments
+            if opt.rotation_segments > 0
+            else np.zeros(n_way, bool)
+        )
         pos = [rng.uniform(lo, hi)]
         heading = rng.normal(size=3)
         heading[2] *= 0.2
-        for _k in range(n_way - 1):
+        for k_way in range(n_way - 1):
             heading = heading / np.linalg.norm(heading) + rng.normal(scale=0.6, size=3) * [
                 1,
                 1,
                 0.3,
             ]
             heading /= np.linalg.norm(heading)
-            nxt = pos[-1] + heading * step * rng.uniform(0.7, 1.3)
+            nxt = pos[-1] + heading * step * rng.uniform(0.7, 1.3) * (
+                0.1 if turning[k_way] else 1.0
+            )
             # Reflect off the allowed box instead of leaving it.
             over, under = nxt > hi, nxt < lo
             heading = np.where(over | under, -heading, heading)
@@ -156,11 +206,12 @@ def random_trajectory(
         way_p = np.array(pos)
         # Look-at targets: object centres (depth variety) and points across the room, chosen
         # near a random walk of the previous target so the view turns smoothly.
-        anchors = _anchor_points(scene, rng)
+        anchors = _anchor_points(scene, rng) if scene.anchors is None else scene.anchors
         target = anchors[rng.integers(len(anchors))]
         targets, rolls = [], []
-        for p in way_p:
-            wanted = target + rng.normal(scale=opt.target_step, size=3)
+        for k, p in enumerate(way_p):
+            turn = 3.0 if k > 0 and turning[k - 1] else 1.0
+            wanted = target + rng.normal(scale=opt.target_step * turn, size=3)
             far = np.linalg.norm(anchors[:, :2] - p[None, :2], axis=1) >= opt.min_view_distance
             if np.any(far):
                 cands = anchors[far]
@@ -177,7 +228,8 @@ def random_trajectory(
         rot_spline = RotationSpline(way_t, rots)
         dense_t = np.linspace(times[0], times[-1], max(20, 4 * n_frames))
         if scene.free_space_distance(pos_spline(dense_t)).min() >= 0.6 * opt.clearance:
-            return times, poses_from_splines(times, pos_spline, rot_spline)
+            poses = poses_from_splines(times, pos_spline, rot_spline)
+            return times, _shake(poses, opt, extra)
     raise RuntimeError(
         f"random_trajectory: no path with clearance {opt.clearance} m found in {max_attempts} "
         f"attempts (seed {seed}); reduce TrajectoryOptions.clearance or the scene clutter"

@@ -18,6 +18,7 @@ import numpy as np
 
 from vimd.synthetic.imu import ImuNoise
 from vimd.synthetic.prior import PriorOptions, monocular_prior
+from vimd.synthetic.randomize import DomainRandomization
 from vimd.synthetic.render import render
 from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory
@@ -39,6 +40,14 @@ class WorldOptions:
         imu_rate: IMU rate in Hz.
         gravity: gravity magnitude in m/s^2.
         antialias: render blur sigma in pixels.
+        exposure: exposure gain of the renderer (1 = as lit).
+        display_gamma: gamma of the 8-bit encoding.
+        exposure_drift: std of a per-frame random walk of the log exposure (auto-exposure).
+        image_noise: std of Gaussian sensor noise in 8-bit grey levels (0 = none).
+        randomize: per-sequence domain randomisation
+            (:class:`~vimd.synthetic.randomize.DomainRandomization`; ``None`` = off). Only
+            :func:`~vimd.synthetic.writers.write_void` applies it (per sequence, through
+            :func:`~vimd.synthetic.randomize.plan_sequence`); it is never a shortcut target.
     """
 
     scene: SceneOptions = field(default_factory=SceneOptions)
@@ -50,6 +59,11 @@ class WorldOptions:
     imu_rate: float = 200.0
     gravity: float = 9.81
     antialias: float = 0.6
+    exposure: float = 1.0
+    display_gamma: float = 1.2
+    exposure_drift: float = 0.0
+    image_noise: float = 0.0
+    randomize: DomainRandomization | None = None
 
 
 _NESTED: dict[str, type] = {
@@ -59,7 +73,12 @@ _NESTED: dict[str, type] = {
     "vio_error": VioErrorModel,
     "vio_drift": VioDriftModel,
     "imu_noise": ImuNoise,
+    "randomize": DomainRandomization,
 }
+# Nested options whose fields may be passed as flat shortcuts (``fps=30``). The ranges of
+# ``randomize`` share names with the options they draw (``outlier_fraction``), so they are
+# reachable only nested (``randomize={"outlier_fraction": [0, 0.1]}``).
+_SHORTCUT_OWNERS = ("scene", "trajectory", "prior", "vio_error", "vio_drift", "imu_noise")
 
 
 def _as_tuple_fields(cls: type, values: Mapping[str, Any]) -> dict[str, Any]:
@@ -90,6 +109,7 @@ def world_options(**kwargs: Any) -> WorldOptions:
     top = {f.name for f in dataclasses.fields(WorldOptions)}
     nested: dict[str, dict[str, Any]] = {name: {} for name in _NESTED}
     direct: dict[str, Any] = {}
+    requested: set[str] = set()
     for key, value in kwargs.items():
         if key in top:
             if key in _NESTED and value is not None and not dataclasses.is_dataclass(value):
@@ -99,22 +119,23 @@ def world_options(**kwargs: Any) -> WorldOptions:
                         f"None, got {type(value).__name__}"
                     )
                 nested[key].update(value)
+                requested.add(key)  # an empty mapping means "on, with its defaults"
             else:
                 direct[key] = value
             continue
         owners = [
-            n for n, cls in _NESTED.items() if key in {f.name for f in dataclasses.fields(cls)}
+            n for n in _SHORTCUT_OWNERS if key in {f.name for f in dataclasses.fields(_NESTED[n])}
         ]
         if not owners:
             raise TypeError(
                 f"unknown world option {key!r}; valid: {sorted(top)} or a field of "
-                + ", ".join(c.__name__ for c in _NESTED.values())
+                + ", ".join(_NESTED[n].__name__ for n in _SHORTCUT_OWNERS)
             )
         if len(owners) > 1:
             raise TypeError(f"world option {key!r} is ambiguous ({owners}); pass it nested")
         nested[owners[0]][key] = value
     for name, values in nested.items():
-        if not values:
+        if not values and name not in requested:
             continue
         if name in direct and direct[name] is None:
             raise TypeError(f"world options set {name}=None and also {sorted(values)}")
@@ -198,9 +219,28 @@ def generate_sequence(
     images = np.empty((n_frames, height, width, 3), np.uint8)
     depths = np.empty((n_frames, height, width), np.float32)
     priors = np.empty((n_frames, height, width), np.float32)
+    exposure = np.full(n_frames, opt.exposure)
+    if opt.exposure_drift > 0:
+        walk = np.random.default_rng(derive_seed(seed, "exposure")).normal(size=n_frames)
+        exposure = opt.exposure * np.exp(np.cumsum(walk * opt.exposure_drift))
+    noise_rng = np.random.default_rng(derive_seed(seed, "image_noise"))
     for i in range(n_frames):
-        images[i], depths[i] = render(scene, K, T[i], height, width, antialias=opt.antialias)
-        priors[i] = monocular_prior(depths[i], derive_seed(seed, "prior", i), opt.prior)
+        images[i], depths[i] = render(
+            scene,
+            K,
+            T[i],
+            height,
+            width,
+            antialias=opt.antialias,
+            exposure=float(exposure[i]),
+            gamma=opt.display_gamma,
+        )
+        if opt.image_noise > 0:
+            noisy = images[i] + noise_rng.normal(scale=opt.image_noise, size=images[i].shape)
+            images[i] = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+        priors[i] = monocular_prior(
+            depths[i], derive_seed(seed, "prior", i), opt.prior, image=images[i]
+        )
         if on_frame is not None:
             on_frame(i)
     T_vio = (

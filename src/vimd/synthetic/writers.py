@@ -17,8 +17,12 @@ Extensions beyond the public formats (documented, ignored by readers that do not
 from __future__ import annotations
 
 import contextlib
+import json
+import multiprocessing
+import os
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -28,9 +32,11 @@ import numpy as np
 
 from vimd.geometry import NED_TO_OPENCV, is_rigid, pose_to_quat, scale_intrinsics
 from vimd.synthetic.imu import ImuData, fit_pose_splines, simulate_imu
+from vimd.synthetic.randomize import plan_sequence
 from vimd.synthetic.vio import track_sparse_points
 from vimd.synthetic.world import (
     SequenceData,
+    WorldOptions,
     derive_seed,
     generate_sequence,
     world_options,
@@ -222,6 +228,7 @@ def write_void(
     overwrite: bool = False,
     progress: bool = False,
     T_cam_imu: np.ndarray | None = None,
+    workers: int | None = None,
     **world_kwargs: Any,
 ) -> Path:
     """Write a VOID release tree at ``root`` (the ``void_release`` folder).
@@ -247,6 +254,18 @@ def write_void(
     VIO poses equal the truth. ``T_cam_imu`` (4x4, default identity) places the IMU of
     ``imu.txt`` in the camera frame (``T_world_imu = T_world_cam @ T_cam_imu``).
 
+    With ``randomize`` among the world options
+    (:class:`~vimd.synthetic.randomize.DomainRandomization`) every sequence draws its own
+    scene family, intrinsics (its ``K.txt``), motion, prior errors, VIO errors and, when
+    ``randomize.density`` is set, its number of tracked points (the same in every
+    ``void_<d>`` folder, whose name is then nominal); the drawn values are written to
+    ``<seq>/world.json``.
+
+    ``workers`` processes generate the sequences in parallel (``None`` = all cores, except
+    for tiny trees below :data:`AUTO_PARALLEL_PIXELS` pixel-frames, which are generated in
+    this process; ``0`` = all cores; ``1`` = in this process). Every sequence is seeded by
+    ``(seed, split, index)`` alone, so the tree is the same for any number of workers.
+
     Returns:
         ``root``.
     """
@@ -270,54 +289,132 @@ def write_void(
     lists: dict[tuple[int, str], dict[str, list[str]]] = {
         (d, s): {k: [] for k in VOID_LIST_KEYS} for d in densities for s in ("train", "test")
     }
+    jobs = [
+        _VoidJob(
+            root=root,
+            name=f"synth_{split}_{i:03d}",
+            seed=derive_seed(seed, "void", split, i),
+            t0=1552097915.0 + 1000.0 * idx,
+            n_frames=n_frames,
+            height=height,
+            width=width,
+            densities=densities,
+            options=opt,
+            K=K,
+            T_cam_imu=T_ci,
+        )
+        for idx, (split, i) in enumerate(splits)
+    ]
+    n_workers = min(resolve_workers(workers), len(jobs))
+    if workers is None and len(jobs) * n_frames * height * width < AUTO_PARALLEL_PIXELS:
+        n_workers = 1  # starting processes (about 1-2 s) would cost more than it saves
+    results: list[list[str] | None] = [None] * len(jobs)
     with _progress(progress, len(splits) * n_frames, "VOID") as bar:
-        for idx, (split, i) in enumerate(splits):
-            name = f"synth_{split}_{i:03d}"
-            seq_seed = derive_seed(seed, "void", split, i)
-            t0 = 1552097915.0 + 1000.0 * idx
-            data = generate_sequence(
-                seq_seed, n_frames, K, height, width, opt, t0=t0, on_frame=lambda _: bar.advance()
-            )
-            stamps = [f"{t:.4f}" for t in data.timestamps]
-            if len(set(stamps)) != len(stamps):
-                raise ValueError(f"fps={opt.trajectory.fps} too high for 4-decimal VOID timestamps")
-            imu = simulate_imu(
-                data.timestamps,
-                data.T_world_cam @ T_ci,
-                opt.imu_rate,
-                opt.imu_noise,
-                opt.gravity,
-                derive_seed(seq_seed, "imu"),
-            )
-            for d in densities:
-                sparse, valid = track_sparse_points(
-                    data.images,
-                    data.depths,
-                    d,
-                    opt.vio_error,
-                    seed=derive_seed(seq_seed, "sparse", d),
-                    K=data.K,
-                    T_world_cam=data.T_world_cam,
-                )
-                rel_seq = f"void_{d}/data/{name}"
-                _write_void_sequence(
-                    root / rel_seq, data, stamps, sparse, valid, imu, T_ci, opt.gravity
-                )
-                for ts in stamps:
-                    entry = lists[(d, split)]
-                    for key, folder in VOID_LIST_KEYS.items():
-                        ext = "txt" if folder == "absolute_pose" else "png"
-                        entry[key].append(
-                            f"{rel_seq}/K.txt"
-                            if folder == "K"
-                            else f"{rel_seq}/{folder}/{ts}.{ext}"
-                        )
+        if n_workers <= 1:
+            for k, job in enumerate(jobs):
+                results[k] = _write_void_job(job, on_frame=lambda _: bar.advance())
+        else:
+            # Spawned (not forked) workers: the parent may hold torch/OpenCV thread pools that
+            # a fork would copy in a locked state. Each sequence depends only on its own seed,
+            # so the output is the same for any number of workers.
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker) as pool:
+                futures = {pool.submit(_write_void_job, job): k for k, job in enumerate(jobs)}
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.advance(n_frames)
+    for job, (split, _), stamps in zip(jobs, splits, results, strict=True):
+        assert stamps is not None
+        for d in densities:
+            rel_seq = f"void_{d}/data/{job.name}"
+            entry = lists[(d, split)]
+            for ts in stamps:
+                for key, folder in VOID_LIST_KEYS.items():
+                    ext = "txt" if folder == "absolute_pose" else "png"
+                    entry[key].append(
+                        f"{rel_seq}/K.txt" if folder == "K" else f"{rel_seq}/{folder}/{ts}.{ext}"
+                    )
     for (d, split), entry in lists.items():
         for key, lines in entry.items():
             (root / f"void_{d}" / f"{split}_{key}.txt").write_text(
                 "".join(f"{line}\n" for line in lines)
             )
     return root
+
+
+# Below this many generated pixels (frames x H x W) ``workers=None`` stays in one process.
+AUTO_PARALLEL_PIXELS = 2_000_000
+
+
+def resolve_workers(workers: int | None) -> int:
+    """Worker processes for ``workers`` (``None`` or ``0`` = every core this process may use)."""
+    if workers is None or int(workers) <= 0:
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # pragma: no cover - not Linux
+            return max(1, os.cpu_count() or 1)
+    return int(workers)
+
+
+def _init_worker() -> None:
+    """One OpenCV thread per worker process: the processes already use every core."""
+    cv2.setNumThreads(1)
+
+
+@dataclass
+class _VoidJob:
+    """Everything one worker needs to generate and write one VOID sequence (picklable)."""
+
+    root: Path
+    name: str
+    seed: int
+    t0: float
+    n_frames: int
+    height: int
+    width: int
+    densities: tuple[int, ...]
+    options: WorldOptions
+    K: np.ndarray
+    T_cam_imu: np.ndarray
+
+
+def _write_void_job(job: _VoidJob, on_frame: Callable[[int], None] | None = None) -> list[str]:
+    """Generate one sequence (randomised per :func:`plan_sequence`) and write it for every
+    density; returns its timestamps (the list lines are written by the parent)."""
+    plan = plan_sequence(job.options, job.seed, job.height, job.width, job.K)
+    opt = plan.options
+    data = generate_sequence(
+        job.seed, job.n_frames, plan.K, job.height, job.width, opt, t0=job.t0, on_frame=on_frame
+    )
+    stamps = [f"{t:.4f}" for t in data.timestamps]
+    if len(set(stamps)) != len(stamps):
+        raise ValueError(f"fps={opt.trajectory.fps} too high for 4-decimal VOID timestamps")
+    imu = simulate_imu(
+        data.timestamps,
+        data.T_world_cam @ job.T_cam_imu,
+        opt.imu_rate,
+        opt.imu_noise,
+        opt.gravity,
+        derive_seed(job.seed, "imu"),
+    )
+    for d in job.densities:
+        # Randomised worlds draw the point count per sequence; void_<d> is then the nominal
+        # density of the folder (see DomainRandomization.density).
+        n_points = d if plan.n_points is None else plan.n_points
+        sparse, valid = track_sparse_points(
+            data.images,
+            data.depths,
+            n_points,
+            opt.vio_error,
+            seed=derive_seed(job.seed, "sparse", d),
+            K=data.K,
+            T_world_cam=data.T_world_cam,
+        )
+        seq_dir = job.root / f"void_{d}" / "data" / job.name
+        _write_void_sequence(seq_dir, data, stamps, sparse, valid, imu, job.T_cam_imu, opt.gravity)
+        if plan.info:
+            (seq_dir / "world.json").write_text(json.dumps(plan.info, indent=1))
+    return stamps
 
 
 def _write_void_sequence(

@@ -1,0 +1,36 @@
+# @package _global_
+# The large domain-randomised synthetic world (training + in-distribution test), VOID layout.
+# Every sequence draws its own scene family (room / corridor / cluttered desk / hall), textures,
+# lighting and exposure, field of view (50-90 deg), motion (1-8 cm per frame, rotation-dominant
+# segments, shake), monocular-prior error families, VIO noise/outliers/drift and number of
+# tracked points (50-1500 per frame): vimd.synthetic.randomize.DomainRandomization, whose
+# defaults are this world's ranges. The test split is 8 held-out sequences of the same
+# generator. Generated once (in parallel, all cores) into paths.cache_dir; the loader options
+# are those of data=synthetic except the ones set below.
+defaults:
+  - synthetic
+  - _self_
+
+data:
+  # The single density folder is nominal: each sequence tracks its own number of points
+  # (randomize.density, log-uniform 50-1500), the same for train and test.
+  density: 500
+  generation:
+    seed: 1000
+    n_train_sequences: 48
+    n_test_sequences: 8
+    n_frames: 24
+    height: 240
+    width: 320
+    densities: [500]
+    # Worker processes (null = all cores); not part of the cache key (same tree for any count).
+    workers: null
+    progress: true
+    # Ranges per sequence; {} = the defaults of DomainRandomization (listed in its docstring).
+    # Any field may be overridden, e.g. data.generation.randomize.hfov_deg=[60,70].
+    randomize: {}
+  # Slow sequences (1 cm per frame) still give keyframes every few frames.
+  min_translation: 0.03
+  # Halls are up to ~12 m deep and VIO points reach 5-10 m (VOID itself is evaluated at 5 m).
+  sparse_max_depth: 10.0
+  gt_max_depth: 10.0
