@@ -212,8 +212,8 @@ def test_fit_validate_test_and_results(cfg_factory, tmp_path) -> None:
     assert "val/ga/imae" in logged and torch.isfinite(logged["val/model/imae"])
     trainer.test(module, loader, verbose=False)
     results = module.test_results()
-    assert set(results) == {"ga", "vimd"}
-    assert results["ga"]["n_images"] == 4 and results["vimd"]["n_images"] == 4
+    assert set(results) == {"ga", "scaffold", "vimd"}
+    assert all(results[m]["n_images"] == 4 for m in results)
     # the prior is exact up to an affine map: GA is (almost) perfect on the plane
     assert results["ga"]["imae"] < 1.0  # 1/km
 
@@ -237,7 +237,7 @@ def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
     )
     trainer.test(module, loader, verbose=False)
     res = module.test_results()
-    assert set(res) == {"ga"} | {module.method_name}
+    assert set(res) == {"ga", "scaffold"} | {module.method_name}
     assert res["ga"]["n_images"] == 2 and math.isfinite(res["ga"]["imae"])
     assert res["ga"]["imae"] < 1.0  # exact affine prior
 

@@ -86,6 +86,75 @@ def test_untrained_refiner_returns_ga() -> None:
     torch.testing.assert_close(pred.inv_depth_lowres[0], x["ga_inv"])
 
 
+RESIDUAL = {
+    "scaffold_encoding": "log",
+    "depth_encoding": "log_mean",
+    "init_base": "scaffold",
+    "init_scale": "exp",
+    "output_upsample": "scale",
+    "cost_hypotheses": (0.9, 1.0, 1.1),
+    "cost_validity": True,
+}
+
+
+def with_raw_scaffold(x: dict[str, torch.Tensor], seed: int = 3) -> dict[str, torch.Tensor]:
+    """Add a plausible un-normalised scaffold (ratios 0.7-1.4) to ``make_inputs``' batch."""
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.exp(0.35 * (2 * torch.rand(x["ga_inv"].shape, generator=g) - 1))
+    return {**x, "scaffold_raw": raw}
+
+
+def test_untrained_residual_refiner_returns_ga_times_scaffold_at_native_size() -> None:
+    """Day one of the residual recipe: exactly the no-learning baseline, at full resolution."""
+    model = VIMDRefiner(working_hw=WORK, iterations=2, **RESIDUAL).eval()
+    x = with_raw_scaffold(make_inputs())
+    pred = model(**x)
+    lo, hi = model.inv_range
+    torch.testing.assert_close(
+        pred.final_inv_depth, (x["ga_inv"] * x["scaffold_raw"]).clamp(lo, hi)
+    )
+    # With the paper's bicubic upsampling of the depth itself the baseline is only approximate.
+    paper_up = VIMDRefiner(
+        working_hw=WORK, iterations=2, **{**RESIDUAL, "output_upsample": "depth"}
+    )
+    approx = paper_up.eval()(**x).final_inv_depth
+    assert not torch.allclose(approx, pred.final_inv_depth, atol=1e-4)
+
+
+def test_residual_options_shapes_gradients_and_errors() -> None:
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=2, **RESIDUAL)
+    assert model.update.projection.cost_stream[0].in_channels == 3 + 1  # 3 hypotheses + valid
+    perturb_heads(model)
+    model.train()
+    pred = model(**with_raw_scaffold(make_inputs()))
+    assert len(pred.inv_depth) == 3 and all(torch.isfinite(v).all() for v in pred.inv_depth)
+    loss = sum(v.mean() for v in pred.inv_depth) + sum(v.mean() for v in pred.log_var)
+    loss.backward()
+    assert model.context.stem[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="scaffold_raw"):
+        model(**make_inputs())
+    with pytest.raises(ValueError, match="init_base"):
+        VIMDRefiner(init_base="sml")
+    with pytest.raises(ValueError, match="cost_hypotheses"):
+        VIMDRefiner(cost_hypotheses=[])
+
+
+def test_log_scaffold_encoding_keeps_the_correction_magnitude() -> None:
+    """Min-max normalisation maps a 2 % and a 40 % correction to the same input; log does not."""
+    model = VIMDRefiner(working_hw=WORK, iterations=0, **RESIDUAL)
+    ramp = torch.linspace(0, 1, W).view(1, 1, 1, W).expand(1, 1, H, W)
+    small, large = 1.0 + 0.02 * ramp, 1.0 + 0.4 * ramp
+    norm = (ramp - ramp.min()) / (ramp.max() - ramp.min())
+    enc_small = model._encode_scaffold(norm, small)
+    enc_large = model._encode_scaffold(norm, large)
+    assert float(enc_large.abs().max()) > 10 * float(enc_small.abs().max())
+    paper = VIMDRefiner(working_hw=WORK, iterations=0)
+    torch.testing.assert_close(
+        paper._encode_scaffold(norm, small), paper._encode_scaffold(norm, large)
+    )
+
+
 def test_inference_skips_intermediate_upsampling_same_final() -> None:
     torch.manual_seed(0)
     model = VIMDRefiner(working_hw=WORK, iterations=3)

@@ -17,6 +17,19 @@ eval_max_depth: 5.0
 image_log_every_n_steps: 500
 use_gt_poses: false
 
+# GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=
+# ls|huber|ransac`, `model.aligner.outlier_threshold=0.15` drops knots failing a local median
+# test on their log ratios (null: every knot, as VI-Depth).
+aligner:
+  _target_: vimd.alignment.SparseAligner
+  method: ls
+  sparse_min_depth: ${..sparse_min_depth}
+  sparse_max_depth: ${..sparse_max_depth}
+  min_depth: ${..min_depth}
+  max_depth: ${..max_depth}
+  outlier_threshold: null
+  outlier_neighbours: 8
+
 net:
   _target_: vimd.models.ga.GlobalAlignmentModel
   min_depth: ${..min_depth}

@@ -27,9 +27,11 @@ outliers (wrong VIO points) do not bias it; its fallbacks are the same.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
+
+from vimd.scaffold import scale_scaffold
 
 FIT_AFFINE = 0
 FIT_SCALE = 1
@@ -303,3 +305,112 @@ def robust_global_align(
         raise ValueError(f"robust_global_align: method must be 'huber' or 'ransac', got {method!r}")
     clamp = clamp_depth if clamp_depth is not None else (min_depth, max_depth)
     return _finish(rel_inv, scale, shift, fit, clamp, return_fit)
+
+
+class AlignedInputs(NamedTuple):
+    """What :class:`SparseAligner` computes for a batch (all ``(B, 1, H, W)`` but ``fit``).
+
+    Attributes:
+        ga_inv: globally aligned inverse depth (1/m), clamped to the prediction range.
+        scaffold: the scale scaffold min-max normalised to ``[0, 1]`` (VI-Depth's input).
+        scaffold_raw: the scale scaffold itself: interpolated ratios ``sparse_inv / ga_inv``,
+            1 outside the knots' hull; ``ga_inv * scaffold_raw`` hits every kept sparse point.
+        fit: ``(B,)`` GA fit codes (:data:`FIT_AFFINE`, :data:`FIT_SCALE`, :data:`FIT_IDENTITY`).
+    """
+
+    ga_inv: torch.Tensor
+    scaffold: torch.Tensor
+    scaffold_raw: torch.Tensor
+    fit: torch.Tensor
+
+
+class SparseAligner:
+    """The no-learning front of every model: GA to the sparse points, then the scale scaffold.
+
+    One configurable component (``model.aligner`` in the configs) instead of calls hard-wired
+    in the LightningModule, so the robust variants are a config switch:
+    ``model.aligner.method=huber|ransac`` for the global fit and
+    ``model.aligner.outlier_threshold=0.15`` for the scaffold's local median test
+    (:func:`vimd.scaffold.outlier_knots`). The defaults are VI-Depth's: least squares and every
+    knot kept.
+
+    Args:
+        method: ``ls`` (closed form, VI-Depth), ``huber`` (IRLS) or ``ransac``.
+        sparse_min_depth, sparse_max_depth: open depth range (m) of usable sparse points.
+        min_depth, max_depth: clamp (m) of the aligned inverse depth.
+        outlier_threshold: log-ratio threshold of the scaffold's knot outlier test
+            (``None``: off).
+        outlier_neighbours: neighbourhood size of that test.
+    """
+
+    def __init__(
+        self,
+        method: Literal["ls", "huber", "ransac"] = "ls",
+        sparse_min_depth: float = 0.2,
+        sparse_max_depth: float = 5.0,
+        min_depth: float = 0.1,
+        max_depth: float = 8.0,
+        outlier_threshold: float | None = None,
+        outlier_neighbours: int = 8,
+    ) -> None:
+        if method not in ("ls", "huber", "ransac"):
+            raise ValueError(f"SparseAligner: method={method!r}; expected ls, huber or ransac")
+        if not 0 <= sparse_min_depth < sparse_max_depth:
+            raise ValueError(
+                f"SparseAligner: need 0 <= sparse_min_depth ({sparse_min_depth}) < "
+                f"sparse_max_depth ({sparse_max_depth})"
+            )
+        if not 0 < min_depth < max_depth:
+            raise ValueError(
+                f"SparseAligner: need 0 < min_depth ({min_depth}) < max_depth ({max_depth})"
+            )
+        if outlier_threshold is not None and outlier_threshold <= 0:
+            raise ValueError(
+                f"SparseAligner: outlier_threshold={outlier_threshold} must be > 0 (or null)"
+            )
+        self.method = method
+        self.sparse_min_depth = sparse_min_depth
+        self.sparse_max_depth = sparse_max_depth
+        self.min_depth = min_depth
+        self.max_depth = max_depth
+        self.outlier_threshold = outlier_threshold
+        self.outlier_neighbours = outlier_neighbours
+
+    def usable(self, sparse_depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool: valid sparse points inside the open sparse depth range."""
+        return (
+            valid.bool()
+            & (sparse_depth > self.sparse_min_depth)
+            & (sparse_depth < self.sparse_max_depth)
+        )
+
+    def __call__(
+        self, rel_inv: torch.Tensor, sparse_depth: torch.Tensor, valid: torch.Tensor
+    ) -> AlignedInputs:
+        """Align ``rel_inv (B, 1, H, W)`` to ``sparse_depth``/``valid (B, 1, H, W)``."""
+        usable = self.usable(sparse_depth, valid)
+        rng = (self.sparse_min_depth, self.sparse_max_depth)
+        clamp = (self.min_depth, self.max_depth)
+        if self.method == "ls":
+            ga_inv, _, _, fit = global_align(
+                rel_inv, sparse_depth, usable, *rng, return_fit=True, clamp_depth=clamp
+            )
+        else:
+            ga_inv, _, _, fit = robust_global_align(
+                rel_inv,
+                sparse_depth,
+                usable,
+                *rng,
+                return_fit=True,
+                method=self.method,
+                clamp_depth=clamp,
+            )
+        scaffold, scaffold_raw = scale_scaffold(
+            ga_inv.detach(),
+            sparse_depth,
+            usable,
+            *rng,
+            outlier_threshold=self.outlier_threshold,
+            outlier_neighbours=self.outlier_neighbours,
+        )
+        return AlignedInputs(ga_inv, scaffold, scaffold_raw, fit)

@@ -4,13 +4,15 @@
 ``vimd-infer`` and ``vimd-export``::
 
     rel_inv  = backbone.predict(batch)                                  (B,1,H,W) relative
-    ga_inv   = global_align(rel_inv, sparse, sparse_valid in range)     (B,1,H,W) 1/m
-    scaffold = scale_scaffold(ga_inv, sparse, sparse_valid in range)    (B,1,H,W) [0,1]
-    pred     = net(image, ga_inv, scaffold, K, ref_images, T_ref_tgt)   DepthPrediction
+    aligned  = aligner(rel_inv, sparse, sparse_valid)                   GA + scale scaffold
+               -> ga_inv (B,1,H,W) 1/m, scaffold (B,1,H,W) [0,1], scaffold_raw (ratios)
+    pred     = net(image, ga_inv, scaffold, K, ref_images, T_ref_tgt,
+                   scaffold_raw=scaffold_raw)                           DepthPrediction
 
 Logged keys: ``train/loss``, ``train/loss_iter{i}`` (``i = 0`` the initial prediction),
-``{val,test}/loss`` and ``{val,test}/{ga|model}/{metric}`` (e.g. ``val/model/imae``, the
-checkpoint monitor). GA metrics are computed in the same pass, so every table has its GA row.
+``{val,test}/loss`` and ``{val,test}/{ga|scaffold|model}/{metric}`` (e.g. ``val/model/imae``,
+the checkpoint monitor). The no-learning baselines GA and GA x scaffold are computed in the
+same pass, so every table has their rows.
 In eval mode the refiner upsamples only its final prediction (``upsample_intermediate=False``),
 so ``{val,test}/loss`` with full-resolution supervision is the loss of the final prediction,
 while ``train/loss`` is the gamma-weighted sequence loss.
@@ -30,13 +32,12 @@ import lightning as L
 import torch
 from torch import nn
 
-from vimd.alignment import global_align
+from vimd.alignment import SparseAligner
 from vimd.metrics import DepthMetrics
 from vimd.models.base import DepthPrediction
 from vimd.models.losses import DepthLoss, LossOutput
-from vimd.scaffold import scale_scaffold
 
-METRIC_METHODS = ("ga", "model")
+METRIC_METHODS = ("ga", "scaffold", "model")
 
 
 @dataclass
@@ -72,6 +73,9 @@ class DepthModule(L.LightningModule):
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
         image_log_every_n_steps: how often the logging callback should call :meth:`visual_batch`.
         use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
+        aligner: the GA + scaffold front (:class:`vimd.alignment.SparseAligner`; ``None``:
+            least squares, every knot, with this module's depth ranges). Its sparse and clamp
+            ranges must equal ``sparse_*_depth`` / ``min_depth``, ``max_depth``.
     """
 
     def __init__(
@@ -92,6 +96,7 @@ class DepthModule(L.LightningModule):
         eval_max_depth: float = 5.0,
         image_log_every_n_steps: int = 500,
         use_gt_poses: bool = False,
+        aligner: SparseAligner | None = None,
     ) -> None:
         super().__init__()
         for name, (lo, hi) in {
@@ -103,8 +108,20 @@ class DepthModule(L.LightningModule):
                 raise ValueError(f"DepthModule: {name} = {lo}/{hi}; need 0 <= min < max")
         if min_depth <= 0:
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
+        if aligner is None:
+            aligner = SparseAligner(
+                "ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth
+            )
+        ranges = (aligner.sparse_min_depth, aligner.sparse_max_depth)
+        ranges += (aligner.min_depth, aligner.max_depth)
+        if ranges != (sparse_min_depth, sparse_max_depth, min_depth, max_depth):
+            raise ValueError(
+                f"DepthModule: aligner ranges {ranges} differ from the module's (sparse "
+                f"{sparse_min_depth}-{sparse_max_depth} m, clamp {min_depth}-{max_depth} m)"
+            )
+        self.aligner = aligner
         self.save_hyperparameters(
-            ignore=["backbone", "net", "loss", "optimizer", "scheduler"], logger=False
+            ignore=["backbone", "net", "loss", "optimizer", "scheduler", "aligner"], logger=False
         )
         self.backbone = backbone
         self.net = net
@@ -173,23 +190,8 @@ class DepthModule(L.LightningModule):
         if pose_key not in batch:
             raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
         rel_inv = self.backbone.predict(batch)
-        sparse = batch["sparse_depth"]
-        sparse_valid = batch["sparse_valid"].bool() & (sparse > self.sparse_min_depth)
-        sparse_valid &= sparse < self.sparse_max_depth
-        ga_inv = global_align(
-            rel_inv,
-            sparse,
-            sparse_valid,
-            min_depth=self.sparse_min_depth,
-            max_depth=self.sparse_max_depth,
-            clamp_depth=(self.min_depth, self.max_depth),
-        )[0]
-        scaffold, scaffold_raw = scale_scaffold(
-            ga_inv.detach(),
-            sparse,
-            sparse_valid,
-            min_depth=self.sparse_min_depth,
-            max_depth=self.sparse_max_depth,
+        ga_inv, scaffold, scaffold_raw, _ = self.aligner(
+            rel_inv, batch["sparse_depth"], batch["sparse_valid"]
         )
         iters = self.iterations if iters is None else iters
         pred = self.net(
@@ -200,6 +202,7 @@ class DepthModule(L.LightningModule):
             batch["ref_images"],
             batch[pose_key],
             iters=iters,
+            scaffold_raw=scaffold_raw,
         )
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
         pred = DepthPrediction(
@@ -246,6 +249,9 @@ class DepthModule(L.LightningModule):
         self.log(f"{stage}/loss", loss.total, on_epoch=True, sync_dist=True, batch_size=bs)
         gt, valid = batch["gt_depth"], batch["gt_valid"].bool()
         self.metrics[f"{stage}_ga"].update(1.0 / out.ga_inv.clamp_min(1e-6), gt, valid)
+        lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
+        scaffold_inv = (out.ga_inv * out.scaffold_raw).clamp(lo, hi)
+        self.metrics[f"{stage}_scaffold"].update(1.0 / scaffold_inv, gt, valid)
         self.metrics[f"{stage}_model"].update(1.0 / out.prediction.final_inv_depth, gt, valid)
         return out
 
@@ -267,7 +273,7 @@ class DepthModule(L.LightningModule):
                     continue
                 # already reduced over ranks by the metric; sync_dist averages equal values
                 self.log(f"{stage}/{method}/{key}", value.float(), sync_dist=True)
-            name = "ga" if method == "ga" else self.method_name
+            name = self.method_name if method == "model" else method
             results[name] = {k: float(v) for k, v in values.items()}
             metric.reset()
         return results
@@ -279,7 +285,8 @@ class DepthModule(L.LightningModule):
         self._test_results = self._log_metrics("test")
 
     def test_results(self) -> dict[str, dict[str, float]]:
-        """Last test epoch: ``{"ga": {metric: mean, "n_images": n}, "<method_name>": {...}}``."""
+        """Last test epoch: ``{"ga": {metric: mean, "n_images": n}, "scaffold": {...},
+        "<method_name>": {...}}`` (GA, GA x raw scaffold, the model)."""
         if self._test_results is None:
             raise RuntimeError(
                 "DepthModule.test_results(): no test epoch has run (call trainer.test)"

@@ -45,7 +45,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from numba import njit
-from scipy.spatial import Delaunay, QhullError
+from scipy.spatial import Delaunay, QhullError, cKDTree
 
 # Tolerance (pixels) for a pixel centre lying on a triangle edge; see the module docstring.
 EDGE_EPS = 1e-7
@@ -256,6 +256,36 @@ def normalise_scaffold(raw: torch.Tensor, out: torch.Tensor | None = None) -> to
     return out.div_(hi - lo)
 
 
+def outlier_knots(
+    points: np.ndarray, values: np.ndarray, neighbours: int = 8, threshold: float = 0.15
+) -> np.ndarray:
+    """Local median test on knot ratios: which knots disagree with their neighbourhood.
+
+    A wrong VIO point (a mistracked feature, a bad triangulation) gives a knot ratio far from
+    those around it, while the errors the scaffold exists to correct (a smooth wrong scale of
+    the prior) change slowly over the image. A knot whose ``|log ratio - median of its
+    neighbours' log ratios|`` exceeds ``threshold`` is an outlier (the median test of PIV
+    vector validation, on log ratios so that a factor 2 too far and too near weigh alike).
+
+    Args:
+        points: ``(N, 2)`` knot positions ``(u, v)`` in pixels.
+        values: ``(N,)`` positive knot ratios.
+        neighbours: number of nearest knots forming the neighbourhood.
+        threshold: largest accepted deviation in natural-log units (0.15 = 16 %).
+
+    Returns:
+        ``(N,)`` bool, True for outliers. With fewer than ``neighbours + 1`` knots none is
+        rejected (no reliable neighbourhood).
+    """
+    n = points.shape[0]
+    if n < neighbours + 1 or neighbours < 1:
+        return np.zeros(n, dtype=bool)
+    log_v = np.log(values)
+    _, idx = cKDTree(points).query(points, k=neighbours + 1)
+    local = np.median(log_v[idx[:, 1:]], axis=1)  # column 0 is the knot itself
+    return np.abs(log_v - local) > threshold
+
+
 def scale_scaffold(
     aligned_inv: torch.Tensor,
     sparse_depth: torch.Tensor,
@@ -263,6 +293,8 @@ def scale_scaffold(
     min_depth: float = 0.1,
     max_depth: float = 8.0,
     fill_value: float = FILL_VALUE,
+    outlier_threshold: float | None = None,
+    outlier_neighbours: int = 8,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale-map scaffold of a batch (VI-Depth's griddata scaffold, fast).
 
@@ -276,6 +308,9 @@ def scale_scaffold(
         valid: ``(B, 1, H, W)`` bool validity of the sparse points.
         min_depth, max_depth: open depth interval of usable knots (m).
         fill_value: raw value outside the knots' convex hull.
+        outlier_threshold: drop the knots failing :func:`outlier_knots` at this threshold
+            before interpolating (``None``: keep every knot, VI-Depth's scaffold).
+        outlier_neighbours: neighbourhood size of the outlier test.
 
     Returns:
         ``scaffold01 (B, 1, H, W)`` min-max normalised to ``[0, 1]`` (constant maps:
@@ -306,6 +341,9 @@ def scale_scaffold(
                 f"(min {ga.min():.3g}); pass the clamped output of global_align"
             )
         knots = (1.0 / depth_np[i, 0, rows, cols].astype(np.float64)) / ga
+        if outlier_threshold is not None:
+            keep = ~outlier_knots(points, knots, outlier_neighbours, outlier_threshold)
+            points, knots = points[keep], knots[keep]
         raw[i, 0].copy_(torch.from_numpy(interpolate_linear(points, knots, h, w, fill_value)))
         normalise_scaffold(raw[i, 0], out=norm[i, 0])
     device = aligned_inv.device

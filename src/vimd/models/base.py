@@ -3,7 +3,8 @@
 All models share one forward signature so the LightningModule, evaluation, inference and export
 treat them alike::
 
-    prediction = model(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=None)
+    prediction = model(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=None,
+                       scaffold_raw=None)
 
 with, at the native resolution ``(H, W)`` of the batch:
 
@@ -14,6 +15,10 @@ with, at the native resolution ``(H, W)`` of the batch:
 * ``ref_images`` ``(B, R, 3, H, W)`` reference images
 * ``T_ref_tgt``  ``(B, R, 4, 4)`` target-to-reference poses
 * ``iters``      refinement iterations at test time (``None``: the model's configured number)
+* ``scaffold_raw`` ``(B, 1, H, W)`` the scaffold before normalisation: the interpolated ratios
+  ``sparse_inv / ga_inv`` (1 outside the knots' hull). Keyword-only; models that need the
+  magnitude of the correction (``scaffold``, the refiner's ``log`` encoding) require it, the
+  others ignore it.
 """
 
 from __future__ import annotations

@@ -48,6 +48,8 @@ class GlobalAlignmentModel(nn.Module):
         ref_images: torch.Tensor,
         T_ref_tgt: torch.Tensor,
         iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """``ga_inv (B, 1, H, W)`` -> ``DepthPrediction(inv_depth=[clamped ga_inv])``.
 

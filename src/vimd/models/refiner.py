@@ -10,8 +10,27 @@ Pipeline of :meth:`VIMDRefiner.forward` (shapes for a 480x640 batch, working siz
                 Z_{k+1} = clamp(Z_k * ds, 1/Z_max, 1/Z_min)
     every Z_k: bicubic to 480x640, clamp again (bicubic overshoots)
 
-The final 1x1 convs of the heads start at zero, so an untrained refiner returns the GA input
+The final 1x1 convs of the heads start at zero, so an untrained refiner returns its base
 exactly (ds = 1): training starts from the baseline it must beat.
+
+Beyond the paper (each an option; the paper's choice is the first value):
+
+* ``scaffold_encoding``: ``minmax`` (the min-max normalised scaffold with VOID constants) or
+  ``log``: ``log(scaffold_raw)``, which keeps the magnitude of the correction the sparse points
+  ask for (min-max normalisation maps a 2 % and a 40 % correction to the same [0, 1] map).
+* ``depth_encoding``: ``fixed`` (``(Z - 0.729) / 0.210``, VOID's statistics) or ``log_mean``:
+  ``log(Z / geometric mean of Z_GA)`` per image, which does not depend on the scene's depth
+  range, so a hall at 8 m and a table at 0.5 m look alike to the network.
+* ``init_base``: ``ga`` or ``scaffold`` (start from ``Z_GA * scaffold_raw``, the no-learning
+  baseline, and learn the residual); ``init_scale``: ``relu`` (``ReLU(1 + x)``) or ``exp``
+  (``exp(2 tanh(x / 2))``, never a dead gradient).
+* ``output_upsample``: ``depth`` (bicubic of the low-resolution inverse depth) or ``scale``:
+  the native base times the bilinearly upsampled scale field ``Z_k / base``, so the prior's
+  full-resolution edges survive and an untrained refiner equals its base at native size.
+* ``cost_hypotheses``: inverse-depth factors at which the cost is evaluated (``[1.0]``: one
+  cost at the current depth; e.g. ``[0.9, 1.0, 1.1]`` shows the GRU in which direction the
+  match improves) and ``cost_validity``: append the fraction of references whose warp lands
+  inside the image (an invalid warp has cost 0, which otherwise reads as a perfect match).
 """
 
 from __future__ import annotations
@@ -33,6 +52,19 @@ from vimd.models.update import UpdateBlock, UpsampleHead
 
 CostKind = Literal["cosine", "sqdiff"]
 ResizeMode = Literal["bicubic", "bilinear", "area"]
+ScaffoldEncoding = Literal["minmax", "log"]
+DepthEncoding = Literal["fixed", "log_mean"]
+InitBase = Literal["ga", "scaffold"]
+InitScale = Literal["relu", "exp"]
+OutputUpsample = Literal["depth", "scale"]
+
+# Typical spread of the log encodings (so that they enter the networks at unit scale): log
+# inverse depth about the image's geometric mean varies by ~+-1 indoors, scaffold log ratios by
+# ~+-0.25 (a 25 % local scale error of the prior).
+LOG_DEPTH_SCALE = 1.0
+LOG_RATIO_SCALE = 0.25
+# Bounds of scaffold ratios fed to the log (a ratio of 0 or inf is no measurement).
+RATIO_RANGE = (1e-2, 1e2)
 
 
 def resize(x: torch.Tensor, size: tuple[int, int], mode: ResizeMode = "bicubic") -> torch.Tensor:
@@ -107,6 +139,9 @@ class VIMDRefiner(nn.Module):
         head_dim: channels of the output heads at stride 2 and at the working resolution (the
             research code used 32; 16 halves the heads' cost - 2 instead of 4 GFLOP each at
             288x384 - where they run at full working resolution).
+        scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
+        cost_hypotheses, cost_validity: see the module docstring (paper: ``minmax``, ``fixed``,
+            ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``).
     """
 
     method_name = "vimd"
@@ -136,8 +171,29 @@ class VIMDRefiner(nn.Module):
         channels_last: bool = True,
         input_resize: ResizeMode = "bicubic",
         head_dim: int = 16,
+        scaffold_encoding: ScaffoldEncoding = "minmax",
+        depth_encoding: DepthEncoding = "fixed",
+        init_base: InitBase = "ga",
+        init_scale: InitScale = "relu",
+        output_upsample: OutputUpsample = "depth",
+        cost_hypotheses: Sequence[float] = (1.0,),
+        cost_validity: bool = False,
     ) -> None:
         super().__init__()
+        for name, value, allowed in (
+            ("scaffold_encoding", scaffold_encoding, ("minmax", "log")),
+            ("depth_encoding", depth_encoding, ("fixed", "log_mean")),
+            ("init_base", init_base, ("ga", "scaffold")),
+            ("init_scale", init_scale, ("relu", "exp")),
+            ("output_upsample", output_upsample, ("depth", "scale")),
+        ):
+            if value not in allowed:
+                raise ValueError(f"VIMDRefiner: {name}={value!r}; expected one of {allowed}")
+        hypotheses = tuple(float(h) for h in cost_hypotheses)
+        if not hypotheses or min(hypotheses) <= 0:
+            raise ValueError(
+                f"VIMDRefiner: cost_hypotheses={list(cost_hypotheses)} must be positive factors"
+            )
         if iterations < 0:
             raise ValueError(f"VIMDRefiner: iterations={iterations} must be >= 0")
         if cost not in ("cosine", "sqdiff"):
@@ -161,6 +217,13 @@ class VIMDRefiner(nn.Module):
         self.upsample_intermediate = upsample_intermediate
         self.channels_last = channels_last
         self.input_resize = input_resize
+        self.scaffold_encoding = scaffold_encoding
+        self.depth_encoding = depth_encoding
+        self.init_base = init_base
+        self.init_scale = init_scale
+        self.output_upsample = output_upsample
+        self.cost_hypotheses = hypotheses
+        self.cost_validity = cost_validity
 
         self.context = ContextEncoder(2, hidden_dim, context_dim, norm=context_norm)
         self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1, head_dim)
@@ -168,12 +231,14 @@ class VIMDRefiner(nn.Module):
         self.update: UpdateBlock | None = None
         if iterations > 0:
             self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
-            cost_dim = 1 if cost == "cosine" else feature_dim
+            cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
+            cost_dim += 1 if cost_validity else 0
             self.update = UpdateBlock(
                 cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim
             )
-        # Zero-initialised output layers: ds_init = ReLU(1 + 0) = 1 and ds = 1 + 0.5 tanh(0) = 1,
-        # so the untrained refiner reproduces Z_GA and training starts from the GA baseline.
+        # Zero-initialised output layers: ds_init = 1 (ReLU(1 + 0) or exp(0)) and
+        # ds = 1 + 0.5 tanh(0) = 1, so the untrained refiner reproduces its base (Z_GA or
+        # Z_GA * scaffold) and training starts from the baseline it must beat.
         heads = [self.init_head] + ([self.update.head] if self.update is not None else [])
         for head in heads:
             nn.init.zeros_(head.out.weight)
@@ -219,6 +284,8 @@ class VIMDRefiner(nn.Module):
         ref_images: torch.Tensor,
         T_ref_tgt: torch.Tensor,
         iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Refine the globally aligned inverse depth (common signature of ``vimd.models.base``).
 
@@ -230,6 +297,8 @@ class VIMDRefiner(nn.Module):
             ref_images: ``(B, R, 3, H, W)`` reference images, ``R >= num_refs``.
             T_ref_tgt: ``(B, R, 4, 4)`` target-to-reference poses.
             iters: iterations (``None``: ``self.iterations``).
+            scaffold_raw: ``(B, 1, H, W)`` the un-normalised scaffold (ratios); required by the
+                ``log`` scaffold encoding and the ``scaffold`` init base.
 
         Returns:
             :class:`DepthPrediction` with ``1 + iters`` predictions ``(B, 1, H, W)`` (native) and
@@ -250,7 +319,12 @@ class VIMDRefiner(nn.Module):
             feats = self.encode_images(self.prepare_image(frames))
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
-        return self.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters)
+        return self.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw)
+
+    @property
+    def needs_scaffold_raw(self) -> bool:
+        """Whether :meth:`refine` needs ``scaffold_raw`` (export adds it as an input)."""
+        return self.scaffold_encoding == "log" or self.init_base == "scaffold"
 
     def _check_iters(self, iters: int) -> None:
         if iters < 0:
@@ -279,13 +353,14 @@ class VIMDRefiner(nn.Module):
 
         Returns:
             ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
-            ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``cost='sqdiff'``.
+            ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``cost='sqdiff'``; with
+            ``cost_validity`` one more channel, the fraction of references whose warp is valid.
         """
         b, r = f_refs.shape[:2]
         c, h, w = f_tgt.shape[1:]
         out_c = 1 if self.cost == "cosine" else c
         if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
-            return f_tgt.new_zeros(b, out_c, h, w)
+            return f_tgt.new_zeros(b, out_c + int(self.cost_validity), h, w)
         warped, valid = warp(
             f_refs.flatten(0, 1),
             inv_depth.repeat_interleave(r, 0),
@@ -301,7 +376,43 @@ class VIMDRefiner(nn.Module):
             cost = (1.0 - sim) * valid
         else:
             cost = (f_tgt[:, None] - warped).square() * valid
+        if self.cost_validity:
+            return torch.cat([cost.mean(dim=1), valid.to(cost.dtype).mean(dim=1)], dim=1)
         return cost.mean(dim=1)
+
+    def _multi_cost(
+        self,
+        f_tgt: torch.Tensor,
+        f_refs: torch.Tensor,
+        inv_depth: torch.Tensor,
+        K: torch.Tensor,
+        T: torch.Tensor,
+    ) -> torch.Tensor:
+        """Costs at every factor of ``cost_hypotheses`` (validity once, of the current depth)."""
+        if self.cost_hypotheses == (1.0,):
+            return self.cost_volume(f_tgt, f_refs, inv_depth, K, T)
+        costs = [self.cost_volume(f_tgt, f_refs, inv_depth * f, K, T) for f in self.cost_hypotheses]
+        if not self.cost_validity:
+            return torch.cat(costs, dim=1)
+        centre = min(range(len(costs)), key=lambda i: abs(self.cost_hypotheses[i] - 1.0))
+        return torch.cat([c[:, :-1] for c in costs] + [costs[centre][:, -1:]], dim=1)
+
+    def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
+        """Network encoding of inverse depth ``(B, 1, h, w)`` (``ref``: ``(B, 1, 1, 1)``)."""
+        if ref is None:
+            return (inv - self.ga_norm[0]) / self.ga_norm[1]
+        return torch.log(inv / ref) / LOG_DEPTH_SCALE
+
+    def _encode_scaffold(self, scaffold: torch.Tensor, raw: torch.Tensor | None) -> torch.Tensor:
+        if self.scaffold_encoding == "minmax":
+            return (scaffold.clamp(0.0, 1.0) - self.scaffold_norm[0]) / self.scaffold_norm[1]
+        assert raw is not None
+        return torch.log(raw.clamp(*RATIO_RANGE)) / LOG_RATIO_SCALE
+
+    def _initial_scale(self, x: torch.Tensor) -> torch.Tensor:
+        if self.init_scale == "relu":
+            return torch.relu(1.0 + x)
+        return torch.exp(2.0 * torch.tanh(0.5 * x))
 
     def refine(
         self,
@@ -312,6 +423,8 @@ class VIMDRefiner(nn.Module):
         f_refs: torch.Tensor | None,
         T_ref_tgt: torch.Tensor | None,
         iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Everything after the feature encoder (shared by :meth:`forward` and streaming).
 
@@ -324,27 +437,43 @@ class VIMDRefiner(nn.Module):
             f_refs: ``(B, R, C, h, w)`` reference features (R may be 0).
             T_ref_tgt: ``(B, R, 4, 4)``.
             iters: iterations (``None``: ``self.iterations``).
+            scaffold_raw: ``(B, 1, H, W)`` un-normalised scaffold (see :meth:`forward`).
 
         Returns:
             :class:`DepthPrediction` (see :meth:`forward`).
         """
         iters = self.iterations if iters is None else iters
         self._check_iters(iters)
+        if self.needs_scaffold_raw and scaffold_raw is None:
+            raise ValueError(
+                "VIMDRefiner: scaffold_encoding='log' / init_base='scaffold' need scaffold_raw "
+                "(the un-normalised scaffold of vimd.alignment.SparseAligner)"
+            )
         native_hw = (int(ga_inv.shape[-2]), int(ga_inv.shape[-1]))
         work_hw = self._work_hw(native_hw)
         lo, hi = self.inv_range
         ga_w = resize(ga_inv, work_hw, self.input_resize).clamp(lo, hi)
-        scaffold_w = resize(scaffold, work_hw, self.input_resize).clamp(0.0, 1.0)
+        raw_w = None
+        if scaffold_raw is not None and self.needs_scaffold_raw:
+            # Bilinear: the scaffold is piecewise linear, and bicubic would overshoot its knots.
+            raw_w = resize(scaffold_raw.clamp(*RATIO_RANGE), work_hw, "bilinear")
+        # Per-image reference of the log encoding: the geometric mean of the GA inverse depth.
+        ref = None
+        if self.depth_encoding == "log_mean":
+            ref = torch.exp(torch.log(ga_w).mean(dim=(2, 3), keepdim=True))
+        scaffold_in = resize(scaffold, work_hw, self.input_resize)
         ctx_in = torch.cat(
-            [
-                (ga_w - self.ga_norm[0]) / self.ga_norm[1],
-                (scaffold_w - self.scaffold_norm[0]) / self.scaffold_norm[1],
-            ],
-            dim=1,
+            [self._encode_depth(ga_w, ref), self._encode_scaffold(scaffold_in, raw_w)], dim=1
         )
         features, hidden, context = self.context(self._nhwc(ctx_in))
         out = self.init_head(features, work_hw)
-        z = (ga_w * torch.relu(1.0 + out[:, :1])).clamp(lo, hi)
+        if self.init_base == "scaffold":
+            assert scaffold_raw is not None and raw_w is not None
+            base_native = (ga_inv * scaffold_raw).clamp(lo, hi)
+            base_w = (ga_w * raw_w).clamp(lo, hi)
+        else:
+            base_native, base_w = ga_inv.clamp(lo, hi), ga_w
+        z = (base_w * self._initial_scale(out[:, :1])).clamp(lo, hi)
         lowres = [z]
         log_vars = [out[:, 1:2]] if self.uncertainty else None
 
@@ -356,8 +485,8 @@ class VIMDRefiner(nn.Module):
                 z_in = z.detach() if self.detach else z
                 # area = mean over each 4x4 block: the feature pixel's footprint.
                 z_feat = F.interpolate(z_in, size=feat_hw, mode="area")
-                cost = self.cost_volume(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt)
-                z_feat_n = (z_feat - self.ga_norm[0]) / self.ga_norm[1]
+                cost = self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt)
+                z_feat_n = self._encode_depth(z_feat, ref)
                 hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
                 z = (z_in * delta).clamp(lo, hi)
                 lowres.append(z)
@@ -366,7 +495,14 @@ class VIMDRefiner(nn.Module):
 
         every = self.training or self.upsample_intermediate
         idx = range(len(lowres)) if every else [len(lowres) - 1]
-        native = [self._to_native(lowres[i], native_hw).clamp(lo, hi) for i in idx]
+        if self.output_upsample == "scale":
+            # The learned part is a smooth scale field: upsample it, keep the base's detail.
+            native = [
+                (base_native * self._scale_to_native(lowres[i] / base_w, native_hw)).clamp(lo, hi)
+                for i in idx
+            ]
+        else:
+            native = [self._to_native(lowres[i], native_hw).clamp(lo, hi) for i in idx]
         native_lv = (
             None if log_vars is None else [self._to_native(log_vars[i], native_hw) for i in idx]
         )
@@ -395,6 +531,12 @@ class VIMDRefiner(nn.Module):
     ) -> torch.Tensor:
         """``K (B, 3, 3)`` at the native size -> at the feature size (via the working size)."""
         return scale_intrinsics(scale_intrinsics(K, native_hw, work_hw), work_hw, feat_hw)
+
+    @staticmethod
+    def _scale_to_native(x: torch.Tensor, native_hw: tuple[int, int]) -> torch.Tensor:
+        if tuple(x.shape[-2:]) == native_hw:
+            return x
+        return F.interpolate(x, size=native_hw, mode="bilinear", align_corners=False)
 
     @staticmethod
     def _to_native(x: torch.Tensor, native_hw: tuple[int, int]) -> torch.Tensor:
@@ -471,6 +613,8 @@ class StreamingRefiner:
         T_world_cam: torch.Tensor,
         frame_id: object | None = None,
         iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Refine one frame of the stream.
 
@@ -482,6 +626,8 @@ class StreamingRefiner:
             T_world_cam: ``(B, 4, 4)`` camera-to-world pose of this frame (VIO).
             frame_id: key of this frame in the cache (default: a running counter).
             iters: refinement iterations (``None``: the refiner's).
+            scaffold_raw: ``(B, 1, H, W)`` the un-normalised scaffold (see
+                :meth:`VIMDRefiner.forward`).
 
         Returns:
             the frame's :class:`DepthPrediction`.
@@ -500,7 +646,9 @@ class StreamingRefiner:
         else:
             f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
             T = T_world_cam.new_zeros(b, 0, 4, 4)
-        pred = self.refiner.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters)
+        pred = self.refiner.refine(
+            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw
+        )
         self.cache[frame_id] = (f_tgt, T_world_cam)
         self.cache.move_to_end(frame_id)
         while len(self.cache) > self.cache_size:

@@ -301,6 +301,8 @@ class SMLModel(nn.Module):
         ref_images: torch.Tensor,
         T_ref_tgt: torch.Tensor,
         iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Dense metric inverse depth from GA inverse depth and the scaffold.
 
