@@ -77,3 +77,57 @@ def read_metrics(run_dir: Path) -> dict:
 def compose(config_name: str, overrides: list[str], tmp: Path) -> DictConfig:
     os.environ.setdefault("WANDB_MODE", "offline")
     return compose_config(config_name, overrides, tmp)
+
+
+def methods(metrics: dict) -> set[str]:
+    """The method entries of a metrics.json (its ``units`` entry is none)."""
+    return {m for m in metrics if m != "units"}
+
+
+# The tiny synthetic world as command-line overrides of `python train.py` / `python eval.py`
+# (README commands exercised as written, followed by these size overrides only).
+CLI_TINY = [
+    *TINY_DATA,
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=1",
+    "trainer.limit_test_batches=2",
+]
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli_workdir(tmp: Path) -> Path:
+    """A fresh working directory in which `python train.py` / `python eval.py` run as in a
+    clone (the scripts and conf/ are links to the repository's); logs, caches and data land in
+    it, nothing in the repository."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    for name in ("train.py", "eval.py", "conf"):
+        link = tmp / name
+        if not link.exists():
+            link.symlink_to(REPO_ROOT / name)
+    return tmp
+
+
+def run_cli(cwd: Path, *args: str, timeout: int = 600, env: dict | None = None):  # noqa: ANN201
+    """``python <args>`` in ``cwd``; returns the CompletedProcess (text, captured)."""
+    import subprocess
+    import sys
+
+    full_env = dict(os.environ, WANDB_MODE="offline", OMP_NUM_THREADS="2", COLUMNS="200")
+    full_env.pop("VIMD_ROOT", None)
+    full_env |= env or {}
+    return subprocess.run(
+        [sys.executable, *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+    )
+
+
+def only_run_dir(parent: Path) -> Path:
+    """The single run directory below ``parent`` (``logs/<task>/runs``)."""
+    runs = [p for p in parent.iterdir() if p.is_dir()]
+    assert len(runs) == 1, runs
+    return runs[0]

@@ -1,6 +1,7 @@
-# Plain CSV files: <run dir>/csv/version_0/metrics.csv (no images).
+# Plain CSV files: <run dir>/csv/version_0/train_log.csv (no images; the run dir's metrics.csv
+# is the test table).
 csv:
-  _target_: lightning.pytorch.loggers.csv_logs.CSVLogger
+  _target_: vimd.loggers.CSVLogger
   save_dir: ${paths.output_dir}
   name: csv
   prefix: ""

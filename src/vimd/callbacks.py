@@ -218,3 +218,20 @@ class RNGStateCheckpoint(pl.Callback):
         random.setstate((version, tuple(internal), gauss))
         if "cuda" in state_dict and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state_dict["cuda"])
+
+
+class LogHyperparams(pl.Callback):
+    """Send the run's resolved config to every logger once the data is prepared (``setup``):
+    a job that fails on a missing dataset never opens a W&B run."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        super().__init__()
+        self.config = config
+        self._done = False
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        if self._done:
+            return
+        self._done = True
+        for logger in trainer.loggers:
+            logger.log_hyperparams(self.config)

@@ -19,18 +19,19 @@ Options (the ``eval`` node; each a list to sweep inside one job):
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-from vimd.logging_utils import format_metrics_table, markdown_table
+from vimd.logging_utils import markdown_table
 from vimd.uncertainty import (
     UncertaintyEvaluator,
     plot_calibration,
@@ -40,8 +41,28 @@ from vimd.uncertainty import (
 log = logging.getLogger(__name__)
 
 METRIC_KEYS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
-# Units of vimd.metrics: depth errors in mm, inverse-depth errors in 1/km (the paper's).
-METRIC_UNITS = {"mae": "mm", "rmse": "mm", "imae": "1/km", "irmse": "1/km"}
+UNCERTAINTY_KEYS: tuple[str, ...] = ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse", "ece")
+# One unit per quantity in every file and table: depth errors (and the areas under their
+# sparsification curves) in mm, inverse-depth errors in 1/km (the paper's units); "" = none.
+METRIC_UNITS: dict[str, str] = {
+    "mae": "mm",
+    "rmse": "mm",
+    "absrel": "",
+    "imae": "1/km",
+    "irmse": "1/km",
+    "iabsrel": "",
+    "ause_mae": "mm",
+    "ause_rmse": "mm",
+    "aurg_mae": "mm",
+    "aurg_rmse": "mm",
+    "ece": "",
+    "n_images": "",
+}
+# The parameter-free baselines every table compares the model with, in column order.
+BASELINES: tuple[str, ...] = ("ga", "scaffold")
+BASELINE_LABELS = {"ga": "GA", "scaffold": "scaffold"}
+# Entries of metrics.json that are not methods.
+UNITS_KEY = "units"
 Results = dict[str, dict[str, dict[str, Any]]]
 
 
@@ -60,12 +81,17 @@ def clean_metrics(vals: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def methods_of(results: Mapping[str, Any]) -> list[str]:
+    """The method entries of a results dict / metrics.json (without ``units``)."""
+    return [m for m in results if m != UNITS_KEY]
+
+
 def check_finite(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> None:
     """Raise if any metric is NaN/inf: a table must never silently hold a NaN."""
     bad = [
         f"{m}/{r}/{k}={v}"
-        for m, per_red in results.items()
-        for r, vals in per_red.items()
+        for m in methods_of(results)
+        for r, vals in results[m].items()
         for k, v in vals.items()
         if isinstance(v, float) and not torch.isfinite(torch.tensor(v))
     ]
@@ -73,75 +99,122 @@ def check_finite(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> None
         raise FloatingPointError(f"non-finite metrics: {', '.join(bad)}")
 
 
+def split_methods(methods: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``(baselines in BASELINES order, the other methods in their order)``."""
+    base = [b for b in BASELINES if b in methods]
+    return base, [m for m in methods if m not in BASELINES]
+
+
+def _change(model: Any, base: Any) -> float | None:
+    """Relative change of ``model`` against ``base`` in % (negative = lower = better)."""
+    if model is None or base is None or not base:
+        return None
+    return 100.0 * (float(model) - float(base)) / float(base)
+
+
+def comparison_table(
+    results: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    reduction: str,
+    numbers: bool = False,
+) -> tuple[list[str], list[list[Any]]]:
+    """One reduction level as ``(header, rows)``: a row per metric (the six metrics, then the
+    uncertainty scalars where a method has them, then ``n_images``), a column per method
+    (baselines first), then every model's change against every baseline in %.
+
+    Generic over the methods present (``ga``, ``scaffold``, ``vimd``, ``vimd[iters=0]``, ...).
+    ``numbers=True`` gives raw floats (CSV); otherwise formatted strings.
+    """
+    methods = [m for m in methods_of(results) if reduction in results[m]]
+    base, models = split_methods(methods)
+    order = base + models
+    header = ["metric", "unit", *order]
+    header += [f"{m} vs {BASELINE_LABELS[b]}" for m in models for b in base]
+    keys = list(METRIC_KEYS) + [
+        k for k in UNCERTAINTY_KEYS if any(k in results[m][reduction] for m in order)
+    ]
+    rows: list[list[Any]] = []
+    for k in keys:
+        vals = [results[m][reduction].get(k) for m in order]
+        changes = [
+            _change(results[m][reduction].get(k), results[b][reduction].get(k))
+            for m in models
+            for b in base
+        ]
+        if numbers:
+            cells = ["" if v is None else float(v) for v in vals]
+            cells += ["" if c is None else round(c, 4) for c in changes]
+        else:
+            cells = ["-" if v is None else f"{float(v):.4f}" for v in vals]
+            cells += ["-" if c is None else f"{c:+.1f} %" for c in changes]
+        rows.append([k, METRIC_UNITS.get(k, ""), *cells])
+    n = [results[m][reduction].get("n_images") for m in order]
+    rows.append(
+        ["n_images", "", *[("" if v is None else v) for v in n]] + [""] * len(base) * len(models)
+    )
+    return header, rows
+
+
+def reductions_of(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Every reduction level of the results, in order of appearance."""
+    out: list[str] = []
+    for m in methods_of(results):
+        out += [r for r in results[m] if r not in out]
+    return out
+
+
 def write_metrics_files(results: Results, output_dir: str | Path) -> dict[str, Path]:
-    """Write ``metrics.json``, ``metrics.md`` and ``metrics.csv`` into ``output_dir``."""
+    """Write ``metrics.json`` (with a ``units`` entry), ``metrics.md`` and ``metrics.csv``
+    (each reduction level: baselines and models side by side, and the models' change against
+    every baseline) into ``output_dir``, each through a temporary file and a rename."""
+    from vimd.runs import atomic_write_text
+
     check_finite(results)
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(results, indent=2, sort_keys=False) + "\n")
-    header, rows = format_metrics_table(results, METRIC_KEYS)
-    (out / "metrics.md").write_text(markdown_table(header, rows))
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
+    data: dict[str, Any] = {UNITS_KEY: dict(METRIC_UNITS)}
+    data |= {m: results[m] for m in methods_of(results)}
+    atomic_write_text(out / "metrics.json", json.dumps(data, indent=2) + "\n")
+    md: list[str] = []
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    for i, red in enumerate(reductions_of(results)):
+        header, rows = comparison_table(results, red)
+        md += [f"### sparse point reduction {red} %", "", markdown_table(header, rows)]
+        h, raw = comparison_table(results, red, numbers=True)
+        if i == 0:
+            w.writerow(["reduction %", *h])
+        w.writerows([[red, *r] for r in raw])
+    atomic_write_text(out / "metrics.md", "\n".join(md))
+    atomic_write_text(out / "metrics.csv", buf.getvalue())
     return {k: out / f"metrics.{k}" for k in ("json", "md", "csv")}
 
 
 def print_results(results: Results, title: str = "test metrics") -> None:
-    """Print one rich table per reduction level: a row per metric, a column per method, and
-    the model's relative change against GA (negative = better)."""
+    """Print one rich table per reduction level: a row per metric, a column per method
+    (baselines first) and every model's relative change against every baseline (negative =
+    better). Method names are escaped: ``vimd[iters=0]`` is no rich markup."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
-    console = Console(width=120)
-    reductions: list[str] = []
-    for per_red in results.values():
-        reductions += [r for r in per_red if r not in reductions]
-    for red in reductions:
-        methods = [m for m in results if red in results[m]]
-        console.print(f"[bold]{title}[/bold] | sparse point reduction {red} %")
+    for red in reductions_of(results):
+        header, rows = comparison_table(results, red)
+        # Wide enough for every column (several settings make many): rich would squash them.
+        console = Console(width=max(120, sum(max(len(h), 9) + 3 for h in header) + 1))
+        console.print(f"[bold]{escape(title)}[/bold] | sparse point reduction {red} %")
         table = Table()
-        table.add_column("metric")
-        table.add_column("unit")
-        for m in methods:
-            table.add_column(m, justify="right")
-        others = [m for m in methods if m != "ga"]
-        if "ga" in methods and others:
-            table.add_column(f"{others[0]} vs GA", justify="right")
-        for k in METRIC_KEYS:
-            cells = [
-                f"{float(results[m][red][k]):.4f}" if k in results[m][red] else "-" for m in methods
-            ]
-            if "ga" in methods and others:
-                ga, mo = results["ga"][red].get(k), results[others[0]][red].get(k)
-                cells.append(f"{100.0 * (mo - ga) / ga:+.1f} %" if ga and mo is not None else "-")
-            table.add_row(k, METRIC_UNITS.get(k, ""), *cells)
-        n_images = [str(results[m][red].get("n_images", "-")) for m in methods]
-        table.add_row("n_images", "", *n_images)
+        for i, name in enumerate(header):
+            table.add_column(escape(name), justify="left" if i < 2 else "right")
+        for r in rows:
+            table.add_row(*[escape(str(c)) for c in r])
         console.print(table)
 
 
 def load_checkpoint_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
-    """Load a Lightning checkpoint's ``state_dict`` into ``model`` with ``weights_only=True``.
+    """Load a Lightning checkpoint's ``state_dict`` into ``model`` (``weights_only=True``):
+    see :func:`vimd.runs.load_weights`."""
+    from vimd.runs import load_weights
 
-    Returns the checkpoint (for its epoch/global_step). Raises with the file name when the
-    file is not a Lightning checkpoint or its weights do not fit the model.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle errors name no file; add it
-        raise RuntimeError(f"cannot load checkpoint {p} with weights_only=True: {e}") from e
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise KeyError(f"{p} is not a Lightning checkpoint (no 'state_dict' key)")
-    try:
-        model.load_state_dict(ckpt["state_dict"], strict=True)
-    except RuntimeError as e:
-        raise RuntimeError(f"checkpoint {p} does not fit the configured model: {e}") from e
-    return ckpt
+    return load_weights(model, path)
 
 
 def _as_list(value: Any, default: list[Any]) -> list[Any]:
@@ -260,8 +333,9 @@ def run_evaluation(
                 )
                 trainer.test(model, datamodule=datamodule, verbose=False)
                 for m, vals in model.test_results().items():
-                    # GA uses neither iterations nor poses: one entry per reduction.
-                    key = "ga" if m == "ga" else method_key(m, it, noise)
+                    # The baselines (GA, scaffold) use neither iterations nor poses: one entry
+                    # per reduction.
+                    key = m if m in BASELINES else method_key(m, it, noise)
                     results.setdefault(key, {})[reduction_key(red)] = clean_metrics(vals)
     unc_summary = None
     if ev.get("uncertainty", True) and method != "ga" and getattr(model, "uncertainty", True):
@@ -276,69 +350,107 @@ def run_evaluation(
             model, datamodule.test_dataloader(), _device_for(cfg), max_batches
         )
         if evaluator is not None:
-            unc_summary = evaluator.compute()
+            unc_summary = uncertainty_in_mm(evaluator.compute())
             entry = results[method_key(method, it0, noises[0])][reduction_key(reductions[0])]
-            entry.update(
-                {
-                    k: unc_summary[k]
-                    for k in ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse", "ece")
-                }
-            )
+            entry.update({k: unc_summary[k] for k in UNCERTAINTY_KEYS})
     model.iterations = default_iters
     datamodule.set_pose_noise(0.0, 0.0)
     datamodule.set_reduction(base_red)
     return results, unc_summary
 
 
+def uncertainty_in_mm(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """:meth:`UncertaintyEvaluator.compute` (errors in m) with the AUSE/AURG scalars and the
+    MAE/RMSE sparsification curves in mm, like the depth metrics, and a ``units`` entry."""
+    out = dict(summary)
+    for k in ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse"):
+        out[k] = 1000.0 * float(summary[k])
+    out["curves"] = {
+        k: (v if k == "fractions" else [round(1000.0 * float(x), 4) for x in v])
+        for k, v in summary["curves"].items()
+    }
+    out[UNITS_KEY] = {
+        **{k: "mm" for k in ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse")},
+        "curves": "mm (fractions: of the valid pixels)",
+    }
+    return out
+
+
 def write_uncertainty_files(summary: Mapping[str, Any], output_dir: str | Path) -> list[Path]:
-    """``uncertainty.json`` + ``sparsification.png`` + ``calibration.png``."""
+    """``uncertainty.json`` + ``sparsification.png`` + ``calibration.png`` (``summary`` from
+    :func:`uncertainty_in_mm`)."""
+    from vimd.runs import atomic_write_text
+
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "uncertainty.json").write_text(json.dumps(summary, indent=2) + "\n")
     cal = summary["calibration"]
     return [
-        out / "uncertainty.json",
-        plot_sparsification(summary["curves"], out / "sparsification.png", "mae"),
+        atomic_write_text(out / "uncertainty.json", json.dumps(summary, indent=2) + "\n"),
+        plot_sparsification(summary["curves"], out / "sparsification.png", "mae", unit="mm"),
         plot_calibration(cal["expected"], cal["observed"], out / "calibration.png"),
     ]
 
 
 def evaluate(cfg: DictConfig) -> Results:
-    """Evaluate ``cfg.ckpt_path`` (or the parameter-free ``ga``) on the test split."""
+    """Evaluate ``cfg.ckpt_path`` (or the parameter-free ``ga``) on the test split.
+
+    A checkpoint's model is rebuilt from the checkpoint's own config plus only the model keys
+    given on the command line (:func:`vimd.runs.load_model`); the composed ``model`` node is
+    used for ``model=ga`` without a checkpoint.
+    """
+    from vimd.logging_utils import quiet_third_party
+    from vimd.runs import is_fresh, load_model, remove_failed_run, task_overrides, write_records
     from vimd.train import ensure_hydra_config, instantiate_group, resolve_ckpt_path
 
     ensure_hydra_config(cfg)
+    quiet_third_party()
     output_dir = Path(cfg.paths.output_dir)
-    if cfg.get("seed") is not None:
-        L.seed_everything(int(cfg.seed), workers=True)
-    datamodule: L.LightningDataModule = instantiate(cfg.data)
-    model: L.LightningModule = instantiate(cfg.model)
-    method = str(getattr(model, "method_name", "model"))
-    ckpt = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
-    trainable = any(p.requires_grad for p in model.parameters())
-    if ckpt is not None:
-        meta = load_checkpoint_weights(model, ckpt)
-        log.info("loaded %s (epoch %s, step %s)", ckpt, meta.get("epoch"), meta.get("global_step"))
-    elif trainable and method != "ga":
-        raise ValueError(
-            f"eval.py with model={method} needs ckpt_path=<file.ckpt | run dir>; only model=ga "
-            "evaluates without a checkpoint"
-        )
-    callbacks = instantiate_group(cfg.get("callbacks"), "callback")
-    loggers = instantiate_group(cfg.get("logger"), "logger")
-    trainer: L.Trainer = instantiate(
-        cfg.trainer,
-        callbacks=callbacks,
-        logger=loggers if loggers else False,
-        enable_checkpointing=False,
-    )
+    fresh = is_fresh(output_dir)
+    loggers: list[Any] = []
     try:
+        if cfg.get("seed") is not None:
+            L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        datamodule: L.LightningDataModule = instantiate(cfg.data)
+        ckpt = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
+        if ckpt is not None:
+            model, model_cfg = load_model(
+                ckpt, composed=cfg, overrides=task_overrides(), who="eval.py"
+            )
+            with open_dict(cfg):
+                cfg.model = model_cfg  # the record shows the model that was evaluated
+            log.info("loaded %s", ckpt)
+        else:
+            model = instantiate(cfg.model)
+        method = str(getattr(model, "method_name", "model"))
+        trainable = any(p.requires_grad for p in model.parameters())
+        if ckpt is None and trainable and method != "ga":
+            raise ValueError(
+                f"eval.py with model={method} needs ckpt_path=<file.ckpt | run dir>; only "
+                "model=ga evaluates without a checkpoint"
+            )
+        write_records(cfg, output_dir, extra={"ckpt_path": ckpt})
+        callbacks = instantiate_group(cfg.get("callbacks"), "callback")
+        loggers = instantiate_group(cfg.get("logger"), "logger")
+        trainer: L.Trainer = instantiate(
+            cfg.trainer,
+            callbacks=callbacks,
+            logger=loggers if loggers else False,
+            enable_checkpointing=False,
+        )
         results, unc = run_evaluation(cfg, model, datamodule, trainer)
         if trainer.is_global_zero:
-            write_metrics_files(results, output_dir)
+            written = list(write_metrics_files(results, output_dir).values())
             if unc is not None:
-                write_uncertainty_files(unc, output_dir)
+                written += write_uncertainty_files(unc, output_dir)
             print_results(results, title=f"eval: {method} ({ckpt or 'no checkpoint'})")
+            print(f"eval.py: wrote {', '.join(p.name for p in written)} to {output_dir}")
+    except BaseException:
+        from vimd.train import finish_wandb
+
+        finish_wandb(loggers, exit_code=1)
+        loggers = []
+        if fresh:
+            remove_failed_run(output_dir)
+        raise
     finally:
         from vimd.train import finish_wandb
 

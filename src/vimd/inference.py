@@ -49,13 +49,24 @@ CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 @dataclass
 class PredictedFrame:
-    """Files written for one target frame."""
+    """One target frame: the files written for it and its metadata.
+
+    ``print(frame)`` shows every field: ``name``, ``depth_png`` (16-bit, m x 256),
+    ``depth_npy`` (float32 m), ``uncertainty_npy`` (Laplace scale, m; ``None`` without an
+    uncertainty head), ``preview`` (JPEG; ``None`` with ``previews=False``), then the input's
+    ``sequence``, ``timestamp``, ``image`` path and the output size ``height`` x ``width``.
+    """
 
     name: str
     depth_png: Path
     depth_npy: Path
     uncertainty_npy: Path | None
     preview: Path | None
+    sequence: str = ""
+    timestamp: str = ""
+    image: Path | None = None
+    height: int = 0
+    width: int = 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,60 +173,44 @@ def detect_input(path: str | Path) -> str:
 # --------------------------------------------------------------------------------------------
 
 
-def find_run_config(checkpoint: str | Path) -> Path:
-    """The resolved config of the run a checkpoint belongs to (``<run>/checkpoints/x.ckpt``)."""
-    ckpt = Path(checkpoint)
-    for run in (ckpt.parent.parent, ckpt.parent):
-        for name in ("config_resolved.yaml", ".hydra/config.yaml"):
-            if (run / name).is_file():
-                return run / name
-    raise FileNotFoundError(
-        f"no config_resolved.yaml next to {ckpt} (looked in {ckpt.parent.parent} and "
-        f"{ckpt.parent}); pass --config <run dir>/config_resolved.yaml"
-    )
-
-
 def load_model(
     checkpoint: str | Path | None,
     config: str | Path | DictConfig | None = None,
     overrides: Sequence[str] = (),
     model: str | None = None,
 ) -> torch.nn.Module:
-    """Instantiate ``DepthModule`` from a run config and load the checkpoint's weights.
+    """Instantiate ``DepthModule`` for a checkpoint and load its weights: the one loader of
+    ``eval.py``, ``vimd-infer``, :func:`vimd.predict` and ``vimd-export``
+    (:func:`vimd.runs.load_model`).
 
     Args:
         checkpoint: Lightning ``.ckpt`` (``None`` only with ``model="ga"``).
-        config: a full run config (file or DictConfig) with a ``model`` node; default: the
-            checkpoint's run dir.
-        overrides: dotlist applied to the config (``model.iterations=0``).
+        config: a run config (file or DictConfig) with a ``model`` node to use instead of the
+            checkpoint's own (a warning lists where they differ).
+        overrides: ``model.KEY=VALUE`` dotlist applied to the checkpoint's model config
+            (``model.iterations=0``).
         model: ``"ga"`` to build the parameter-free GA model from ``conf/model/ga.yaml``.
     """
-    from vimd.evaluate import load_checkpoint_weights
+    from vimd.runs import load_model as _load_model
 
-    if isinstance(config, DictConfig):
-        cfg = config
-    elif config is not None:
-        cfg = OmegaConf.load(config)
-    elif model == "ga":
+    if model == "ga":
         cfg = OmegaConf.create({"model": OmegaConf.load(CONF_DIR / "model" / "ga.yaml")})
         backbone = OmegaConf.load(CONF_DIR / "model" / "backbone" / "precomputed.yaml")
         cfg.model.pop("defaults", None)
         cfg.model.backbone = backbone
         cfg.optim = {"lr": 0.0}
-    elif checkpoint is not None:
-        cfg = OmegaConf.load(find_run_config(checkpoint))
-    else:
+        if overrides:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        module = instantiate(cfg.model)
+        if checkpoint is not None:
+            from vimd.runs import load_weights
+
+            load_weights(module, checkpoint)
+        return module.eval()
+    if checkpoint is None:
         raise ValueError("load_model: give a checkpoint (or model='ga')")
-    if overrides:
-        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-    if "model" not in cfg:
-        raise KeyError(f"config {config or checkpoint} has no 'model' node")
-    module = instantiate(cfg.model)
-    if checkpoint is not None:
-        load_checkpoint_weights(module, checkpoint)
-    elif any(p.requires_grad for p in module.parameters()) and model != "ga":
-        raise ValueError("a trainable model needs a checkpoint")
-    return module.eval()
+    module, _ = _load_model(checkpoint, config=config, overrides=overrides, who="vimd-infer")
+    return module
 
 
 # --------------------------------------------------------------------------------------------
@@ -333,7 +328,20 @@ def predict(
                 prev = out / "preview" / f"{name}.jpg"
                 prev.parent.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(prev), stack_rows([tile_row(tiles)])[..., ::-1])
-            results.append(PredictedFrame(name, png, npy, unc_path, prev))
+            results.append(
+                PredictedFrame(
+                    name,
+                    png,
+                    npy,
+                    unc_path,
+                    prev,
+                    sequence=str(batch["meta"]["sequence"][b]),
+                    timestamp=str(batch["meta"]["timestamp"][b]),
+                    image=Path(img_path),
+                    height=int(depth.shape[-2]),
+                    width=int(depth.shape[-1]),
+                )
+            )
     return results
 
 

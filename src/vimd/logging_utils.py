@@ -142,25 +142,42 @@ def stack_rows(rows: Sequence[np.ndarray], pad: int = 2) -> np.ndarray:
     return np.concatenate(out[:-1], axis=0)
 
 
-def format_metrics_table(
-    results: Mapping[str, Mapping[str, Mapping[str, float]]],
-    metrics: Sequence[str] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel"),
-) -> tuple[list[str], list[list[str]]]:
-    """``{method: {reduction: {metric: v}}}`` -> ``(header, rows)`` for Markdown/CSV/rich."""
-    header = ["method", "reduction %", *metrics, "n_images"]
-    rows = []
-    for method, per_red in results.items():
-        for red, vals in per_red.items():
-            rows.append(
-                [method, str(red)]
-                + [f"{float(vals[k]):.4f}" if k in vals else "" for k in metrics]
-                + [str(vals.get("n_images", ""))]
-            )
-    return header, rows
-
-
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A GitHub-flavoured Markdown table."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Loggers and console noise
+# ---------------------------------------------------------------------------------------------
+
+
+class _DropMessages:
+    """A logging filter dropping records whose message starts with one of ``prefixes``."""
+
+    def __init__(self, prefixes: Sequence[str]) -> None:
+        self.prefixes = tuple(prefixes)
+
+    def filter(self, record: Any) -> bool:
+        return not str(record.getMessage()).lstrip().startswith(self.prefixes)
+
+
+_QUIET = {"done": False}
+
+
+def quiet_third_party() -> None:
+    """Silence what every run printed and no user acts on: Lightning's litlogger/litmodels
+    tips, the ``LeafSpec`` deprecation warning of Lightning's pytree helper, ONNX tracer
+    warnings. Our own messages and real warnings stay. Idempotent."""
+    import logging
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    if _QUIET["done"]:
+        return
+    _QUIET["done"] = True
+    tips = _DropMessages(["💡 Tip:"])
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        logging.getLogger(name).addFilter(tips)

@@ -42,7 +42,17 @@ METRIC_LABELS = {
     "irmse": "iRMSE",
     "iabsrel": "iAbsRel",
 }
-METHOD_LABELS = {"ga": "GA", "sml": "SML", "vimd": "Ours"}
+METRIC_UNITS = {
+    "mae": "mm",
+    "rmse": "mm",
+    "absrel": "",
+    "imae": "1/km",
+    "irmse": "1/km",
+    "iabsrel": "",
+}
+METHOD_LABELS = {"ga": "GA", "scaffold": "scaffold", "sml": "SML", "vimd": "Ours"}
+# Parameter-free baselines: the same in every run of a sweep, pooled into one column each.
+BASELINES: tuple[str, ...] = ("ga", "scaffold")
 # Where each ablation switch of Tab. IV lives in a run's resolved config: the first path that
 # exists wins. `--switch NAME=dotted.path` adds or replaces one.
 DEFAULT_SWITCHES: dict[str, tuple[str, ...]] = {
@@ -70,7 +80,8 @@ class Run:
     def ablation(self) -> str:
         """The ``ablation=`` choice (from overrides, else Hydra's recorded choices)."""
         ov = self.override_dict()
-        return str(ov.get("ablation", self.choices.get("ablation", "default")))
+        value = ov.get("ablation", self.choices.get("ablation"))
+        return "default" if value in (None, "", "None", "null") else str(value)
 
     @property
     def seed(self) -> Any:
@@ -86,8 +97,8 @@ class Run:
 
     @property
     def model_methods(self) -> list[str]:
-        """Methods of this run other than the GA baseline every run reports."""
-        return [m for m in self.metrics if m != "ga"]
+        """Methods of this run other than the baselines (GA, scaffold) every run reports."""
+        return [m for m in self.metrics if m not in BASELINES]
 
 
 def _load_yaml(path: Path) -> Any:
@@ -104,8 +115,16 @@ def load_metrics(path: Path) -> dict[str, dict[str, dict[str, float]]]:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path} is not valid JSON: {e}") from e
-    if not isinstance(data, dict) or not data:
-        raise ValueError(f"{path}: expected a non-empty object of methods, got {type(data)}")
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected an object of methods, got {type(data)}")
+    units = data.pop("units", {})
+    if not isinstance(units, dict):
+        raise ValueError(f"{path}: 'units' must map metric names to units, got {units!r}")
+    for k, u in units.items():
+        if k in METRIC_UNITS and u != METRIC_UNITS[k]:
+            raise ValueError(f"{path}: {k} is in {u!r}, expected {METRIC_UNITS[k]!r}")
+    if not data:
+        raise ValueError(f"{path}: no method entries")
     for method, per_red in data.items():
         if not isinstance(per_red, dict):
             raise ValueError(f"{path}: method {method!r} must map reductions to metrics")
@@ -225,9 +244,7 @@ def _reduction_key(red: str) -> float:
 
 def method_label(method: str) -> str:
     """``vimd`` -> ``Ours``; ``vimd[iters=0]`` -> ``Ours (iters=0)``."""
-    base, _, variant = method.partition("[")
-    label = METHOD_LABELS.get(base, base)
-    return f"{label} ({variant.rstrip(']')})" if variant else label
+    return column_label(method)
 
 
 @dataclass
@@ -268,10 +285,25 @@ def ablation_table(
                 groups[(r.ablation, m)].append(r)
     if not groups:
         raise ValueError(f"no run reports a model (non-GA) method at reduction {reduction!r}")
+    base_vals: dict[str, dict[str, float]] = {}
+    base_runs: dict[str, int] = {}
+    for b in BASELINES:
+        rs = [r for r in runs if reduction in r.metrics.get(b, {})]
+        if rs:
+            base_runs[b] = len(rs)
+            base_vals[b] = {
+                k: _mean_std([float(r.metrics[b][reduction].get(k, "nan")) for r in rs])[0]
+                for k in metrics
+            }
     header = ["Ablation", "Method", "Loss"] + [METRIC_LABELS[k] for k in metrics]
+    header += [f"{METRIC_LABELS[k]} vs {METHOD_LABELS[b]}" for k in metrics for b in base_vals]
     header += list(switches) + ["Runs"]
     rows: list[list[str]] = []
     numbers: dict[str, dict[str, float]] = {}
+    n_ratio = len(metrics) * len(base_vals)
+    for b, vals in base_vals.items():
+        row = ["–", METHOD_LABELS[b], ""] + [_fmt(vals[k]) for k in metrics]
+        rows.append(row + ["–"] * (n_ratio + len(switches)) + [str(base_runs[b])])
     one_method = len({m for _, m in groups}) == 1
     for (abl, method), rs in sorted(groups.items()):
         row = [abl, method_label(method), _loss_name(rs[0].config)]
@@ -282,6 +314,7 @@ def ablation_table(
             mean, std = _mean_std([float(r.metrics[method][reduction].get(k, "nan")) for r in rs])
             row.append(_fmt(mean, std))
             numbers[key][k] = mean
+        row += [_change(numbers[key][k], base_vals[b][k]) for k in metrics for b in base_vals]
         for paths in switches.values():
             marks = set()
             for r in rs:
@@ -298,39 +331,67 @@ def ablation_table(
     return Table(header, rows, numbers, title=f"Ablations (reduction {reduction} %)")
 
 
+def column_label(method: str, ablation: str | None = None) -> str:
+    """``("vimd", "no_gru")`` -> ``Ours (no_gru)``; ``("vimd[iters=0]",)`` -> ``Ours (iters=0)``."""
+    base, _, variant = method.partition("[")
+    tags = [t for t in (ablation, variant.rstrip("]")) if t]
+    label = METHOD_LABELS.get(base, base)
+    return f"{label} ({', '.join(tags)})" if tags else label
+
+
+def _change(model: float, base: float) -> str:
+    if not (math.isfinite(model) and math.isfinite(base)) or base == 0:
+        return "–"
+    return f"{100.0 * (model - base) / base:+.1f} %"
+
+
 def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS) -> Table:
-    """Tab. II: one row per reduction %, per metric one column per method; best in bold."""
+    """Tab. II: one row per reduction %; per metric one column per method (GA, scaffold, SML,
+    then the models; a model trained with several ablations gets one labelled column per
+    ablation), then every model's change against GA and scaffold. Best value in bold."""
+    abls: dict[str, set[str]] = defaultdict(set)
+    for r in runs:
+        for m in r.model_methods:
+            abls[m].add(r.ablation)
     values: dict[tuple[str, str, str], list[float]] = defaultdict(list)
-    methods: list[str] = []
+    columns: list[str] = []
+    labels: dict[str, str] = {}
     reductions: set[str] = set()
     for r in runs:
         for m, per_red in r.metrics.items():
-            if m not in methods:
-                methods.append(m)
+            split = m not in BASELINES and len(abls[m]) > 1
+            col = f"{m}|{r.ablation}" if split else m
+            if col not in columns:
+                columns.append(col)
+                labels[col] = column_label(m, r.ablation if split else None)
             for red, vals in per_red.items():
                 reductions.add(red)
                 for k in metrics:
-                    values[(red, m, k)].append(float(vals.get(k, "nan")))
-    # GA first, then SML, then the rest in order of appearance (the paper's column order).
-    order = {"ga": 0, "sml": 1}
-    seen = {m: i for i, m in enumerate(methods)}
-    methods.sort(key=lambda m: (order.get(m.partition("[")[0], 2), seen[m]))
-    header = ["Reduction %"] + [
-        f"{METRIC_LABELS[k]} {method_label(m)}" for k in metrics for m in methods
-    ]
+                    values[(red, col, k)].append(float(vals.get(k, "nan")))
+    # GA, scaffold, SML, then the rest in order of appearance (the paper's column order).
+    order = {"ga": 0, "scaffold": 1, "sml": 2}
+    seen = {c: i for i, c in enumerate(columns)}
+    columns.sort(key=lambda c: (order.get(c.partition("[")[0].partition("|")[0], 3), seen[c]))
+    base = [c for c in columns if c in BASELINES]
+    models = [c for c in columns if c not in BASELINES]
+    header = ["Reduction %"]
+    for k in metrics:
+        header += [f"{METRIC_LABELS[k]} {labels[c]}" for c in columns]
+        header += [f"{METRIC_LABELS[k]} {labels[m]} vs {labels[b]}" for m in models for b in base]
     rows, numbers = [], {}
     for red in sorted(reductions, key=_reduction_key):
         row = [red]
         for k in metrics:
-            means = {m: _mean_std(values.get((red, m, k), []))[0] for m in methods}
+            means = {c: _mean_std(values.get((red, c, k), []))[0] for c in columns}
             finite = [v for v in means.values() if math.isfinite(v)]
             best = min(finite) if finite else None
-            for m in methods:
-                cell = _fmt(means[m])
-                if best is not None and len(finite) > 1 and means[m] == best:
+            for c in columns:
+                cell = _fmt(means[c])
+                if best is not None and len(finite) > 1 and means[c] == best:
                     cell = f"**{cell}**"
                 row.append(cell)
-                numbers.setdefault(f"{k}/{method_label(m)}", {})[red] = means[m]
+                numbers.setdefault(f"{k}/{labels[c]}", {})[red] = means[c]
+            row += [_change(means[m], means[b]) for m in models for b in base]
         rows.append(row)
     return Table(header, rows, numbers, title="Sparse point reduction")
 
@@ -338,26 +399,42 @@ def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS)
 def _bar_chart(
     groups: list[str], series: dict[str, list[float]], path: Path, title: str, ylabel: str
 ) -> Path:
+    """Grouped bars, one panel per unit: ``series`` names end in `` [unit]`` (``MAE [mm]``);
+    series of different units never share an axis."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    n = max(len(series), 1)
-    width = 0.8 / n
+    by_unit: dict[str, dict[str, list[float]]] = {}
+    for name, vals in series.items():
+        unit = name.rsplit(" [", 1)[1].rstrip("]") if name.endswith("]") else ""
+        by_unit.setdefault(unit, {})[name] = vals
+    n_panels = max(len(by_unit), 1)
+    fig, axes = plt.subplots(
+        1, n_panels, figsize=(n_panels * max(4.5, 1.1 * len(groups) + 2), 3.8), dpi=100
+    )
+    axes = np.atleast_1d(axes)
     x = np.arange(len(groups))
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(groups) + 2), 3.8), dpi=100)
-    for i, (name, vals) in enumerate(series.items()):
-        ax.bar(x + (i - (n - 1) / 2) * width, np.nan_to_num(vals, nan=0.0), width, label=name)
-    ax.set_xticks(x, groups, rotation=20 if len(groups) > 4 else 0)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    for ax, (unit, panel) in zip(axes, by_unit.items(), strict=False):
+        n = max(len(panel), 1)
+        width = 0.8 / n
+        for i, (name, vals) in enumerate(panel.items()):
+            ax.bar(x + (i - (n - 1) / 2) * width, np.nan_to_num(vals, nan=0.0), width, label=name)
+        ax.set_xticks(x, groups, rotation=20 if len(groups) > 4 else 0)
+        ax.set_ylabel(f"{ylabel} [{unit}]" if unit else ylabel)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def _series_name(k: str) -> str:
+    unit = METRIC_UNITS.get(k, "")
+    return f"{METRIC_LABELS[k]} [{unit}]" if unit else METRIC_LABELS[k]
 
 
 def write_report(
@@ -402,7 +479,7 @@ def write_report(
             (out / "table_ablation.md").write_text(t.markdown())
             t.write_csv(out / "table_ablation.csv")
             groups = list(t.numbers)
-            series = {METRIC_LABELS[k]: [t.numbers[g][k] for g in groups] for k in metrics}
+            series = {_series_name(k): [t.numbers[g][k] for g in groups] for k in metrics}
             _bar_chart(groups, series, out / "table_ablation.png", "Ablations", "error")
             written |= {
                 "ablation_md": out / "table_ablation.md",
@@ -423,7 +500,10 @@ def write_report(
         }
         _bar_chart(
             [f"{r} %" for r in reds],
-            series,
+            {
+                f"{name} [{METRIC_UNITS[k0]}]" if METRIC_UNITS[k0] else name: v
+                for name, v in series.items()
+            },
             out / "table_reduction.png",
             f"{METRIC_LABELS[k0]} vs sparse point reduction",
             METRIC_LABELS[k0],

@@ -4,7 +4,7 @@ sweepers call it directly).
 One job = one Hydra run directory (``paths.output_dir``)::
 
     <run dir>/
-      .hydra/                 Hydra's composed config, overrides, hydra config
+      .hydra/                 composed config, overrides, hydra config, overrides_history
       config_resolved.yaml    the config with every interpolation resolved
       checkpoints/            last.ckpt and the best by val/model/imae
       metrics.json|.md|.csv   the final test: {method: {reduction %: {metric: value}}}
@@ -27,9 +27,24 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import Logger, WandbLogger
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
+from vimd.callbacks import LogHyperparams
 from vimd.evaluate import clean_metrics, print_results, reduction_key, write_metrics_files
+from vimd.logging_utils import quiet_third_party
+from vimd.runs import (
+    ConfigInCheckpoint,
+    RunConfigError,
+    atomic_write_text,
+    has_record,
+    hydra_choices,
+    is_fresh,
+    load_weights,
+    remove_failed_run,
+    restore_run_config,
+    write_records,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,13 +95,10 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
 
 def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
     """Write the config with all interpolations resolved (minus Hydra's own node)."""
-    container = OmegaConf.to_container(cfg, resolve=True)
-    assert isinstance(container, dict)
-    container.pop("hydra", None)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    path = output_dir / "config_resolved.yaml"
-    path.write_text(OmegaConf.to_yaml(OmegaConf.create(container)))
-    return path
+    container = plain_config(cfg)
+    return atomic_write_text(
+        output_dir / "config_resolved.yaml", OmegaConf.to_yaml(OmegaConf.create(container))
+    )
 
 
 def plain_config(cfg: DictConfig) -> dict[str, Any]:
@@ -95,14 +107,6 @@ def plain_config(cfg: DictConfig) -> dict[str, Any]:
     assert isinstance(container, dict)
     container.pop("hydra", None)
     return container
-
-
-def finish_wandb(loggers: list[Logger]) -> None:
-    """Close the W&B run so the next multirun job starts its own."""
-    if any(isinstance(lg, WandbLogger) for lg in loggers):
-        import wandb
-
-        wandb.finish()
 
 
 def test_checkpoint(callbacks: list[Callback]) -> str | None:
@@ -124,36 +128,68 @@ def collect_test_results(
     return {m: {reduction_key(reduction): clean_metrics(v)} for m, v in per_method.items()}
 
 
+def finish_wandb(loggers: list[Logger], exit_code: int | None = None) -> None:
+    """Close the W&B run so the next multirun job starts its own (``exit_code=1``: failed)."""
+    if any(isinstance(lg, WandbLogger) for lg in loggers):
+        import wandb
+
+        wandb.finish(exit_code=exit_code)
+
+
 def train(cfg: DictConfig) -> float | None:
     """Train and test one configuration; returns the best ``val/model/imae`` (or, without
-    training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists."""
+    training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists.
+
+    ``ckpt_path=last`` (or any checkpoint) into a run dir that already holds a run resumes that
+    run with its own recorded config (:func:`vimd.runs.restore_run_config`); its records are
+    rewritten only after the checkpoint was shown to fit the model. A job that fails before it
+    wrote a checkpoint leaves no run dir behind.
+    """
     ensure_hydra_config(cfg)
+    quiet_third_party()
     output_dir = Path(cfg.paths.output_dir)
-    if cfg.get("seed") is not None:
-        L.seed_everything(int(cfg.seed), workers=True)
-
-    log.info("Instantiating datamodule <%s>", cfg.data._target_)
-    datamodule: L.LightningDataModule = instantiate(cfg.data)
-    log.info("Instantiating model <%s>", cfg.model._target_)
-    model: L.LightningModule = instantiate(cfg.model)
-    callbacks: list[Callback] = instantiate_group(cfg.get("callbacks"), "callback")
-    loggers: list[Logger] = instantiate_group(cfg.get("logger"), "logger")
-    if not loggers:
-        # LearningRateMonitor refuses a Trainer without logger (logger=none runs, tests).
-        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
-    trainer: L.Trainer = instantiate(
-        cfg.trainer, callbacks=callbacks, logger=loggers if loggers else False
-    )
-    save_resolved_config(cfg, output_dir)
-    for lg in loggers:
-        lg.log_hyperparams(plain_config(cfg))
-
-    method = getattr(model, "method_name", "model")
-    trainable = any(p.requires_grad for p in model.parameters()) and method != "ga"
-    result: float | None = None
+    rank0 = rank_zero_only.rank == 0
+    fresh = is_fresh(output_dir)
+    loggers: list[Logger] = []
     try:
+        resumed = not fresh and has_record(output_dir)
+        if resumed and cfg.get("ckpt_path") in (None, "") and rank0:
+            raise RunConfigError(
+                f"{output_dir} already holds a run; resume it with `ckpt_path=last "
+                f"hydra.run.dir={output_dir}` or train into a new run dir"
+            )
+        resumed = resumed and cfg.get("ckpt_path") not in (None, "")
+        if resumed:
+            cfg = restore_run_config(cfg, output_dir)
+            log.info("resuming the run in %s with its recorded config", output_dir)
+        if cfg.get("seed") is not None:
+            L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+
+        log.info("Instantiating datamodule <%s>", cfg.data._target_)
+        datamodule: L.LightningDataModule = instantiate(cfg.data)
+        log.info("Instantiating model <%s>", cfg.model._target_)
+        model: L.LightningModule = instantiate(cfg.model)
+        method = getattr(model, "method_name", "model")
+        trainable = any(p.requires_grad for p in model.parameters()) and method != "ga"
+        ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir) if trainable else None
+        if ckpt_path is not None:
+            # Fails here, naming the file, before any record of the run is rewritten.
+            load_weights(model, ckpt_path)
+        callbacks: list[Callback] = instantiate_group(cfg.get("callbacks"), "callback")
+        callbacks += [ConfigInCheckpoint(plain_config(cfg), hydra_choices())]
+        callbacks += [LogHyperparams(plain_config(cfg))]
+        loggers = instantiate_group(cfg.get("logger"), "logger")
+        if not loggers:
+            # LearningRateMonitor refuses a Trainer without logger (logger=none runs, tests).
+            callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
+        trainer: L.Trainer = instantiate(
+            cfg.trainer, callbacks=callbacks, logger=loggers if loggers else False
+        )
+        if rank0:
+            write_records(cfg, output_dir, resumed=resumed, extra={"ckpt_path": ckpt_path})
+
+        result: float | None = None
         if trainable:
-            ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
             trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
             score = next(
                 (
@@ -172,14 +208,25 @@ def train(cfg: DictConfig) -> float | None:
             else:
                 ckpt = test_checkpoint(callbacks) if trainable else None
             log.info("Testing with %s", ckpt or "the in-memory weights")
-            trainer.test(model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True)
+            # verbose=False: our table below replaces Lightning's.
+            trainer.test(
+                model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True, verbose=False
+            )
             if trainer.is_global_zero:
                 results = collect_test_results(model, float(getattr(datamodule, "reduction", 0)))
-                write_metrics_files(results, output_dir)
-                print_results(results, title=f"test: {method} vs GA ({output_dir})")
+                written = write_metrics_files(results, output_dir)
+                print_results(results, title=f"test: {method} ({output_dir})")
+                names = ", ".join(p.name for p in written.values())
+                print(f"train.py: wrote {names} to {output_dir}")
             if result is None:
                 value = trainer.callback_metrics.get("test/model/imae")
                 result = None if value is None else float(value)
+    except BaseException:
+        finish_wandb(loggers, exit_code=1)
+        loggers = []
+        if fresh and rank0:
+            remove_failed_run(output_dir)
+        raise
     finally:
         finish_wandb(loggers)
     return result

@@ -315,8 +315,10 @@ def plot_sparsification(
     path: str | Path,
     metric: ErrorMetric = "mae",
     title: str | None = None,
+    unit: str = "m",
 ) -> Path:
-    """Save the model/oracle/random sparsification curves of ``metric`` as a PNG at ``path``."""
+    """Save the model/oracle/random sparsification curves of ``metric`` (in ``unit``) as a PNG
+    at ``path``."""
     plt = _agg_figure()
     fr = np.asarray(curves["fractions"])
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
@@ -326,7 +328,7 @@ def plot_sparsification(
         if key in curves:
             ax.plot(fr, np.asarray(curves[key]), color=color, ls=ls, label=name)
     ax.set_xlabel("fraction of pixels removed (most uncertain first)")
-    ax.set_ylabel(f"{metric.upper()} of remaining pixels [m]")
+    ax.set_ylabel(f"{metric.upper()} of remaining pixels [{unit}]")
     ax.set_title(title or f"sparsification ({metric.upper()})")
     ax.grid(alpha=0.3)
     ax.legend()
