@@ -58,6 +58,15 @@ net:
   channels_last: true
   input_resize: bicubic   # bicubic | bilinear | area
   head_dim: 16            # 32 = research code
+  # How the refiner reads its inputs and starts (vimd.models.refiner docstring); the paper's
+  # choices are the first of each list (`model=vimd_paper` sets them all).
+  scaffold_encoding: minmax   # minmax | log
+  depth_encoding: fixed       # fixed | log_mean
+  init_base: ga               # ga | scaffold
+  init_scale: relu            # relu | exp
+  output_upsample: depth      # depth | scale
+  cost_hypotheses: [1.0]      # inverse-depth factors of the cost, e.g. [0.9, 1.0, 1.1]
+  cost_validity: false        # append the fraction of valid warps to the cost
 
 loss:
   _target_: vimd.models.losses.DepthLoss
