@@ -17,6 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from vimd.synthetic.raycast import cast_and_shade, packable
 from vimd.synthetic.scene import Scene
 
 _RAY_CACHE: dict[tuple[bytes, int, int], np.ndarray] = {}
@@ -63,41 +64,14 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
     return t, index
 
 
-def render(
-    scene: Scene,
-    K: np.ndarray,
-    T_world_cam: np.ndarray,
-    height: int,
-    width: int,
-    antialias: float = 0.6,
-    exposure: float = 1.0,
-    gamma: float = 1.2,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Render one view.
+def _cast_and_shade_numpy(
+    scene: Scene, origin: np.ndarray, dirs: np.ndarray, height: int, width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference path: the primitives' own numpy methods, one primitive at a time.
 
-    Args:
-        scene: the scene (world z up).
-        K: ``(3, 3)`` intrinsics at ``(height, width)``.
-        T_world_cam: ``(4, 4)`` camera-to-world pose (OpenCV camera axes).
-        height, width: image size in pixels.
-        antialias: Gaussian blur sigma in pixels applied to the RGB image (0 = none).
-        exposure: gain on the linear radiance before clipping (under/over-exposure).
-        gamma: display gamma of the 8-bit encoding (``value = radiance ** (1 / gamma)``).
-
-    Returns:
-        ``rgb (H, W, 3) uint8`` and ``depth (H, W) float32`` z-depth in metres (0 where a ray
-        hits nothing, which cannot happen inside a closed room).
+    Same outputs as :func:`vimd.synthetic.raycast.cast_and_shade`; used for primitive or
+    texture types the compiled path does not know, and by the tests as the reference.
     """
-    K = np.asarray(K, dtype=np.float64)
-    T = np.asarray(T_world_cam, dtype=np.float64)
-    if K.shape != (3, 3) or T.shape != (4, 4):
-        raise ValueError(f"render needs K (3, 3) and T_world_cam (4, 4), got {K.shape}, {T.shape}")
-    if height <= 0 or width <= 0:
-        raise ValueError(f"render needs a positive image size, got {height}x{width}")
-    if exposure <= 0 or gamma <= 0:
-        raise ValueError(f"render needs exposure > 0 and gamma > 0, got {exposure}, {gamma}")
-    R, origin = T[:3, :3], T[:3, 3]
-    dirs = camera_rays(K, height, width) @ R.T
     t, index = cast(scene, origin, dirs)
     points = origin[None] + t[:, None] * dirs
     color = np.zeros((height * width, 3))
@@ -114,6 +88,59 @@ def render(
             lam = np.maximum(np.einsum("ij,ij->i", n, to_light) / np.sqrt(dist2), 0.0)
             shade += (lam / (1.0 + light.falloff * dist2))[:, None] * light.color[None]
         color[sel] = prim.albedo(p, n) * shade
+    return t, index, color
+
+
+def render(
+    scene: Scene,
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    height: int,
+    width: int,
+    antialias: float = 0.6,
+    exposure: float = 1.0,
+    gamma: float = 1.2,
+    engine: str = "auto",
+    packed: tuple[np.ndarray, ...] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render one view.
+
+    Args:
+        scene: the scene (world z up).
+        K: ``(3, 3)`` intrinsics at ``(height, width)``.
+        T_world_cam: ``(4, 4)`` camera-to-world pose (OpenCV camera axes).
+        height, width: image size in pixels.
+        antialias: Gaussian blur sigma in pixels applied to the RGB image (0 = none).
+        exposure: gain on the linear radiance before clipping (under/over-exposure).
+        gamma: display gamma of the 8-bit encoding (``value = radiance ** (1 / gamma)``).
+        engine: ``"numba"`` (compiled, :mod:`vimd.synthetic.raycast`), ``"numpy"`` (the
+            primitives' own methods) or ``"auto"`` (numba when every primitive and texture is
+            a built-in type). Both give the same images and depths.
+        packed: :func:`vimd.synthetic.raycast.pack_scene` of ``scene``, to pack a scene once
+            for all frames of a sequence (numba engine only; must match ``scene``).
+
+    Returns:
+        ``rgb (H, W, 3) uint8`` and ``depth (H, W) float32`` z-depth in metres (0 where a ray
+        hits nothing, which cannot happen inside a closed room).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        raise ValueError(f"render needs K (3, 3) and T_world_cam (4, 4), got {K.shape}, {T.shape}")
+    if height <= 0 or width <= 0:
+        raise ValueError(f"render needs a positive image size, got {height}x{width}")
+    if exposure <= 0 or gamma <= 0:
+        raise ValueError(f"render needs exposure > 0 and gamma > 0, got {exposure}, {gamma}")
+    R, origin = T[:3, :3], T[:3, 3]
+    dirs = camera_rays(K, height, width) @ R.T
+    if engine == "auto":
+        engine = "numba" if packable(scene) else "numpy"
+    if engine == "numba":
+        t, index, color = cast_and_shade(scene, origin, dirs, height, width, packed)
+    elif engine == "numpy":
+        t, index, color = _cast_and_shade_numpy(scene, origin, dirs, height, width)
+    else:
+        raise ValueError(f"render: engine must be 'auto', 'numba' or 'numpy', got {engine!r}")
     if exposure != 1.0:
         color = color * exposure
     rgb = (

@@ -19,6 +19,7 @@ import numpy as np
 from vimd.synthetic.imu import ImuNoise
 from vimd.synthetic.prior import PriorOptions, monocular_prior
 from vimd.synthetic.randomize import DomainRandomization
+from vimd.synthetic.raycast import pack_scene, packable
 from vimd.synthetic.render import render
 from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory
@@ -224,6 +225,9 @@ def generate_sequence(
         walk = np.random.default_rng(derive_seed(seed, "exposure")).normal(size=n_frames)
         exposure = opt.exposure * np.exp(np.cumsum(walk * opt.exposure_drift))
     noise_rng = np.random.default_rng(derive_seed(seed, "image_noise"))
+    # Pack the scene once for the compiled renderer (it is the same in every frame).
+    engine = "numba" if packable(scene) else "numpy"
+    packed = pack_scene(scene) if engine == "numba" else None
     for i in range(n_frames):
         images[i], depths[i] = render(
             scene,
@@ -234,6 +238,8 @@ def generate_sequence(
             antialias=opt.antialias,
             exposure=float(exposure[i]),
             gamma=opt.display_gamma,
+            engine=engine,
+            packed=packed,
         )
         if opt.image_noise > 0:
             noisy = images[i] + noise_rng.normal(scale=opt.image_noise, size=images[i].shape)
