@@ -131,11 +131,7 @@ def test_resume_typed_without_overrides_keeps_the_record(tmp_path: Path) -> None
     history = yaml.safe_load((run / ".hydra" / "overrides_history.yaml").open())
     assert [h["resumed"] for h in history] == [False, True]
     assert "ablation=no_gru" in history[0]["overrides"]
-    assert history[1]["overrides"] == [
-        "ckpt_path=last",
-        f"hydra.run.dir={run}",
-        "trainer.max_epochs=2",
-    ]
+    assert history[1]["overrides"] == ["ckpt_path=last", "trainer.max_epochs=2"]
     import torch
 
     last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
@@ -152,8 +148,11 @@ def test_missing_dataset_is_one_message_and_leaves_nothing(tmp_path: Path) -> No
     cwd = cli_workdir(tmp_path)
     res = run_cli(cwd, "train.py", "data=void")
     assert res.returncode == 2
-    assert "VOID root does not exist" in res.stderr
-    assert "Traceback" not in res.stderr and "wandb" not in res.stderr + res.stdout
-    assert len(res.stderr.strip().splitlines()) <= 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert lines[-1].startswith("train.py: error: ") and "VOID root does not exist" in lines[-1]
+    # No traceback and no W&B banner (the run was never opened); Lightning's two device lines
+    # are all that precedes our message.
+    assert "Traceback" not in res.stderr and "wandb:" not in res.stderr + res.stdout
+    assert len(lines) <= 3, res.stderr
     runs = cwd / "logs" / "train" / "runs"
     assert not runs.exists() or not list(runs.iterdir())

@@ -3,15 +3,24 @@ levels, weights_only checkpoint loading, uncertainty metrics and plots."""
 
 from __future__ import annotations
 
+import csv
+import json
 from pathlib import Path
 
 import cv2
 import pytest
 import torch
 from hydra.utils import instantiate
-from test_train_utils import METRIC_KEYS, compose, read_metrics, tiny, trained_run
+from test_train_utils import METRIC_KEYS, compose, methods, read_metrics, tiny, trained_run
 
-from vimd.evaluate import evaluate, load_checkpoint_weights, parse_pose_noise, reduction_key
+from vimd.evaluate import (
+    evaluate,
+    load_checkpoint_weights,
+    parse_pose_noise,
+    print_results,
+    reduction_key,
+    write_metrics_files,
+)
 
 
 def _eval_prefix(tmp: Path) -> str:
@@ -27,8 +36,8 @@ def test_ga_eval_over_reductions_writes_documented_metrics(
     cfg = compose("eval", [*tiny(tmp_path_factory), "model=ga", f"{ev}reduction=[0,80]"], tmp)
     results = evaluate(cfg)
     metrics = read_metrics(Path(cfg.paths.output_dir))
-    assert metrics == results
-    assert set(metrics) == {"ga"}  # GA as the model is the GA row itself
+    assert {m: metrics[m] for m in methods(metrics)} == results
+    assert methods(metrics) <= {"ga", "scaffold"}  # GA as the model is the GA row itself
     assert list(metrics["ga"]) == ["0", "80"]
     for red in ("0", "80"):
         assert set(metrics["ga"][red]) >= METRIC_KEYS
@@ -36,7 +45,7 @@ def test_ga_eval_over_reductions_writes_documented_metrics(
     # Removing 80 % of the sparse points changes the GA fit.
     assert metrics["ga"]["0"]["mae"] != pytest.approx(metrics["ga"]["80"]["mae"], rel=1e-6)
     md = (Path(cfg.paths.output_dir) / "metrics.md").read_text()
-    assert "| ga | 80 |" in md
+    assert "### sparse point reduction 80 %" in md and "| metric | unit | ga |" in md
 
 
 def test_eval_of_a_checkpoint_reproduces_the_training_test(
@@ -59,7 +68,7 @@ def test_eval_of_a_checkpoint_reproduces_the_training_test(
     evaluate(cfg)
     out = Path(cfg.paths.output_dir)
     got = read_metrics(out)
-    assert set(got) == {
+    assert methods(got) - {"scaffold"} == {
         "ga",
         "vimd[iters=0]",
         "vimd[iters=2]",
@@ -94,7 +103,7 @@ def test_eval_default_settings_match_training_metrics(
     cfg = compose("eval", [*tiny(tmp_path_factory), f"ckpt_path={ckpt}"], tmp)
     got = evaluate(cfg)
     trained = read_metrics(run)
-    assert set(got) == {"ga", "vimd"}
+    assert set(got) - {"scaffold"} == {"ga", "vimd"}
     for k in METRIC_KEYS:
         assert got["vimd"]["0"][k] == pytest.approx(trained["vimd"]["0"][k], rel=1e-5), k
 
@@ -127,3 +136,58 @@ def test_option_parsing() -> None:
     with pytest.raises(ValueError, match="pose_noise"):
         parse_pose_noise([[0.1, -1]])
     assert reduction_key(10.0) == "10" and reduction_key(12.5) == "12.5"
+
+
+def _entry(mae: float, **extra: float) -> dict:
+    return {
+        "mae": mae,
+        "rmse": 2 * mae,
+        "absrel": mae / 1000,
+        "imae": mae / 4,
+        "irmse": mae / 2,
+        "iabsrel": mae / 1000,
+        "n_images": 8,
+        **extra,
+    }
+
+
+HAND_MADE = {
+    "ga": {"0": _entry(400.0), "50": _entry(500.0)},
+    "scaffold": {"0": _entry(320.0), "50": _entry(450.0)},
+    "vimd[iters=0]": {"0": _entry(360.0), "50": _entry(470.0)},
+    "vimd[iters=3]": {"0": _entry(300.0, ause_mae=12.5, ece=0.04), "50": _entry(420.0)},
+}
+
+
+def test_tables_show_baselines_and_models_side_by_side(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """metrics.md/csv and the console: GA | scaffold | each model | each model vs GA and vs
+    scaffold, for whatever methods the results hold; suffixed names survive rich (its markup
+    ate `[iters=0]`, so both model columns had the same header)."""
+    write_metrics_files(HAND_MADE, tmp_path)
+    md = (tmp_path / "metrics.md").read_text()
+    header = "| metric | unit | ga | scaffold | vimd[iters=0] | vimd[iters=3] | vimd[iters=0] vs GA"
+    assert header in md and "### sparse point reduction 50 %" in md
+    mae0 = next(line for line in md.splitlines() if line.startswith("| mae |"))
+    # 360 vs 400 = -10 %, vs 320 = +12.5 %; 300 vs 400 = -25 %, vs 320 = -6.25 %.
+    assert mae0 == (
+        "| mae | mm | 400.0000 | 320.0000 | 360.0000 | 300.0000 | -10.0 % | +12.5 % | -25.0 % "
+        "| -6.2 % |"
+    )
+    assert "| ause_mae | mm | - | - | - | 12.5000 |" in md
+    with (tmp_path / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    r50 = next(r for r in rows if r["reduction %"] == "50" and r["metric"] == "mae")
+    assert float(r50["vimd[iters=3] vs scaffold"]) == pytest.approx(100 * (420 - 450) / 450)
+    assert float(r50["ga"]) == 500.0
+    data = json.loads((tmp_path / "metrics.json").read_text())
+    assert methods(data) == set(HAND_MADE) and data["vimd[iters=3]"]["0"]["ause_mae"] == 12.5
+    assert data["units"]["mae"] == data["units"]["ause_mae"] == "mm"
+    assert data["units"]["imae"] == "1/km"
+
+    print_results(HAND_MADE, title="eval: vimd [x]")
+    out = capsys.readouterr().out
+    assert "vimd[iters=0]" in out and "vimd[iters=3]" in out and "[x]" in out
+    assert "vimd[iters=3] vs scaffold" in out
+    assert "-25.0 %" in out and "-6.2 %" in out

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import onnx
@@ -12,11 +15,13 @@ from test_train_utils import trained_run
 from vimd.export import (
     INPUT_NAMES,
     RefinerExport,
+    antialias_matrix,
     check_onnx,
     example_inputs,
     export_onnx,
     inverse_3x3,
     main,
+    onnx_friendly_resize,
 )
 from vimd.inference import load_model
 
@@ -30,13 +35,7 @@ def test_inverse_3x3_matches_linalg() -> None:
 def test_export_matches_pytorch(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime")
     run = trained_run(tmp_path_factory)
-    net = load_model(run / "checkpoints" / "last.ckpt").net.eval()
-    # A 2-step run barely moves the zero-initialised update heads; perturb every weight so the
-    # comparison exercises the whole graph (else the output would equal the GA input).
-    g = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for p in net.parameters():
-            p.add_(0.01 * torch.randn(p.shape, generator=g))
+    net = _perturbed(load_model(run / "checkpoints" / "last.ckpt").net.eval())
     x = example_inputs(1, 48, 64, 2, seed=3)
     with torch.no_grad():
         inv, log_var = RefinerExport(net, 2)(*x)
@@ -52,13 +51,103 @@ def test_export_matches_pytorch(tmp_path_factory: pytest.TempPathFactory, tmp_pa
     assert errors["log_var"] < 1e-3 * float(log_var.abs().max()) + 1e-5, errors
 
 
-def test_export_cli(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_antialias_matrix_equals_torch_resize() -> None:
+    """The export's stand-in for antialiased F.interpolate equals it (both modes, shrinking
+    and a mixed shrink/grow), including the non-integer 480x640 -> 288x384 of VOID."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(0)
+    for mode in ("bicubic", "bilinear"):
+        for hw_in, hw_out in (
+            ((480, 640), (288, 384)),
+            ((240, 320), (48, 64)),
+            ((48, 64), (96, 32)),
+        ):
+            x = torch.rand(2, 3, *hw_in, generator=g)
+            ref = F.interpolate(x, size=hw_out, mode=mode, align_corners=False, antialias=True)
+            a_h = antialias_matrix(hw_in[0], hw_out[0], mode)
+            a_w = antialias_matrix(hw_in[1], hw_out[1], mode)
+            torch.testing.assert_close(a_h @ x @ a_w.T, ref, atol=2e-6, rtol=0)
+    # A plain (not antialiased) resize still goes to torch while exporting.
+    x = torch.rand(1, 1, 8, 8, generator=g)
+    with onnx_friendly_resize():
+        y = F.interpolate(x, size=(4, 4), mode="bicubic", align_corners=False)
+    torch.testing.assert_close(y, F.interpolate(x, size=(4, 4), mode="bicubic"))
+
+
+def _perturbed(net: torch.nn.Module) -> torch.nn.Module:
+    """A 2-step run barely moves the zero-initialised update heads; perturb every weight so the
+    comparison exercises the whole graph (else the output would equal the GA input)."""
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=g))
+    return net
+
+
+def test_readme_export_command(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+    """The README's `vimd-export ... --iters 3 --height 240 --width 320` on a run whose working
+    size is smaller (48x64): the refiner shrinks its inputs with antialiasing, which had no
+    ONNX export. Three lines of output, no warnings, no TorchScript graph."""
     pytest.importorskip("onnxruntime")
     ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
-    out = tmp_path / "r.onnx"
-    argv = ["--checkpoint", str(ckpt), "--out", str(out), "--iters", "1"]
-    assert main([*argv, "--height", "48", "--width", "64"]) == 0
-    text = capsys.readouterr().out
-    assert out.is_file() and "max abs error" in text
+    exe = Path(sys.executable).parent / "vimd-export"
+    cmd = [str(exe), "--checkpoint", str(ckpt), "--out", "refiner.onnx", "--iters", "3"]
+    res = subprocess.run(
+        [*cmd, "--height", "240", "--width", "320"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    lines = (res.stdout + res.stderr).strip().splitlines()
+    assert len(lines) == 3, lines
+    assert lines[0].startswith("vimd-export: wrote refiner.onnx")
+    errors = {
+        m.group(1): float(m.group(2))
+        for m in re.finditer(r"PyTorch, (\w+): ([0-9.e+-]+)", res.stdout)
+    }
+    assert set(errors) == {"inv_depth", "log_var"}
+    assert errors["inv_depth"] < 1e-4 and errors["log_var"] < 1e-3, errors
+    model = onnx.load(str(tmp_path / "refiner.onnx"))
+    assert [i.dim_value for i in model.graph.input[0].type.tensor_type.shape.dim] == [
+        1,
+        3,
+        240,
+        320,
+    ]
+
+
+@pytest.mark.slow
+def test_export_void_setup_matches_pytorch(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """VOID's setup: 480x640 frames, refiner at 288x384, 3 iterations; onnxruntime equals
+    PyTorch. Measured here: max abs error 4.2e-5 on inverse depth (values up to ~2 1/m) and
+    2.6e-6 on the log-variance (perturbed weights, float32 through 3 GRU iterations)."""
+    pytest.importorskip("onnxruntime")
+    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    net = _perturbed(load_model(ckpt, overrides=["model.net.working_hw=[288,384]"]).net.eval())
+    x = example_inputs(1, 480, 640, 2, seed=1)
+    with torch.no_grad():
+        inv, log_var = RefinerExport(net, 3)(*x)
+    assert (inv - x[1]).abs().max() > 1e-3, "the refiner must change the GA input"
+    path = export_onnx(net, tmp_path / "void.onnx", iters=3, height=480, width=640)
+    errors = check_onnx(net, path, iters=3, height=480, width=640)
+    print(f"VOID setup export: max abs error {errors}")
+    assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
+    assert errors["log_var"] < 1e-3 * float(log_var.abs().max()) + 1e-5, errors
+
+
+def test_export_cli_errors(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    argv = ["--checkpoint", str(ckpt), "--out", str(tmp_path / "r.onnx"), "--iters", "1"]
     assert main([*argv, "--opset", "13"]) == 2
     assert "opset" in capsys.readouterr().err
+    assert main([*argv, "--set", "data.height=3"]) == 2
+    assert "not a model key" in capsys.readouterr().err
+    assert main(["--checkpoint", str(tmp_path / "none.ckpt"), "--out", "x.onnx"]) == 2
+    assert "none.ckpt" in capsys.readouterr().err

@@ -57,7 +57,12 @@ def sweep(tmp_path: Path) -> Path:
             _write_run(
                 root,
                 f"{job}_ablation={abl},seed={seed}",
-                {"ga": {"0": _metrics(200.0)}, "vimd": {"0": _metrics(val)}},
+                {
+                    "units": {"mae": "mm", "rmse": "mm", "imae": "1/km", "irmse": "1/km"},
+                    "ga": {"0": _metrics(200.0)},
+                    "scaffold": {"0": _metrics(150.0)},
+                    "vimd": {"0": _metrics(val)},
+                },
                 [f"ablation={abl}", f"seed={seed}"],
                 {
                     "seed": seed,
@@ -125,6 +130,16 @@ def test_ablation_and_reduction_tables(sweep: Path, tmp_path: Path) -> None:
     # The SML run is a model run too, but without an ablation choice of its own it keeps the
     # recorded default ("full") and its own method row.
     assert ("full", "SML") in rows
+    # GA and scaffold side by side (one row each, pooled over the runs: GA 200 in all seven,
+    # scaffold 150 in the six vimd runs), and every model row's change against both.
+    header = [c.strip() for c in md.splitlines()[2].split("|")[1:-1]]
+    ga = dict(zip(header, [c.strip() for c in rows[("–", "GA")].split("|")[1:-1]], strict=True))
+    sc = dict(
+        zip(header, [c.strip() for c in rows[("–", "scaffold")].split("|")[1:-1]], strict=True)
+    )
+    assert ga["MAE"] == "200.00" and sc["MAE"] == "150.00" and ga["Runs"] == "7"
+    full_d = dict(zip(header, full, strict=True))
+    assert full_d["MAE vs GA"] == "-60.0 %" and full_d["MAE vs scaffold"] == "-46.7 %"
 
     with written["reduction_csv"].open() as f:
         table = list(csv.DictReader(f))
@@ -133,17 +148,25 @@ def test_ablation_and_reduction_tables(sweep: Path, tmp_path: Path) -> None:
     # GA at 0 %: six runs at 200 and the SML run's 200 -> 200; RMSE doubles MAE.
     assert float(by_red["0"]["RMSE GA"]) == pytest.approx(400.0)
     assert float(by_red["10"]["MAE SML"]) == pytest.approx(130.0)
-    assert float(by_red["0"]["MAE Ours"]) == pytest.approx(90.0)  # mean over the six vimd runs
-    assert by_red["10"]["MAE Ours"] == "–"  # no vimd run at 10 %
-    # The best method of a row is bold in Markdown (Ours at 0 %: 90 < SML 120 < GA 200).
+    # One labelled column per ablation (mean over its two seeds), not one "Ours" pooling the
+    # three ablations (the pooled 90 was the issue).
+    assert "MAE Ours" not in by_red["0"]
+    for abl, mae in (("lowres_l1", 100.0), ("no_gru", 90.0), ("full", 80.0)):
+        assert float(by_red["0"][f"MAE Ours ({abl})"]) == pytest.approx(mae)
+        assert by_red["10"][f"MAE Ours ({abl})"] == "–"  # no vimd run at 10 %
+    assert float(by_red["0"]["MAE scaffold"]) == pytest.approx(150.0)
+    assert by_red["0"]["MAE Ours (full) vs GA"] == "-60.0 %"
+    assert by_red["0"]["MAE Ours (full) vs scaffold"] == "-46.7 %"
+    assert by_red["0"]["MAE SML vs GA"] == "-40.0 %"
+    # The best method of a row is bold in Markdown (Ours (full) at 0 %: 80 < ... < GA 200).
     red_md = written["reduction_md"].read_text()
-    assert "**90.00**" in red_md and "**130.00**" in red_md
+    assert "**80.00**" in red_md and "**130.00**" in red_md
 
     for key in ("ablation_png", "reduction_png"):
         img = cv2.imread(str(written[key]))
         assert img is not None and img.shape[0] > 100
     with written["runs_csv"].open() as f:
-        assert len(list(csv.reader(f))) == 1 + 6 * 2 + 3 * 2
+        assert len(list(csv.reader(f))) == 1 + 6 * 3 + 3 * 2
 
 
 def test_cli_prints_tables_and_rejects_bad_input(
@@ -183,3 +206,19 @@ def test_custom_switch_paths(sweep: Path, tmp_path: Path) -> None:
         if "| full | Ours |" in line
     )
     assert full_row.rstrip().endswith("| ✓ | ? | 2 |")
+
+
+def test_bar_charts_never_mix_units(sweep: Path, tmp_path: Path) -> None:
+    """The ablation chart had mm (MAE/RMSE) and 1/km (iMAE/iRMSE) on one axis."""
+    from vimd.report import _series_name, split_by_unit
+
+    series = {_series_name(k): [1.0] for k in ("rmse", "mae", "irmse", "imae")}
+    panels = split_by_unit(series)
+    assert panels == {
+        "mm": {"RMSE [mm]": [1.0], "MAE [mm]": [1.0]},
+        "1/km": {"iRMSE [1/km]": [1.0], "iMAE [1/km]": [1.0]},
+    }
+    written = write_report(sweep, tmp_path / "r3", tables=("ablation",))
+    img = cv2.imread(str(written["ablation_png"]))
+    # Two panels side by side: wider than tall by far.
+    assert img is not None and img.shape[1] > 2 * img.shape[0]

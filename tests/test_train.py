@@ -4,9 +4,6 @@ metrics files, exact resume after a crash, and a multirun over every ablation.""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -14,7 +11,17 @@ import lightning.pytorch as pl
 import pytest
 import torch
 from omegaconf import OmegaConf, open_dict
-from test_train_utils import METRIC_KEYS, compose, read_metrics, tiny, trained_run
+from test_train_utils import (
+    CLI_TINY,
+    METRIC_KEYS,
+    cli_workdir,
+    compose,
+    methods,
+    read_metrics,
+    run_cli,
+    tiny,
+    trained_run,
+)
 
 from vimd.train import resolve_ckpt_path, train
 
@@ -25,13 +32,13 @@ def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> Non
     """The default config (model=vimd, data=synthetic, ablation=full), fit + test."""
     run = trained_run(tmp_path_factory)
     metrics = read_metrics(run)
-    assert set(metrics) == {"ga", "vimd"}
-    for method in metrics:
+    assert methods(metrics) - {"scaffold"} == {"ga", "vimd"}
+    for method in methods(metrics):
         assert list(metrics[method]) == ["0"]
         assert set(metrics[method]["0"]) >= METRIC_KEYS
         assert metrics[method]["0"]["n_images"] > 0
     assert (run / "metrics.md").read_text().count("|") > 10
-    assert (run / "metrics.csv").read_text().startswith("method,reduction %,mae")
+    assert (run / "metrics.csv").read_text().startswith("reduction %,metric,unit,ga,")
     resolved = OmegaConf.load(run / "config_resolved.yaml")
     assert resolved.model.method_name == "vimd" and "${" not in OmegaConf.to_yaml(resolved)
     ckpts = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
@@ -39,12 +46,15 @@ def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> Non
     # Checkpoints hold only tensors and primitives: they load with weights_only=True.
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
     assert ckpt["global_step"] == 2 and "state_dict" in ckpt and ckpt["optimizer_states"]
-    # Panels were written every step and at validation, all the same size.
+    # Panels were written every step and at validation, all the same width (one column per
+    # tile, each with a title and a colour bar).
     images = sorted((run / "images").glob("*.png"))
     assert any("train_panels" in p.name for p in images)
-    assert any("val_panels_0" in p.name for p in images)
+    assert any("val_panels_step" in p.name for p in images)
     shapes = {cv2.imread(str(p)).shape for p in images}
-    assert len(shapes) == 1 and next(iter(shapes))[1] > 4 * 64
+    assert len({s[1] for s in shapes}) == 1 and next(iter(shapes))[1] > 4 * 64
+    # The run dir's metrics.csv is ours alone; Lightning's CSV logger (logger=csv) is elsewhere.
+    assert not list(run.rglob("*/metrics.csv"))
     # The offline W&B run (logger=wandb) holds the same panels as media files.
     (wandb_run,) = list((run / "wandb").glob("offline-run-*"))
     panels = list((wandb_run / "files" / "media" / "images").rglob("*.png"))
@@ -56,7 +66,7 @@ def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) 
     cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr"], tmp)
     assert cfg.trainer.fast_dev_run is True
     train(cfg)
-    assert set(read_metrics(Path(cfg.paths.output_dir))) == {"ga", "vimd"}
+    assert methods(read_metrics(Path(cfg.paths.output_dir))) - {"scaffold"} == {"ga", "vimd"}
 
     tmp2 = tmp_path_factory.mktemp("ga")
     cfg = compose("train", [*tiny(tmp_path_factory), "model=ga"], tmp2)
@@ -65,7 +75,7 @@ def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) 
     metrics = read_metrics(run)
     # GA as "the model" equals the GA baseline computed in the same pass.
     for k in ("mae", "rmse", "imae"):
-        assert metrics["ga"]["0"][k] == pytest.approx(next(iter(metrics.values()))["0"][k])
+        assert metrics["ga"]["0"][k] == pytest.approx(metrics[cfg.model.method_name]["0"][k])
     assert not (run / "checkpoints").exists() or not list((run / "checkpoints").glob("*.ckpt"))
 
 
@@ -81,13 +91,16 @@ def test_resolve_ckpt_path_errors(tmp_path: Path) -> None:
 
 
 class CrashAtEpoch(pl.Callback):
-    """Simulates a killed job: raises at the first training batch of ``epoch``."""
+    """Simulates a killed job: raises at the first training batch of ``epoch`` while
+    ``armed`` (class-level: the resumed run restores the same callbacks from its record)."""
+
+    armed = False
 
     def __init__(self, epoch: int) -> None:
         self.epoch = epoch
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:  # type: ignore[no-untyped-def]
-        if trainer.current_epoch == self.epoch:
+        if CrashAtEpoch.armed and trainer.current_epoch == self.epoch:
             raise RuntimeError("simulated kill")
 
 
@@ -118,15 +131,19 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPat
     cfg = compose("train", overrides, tmp)
     with open_dict(cfg):
         cfg.callbacks.crash = {"_target_": "test_train.CrashAtEpoch", "epoch": 1}
-    with pytest.raises(RuntimeError, match="simulated kill"):
-        train(cfg)
+        cfg.callbacks.count = {"_target_": "test_train.CountTrainBatches"}
+    CrashAtEpoch.armed = True
+    try:
+        with pytest.raises(RuntimeError, match="simulated kill"):
+            train(cfg)
+    finally:
+        CrashAtEpoch.armed = False
     run = Path(cfg.paths.output_dir)
     assert not (run / "metrics.json").exists()
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 0
 
+    # The resume restores the run's recorded config (its callbacks included).
     resumed = compose("train", [*overrides, "ckpt_path=last"], tmp)
-    with open_dict(resumed):
-        resumed.callbacks.count = {"_target_": "test_train.CountTrainBatches"}
     CountTrainBatches.count = 0
     train(resumed)
     assert CountTrainBatches.count == 2  # only epoch 1 ran: it resumed, not restarted
@@ -145,29 +162,18 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPat
 
 
 @pytest.mark.slow
-def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """`python train.py -m ablation=glob(*)`: one job and run dir per ablation; vimd-report
-    aggregates them."""
-    sweep = tmp_path_factory.mktemp("sweep")
+def test_multirun_over_every_ablation(tmp_path: Path) -> None:
+    """`python train.py -m ablation='glob(*)'` (README): one job and run dir per ablation, in
+    the sweep dir Hydra picks (no hydra.sweep.dir); vimd-report aggregates them."""
+    cwd = cli_workdir(tmp_path)
     n_ablations = len(list((REPO / "conf" / "ablation").glob("*.yaml")))
-    cmd = [
-        sys.executable,
-        "train.py",
-        "-m",
-        "ablation=glob(*)",
-        *tiny(tmp_path_factory),
-        "debug=fdr",
-        f"hydra.sweep.dir={sweep}",
-        f"paths.log_dir={sweep / 'logs'}",
-        f"paths.cache_dir={sweep / 'cache'}",
-    ]
-    env = dict(os.environ, WANDB_MODE="offline", HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="2")
-    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
+    res = run_cli(cwd, "train.py", "-m", "ablation=glob(*)", *CLI_TINY, "debug=fdr", timeout=900)
     assert res.returncode == 0, res.stderr[-4000:]
+    (sweep,) = list((cwd / "logs" / "train" / "multiruns").iterdir())
     # One run dir per job (numbered job folders below the sweep dir).
     runs = sorted(p.parent for p in sweep.rglob("metrics.json"))
     assert len(runs) == n_ablations == len(set(runs))
-    names = {json.dumps(sorted(read_metrics(r))) for r in runs}
+    names = {json.dumps(sorted(methods(read_metrics(r)) - {"scaffold"})) for r in runs}
     assert names == {json.dumps(["ga", "vimd"])}
     from vimd.report import write_report
 
@@ -175,7 +181,8 @@ def test_multirun_over_every_ablation(tmp_path_factory: pytest.TempPathFactory) 
     rows = [
         line for line in written["ablation_md"].read_text().splitlines() if line.startswith("| ")
     ]
-    assert len(rows) == 1 + n_ablations  # header + one row per ablation
+    baselines = [r for r in rows if r.startswith("| – |")]
+    assert len(rows) == 1 + len(baselines) + n_ablations  # header, GA/scaffold, one per ablation
     full = next(r for r in rows if r.startswith("| full |"))
     assert full.rstrip().endswith("| ✓ | ✓ | ✓ | 1 |")
     lowres = next(r for r in rows if r.startswith("| lowres_l1 |"))

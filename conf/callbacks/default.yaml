@@ -39,10 +39,13 @@ rich_progress_bar:
   leave: false
 image_logger:
   _target_: vimd.callbacks.DepthImageLogger
-  # Training panels every N optimizer steps (0: never) and the first validation batch(es).
+  # Training panels every N optimizer steps (0: never): the first max_images of the batch.
   every_n_steps: 50
-  val_batches: 1
+  # val/panels once per validation: one row from each of N batches spread over the set (0: none).
+  val_batches: 4
   max_images: 4
+  # Width of every tile (px); panels carry column titles and colour bars with ranges and units.
+  tile_width: 192
   # Shared depth range of all depth panels (m) and of the error map (+-m).
   depth_range: [0.2, 5.0]
   error_range: 0.5

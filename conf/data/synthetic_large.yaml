@@ -25,6 +25,9 @@ data:
     densities: [500]
     # Worker processes (null = all cores); not part of the cache key (same tree for any count).
     workers: null
+    # Generator revision (part of the cache key only): bumped when vimd.synthetic changes
+    # what these options produce, so cached trees are regenerated.
+    revision: 1
     progress: true
     # Ranges per sequence; {} = the defaults of DomainRandomization (listed in its docstring).
     # Any field may be overridden, e.g. data.generation.randomize.hfov_deg=[60,70].

@@ -19,6 +19,9 @@ data:
     width: 320
     densities: [500]
     workers: null
+    # Generator revision (part of the cache key only): bumped when vimd.synthetic changes
+    # what these options produce, so cached trees are regenerated.
+    revision: 1
     progress: true
     randomize:
       prior_families: [detail_field, tilt]

@@ -17,7 +17,14 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
-from vimd.logging_utils import depth_panels, inverse_to_depth, stack_rows, tile_row
+from vimd.logging_utils import (
+    annotated_row,
+    depth_panels,
+    inverse_to_depth,
+    stack_rows,
+    tile_legends,
+    uncertainty_range,
+)
 from vimd.uncertainty import laplace_scale
 
 
@@ -29,8 +36,11 @@ def panels_from_output(
     error_range: float = 0.5,
     cmap: str = "turbo",
     log_var_eps: float = 1e-3,
+    indices: list[int] | None = None,
+    tile_width: int = 192,
 ) -> tuple[np.ndarray, list[str]]:
-    """Render the first ``max_images`` samples of a batch into one ``uint8 (H', W', 3)`` image.
+    """Render samples of a batch (``indices``, default the first ``max_images``) into one
+    ``uint8 (H', W', 3)`` image, a titled row per sample with colour bars.
 
     Args:
         batch: a collated batch (``image (B,3,H,W)``, ``gt_depth``/``gt_valid (B,1,H,W)``).
@@ -47,7 +57,10 @@ def panels_from_output(
     unc = laplace_scale(log_var.detach(), log_var_eps) if log_var is not None else None
     rows, names = [], []
     n = min(max_images, batch["image"].shape[0])
-    for b in range(n):
+    size = batch["image"].shape[0]
+    chosen = list(range(n)) if indices is None else [i for i in indices if i < size]
+    u_max = None if unc is None else uncertainty_range(unc[chosen])
+    for b in chosen:
         tiles = depth_panels(
             {
                 "image": batch["image"][b],
@@ -61,37 +74,46 @@ def panels_from_output(
             },
             depth_range=depth_range,
             error_range=error_range,
+            uncertainty_max=u_max,
             cmap=cmap,
         )
         names = list(tiles)
-        rows.append(tile_row(tiles))
+        legends = tile_legends(tiles, depth_range, error_range, u_max, cmap)
+        rows.append(annotated_row(tiles, legends, tile_width))
     return stack_rows(rows), names
 
 
 class DepthImageLogger(pl.Callback):
-    """Log depth panels every ``every_n_steps`` training steps and for the first validation
-    batches of each validation run.
+    """Log depth panels every ``every_n_steps`` training steps and once per validation run.
 
-    The forward pass for training panels runs again under ``no_grad`` in eval mode (so
-    batch-norm statistics and the RNG of dropout-free models are not disturbed) and the module's
-    mode is restored afterwards.
+    Training panels: the first ``max_images`` samples of the (shuffled) batch. Validation
+    panel ``val/panels``: one row from each of ``val_batches`` batches spread evenly over the
+    validation set (first sample of each; ``0`` = no validation panel), so the rows show
+    different places instead of consecutive, near-identical frames.
+
+    The forward pass for panels runs again under ``no_grad`` in eval mode (so batch-norm
+    statistics and the RNG of dropout-free models are not disturbed) and the module's mode is
+    restored afterwards. Tiles are ``tile_width`` pixels wide (smaller files than the native
+    size); PNG copies go to ``save_dir``.
     """
 
     def __init__(
         self,
         every_n_steps: int = 50,
-        val_batches: int = 1,
+        val_batches: int = 4,
         max_images: int = 4,
         depth_range: tuple[float, float] | list[float] = (0.2, 5.0),
         error_range: float = 0.5,
         cmap: str = "turbo",
         save_dir: str | None = None,
+        tile_width: int = 192,
     ) -> None:
         super().__init__()
-        if every_n_steps < 0 or val_batches < 0 or max_images < 1:
+        if every_n_steps < 0 or val_batches < 0 or max_images < 1 or tile_width < 32:
             raise ValueError(
-                "DepthImageLogger: every_n_steps and val_batches must be >= 0 and max_images "
-                f">= 1, got {every_n_steps}, {val_batches}, {max_images}"
+                "DepthImageLogger: every_n_steps and val_batches must be >= 0, max_images >= 1 "
+                f"and tile_width >= 32, got {every_n_steps}, {val_batches}, {max_images}, "
+                f"{tile_width}"
             )
         if len(depth_range) != 2 or depth_range[1] <= depth_range[0]:
             raise ValueError(f"DepthImageLogger: depth_range must be [min, max], got {depth_range}")
@@ -101,10 +123,15 @@ class DepthImageLogger(pl.Callback):
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.error_range = float(error_range)
         self.cmap = cmap
+        self.tile_width = int(tile_width)
         self.save_dir = Path(save_dir) if save_dir else None
         self._last_step_logged = -1
+        self._val_rows: list[np.ndarray] = []
+        self._val_names: list[str] = []
 
-    def _render(self, pl_module: pl.LightningModule, batch: dict[str, Any]) -> tuple:
+    def _render(
+        self, pl_module: pl.LightningModule, batch: dict[str, Any], indices: list[int] | None = None
+    ) -> tuple[np.ndarray, list[str]]:
         was_training = pl_module.training
         pl_module.eval()
         try:
@@ -121,6 +148,8 @@ class DepthImageLogger(pl.Callback):
             self.error_range,
             self.cmap,
             log_var_eps=eps,
+            indices=indices,
+            tile_width=self.tile_width,
         )
 
     @rank_zero_only
@@ -134,9 +163,12 @@ class DepthImageLogger(pl.Callback):
         if self.save_dir is not None:
             import cv2
 
-            self.save_dir.mkdir(parents=True, exist_ok=True)
+            from vimd.runs import atomic_write_bytes
+
             name = key.replace("/", "_") + f"_step{step:07d}.png"
-            cv2.imwrite(str(self.save_dir / name), image[..., ::-1])
+            ok, png = cv2.imencode(".png", image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+            if ok:
+                atomic_write_bytes(self.save_dir / name, png.tobytes())
 
     def on_train_batch_end(
         self,
@@ -155,6 +187,26 @@ class DepthImageLogger(pl.Callback):
         image, names = self._render(pl_module, batch)
         self._log(trainer, "train/panels", image, " | ".join(names))
 
+    def val_plan(self, n_batches: int, batch_size: int) -> dict[int, list[int]]:
+        """``{batch index: [sample indices]}`` of the validation panel's rows: ``val_batches``
+        rows spread evenly over ``n_batches`` batches (several per batch only when there are
+        fewer batches than rows)."""
+        if self.val_batches <= 0 or n_batches <= 0:
+            return {}
+        per = max(batch_size, 1)
+        n_rows = min(self.val_batches, n_batches * per)
+        plan: dict[int, list[int]] = {}
+        if n_batches >= n_rows:
+            for b in np.unique(np.linspace(0, n_batches - 1, n_rows).round()).astype(int):
+                plan[int(b)] = [0]
+            return plan
+        for f in np.unique(np.linspace(0, n_batches * per - 1, n_rows).round()).astype(int):
+            plan.setdefault(int(f // per), []).append(int(f % per))
+        return plan
+
+    def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._val_rows, self._val_names = [], []
+
     def on_validation_batch_end(
         self,
         trainer: pl.Trainer,
@@ -164,10 +216,23 @@ class DepthImageLogger(pl.Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        if batch_idx >= self.val_batches or trainer.sanity_checking:
+        if trainer.sanity_checking or self.val_batches <= 0:
             return
-        image, names = self._render(pl_module, batch)
-        self._log(trainer, f"val/panels_{batch_idx}", image, " | ".join(names))
+        n = trainer.num_val_batches
+        n_batches = int(n[dataloader_idx] if isinstance(n, (list, tuple)) else n)
+        plan = self.val_plan(n_batches, int(batch["image"].shape[0]))
+        if batch_idx not in plan:
+            return
+        image, names = self._render(pl_module, batch, indices=plan[batch_idx])
+        self._val_rows.append(image)
+        self._val_names = names
+
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking or not self._val_rows:
+            return
+        image = stack_rows(self._val_rows)
+        self._val_rows = []
+        self._log(trainer, "val/panels", image, " | ".join(self._val_names))
 
 
 class RNGStateCheckpoint(pl.Callback):

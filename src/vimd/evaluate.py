@@ -142,7 +142,7 @@ def comparison_table(
         ]
         if numbers:
             cells = ["" if v is None else float(v) for v in vals]
-            cells += ["" if c is None else round(c, 4) for c in changes]
+            cells += ["" if c is None else c for c in changes]
         else:
             cells = ["-" if v is None else f"{float(v):.4f}" for v in vals]
             cells += ["-" if c is None else f"{c:+.1f} %" for c in changes]

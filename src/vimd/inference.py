@@ -16,12 +16,14 @@ checkpoint.
 Output per target frame ``<name>`` (the image file stem):
 ``depth/<name>.png`` (16-bit, metres x 256, 0 = none, as VOID), ``depth_npy/<name>.npy``
 (float32 metres), ``uncertainty/<name>.npy`` (float32 Laplace scale in metres, models with an
-uncertainty head) and ``preview/<name>.jpg`` (RGB | depth | uncertainty on fixed ranges).
+uncertainty head) and ``preview/<name>.jpg`` (RGB | depth | uncertainty with column titles and
+colour bars: depth on the fixed ``depth_range``, uncertainty up to its 99th percentile).
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import logging
 import sys
 from collections.abc import Sequence
@@ -39,7 +41,14 @@ from torch.utils.data import DataLoader
 from vimd.data.base import Frame, MultiViewDataset, ViewOptions
 from vimd.data.io import DatasetError, read_intrinsics, read_pose
 from vimd.data.sample import collate_samples
-from vimd.logging_utils import colorize, image_to_uint8, stack_rows, tile_row
+from vimd.logging_utils import (
+    annotated_row,
+    colorize,
+    image_to_uint8,
+    tile_legends,
+    uncertainty_range,
+)
+from vimd.runs import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -221,9 +230,17 @@ def load_model(
 def write_depth_png(path: Path, depth_m: np.ndarray) -> None:
     """16-bit PNG with value = round(metres x 256) (VOID's encoding; 0 = no depth)."""
     v = np.round(np.nan_to_num(depth_m, nan=0.0) * PNG_SCALE)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.clip(v, 0, 65535).astype(np.uint16)):
-        raise OSError(f"cannot write {path}")
+    ok, png = cv2.imencode(".png", np.clip(v, 0, 65535).astype(np.uint16))
+    if not ok:
+        raise OSError(f"cannot encode {path}")
+    atomic_write_bytes(path, png.tobytes())
+
+
+def write_npy(path: Path, array: np.ndarray) -> None:
+    """``np.save`` through a temporary file and a rename."""
+    buf = io.BytesIO()
+    np.save(buf, array)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
@@ -310,24 +327,28 @@ def predict(
             png = out / "depth" / f"{name}.png"
             npy = out / "depth_npy" / f"{name}.npy"
             write_depth_png(png, depth[b])
-            npy.parent.mkdir(parents=True, exist_ok=True)
-            np.save(npy, depth[b].astype(np.float32))
+            write_npy(npy, depth[b].astype(np.float32))
             unc_path = None
             if unc is not None:
                 unc_path = out / "uncertainty" / f"{name}.npy"
-                unc_path.parent.mkdir(parents=True, exist_ok=True)
-                np.save(unc_path, unc[b].astype(np.float32))
+                write_npy(unc_path, unc[b].astype(np.float32))
             prev = None
             if previews:
                 tiles = {
                     "rgb": image_to_uint8(batch["image"][b]),
                     "depth": colorize(depth[b], depth_range[0], depth_range[1], "turbo"),
                 }
+                u_max = None
                 if unc is not None:
-                    tiles["uncertainty"] = colorize(unc[b], 0.0, 0.5, "magma")
+                    u_max = uncertainty_range(unc[b])
+                    tiles["uncertainty"] = colorize(unc[b], 0.0, u_max, "magma")
+                legends = tile_legends(tiles, depth_range, uncertainty_max=u_max)
                 prev = out / "preview" / f"{name}.jpg"
-                prev.parent.mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(prev), stack_rows([tile_row(tiles)])[..., ::-1])
+                row = annotated_row(tiles, legends, width=min(320, depth.shape[-1] * 2))
+                ok, jpg = cv2.imencode(".jpg", row[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+                if not ok:
+                    raise OSError(f"cannot encode the preview {prev}")
+                atomic_write_bytes(prev, jpg.tobytes())
             results.append(
                 PredictedFrame(
                     name,

@@ -396,6 +396,16 @@ def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS)
     return Table(header, rows, numbers, title="Sparse point reduction")
 
 
+def split_by_unit(series: dict[str, list[float]]) -> dict[str, dict[str, list[float]]]:
+    """``{"MAE [mm]": v, "iMAE [1/km]": w}`` -> ``{"mm": {"MAE [mm]": v}, "1/km": {...}}``: the
+    panels of a bar chart, one axis per unit."""
+    by_unit: dict[str, dict[str, list[float]]] = {}
+    for name, vals in series.items():
+        unit = name.rsplit(" [", 1)[1].rstrip("]") if name.endswith("]") else ""
+        by_unit.setdefault(unit, {})[name] = vals
+    return by_unit
+
+
 def _bar_chart(
     groups: list[str], series: dict[str, list[float]], path: Path, title: str, ylabel: str
 ) -> Path:
@@ -406,10 +416,7 @@ def _bar_chart(
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    by_unit: dict[str, dict[str, list[float]]] = {}
-    for name, vals in series.items():
-        unit = name.rsplit(" [", 1)[1].rstrip("]") if name.endswith("]") else ""
-        by_unit.setdefault(unit, {})[name] = vals
+    by_unit = split_by_unit(series)
     n_panels = max(len(by_unit), 1)
     fig, axes = plt.subplots(
         1, n_panels, figsize=(n_panels * max(4.5, 1.1 * len(groups) + 2), 3.8), dpi=100

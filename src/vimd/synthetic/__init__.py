@@ -12,12 +12,17 @@ The default data of ``python train.py`` and the source of every loader test's fi
   :class:`VioErrorModel`, :func:`vio_poses`.
 * :mod:`~vimd.synthetic.prior` - :func:`monocular_prior`, the affine-invariant depth prior.
 * :mod:`~vimd.synthetic.world` - :class:`WorldOptions`, :func:`generate_sequence`.
+* :mod:`~vimd.synthetic.randomize` - :class:`DomainRandomization` (per-sequence ranges of
+  everything above: the ``data=synthetic_large`` world), :func:`plan_sequence`.
+* :mod:`~vimd.synthetic.raycast` - the compiled (numba) ray caster behind :func:`render`.
+* :mod:`~vimd.synthetic.parallel` - :func:`run_parallel`, worker processes for the writers.
 * :mod:`~vimd.synthetic.writers` - :func:`write_void`, :func:`write_tartanair`,
   :func:`write_bag`, :func:`demo_dataset_options`.
 """
 
 from vimd.synthetic.imu import ImuData, ImuNoise, integrate_imu, simulate_imu
 from vimd.synthetic.prior import PriorOptions, global_fit_error, monocular_prior
+from vimd.synthetic.randomize import DomainRandomization, plan_sequence
 from vimd.synthetic.render import render
 from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory
@@ -33,6 +38,7 @@ from vimd.synthetic.writers import (
 
 __all__ = [
     "DemoWorldConfig",
+    "DomainRandomization",
     "ImuData",
     "ImuNoise",
     "PriorOptions",
@@ -48,6 +54,7 @@ __all__ = [
     "global_fit_error",
     "integrate_imu",
     "monocular_prior",
+    "plan_sequence",
     "random_scene",
     "random_trajectory",
     "render",

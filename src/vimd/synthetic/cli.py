@@ -5,6 +5,8 @@ Examples::
     vimd-synth --format void --out data/void_release --seed 0 --sequences 4 --test-sequences 2 \\
         --frames 24 --height 240 --width 320 --density 150 500 1500
     vimd-synth --format void --out data/synthetic/void_release --demo      # the demo dataset
+    vimd-synth --format void --out data/rand/void_release --sequences 48 --test-sequences 8 \
+        --frames 24 --height 240 --width 320 --density 500 --randomize --workers 2
     vimd-synth --format tartanair --out data/tartanair --envs synthroom --difficulties Easy Hard
     vimd-synth --format bag --out data/artable/table_synth.bag --frames 60 --imu-rate 400
 
@@ -60,6 +62,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu-rate", type=float, default=None, help="IMU rate (Hz)")
     p.add_argument("--no-vio-drift", action="store_true", help="VIO poses = ground truth")
     p.add_argument("--demo", action="store_true", help="void: the default demo dataset sizes")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="void: worker processes (default: all cores; 1 = this process); same output",
+    )
+    p.add_argument(
+        "--randomize",
+        action="store_true",
+        help="void: per-sequence domain randomisation with the default ranges "
+        "(vimd.synthetic.randomize.DomainRandomization, the data=synthetic_large world)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -100,10 +114,13 @@ def run(args: argparse.Namespace) -> str:
             kw["densities"] = tuple(args.density)
         if args.imu_rate is not None:
             world["imu_rate"] = args.imu_rate
+        if args.randomize:
+            world["randomize"] = {}
+        kw["workers"] = args.workers
         out = write_void(args.out, overwrite=args.overwrite, progress=progress, **kw, **world)
         return f"VOID release written to {out}"
-    if args.demo:
-        raise ValueError("--demo applies to --format void only")
+    if args.demo or args.randomize or args.workers is not None:
+        raise ValueError("--demo, --randomize and --workers apply to --format void only")
     if args.format == "tartanair":
         kw = {"seed": args.seed, **_sizes(args)}
         if args.sequences is not None:

@@ -33,8 +33,9 @@ applied after step 3, before the blur, in this order:
   unit-std image luminance (needs ``image``): the prior mistakes albedo edges for depth
   edges, as monocular networks do on posters and tiled floors.
 * **Edge bleeding**: a grey dilation of ``q`` with a disc of radius ``edge_bleed * width``
-  pixels, so near surfaces grow into the background across depth edges (the foreground
-  fattening of networks trained at a lower resolution).
+  pixels, kept where it raises ``q`` by more than 10 % (across depth edges), so near surfaces
+  grow into the background (the foreground fattening of networks trained at a lower
+  resolution).
 
 Invalid pixels of the input depth (``d <= 0`` or non-finite) are filled from their neighbours
 before the blur so that the output is finite everywhere. The output is ``float32 (H, W)``,
@@ -154,7 +155,10 @@ def _extra_errors(
     radius = int(round(opt.edge_bleed * w))
     if radius >= 1:
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-        q = cv2.dilate(q, disc)
+        grown = cv2.dilate(q, disc)
+        # Only across depth edges (a jump of more than 10 % within the radius), not along the
+        # gentle slopes of floors and walls, where a dilation would also raise the values.
+        q = np.where(grown > 1.1 * q, grown, q)
     return q
 
 

@@ -575,8 +575,9 @@ def _random_texture(
     cell_size = float(rng.uniform(*cell))
     noise_scale = float(rng.uniform(0.1, 0.5))
     noise_amount = float(rng.uniform(*opt.texture_noise))
-    if plain:
+    if plain:  # no grout lines either: a near-uniform surface
         noise_amount *= 0.1
+        pattern = "checker"
     return Texture(
         color_a=hue_a,
         color_b=hue_b,

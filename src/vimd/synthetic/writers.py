@@ -18,11 +18,9 @@ from __future__ import annotations
 
 import contextlib
 import json
-import multiprocessing
 import os
 import shutil
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -30,8 +28,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vimd.geometry import NED_TO_OPENCV, is_rigid, pose_to_quat, scale_intrinsics
 from vimd.synthetic.imu import ImuData, fit_pose_splines, simulate_imu
+from vimd.synthetic.parallel import run_parallel
 from vimd.synthetic.randomize import plan_sequence
 from vimd.synthetic.vio import track_sparse_points
 from vimd.synthetic.world import (
@@ -41,6 +39,9 @@ from vimd.synthetic.world import (
     generate_sequence,
     world_options,
 )
+
+# vimd.geometry (torch) is imported inside the functions that need it, so that the generation
+# workers (vimd.synthetic.parallel), which import this module, start without torch.
 
 # VOID release calibration (calibration.json, 640x480); distortion is ignored, as public
 # loaders do, because the synthetic camera is an ideal pinhole.
@@ -194,6 +195,8 @@ def _extrinsic(T: np.ndarray | Sequence[Sequence[float]] | None, default: np.nda
     if T is None:
         return default.copy()
     T = np.asarray(T, dtype=np.float64)
+    from vimd.geometry import is_rigid
+
     if T.shape != (4, 4) or not is_rigid(T):
         raise ValueError(f"T_cam_imu must be a 4x4 rigid transform, got {T.tolist()}")
     return T
@@ -212,6 +215,8 @@ def _check_sizes(**sizes: int) -> None:
 
 def void_intrinsics(height: int, width: int) -> np.ndarray:
     """The VOID calibration ``(3, 3)`` scaled from 480x640 to ``(height, width)``."""
+    from vimd.geometry import scale_intrinsics
+
     return np.asarray(scale_intrinsics(VOID_K, VOID_HW, (height, width)), dtype=np.float64)
 
 
@@ -229,6 +234,7 @@ def write_void(
     progress: bool = False,
     T_cam_imu: np.ndarray | None = None,
     workers: int | None = None,
+    revision: int = 0,
     **world_kwargs: Any,
 ) -> Path:
     """Write a VOID release tree at ``root`` (the ``void_release`` folder).
@@ -265,6 +271,10 @@ def write_void(
     for tiny trees below :data:`AUTO_PARALLEL_PIXELS` pixel-frames, which are generated in
     this process; ``0`` = all cores; ``1`` = in this process). Every sequence is seeded by
     ``(seed, split, index)`` alone, so the tree is the same for any number of workers.
+
+    ``revision`` does not change the output: it is a tag that a data config sets in its
+    ``generation`` dict so that :class:`vimd.data.void.SyntheticDataModule`, whose cache key
+    hashes that dict (not the code), regenerates a cached tree after a generator change.
 
     Returns:
         ``root``.
@@ -314,15 +324,16 @@ def write_void(
             for k, job in enumerate(jobs):
                 results[k] = _write_void_job(job, on_frame=lambda _: bar.advance())
         else:
-            # Spawned (not forked) workers: the parent may hold torch/OpenCV thread pools that
-            # a fork would copy in a locked state. Each sequence depends only on its own seed,
-            # so the output is the same for any number of workers.
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker) as pool:
-                futures = {pool.submit(_write_void_job, job): k for k, job in enumerate(jobs)}
-                for future in as_completed(futures):
-                    results[futures[future]] = future.result()
-                    bar.advance(n_frames)
+            # Fresh worker interpreters (vimd.synthetic.parallel explains why not fork/spawn).
+            # Each sequence depends only on its own seed: the same output for any worker count.
+            results = list(
+                run_parallel(
+                    "vimd.synthetic.writers:_write_void_job",
+                    jobs,
+                    n_workers,
+                    on_done=lambda _: bar.advance(n_frames),
+                )
+            )
     for job, (split, _), stamps in zip(jobs, splits, results, strict=True):
         assert stamps is not None
         for d in densities:
@@ -346,6 +357,12 @@ def write_void(
 AUTO_PARALLEL_PIXELS = 2_000_000
 
 
+def _refuse_randomize(opt: WorldOptions, writer: str) -> None:
+    """Per-sequence randomisation is implemented by :func:`write_void` only."""
+    if opt.randomize is not None:
+        raise ValueError(f"{writer}: the randomize option applies to write_void only")
+
+
 def resolve_workers(workers: int | None) -> int:
     """Worker processes for ``workers`` (``None`` or ``0`` = every core this process may use)."""
     if workers is None or int(workers) <= 0:
@@ -354,11 +371,6 @@ def resolve_workers(workers: int | None) -> int:
         except AttributeError:  # pragma: no cover - not Linux
             return max(1, os.cpu_count() or 1)
     return int(workers)
-
-
-def _init_worker() -> None:
-    """One OpenCV thread per worker process: the processes already use every core."""
-    cv2.setNumThreads(1)
 
 
 @dataclass
@@ -475,6 +487,8 @@ def zup_to_tartanair_pose(T_world_cam: np.ndarray) -> np.ndarray:
     :func:`vimd.geometry.ned_to_opencv` gives ``M @ ZUP_TO_NED @ T``: the same camera in the
     axis-permuted NED world, in which gravity points along +y.
     """
+    from vimd.geometry import NED_TO_OPENCV
+
     return ZUP_TO_NED @ np.asarray(T_world_cam, dtype=np.float64) @ NED_TO_OPENCV
 
 
@@ -516,7 +530,10 @@ def write_tartanair(
             raise ValueError(f"TartanAir difficulty must be 'Easy' or 'Hard', got {diff!r}")
     if not envs:
         raise ValueError("write_tartanair needs at least one environment name")
+    from vimd.geometry import NED_TO_OPENCV, pose_to_quat
+
     opt = world_options(**world_kwargs)
+    _refuse_randomize(opt, "write_tartanair")
     root = Path(root)
     _claim([root / env for env in envs], overwrite)
     K = tartanair_intrinsics(height, width)
@@ -577,6 +594,8 @@ def write_tartanair(
 
 def ar_table_intrinsics(height: int, width: int) -> np.ndarray:
     """The AR Table colour intrinsics (848x480 Kalibr) scaled to ``(height, width)``."""
+    from vimd.geometry import scale_intrinsics
+
     return np.asarray(scale_intrinsics(AR_TABLE_K, AR_TABLE_HW, (height, width)), dtype=np.float64)
 
 
@@ -629,6 +648,7 @@ def write_bag(
         {"fps": 30.0, **world_kwargs} if "trajectory" not in world_kwargs else world_kwargs
     )
     opt = world_options(**world_kwargs)
+    _refuse_randomize(opt, "write_bag")
     T_ci = _extrinsic(T_cam_imu, AR_TABLE_T_CAM_IMU)
     path = Path(path)
     traj_path = path.with_name(f"{path.stem}_groundtruth.txt")
