@@ -13,20 +13,25 @@ ENV DEBIAN_FRONTEND=noninteractive \
     VIMD_DATA_DIR=/data \
     VIMD_WEIGHTS_DIR=/weights \
     VIMD_LOG_DIR=/logs \
-    VIMD_CACHE_DIR=/cache
+    VIMD_CACHE_DIR=/cache \
+    NUMBA_CACHE_DIR=/cache/numba \
+    MPLCONFIGDIR=/cache/matplotlib
 
 # OpenCV-headless needs libgl-free basics only; git lets wandb record the commit.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends git libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
 
-# A non-root user owning the code and the writable mount points.
+# A non-root user owning the code. The writable places (/logs, /cache) are writable by any uid
+# (sticky, like /tmp): docker/run.sh runs as the caller's uid and mounts host folders there, and
+# without a mount the synthetic world and numba's cache still find a writable /cache.
 ARG UID=1000
 ARG GID=1000
 RUN groupadd --gid ${GID} vimd \
     && useradd --uid ${UID} --gid ${GID} --create-home --shell /bin/bash vimd \
     && mkdir -p /workspace/vimd /data /weights /logs /cache \
-    && chown -R vimd:vimd /workspace /data /weights /logs /cache
+    && chown -R vimd:vimd /workspace /data /weights /logs /cache \
+    && chmod 1777 /logs /cache
 
 WORKDIR /workspace/vimd
 # Dependencies first (cached layer), then the source. torch comes from the base image; pip

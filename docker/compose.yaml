@@ -10,8 +10,11 @@ services:
       - ${VIMD_DATA_DIR:-../data}:/data:ro
       - ${VIMD_WEIGHTS_DIR:-../weights}:/weights:ro
       - ${VIMD_LOG_DIR:-../logs}:/logs
+      - ${VIMD_CACHE_DIR:-../.cache/vimd}:/cache
     environment:
       - WANDB_MODE=${WANDB_MODE:-offline}
+      - NUMBA_CACHE_DIR=/cache/numba
+      - MPLCONFIGDIR=/cache/matplotlib
       - WANDB_API_KEY
       - WANDB_PROJECT
       - WANDB_ENTITY

@@ -7,7 +7,10 @@
 #   docker/run.sh -m vimd.report /logs/train/multiruns/<sweep>
 #
 # Environment: VIMD_DATA_DIR (host datasets, default ./data), VIMD_WEIGHTS_DIR (./weights),
-# VIMD_LOG_DIR (./logs), IMAGE (vimd), GPUS (all; "" for CPU), WANDB_* are passed through.
+# VIMD_LOG_DIR (./logs), VIMD_CACHE_DIR (./.cache/vimd: the generated synthetic world, cached
+# priors, numba's compiled kernels), IMAGE (vimd), GPUS (all; "" for CPU), WANDB_* are passed
+# through. The container runs as your uid/gid, so every writable mount is a host folder you own.
+# DRY_RUN=1 prints the docker command instead of running it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -15,14 +18,20 @@ IMAGE="${IMAGE:-vimd}"
 DATA_DIR="$(realpath -m "${VIMD_DATA_DIR:-./data}")"
 WEIGHTS_DIR="$(realpath -m "${VIMD_WEIGHTS_DIR:-./weights}")"
 LOG_DIR="$(realpath -m "${VIMD_LOG_DIR:-./logs}")"
+CACHE_DIR="$(realpath -m "${VIMD_CACHE_DIR:-./.cache/vimd}")"
 GPUS="${GPUS-all}"
-mkdir -p "$LOG_DIR" "$WEIGHTS_DIR"
+mkdir -p "$LOG_DIR" "$WEIGHTS_DIR" "$CACHE_DIR"
 
 args=(--rm --ipc=host
   --user "$(id -u):$(id -g)"
   -v "$DATA_DIR":/data:ro
   -v "$WEIGHTS_DIR":/weights:ro
   -v "$LOG_DIR":/logs
+  -v "$CACHE_DIR":/cache
+  -e VIMD_CACHE_DIR=/cache
+  -e NUMBA_CACHE_DIR=/cache/numba
+  -e MPLCONFIGDIR=/cache/matplotlib
+  -e HOME=/cache/home
   -e WANDB_MODE="${WANDB_MODE:-offline}")
 [[ -t 0 ]] && args+=(-it)
 [[ -n "$GPUS" ]] && args+=(--gpus "$GPUS")
@@ -31,4 +40,9 @@ while IFS='=' read -r name _; do
   [[ "$name" == WANDB_* && "$name" != WANDB_MODE ]] && args+=(-e "$name")
 done < <(env)
 
+if [[ -n "${DRY_RUN:-}" ]]; then
+  printf '%q ' docker run "${args[@]}" "$IMAGE" "${@:-train.py}"
+  echo
+  exit 0
+fi
 exec docker run "${args[@]}" "$IMAGE" "${@:-train.py}"
