@@ -19,13 +19,34 @@ from test_train_utils import CLI_TINY, cli_workdir, methods, only_run_dir, run_c
 METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 
 
+_OUTPUT: dict[str, str] = {}
+
+
 @pytest.fixture(scope="module")
 def no_gru_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """``python train.py ablation=no_gru`` (tiny): ``(working dir, run dir)``."""
+    """``python train.py ablation=no_gru`` (tiny, default logger: offline W&B):
+    ``(working dir, run dir)``."""
     cwd = cli_workdir(tmp_path_factory.mktemp("cli_no_gru"))
     res = run_cli(cwd, "train.py", "ablation=no_gru", *CLI_TINY)
     assert res.returncode == 0, res.stderr[-3000:]
+    _OUTPUT["train"] = res.stdout + res.stderr
     return cwd, only_run_dir(cwd / "logs" / "train" / "runs")
+
+
+def test_a_training_run_prints_our_table_and_no_third_party_noise(
+    no_gru_run: tuple[Path, Path],
+) -> None:
+    """No litlogger tip, no LeafSpec deprecation, no W&B anonymous-setting warning and one
+    metrics table (ours: GA | scaffold | model with the ratios), then where it wrote it."""
+    _, run = no_gru_run
+    out = _OUTPUT["train"]
+    for noise in ("litlogger", "Tip:", "LeafSpec", "anonymous setting", "Test metric"):
+        assert noise not in out, noise
+    assert out.count("┃ metric") == 1
+    header = next(line for line in out.splitlines() if "┃ metric" in line)
+    cols = [c.strip() for c in header.strip("┃").split("┃")]
+    assert cols[:3] == ["metric", "unit", "ga"] and "vimd vs GA" in cols
+    assert f"train.py: wrote metrics.json, metrics.md, metrics.csv to {run}" in out
 
 
 def _read(run: Path) -> dict:
