@@ -88,9 +88,12 @@ def test_prior_is_shown_depth_like() -> None:
     for name in ("prior", "gt", "ga"):
         assert position(tiles[name][H // 2, 2]) < 0.1, name
         assert position(tiles[name][H // 2, -3]) > 0.85, name
-    # Mid-range too (2.5 m): a min-max map of the inverse depth put it at 0.96, almost "far".
-    mid = int(np.argmin(np.abs(gt[0] - 2.5)))
-    assert abs(position(tiles["prior"][H // 2, mid]) - position(tiles["gt"][H // 2, mid])) < 0.1
+    # Mid-range too (2.5 m), for a scene spanning the depth range: a min-max map of the inverse
+    # depth (the former prior tile) put it at 0.96 of the colormap, almost "far".
+    full = torch.linspace(0.2, 5.0, W).repeat(H, 1)[None]
+    t = depth_panels({"rel_inv": 3.0 / full + 1.0, "gt_depth": full})
+    mid = int(np.argmin(np.abs(full[0, 0].numpy() - 2.5)))
+    assert abs(position(t["prior"][H // 2, mid]) - position(t["gt"][H // 2, mid])) < 0.08
 
 
 def test_uncertainty_range_is_not_saturated() -> None:

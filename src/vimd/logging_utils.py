@@ -123,7 +123,7 @@ def prior_as_depth(
 ) -> np.ndarray:
     """A relative inverse-depth prior ``(1, H, W)`` / ``(H, W)`` shown like a depth map.
 
-    The prior has no metric scale: its 2nd-98th percentiles are mapped linearly onto the
+    The prior has no metric scale: its 1st-99th percentiles are mapped linearly onto the
     inverse-depth range ``[1/hi, 1/lo]`` and inverted, so near is near (the same colour as in
     the metric depth tiles) and a prior that is an affine function of the true inverse depth
     looks like the ground truth. Returns ``(H, W)`` float32 "depth" in ``[lo, hi]``.
@@ -132,7 +132,7 @@ def prior_as_depth(
     finite = r[np.isfinite(r)]
     if finite.size == 0:
         return np.full(r.shape, hi, np.float32)
-    r_lo, r_hi = np.percentile(finite, [2.0, 98.0])
+    r_lo, r_hi = np.percentile(finite, [1.0, 99.0])
     t = np.clip((np.nan_to_num(r, nan=r_lo) - r_lo) / max(r_hi - r_lo, 1e-12), 0.0, 1.0)
     inv = 1.0 / hi + t * (1.0 / lo - 1.0 / hi)
     return (1.0 / inv).astype(np.float32)
