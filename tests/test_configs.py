@@ -122,8 +122,15 @@ def test_trainer_logger_callbacks_instantiate(
     loggers = instantiate_group(cfg.logger, "logger")
     assert isinstance(loggers[0], WandbLogger)
     assert loggers[0]._wandb_init["mode"] == "offline"
+    # No `anonymous` for wandb.init: W&B warned on every run that it has no effect.
+    assert "anonymous" not in loggers[0]._wandb_init
     csv_cfg = cfg_factory("train", ["logger=csv"])
-    assert isinstance(instantiate_group(csv_cfg.logger, "logger")[0], CSVLogger)
+    csv_logger = instantiate_group(csv_cfg.logger, "logger")[0]
+    assert isinstance(csv_logger, CSVLogger)
+    # Lightning's CSV log has its own name: the run dir's metrics.csv is the test table.
+    csv_logger.log_metrics({"train/loss": 1.0}, step=0)
+    csv_logger.save()
+    assert [p.name for p in (tmp_path / "run" / "csv").rglob("*.csv")] == ["train_log.csv"]
     assert instantiate_group(cfg_factory("train", ["logger=none"]).logger, "logger") == []
     assert instantiate_group(cfg_factory("eval").callbacks, "callback") == []
 

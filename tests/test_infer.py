@@ -95,3 +95,43 @@ def test_infer_on_a_bag(tmp_path: Path) -> None:
     ok = (gt > 0.2) & (gt < 5.0)
     assert ok.mean() > 0.5
     np.testing.assert_allclose(depth[ok], gt[ok], rtol=0.05)
+
+
+def test_infer_loads_the_checkpoints_own_config(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A checkpoint carries its run's config: copied away from its run dir it still loads
+    (vimd.predict, the same loader as eval.py / vimd-export); `--set model.KEY=VALUE` applies on
+    top, other keys are refused; print(frames[0]) shows the paths and the frame's metadata."""
+    import shutil
+
+    import torch
+
+    seq = _test_sequence(tmp_path_factory)
+    src = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    stored = torch.load(src, weights_only=True, map_location="cpu")["vimd_config"]
+    assert stored["config"]["model"]["net"]["working_hw"] == [48, 64]
+    alone = tmp_path / "elsewhere" / "model.ckpt"
+    alone.parent.mkdir()
+    shutil.copy(src, alone)
+    frames = vimd.predict(
+        seq, alone, tmp_path / "p", progress=False, overrides=["model.iterations=0"]
+    )
+    text = str(frames[0])
+    for field in (
+        "depth_png=",
+        "uncertainty_npy=",
+        "preview=",
+        "sequence=",
+        "timestamp=",
+        "image=",
+    ):
+        assert field in text
+    assert frames[0].sequence == seq.name and (frames[0].height, frames[0].width) == (48, 64)
+    assert frames[0].image == sorted((seq / "image").glob("*.png"))[0]
+    argv = ["--input", str(seq), "--checkpoint", str(alone), "--out", str(tmp_path / "q")]
+    assert main([*argv, "--quiet", "--set", "data.height=3"]) == 2
+    assert "not a model key" in capsys.readouterr().err
+    # A model config that does not fit the weights is refused, naming the checkpoint.
+    assert main([*argv, "--quiet", "--set", "model.net.feature_dim=7"]) == 2
+    assert "model.ckpt" in capsys.readouterr().err

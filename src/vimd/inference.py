@@ -406,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             previews=not args.no_preview,
             progress=not args.quiet,
         )
-    except (DatasetError, FileNotFoundError, KeyError, ValueError) as e:
+    except (DatasetError, FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         print(f"vimd-infer: {e}", file=sys.stderr)
         return 2
     print(f"vimd-infer: wrote {len(frames)} frames to {args.out}")
