@@ -5,7 +5,8 @@ Run: ``.venv/bin/python benchmarks/bench_synth.py [--worlds demo synthetic_large
 ``generation`` options (``demo`` = :func:`vimd.synthetic.writers.demo_dataset_options`, i.e.
 ``data=synthetic``; any other name = ``conf/data/<name>.yaml``) to a temporary folder (or
 ``--out/<world>``) with ``--workers`` processes (default: all cores), prints the wall-clock
-time and frames per second of the whole pipeline (render, prior, tracking, IMU, writing), then
+time and frames per second of the whole pipeline (render, prior, tracking, IMU, writing) and
+its CPU time per frame (the load-independent figure on a shared machine), then
 reads the written files back and prints the monocular prior's error after the best dense
 global scale+shift fit (relative iMAE, Pearson correlation), the sparse point counts and the
 ground-truth depth range.
@@ -14,6 +15,8 @@ ground-truth depth range.
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import tempfile
 import time
@@ -75,6 +78,13 @@ def report(root: Path, density: int) -> None:
     print(f"  GT depth 5/50/95 %: {pct.round(2)} m; fraction in 0.2-5 m: {inside:.3f}")
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children (the workers)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", nargs="+", default=["demo", "synthetic_large"])
@@ -91,14 +101,19 @@ def main() -> None:
         opts["workers"] = args.workers
         root = base / name / "void_release"
         n_frames = (opts["n_train_sequences"] + opts["n_test_sequences"]) * opts["n_frames"]
+        cpu0 = _cpu_seconds()
         start = time.perf_counter()
         write_void(root, overwrite=True, **opts)
         elapsed = time.perf_counter() - start
+        cpu_ms = 1000.0 * (_cpu_seconds() - cpu0) / n_frames
+        cores = len(os.sched_getaffinity(0))
         print(
             f"{name}: {opts['n_train_sequences']}+{opts['n_test_sequences']} sequences x "
             f"{opts['n_frames']} frames at {opts['height']}x{opts['width']}, densities "
             f"{opts['densities']}, workers {args.workers or 'all'}: {elapsed:.1f} s wall, "
-            f"{n_frames / elapsed:.1f} frames/s"
+            f"{n_frames / elapsed:.1f} frames/s; {cpu_ms:.0f} CPU ms/frame (workers included: "
+            f"{1000.0 * cores / cpu_ms:.1f} frames/s on {cores} idle cores), load average "
+            f"{os.getloadavg()[0]:.1f}"
         )
         if not args.no_report:
             report(root, int(opts["densities"][0]))
