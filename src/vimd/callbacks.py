@@ -163,7 +163,7 @@ class DepthImageLogger(pl.Callback):
         if self.save_dir is not None:
             import cv2
 
-            from vimd.runs import atomic_write_bytes
+            from vimd.files import atomic_write_bytes
 
             name = key.replace("/", "_") + f"_step{step:07d}.png"
             ok, png = cv2.imencode(".png", image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])

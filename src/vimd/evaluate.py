@@ -166,7 +166,7 @@ def write_metrics_files(results: Results, output_dir: str | Path) -> dict[str, P
     """Write ``metrics.json`` (with a ``units`` entry), ``metrics.md`` and ``metrics.csv``
     (each reduction level: baselines and models side by side, and the models' change against
     every baseline) into ``output_dir``, each through a temporary file and a rename."""
-    from vimd.runs import atomic_write_text
+    from vimd.files import atomic_write_text
 
     check_finite(results)
     out = Path(output_dir)
@@ -379,7 +379,7 @@ def uncertainty_in_mm(summary: Mapping[str, Any]) -> dict[str, Any]:
 def write_uncertainty_files(summary: Mapping[str, Any], output_dir: str | Path) -> list[Path]:
     """``uncertainty.json`` + ``sparsification.png`` + ``calibration.png`` (``summary`` from
     :func:`uncertainty_in_mm`)."""
-    from vimd.runs import atomic_write_text
+    from vimd.files import atomic_write_text
 
     out = Path(output_dir)
     cal = summary["calibration"]

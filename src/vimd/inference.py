@@ -41,6 +41,7 @@ from torch.utils.data import DataLoader
 from vimd.data.base import Frame, MultiViewDataset, ViewOptions
 from vimd.data.io import DatasetError, read_intrinsics, read_pose
 from vimd.data.sample import collate_samples
+from vimd.files import atomic_write_bytes
 from vimd.logging_utils import (
     annotated_row,
     colorize,
@@ -48,7 +49,6 @@ from vimd.logging_utils import (
     tile_legends,
     uncertainty_range,
 )
-from vimd.runs import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import sys
@@ -31,6 +32,8 @@ from typing import Any
 
 import numpy as np
 import yaml
+
+from vimd.files import atomic_write_bytes, atomic_write_text
 
 METRICS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 TABLE_METRICS: tuple[str, ...] = ("rmse", "mae", "irmse", "imae")
@@ -264,10 +267,11 @@ class Table:
         return "\n".join(lines) + "\n"
 
     def write_csv(self, path: Path) -> None:
-        with path.open("w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.header)
-            w.writerows([[c.replace("**", "") for c in r] for r in self.rows])
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.header)
+        w.writerows([[c.replace("**", "") for c in r] for r in self.rows])
+        atomic_write_text(path, buf.getvalue())
 
 
 def ablation_table(
@@ -434,9 +438,10 @@ def _bar_chart(
         ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-    return path
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _series_name(k: str) -> str:
@@ -464,17 +469,18 @@ def write_report(
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
 
-    with (out / "runs.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["run", "ablation", "seed", "method", "reduction", *METRICS, "n_images"])
-        for r in runs:
-            for m, per_red in r.metrics.items():
-                for red, vals in sorted(per_red.items(), key=lambda kv: _reduction_key(kv[0])):
-                    w.writerow(
-                        [str(r.path), r.ablation, r.seed, m, red]
-                        + [vals.get(k, "") for k in METRICS]
-                        + [vals.get("n_images", "")]
-                    )
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["run", "ablation", "seed", "method", "reduction", *METRICS, "n_images"])
+    for r in runs:
+        for m, per_red in r.metrics.items():
+            for red, vals in sorted(per_red.items(), key=lambda kv: _reduction_key(kv[0])):
+                w.writerow(
+                    [str(r.path), r.ablation, r.seed, m, red]
+                    + [vals.get(k, "") for k in METRICS]
+                    + [vals.get("n_images", "")]
+                )
+    atomic_write_text(out / "runs.csv", buf.getvalue())
     written["runs_csv"] = out / "runs.csv"
 
     if "ablation" in tables:
@@ -483,7 +489,7 @@ def write_report(
         except ValueError as e:
             print(f"vimd-report: skipping the ablation table: {e}", file=sys.stderr)
         else:
-            (out / "table_ablation.md").write_text(t.markdown())
+            atomic_write_text(out / "table_ablation.md", t.markdown())
             t.write_csv(out / "table_ablation.csv")
             groups = list(t.numbers)
             series = {_series_name(k): [t.numbers[g][k] for g in groups] for k in metrics}
@@ -495,7 +501,7 @@ def write_report(
             }
     if "reduction" in tables:
         t = reduction_table(runs, metrics=metrics)
-        (out / "table_reduction.md").write_text(t.markdown())
+        atomic_write_text(out / "table_reduction.md", t.markdown())
         t.write_csv(out / "table_reduction.csv")
         reds = sorted({red for v in t.numbers.values() for red in v}, key=_reduction_key)
         # One chart of the first metric (RMSE by default): a bar per method per reduction.

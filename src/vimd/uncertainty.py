@@ -301,13 +301,17 @@ def _agg_figure() -> Any:
 
 
 def _save_figure(plt: Any, fig: Any, path: str | Path) -> Path:
-    """Lay out, write (creating the folder) and close ``fig``; returns the PNG path."""
+    """Lay out, write (creating the folder, through a temporary file and a rename) and close
+    ``fig``; returns the PNG path."""
+    import io
+
+    from vimd.files import atomic_write_bytes
+
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-    return path
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def plot_sparsification(
