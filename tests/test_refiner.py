@@ -402,3 +402,20 @@ def test_ga_model_returns_clamped_ga_and_has_no_parameters() -> None:
     assert pred.inv_depth_lowres[0].shape == (2, 1, *WORK)
     assert sum(p.numel() for p in model.parameters()) == 0
     assert model.method_name == "ga"
+
+
+def test_knot_inputs_give_density_and_mean_log_ratio() -> None:
+    model = VIMDRefiner(working_hw=WORK, iterations=0, knot_inputs=True, **RESIDUAL)
+    assert model.context.stem[0].in_channels == 4
+    knots = torch.zeros(1, 1, H, W)
+    knots[0, 0, 0, 0], knots[0, 0, 1, 1] = 1.2, 0.9  # both in working pixel (0, 0) (2x2 blocks)
+    density, mean_log = model._encode_knots(knots, WORK)
+    assert float(density[0, 0, 0, 0]) == pytest.approx(2.0)  # two knots in that pixel
+    assert float(density.sum()) == pytest.approx(2.0)
+    expected = (np.log(1.2) + np.log(0.9)) / 2 / 0.25
+    assert float(mean_log[0, 0, 0, 0]) == pytest.approx(expected, rel=1e-5)
+    assert float(mean_log[0, 0, 5, 5]) == 0.0
+    x = with_raw_scaffold(make_inputs(b=1))
+    with pytest.raises(ValueError, match="knots"):
+        model(**x)
+    assert torch.isfinite(model(**x, knots=knots).final_inv_depth).all()

@@ -316,12 +316,15 @@ class AlignedInputs(NamedTuple):
         scaffold_raw: the scale scaffold itself: interpolated ratios ``sparse_inv / ga_inv``,
             1 outside the knots' hull; ``ga_inv * scaffold_raw`` hits every kept sparse point.
         fit: ``(B,)`` GA fit codes (:data:`FIT_AFFINE`, :data:`FIT_SCALE`, :data:`FIT_IDENTITY`).
+        knots: the ratio of every kept knot at its pixel, 0 elsewhere (where the scaffold is
+            measured rather than interpolated).
     """
 
     ga_inv: torch.Tensor
     scaffold: torch.Tensor
     scaffold_raw: torch.Tensor
     fit: torch.Tensor
+    knots: torch.Tensor
 
 
 class SparseAligner:
@@ -405,12 +408,13 @@ class SparseAligner:
                 method=self.method,
                 clamp_depth=clamp,
             )
-        scaffold, scaffold_raw = scale_scaffold(
+        scaffold, scaffold_raw, knots = scale_scaffold(
             ga_inv.detach(),
             sparse_depth,
             usable,
             *rng,
             outlier_threshold=self.outlier_threshold,
             outlier_neighbours=self.outlier_neighbours,
+            return_knots=True,
         )
-        return AlignedInputs(ga_inv, scaffold, scaffold_raw, fit)
+        return AlignedInputs(ga_inv, scaffold, scaffold_raw, fit, knots)

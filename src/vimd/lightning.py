@@ -109,9 +109,7 @@ class DepthModule(L.LightningModule):
         if min_depth <= 0:
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
         if aligner is None:
-            aligner = SparseAligner(
-                "ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth
-            )
+            aligner = SparseAligner("ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth)
         ranges = (aligner.sparse_min_depth, aligner.sparse_max_depth)
         ranges += (aligner.min_depth, aligner.max_depth)
         if ranges != (sparse_min_depth, sparse_max_depth, min_depth, max_depth):
@@ -190,7 +188,7 @@ class DepthModule(L.LightningModule):
         if pose_key not in batch:
             raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
         rel_inv = self.backbone.predict(batch)
-        ga_inv, scaffold, scaffold_raw, _ = self.aligner(
+        ga_inv, scaffold, scaffold_raw, _, knots = self.aligner(
             rel_inv, batch["sparse_depth"], batch["sparse_valid"]
         )
         iters = self.iterations if iters is None else iters
@@ -203,6 +201,7 @@ class DepthModule(L.LightningModule):
             batch[pose_key],
             iters=iters,
             scaffold_raw=scaffold_raw,
+            knots=knots,
         )
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
         pred = DepthPrediction(

@@ -295,7 +295,8 @@ def scale_scaffold(
     fill_value: float = FILL_VALUE,
     outlier_threshold: float | None = None,
     outlier_neighbours: int = 8,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    return_knots: bool = False,
+) -> tuple[torch.Tensor, ...]:
     """Scale-map scaffold of a batch (VI-Depth's griddata scaffold, fast).
 
     Knots are the valid sparse pixels with ``min_depth < depth < max_depth`` (the same rule and
@@ -311,11 +312,13 @@ def scale_scaffold(
         outlier_threshold: drop the knots failing :func:`outlier_knots` at this threshold
             before interpolating (``None``: keep every knot, VI-Depth's scaffold).
         outlier_neighbours: neighbourhood size of the outlier test.
+        return_knots: also return the knot map.
 
     Returns:
         ``scaffold01 (B, 1, H, W)`` min-max normalised to ``[0, 1]`` (constant maps:
         :data:`CONSTANT_SCAFFOLD`) and ``scaffold_raw (B, 1, H, W)`` the interpolated map, both
-        with ``aligned_inv``'s dtype and device.
+        with ``aligned_inv``'s dtype and device; with ``return_knots`` a third
+        ``(B, 1, H, W)`` map holding the ratio of every kept knot at its pixel and 0 elsewhere.
     """
     if aligned_inv.ndim != 4 or aligned_inv.shape[1] != 1:
         raise ValueError(f"aligned_inv must be (B, 1, H, W), got {tuple(aligned_inv.shape)}")
@@ -332,6 +335,7 @@ def scale_scaffold(
     valid_np = valid.detach().cpu().numpy().astype(bool, copy=False)
     raw = torch.empty((bsz, 1, h, w), dtype=aligned_inv.dtype)
     norm = torch.empty_like(raw)
+    knot_map = np.zeros((bsz, 1, h, w), dtype=np.float64) if return_knots else None
     for i in range(bsz):
         points, rows, cols = scaffold_knots(depth_np[i, 0], valid_np[i, 0], min_depth, max_depth)
         ga = inv_np[i, 0, rows, cols].astype(np.float64)
@@ -343,8 +347,13 @@ def scale_scaffold(
         knots = (1.0 / depth_np[i, 0, rows, cols].astype(np.float64)) / ga
         if outlier_threshold is not None:
             keep = ~outlier_knots(points, knots, outlier_neighbours, outlier_threshold)
-            points, knots = points[keep], knots[keep]
+            points, knots, rows, cols = points[keep], knots[keep], rows[keep], cols[keep]
+        if knot_map is not None:
+            knot_map[i, 0, rows, cols] = knots
         raw[i, 0].copy_(torch.from_numpy(interpolate_linear(points, knots, h, w, fill_value)))
         normalise_scaffold(raw[i, 0], out=norm[i, 0])
     device = aligned_inv.device
+    if knot_map is not None:
+        knots_t = torch.from_numpy(knot_map).to(device=device, dtype=aligned_inv.dtype)
+        return norm.to(device), raw.to(device), knots_t
     return norm.to(device), raw.to(device)

@@ -4,7 +4,7 @@ All models share one forward signature so the LightningModule, evaluation, infer
 treat them alike::
 
     prediction = model(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=None,
-                       scaffold_raw=None)
+                       scaffold_raw=None, knots=None)
 
 with, at the native resolution ``(H, W)`` of the batch:
 
@@ -19,6 +19,8 @@ with, at the native resolution ``(H, W)`` of the batch:
   ``sparse_inv / ga_inv`` (1 outside the knots' hull). Keyword-only; models that need the
   magnitude of the correction (``scaffold``, the refiner's ``log`` encoding) require it, the
   others ignore it.
+* ``knots``      ``(B, 1, H, W)`` the ratio of every knot of the scaffold at its pixel, 0
+  elsewhere (keyword-only; used by the refiner's ``knot_inputs``).
 """
 
 from __future__ import annotations

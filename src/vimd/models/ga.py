@@ -50,6 +50,7 @@ class GlobalAlignmentModel(nn.Module):
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """``ga_inv (B, 1, H, W)`` -> ``DepthPrediction(inv_depth=[clamped ga_inv])``.
 

@@ -55,6 +55,7 @@ class ScaffoldModel(nn.Module):
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """``ga_inv``, ``scaffold_raw (B, 1, H, W)`` -> ``DepthPrediction(inv_depth=[(B,1,H,W)])``.
 

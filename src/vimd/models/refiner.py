@@ -27,6 +27,9 @@ Beyond the paper (each an option; the paper's choice is the first value):
 * ``output_upsample``: ``depth`` (bicubic of the low-resolution inverse depth) or ``scale``:
   the native base times the bilinearly upsampled scale field ``Z_k / base``, so the prior's
   full-resolution edges survive and an untrained refiner equals its base at native size.
+* ``knot_inputs``: two more context inputs, the density of scaffold knots and their mean log
+  ratio per working pixel, so the network knows where the scaffold is measured and where it is
+  only interpolated (or filled with 1 outside the knots' hull).
 * ``cost_hypotheses``: inverse-depth factors at which the cost is evaluated (``[1.0]``: one
   cost at the current depth; e.g. ``[0.9, 1.0, 1.1]`` shows the GRU in which direction the
   match improves) and ``cost_validity``: append the fraction of references whose warp lands
@@ -140,8 +143,9 @@ class VIMDRefiner(nn.Module):
             research code used 32; 16 halves the heads' cost - 2 instead of 4 GFLOP each at
             288x384 - where they run at full working resolution).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
-        cost_hypotheses, cost_validity: see the module docstring (paper: ``minmax``, ``fixed``,
-            ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``).
+        cost_hypotheses, cost_validity, knot_inputs: see the module docstring (paper:
+            ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
+            ``False``).
     """
 
     method_name = "vimd"
@@ -178,6 +182,7 @@ class VIMDRefiner(nn.Module):
         output_upsample: OutputUpsample = "depth",
         cost_hypotheses: Sequence[float] = (1.0,),
         cost_validity: bool = False,
+        knot_inputs: bool = False,
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -224,8 +229,11 @@ class VIMDRefiner(nn.Module):
         self.output_upsample = output_upsample
         self.cost_hypotheses = hypotheses
         self.cost_validity = cost_validity
+        self.knot_inputs = knot_inputs
 
-        self.context = ContextEncoder(2, hidden_dim, context_dim, norm=context_norm)
+        self.context = ContextEncoder(
+            4 if knot_inputs else 2, hidden_dim, context_dim, norm=context_norm
+        )
         self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1, head_dim)
         self.fnet: FeatureEncoder | None = None
         self.update: UpdateBlock | None = None
@@ -286,6 +294,7 @@ class VIMDRefiner(nn.Module):
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Refine the globally aligned inverse depth (common signature of ``vimd.models.base``).
 
@@ -299,6 +308,7 @@ class VIMDRefiner(nn.Module):
             iters: iterations (``None``: ``self.iterations``).
             scaffold_raw: ``(B, 1, H, W)`` the un-normalised scaffold (ratios); required by the
                 ``log`` scaffold encoding and the ``scaffold`` init base.
+            knots: ``(B, 1, H, W)`` knot ratios at their pixels, 0 elsewhere (``knot_inputs``).
 
         Returns:
             :class:`DepthPrediction` with ``1 + iters`` predictions ``(B, 1, H, W)`` (native) and
@@ -319,7 +329,9 @@ class VIMDRefiner(nn.Module):
             feats = self.encode_images(self.prepare_image(frames))
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
-        return self.refine(ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw)
+        return self.refine(
+            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw, knots=knots
+        )
 
     @property
     def needs_scaffold_raw(self) -> bool:
@@ -409,6 +421,16 @@ class VIMDRefiner(nn.Module):
         assert raw is not None
         return torch.log(raw.clamp(*RATIO_RANGE)) / LOG_RATIO_SCALE
 
+    @staticmethod
+    def _encode_knots(knots: torch.Tensor, work_hw: tuple[int, int]) -> list[torch.Tensor]:
+        """Knot density (knots per working pixel) and mean knot log ratio, ``(B, 1, h, w)``."""
+        mask = (knots > 0).to(knots.dtype)
+        log_r = torch.log(knots.clamp(*RATIO_RANGE)) * mask
+        scale = knots.shape[-2] * knots.shape[-1] / (work_hw[0] * work_hw[1])
+        density = F.interpolate(mask, size=work_hw, mode="area")
+        mean_log = F.interpolate(log_r, size=work_hw, mode="area") / density.clamp_min(1e-6)
+        return [density * scale, mean_log / LOG_RATIO_SCALE]
+
     def _initial_scale(self, x: torch.Tensor) -> torch.Tensor:
         if self.init_scale == "relu":
             return torch.relu(1.0 + x)
@@ -425,6 +447,7 @@ class VIMDRefiner(nn.Module):
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Everything after the feature encoder (shared by :meth:`forward` and streaming).
 
@@ -438,12 +461,15 @@ class VIMDRefiner(nn.Module):
             T_ref_tgt: ``(B, R, 4, 4)``.
             iters: iterations (``None``: ``self.iterations``).
             scaffold_raw: ``(B, 1, H, W)`` un-normalised scaffold (see :meth:`forward`).
+            knots: ``(B, 1, H, W)`` knot ratios (see :meth:`forward`).
 
         Returns:
             :class:`DepthPrediction` (see :meth:`forward`).
         """
         iters = self.iterations if iters is None else iters
         self._check_iters(iters)
+        if self.knot_inputs and knots is None:
+            raise ValueError("VIMDRefiner(knot_inputs=True) needs knots (SparseAligner's map)")
         if self.needs_scaffold_raw and scaffold_raw is None:
             raise ValueError(
                 "VIMDRefiner: scaffold_encoding='log' / init_base='scaffold' need scaffold_raw "
@@ -462,9 +488,11 @@ class VIMDRefiner(nn.Module):
         if self.depth_encoding == "log_mean":
             ref = torch.exp(torch.log(ga_w).mean(dim=(2, 3), keepdim=True))
         scaffold_in = resize(scaffold, work_hw, self.input_resize)
-        ctx_in = torch.cat(
-            [self._encode_depth(ga_w, ref), self._encode_scaffold(scaffold_in, raw_w)], dim=1
-        )
+        planes = [self._encode_depth(ga_w, ref), self._encode_scaffold(scaffold_in, raw_w)]
+        if self.knot_inputs:
+            assert knots is not None
+            planes += self._encode_knots(knots, work_hw)
+        ctx_in = torch.cat(planes, dim=1)
         features, hidden, context = self.context(self._nhwc(ctx_in))
         out = self.init_head(features, work_hw)
         if self.init_base == "scaffold":
@@ -615,6 +643,7 @@ class StreamingRefiner:
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Refine one frame of the stream.
 
@@ -628,6 +657,7 @@ class StreamingRefiner:
             iters: refinement iterations (``None``: the refiner's).
             scaffold_raw: ``(B, 1, H, W)`` the un-normalised scaffold (see
                 :meth:`VIMDRefiner.forward`).
+            knots: ``(B, 1, H, W)`` knot ratios (see :meth:`VIMDRefiner.forward`).
 
         Returns:
             the frame's :class:`DepthPrediction`.
@@ -647,7 +677,7 @@ class StreamingRefiner:
             f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
             T = T_world_cam.new_zeros(b, 0, 4, 4)
         pred = self.refiner.refine(
-            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw
+            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw, knots=knots
         )
         self.cache[frame_id] = (f_tgt, T_world_cam)
         self.cache.move_to_end(frame_id)

@@ -303,6 +303,7 @@ class SMLModel(nn.Module):
         iters: int | None = None,
         *,
         scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Dense metric inverse depth from GA inverse depth and the scaffold.
 

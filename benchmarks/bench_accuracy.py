@@ -1,0 +1,228 @@
+"""Accuracy benchmark: does VIMD beat GA, GA x scaffold and SML on worlds it never trained on?
+
+Runs the user's own commands, nothing else:
+
+1. ``python train.py experiment=synthetic_benchmark`` (VIMD) and the same with ``model=sml``,
+   each in ``<out>/runs/<model>`` and capped at ``--budget-min`` minutes of training
+   (``trainer.max_time``); ``--skip-train`` reuses the run directories.
+2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
+   eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py
+   model=ga|scaffold data=<world> ...`` on every world: the held-out sequences of the training
+   generator (``synthetic_large``, in distribution) and worlds made with generator settings
+   training never used (``synthetic_ood_prior``: a prior-error family and amplitude outside the
+   training ranges; ``synthetic_ood_noise``: 8 % outliers, density 500, other scenes/FOV).
+3. Prints the six metrics of every method with its iMAE ratios to GA, scaffold and SML, checks
+   the targets, and writes ``report.md``, ``report.csv`` and ``report.png`` (iMAE bars) to
+   ``<out>``.
+
+    .venv/bin/python benchmarks/bench_accuracy.py --out logs/bench_accuracy --budget-min 45
+
+Targets (issue "Make the method work"; printed as PASS/MISS, never asserted): on every
+out-of-distribution world VIMD iMAE <= 0.75x GA, <= 0.92x SML and <= 0.85x the better of GA
+and scaffold, VIMD with K iterations <= 0.97x with 0, never worse than GA on any metric; on the
+in-distribution split <= 0.6x GA. Ratios are judged at 0 % point reduction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
+IN_DISTRIBUTION = "synthetic_large"
+OUT_OF_DISTRIBUTION = ("synthetic_ood_prior", "synthetic_ood_noise")
+REDUCTIONS = (0, 50, 80)
+
+
+def run(cmd: list[str], log: Path) -> float:
+    """Run ``cmd`` in the repository, output to ``log``; seconds taken (raises on failure)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with log.open("w") as fh:
+        proc = subprocess.run(cmd, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    if proc.returncode != 0:
+        tail = log.read_text().splitlines()[-30:]
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n" + "\n".join(tail))
+    return time.time() - t0
+
+
+def train(model: str, out: Path, budget_min: float, extra: list[str]) -> tuple[Path, float]:
+    run_dir = out / "runs" / model
+    minutes = int(budget_min)
+    cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark", f"model={model}"]
+    cmd += [f"hydra.run.dir={run_dir}", "logger=csv", f"trainer.max_time=00:00:{minutes:02d}:00"]
+    seconds = run(cmd + extra, out / "logs" / f"train_{model}.log")
+    return run_dir, seconds
+
+
+def evaluate(
+    out: Path, world: str, model: str, ckpt: Path | None, iters: int | None
+) -> dict[str, dict]:
+    """``metrics.json`` of one ``eval.py`` run: ``{method: {reduction: {metric: value}}}``."""
+    eval_dir = out / "eval" / f"{model}_{world}"
+    cmd = [sys.executable, "eval.py", f"data={world}", f"hydra.run.dir={eval_dir}"]
+    cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]"]
+    cmd += [f"ckpt_path={ckpt}"] if ckpt is not None else [f"model={model}"]
+    if iters:
+        cmd += [f"eval.iters=[0,{iters}]"]
+    run(cmd, out / "logs" / f"eval_{model}_{world}.log")
+    return json.loads((eval_dir / "metrics.json").read_text())
+
+
+def collect(out: Path, runs: dict[str, Path], iters: int) -> list[dict]:
+    """One row per (world, reduction, method)."""
+    rows: list[dict] = []
+    for world in (IN_DISTRIBUTION, *OUT_OF_DISTRIBUTION):
+        results: dict[str, dict] = {}
+        for baseline in ("ga", "scaffold"):
+            results[baseline] = evaluate(out, world, baseline, None, None)[baseline]
+        if "sml" in runs:
+            results["sml"] = evaluate(out, world, "sml", runs["sml"], None)["sml"]
+        if "vimd" in runs:
+            res = evaluate(out, world, "vimd", runs["vimd"], iters)
+            results["vimd[0 it]"] = res["vimd[iters=0]"]
+            results[f"vimd[{iters} it]"] = res[f"vimd[iters={iters}]"]
+        for red in REDUCTIONS:
+            key = str(red)
+            base = {m: results[m][key]["imae"] for m in results}
+            for method, per_red in results.items():
+                m = per_red[key]
+                row = {"world": world, "reduction": red, "method": method}
+                row |= {k: m[k] for k in METRICS}
+                row["n_images"] = m.get("n_images")
+                row["vs_ga"] = m["imae"] / base["ga"]
+                row["vs_scaffold"] = m["imae"] / base["scaffold"]
+                row["vs_best_baseline"] = m["imae"] / min(base["ga"], base["scaffold"])
+                row["vs_sml"] = m["imae"] / base["sml"] if "sml" in base else float("nan")
+                rows.append(row)
+    return rows
+
+
+def targets(rows: list[dict], iters: int) -> list[tuple[str, bool]]:
+    """The issue's targets at 0 % reduction: (description, met)."""
+    at0 = {(r["world"], r["method"]): r for r in rows if r["reduction"] == 0}
+    vimd, vimd0 = f"vimd[{iters} it]", "vimd[0 it]"
+    checks: list[tuple[str, bool]] = []
+    for world in OUT_OF_DISTRIBUTION:
+        v, ga = at0.get((world, vimd)), at0[(world, "ga")]
+        if v is None:
+            continue
+        checks.append((f"{world}: VIMD iMAE <= 0.75x GA ({v['vs_ga']:.3f})", v["vs_ga"] <= 0.75))
+        checks.append(
+            (
+                f"{world}: VIMD <= 0.85x best of GA/scaffold ({v['vs_best_baseline']:.3f})",
+                v["vs_best_baseline"] <= 0.85,
+            )
+        )
+        if (world, "sml") in at0:
+            checks.append((f"{world}: VIMD <= 0.92x SML ({v['vs_sml']:.3f})", v["vs_sml"] <= 0.92))
+            s = at0[(world, "sml")]
+            checks.append(
+                (
+                    f"{world}: SML <= 0.85x best of GA/scaffold ({s['vs_best_baseline']:.3f})",
+                    s["vs_best_baseline"] <= 0.85,
+                )
+            )
+        ratio = v["imae"] / at0[(world, vimd0)]["imae"]
+        checks.append((f"{world}: {iters} it <= 0.97x 0 it ({ratio:.3f})", ratio <= 0.97))
+        worse = [k for k in METRICS if v[k] > ga[k]]
+        checks.append((f"{world}: never worse than GA (worse in: {worse or 'none'})", not worse))
+    v = at0.get((IN_DISTRIBUTION, vimd))
+    if v is not None:
+        checks.append(
+            (f"{IN_DISTRIBUTION}: VIMD iMAE <= 0.6x GA ({v['vs_ga']:.3f})", v["vs_ga"] <= 0.6)
+        )
+    return checks
+
+
+def write_report(out: Path, rows: list[dict], checks: list[tuple[str, bool]], info: str) -> None:
+    cols = ["world", "reduction", "method", *METRICS, "vs_ga", "vs_scaffold", "vs_sml"]
+    with (out / "report.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=[*cols, "vs_best_baseline", "n_images"])
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [
+        "# Accuracy benchmark",
+        "",
+        info,
+        "",
+        "MAE/RMSE mm, iMAE/iRMSE 1/km; ratios are iMAE ratios.",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in rows:
+        cells = [r["world"], str(r["reduction"]), r["method"]]
+        cells += [f"{r[k]:.4f}" if "absrel" in k else f"{r[k]:.2f}" for k in METRICS]
+        cells += [f"{r[k]:.3f}" for k in ("vs_ga", "vs_scaffold", "vs_sml")]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## Targets (0 % reduction)", ""]
+    lines += [f"- {'PASS' if ok else 'MISS'}: {text}" for text, ok in checks]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover - matplotlib is a dependency
+        return
+    at0 = [r for r in rows if r["reduction"] == 0]
+    worlds = list(dict.fromkeys(r["world"] for r in at0))
+    methods = list(dict.fromkeys(r["method"] for r in at0))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    width = 0.8 / len(methods)
+    for i, m in enumerate(methods):
+        vals = [
+            next((r["imae"] for r in at0 if r["world"] == w and r["method"] == m), 0)
+            for w in worlds
+        ]
+        ax.bar([j + i * width for j in range(len(worlds))], vals, width, label=m)
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(worlds))], worlds)
+    ax.set_ylabel("iMAE (1/km), 0 % reduction")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "report.png", dpi=100)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=REPO / "logs" / "bench_accuracy")
+    parser.add_argument("--budget-min", type=float, default=45.0, help="training minutes per model")
+    parser.add_argument("--models", default="vimd,sml", help="learned models to train/evaluate")
+    parser.add_argument("--skip-train", action="store_true", help="reuse <out>/runs/<model>")
+    parser.add_argument("--iters", type=int, default=3, help="VIMD iterations compared with 0")
+    parser.add_argument("--train-arg", action="append", default=[], help="extra train.py override")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("WANDB_MODE", "offline")
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, Path] = {}
+    timings: list[str] = []
+    for model in [m for m in args.models.split(",") if m]:
+        if args.skip_train:
+            runs[model] = out / "runs" / model / "checkpoints" / "last.ckpt"
+            continue
+        run_dir, seconds = train(model, out, args.budget_min, args.train_arg)
+        runs[model] = run_dir / "checkpoints" / "last.ckpt"
+        timings.append(f"{model} trained in {seconds / 60:.1f} min")
+        print(timings[-1], flush=True)
+    rows = collect(out, runs, args.iters)
+    checks = targets(rows, args.iters)
+    info = (
+        f"Training budget {args.budget_min:g} min per model on {os.cpu_count()} CPU cores "
+        f"({'; '.join(timings) or 'reused runs'}); `{' '.join(sys.argv)}`."
+    )
+    write_report(out, rows, checks, info)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
