@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_train_utils import tiny
+from test_train_utils import methods, tiny
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,9 +34,10 @@ def test_ddp_two_cpu_processes_match_one(tmp_path_factory: pytest.TempPathFactor
     single, _ = _eval(out / "single", [*base, "trainer.devices=1"])
     ddp, log = _eval(out / "ddp", [*base, "trainer.devices=2", "trainer.strategy=ddp"])
     assert "distributed_backend=gloo" in log and "Starting with 2 processes" in log
-    assert set(ddp) == set(single) == {"ga"}
+    assert methods(ddp) == methods(single) and methods(single) - {"scaffold"} == {"ga"}
     n = single["ga"]["0"]["n_images"]
     # 12 test frames split evenly over 2 ranks: no sample is duplicated by the sampler.
     assert n % 2 == 0 and ddp["ga"]["0"]["n_images"] == n
-    for k, v in single["ga"]["0"].items():
-        assert ddp["ga"]["0"][k] == pytest.approx(v, rel=1e-5), k
+    for m in methods(single):
+        for k, v in single[m]["0"].items():
+            assert ddp[m]["0"][k] == pytest.approx(v, rel=1e-5), (m, k)

@@ -53,3 +53,18 @@ def test_print_frames_shows_what_the_readme_says() -> None:
 def test_readme_multirun_command_is_the_tested_one() -> None:
     assert "python train.py -m ablation=full,no_gru" in README
     assert "python train.py ckpt_path=last hydra.run.dir=logs/train/runs/<run>" in README
+
+
+def test_pyproject_reads_without_setuptools_warnings() -> None:
+    """`pip install -e .` printed setuptools' `project.license` deprecation three times."""
+    import warnings
+
+    from setuptools.config.pyprojecttoml import apply_configuration
+    from setuptools.dist import Distribution
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        dist = apply_configuration(Distribution(), REPO / "pyproject.toml")
+    assert dist.metadata.license_expression == "MIT"
+    # The old `license = { text = "MIT" }` gave "`project.license` as a TOML table is deprecated".
+    assert not [str(w.message) for w in caught], [str(w.message)[:100] for w in caught]
