@@ -191,3 +191,37 @@ def test_tables_show_baselines_and_models_side_by_side(
     assert "vimd[iters=0]" in out and "vimd[iters=3]" in out and "[x]" in out
     assert "vimd[iters=3] vs scaffold" in out
     assert "-25.0 %" in out and "-6.2 %" in out
+
+
+def test_model_config_from_checkpoint_then_only_the_users_keys(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The checkpoint's model node wins over the composed one, except for the model keys and
+    model groups on the command line; every differing key is listed in one warning."""
+    from omegaconf import OmegaConf
+
+    from vimd.runs import model_config_for_checkpoint
+    from vimd.train import ensure_hydra_config
+
+    stored = compose("eval", ["ablation=no_gru", "model.net.working_hw=[128,160]"], tmp_path)
+    user = ["ablation=full", "model.net.working_hw=[32,48]"]
+    composed = compose("eval", user, tmp_path)
+    ensure_hydra_config(composed)
+    with caplog.at_level("WARNING", logger="vimd.runs"):
+        model = model_config_for_checkpoint(stored, composed, user, "ckpt", "eval.py")
+    # ablation=full given: its keys (iterations, uncertainty, loss) come from the composed
+    # config; the working size from the command line.
+    assert model.iterations == 3 and model.net.working_hw == [32, 48]
+    assert OmegaConf.select(model, "loss.kind") == OmegaConf.select(composed, "model.loss.kind")
+    only_key = model_config_for_checkpoint(stored, composed, user[1:], "ckpt", "eval.py")
+    assert only_key.iterations == 0 and only_key.net.working_hw == [32, 48]
+    nothing = model_config_for_checkpoint(stored, composed, [], "ckpt", "eval.py")
+    assert nothing.iterations == 0 and nothing.net.working_hw == [128, 160]
+    text = caplog.text
+    assert "model.iterations: checkpoint 0, composed 3 -> command line" in text
+    assert "model.net.working_hw: checkpoint [128, 160], composed [32, 48] -> command line" in text
+    # Without a composed config (vimd-infer --set): a dotlist of model keys only.
+    dot = model_config_for_checkpoint(stored, None, ["model.iterations=0"], "ckpt", "vimd-infer")
+    assert dot.iterations == 0
+    with pytest.raises(ValueError, match="not a model key"):
+        model_config_for_checkpoint(stored, None, ["trainer.max_epochs=1"], "ckpt", "vimd-infer")
