@@ -33,17 +33,18 @@ from vimd.synthetic.writers import demo_dataset_options, write_void
 CONF_DATA = Path(__file__).resolve().parents[1] / "conf" / "data"
 
 
-def world_generation(name: str) -> dict[str, Any]:
-    """``write_void`` keyword arguments of a world (``demo`` or a ``conf/data`` file name)."""
+def world_generation(name: str) -> tuple[dict[str, Any], float]:
+    """``write_void`` keyword arguments of a world (``demo`` or a ``conf/data`` file name) and
+    the ground-truth depth cap of its data config (the range the prior fit is measured on)."""
     if name == "demo":
-        return demo_dataset_options()
+        return demo_dataset_options(), 5.0
     cfg = OmegaConf.load(CONF_DATA / f"{name}.yaml")
     gen = OmegaConf.to_container(cfg.data.generation, resolve=True)
     assert isinstance(gen, dict)
-    return {str(k): v for k, v in gen.items()}
+    return {str(k): v for k, v in gen.items()}, float(cfg.data.get("gt_max_depth", 5.0))
 
 
-def report(root: Path, density: int) -> None:
+def report(root: Path, density: int, max_depth: float) -> None:
     """Prior fit, sparse counts and depth range of a written tree (every frame)."""
     lines = (root / f"void_{density}" / "test_image.txt").read_text().split()
     lines += (root / f"void_{density}" / "train_image.txt").read_text().split()
@@ -53,7 +54,7 @@ def report(root: Path, density: int) -> None:
         ts, seq = img.stem, img.parent.parent
         gt = cv2.imread(str(seq / "ground_truth" / f"{ts}.png"), cv2.IMREAD_UNCHANGED) / 256.0
         prior = np.load(seq / "relative_depth" / f"{ts}.npy")
-        fit = global_fit_error(prior, gt, max_depth=10.0)
+        fit = global_fit_error(prior, gt, max_depth=max_depth)
         rel.append(fit["rel_imae"])
         pearson.append(fit["pearson"])
         valid = cv2.imread(str(seq / "validity_map" / f"{ts}.png"), cv2.IMREAD_UNCHANGED) > 0
@@ -64,7 +65,8 @@ def report(root: Path, density: int) -> None:
         if n % max(1, len(lines) // 24) == 0:
             gts.append(gt.ravel())
     print(
-        f"  prior after best global scale+shift: rel. iMAE mean {np.mean(rel):.3f} "
+        f"  prior after best global scale+shift (0.2-{max_depth:g} m): rel. iMAE mean "
+        f"{np.mean(rel):.3f} "
         f"(min {np.min(rel):.3f}, max {np.max(rel):.3f}); Pearson mean {np.mean(pearson):.3f} "
         f"(min {np.min(pearson):.3f}) over {len(rel)} frames"
     )
@@ -96,7 +98,7 @@ def main() -> None:
     cv2.setNumThreads(2)
     base = args.out or Path(tempfile.mkdtemp(prefix="vimd_bench_synth_"))
     for name in args.worlds:
-        opts = world_generation(name)
+        opts, max_depth = world_generation(name)
         opts.pop("progress", None)
         opts["workers"] = args.workers
         root = base / name / "void_release"
@@ -116,7 +118,7 @@ def main() -> None:
             f"{os.getloadavg()[0]:.1f}"
         )
         if not args.no_report:
-            report(root, int(opts["densities"][0]))
+            report(root, int(opts["densities"][0]), max_depth)
     if args.out is None and not args.keep:
         shutil.rmtree(base)
     else:

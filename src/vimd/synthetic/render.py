@@ -1,4 +1,8 @@
-"""Vectorised ray casting of RGB images and metric z-depth.
+"""Ray casting of RGB images and metric z-depth.
+
+Two engines give the same result: the compiled one (:mod:`vimd.synthetic.raycast`, numba, the
+default for the built-in primitives and textures; 5-7x faster) and the reference one that
+calls each primitive's numpy methods (any :class:`~vimd.synthetic.scene.Primitive` subclass).
 
 For every pixel centre ``(u, v)`` the ray direction in the world is ``R K^-1 [u, v, 1]^T`` with
 ``T_world_cam = [R | c]`` (OpenCV camera axes: x right, y down, z forward). Because this
@@ -9,7 +13,8 @@ conversion from ray length is needed.
 Shading is Lambertian with an ambient term and point lights without shadows (an extra ray per
 light would double the cost and the refiner does not need shadows), followed by a light
 Gaussian blur (``sigma=antialias`` px) that stands in for anti-aliasing of the sharp procedural
-textures, so that KLT tracking and photometric warping behave as on real images.
+textures, so that KLT tracking and photometric warping behave as on real images. ``exposure``
+scales the linear radiance before clipping and ``gamma`` is the 8-bit encoding's gamma.
 """
 
 from __future__ import annotations
