@@ -274,6 +274,18 @@ def test_depth_range_compression_and_detail_field(frame: tuple) -> None:
     assert np.sum(np.diff(np.sign(row)) != 0) >= 6
 
 
+def test_smooth_scale_field_and_noise_have_their_amplitudes(frame: tuple) -> None:
+    _, depth = frame
+    plain = monocular_prior(depth, 3, PriorOptions(**_CLEAN)).astype(np.float64)
+    for grid in (2, 8):
+        field = monocular_prior(
+            depth, 3, PriorOptions(**{**_CLEAN, "scale_field_std": 0.3, "grid": grid})
+        )
+        assert np.std(np.log(field / plain)) == pytest.approx(0.3, rel=0.1)
+    noisy = monocular_prior(depth, 3, PriorOptions(**{**_CLEAN, "noise_std": 0.02}))
+    assert np.std(noisy - plain) == pytest.approx(0.02, rel=0.05)  # plain has mean 1
+
+
 def test_default_prior_draws_are_unchanged_by_the_new_families(frame: tuple) -> None:
     """The new families draw from a second stream: switching one on keeps the default draws."""
     _, depth = frame
