@@ -156,8 +156,8 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPat
     for k, v in ref_final["state_dict"].items():
         torch.testing.assert_close(final["state_dict"][k], v, msg=f"weight {k} differs")
     assert final["lr_schedulers"] == ref_final["lr_schedulers"]
-    for method, per_red in expected.items():
-        for k, v in per_red["0"].items():
+    for method in methods(expected):
+        for k, v in expected[method]["0"].items():
             assert got[method]["0"][k] == pytest.approx(v, rel=1e-6), (method, k)
 
 
@@ -169,7 +169,8 @@ def test_multirun_over_every_ablation(tmp_path: Path) -> None:
     n_ablations = len(list((REPO / "conf" / "ablation").glob("*.yaml")))
     res = run_cli(cwd, "train.py", "-m", "ablation=glob(*)", *CLI_TINY, "debug=fdr", timeout=900)
     assert res.returncode == 0, res.stderr[-4000:]
-    (sweep,) = list((cwd / "logs" / "train" / "multiruns").iterdir())
+    # debug=* runs are logged under logs/debug (task_name of conf/debug/default.yaml).
+    (sweep,) = list((cwd / "logs" / "debug" / "multiruns").iterdir())
     # One run dir per job (numbered job folders below the sweep dir).
     runs = sorted(p.parent for p in sweep.rglob("metrics.json"))
     assert len(runs) == n_ablations == len(set(runs))
