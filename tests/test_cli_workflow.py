@@ -53,6 +53,7 @@ def _read(run: Path) -> dict:
     return json.loads((run / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 def test_readme_multirun_sweep_runs_as_written(tmp_path: Path) -> None:
     """`python train.py -m ablation=full,no_gru` with no hydra.sweep.dir (it failed with
     `HydraConfig was not set (full_key: hydra.sweep.dir)`), then `vimd-report` on the sweep
@@ -123,6 +124,7 @@ def test_eval_builds_the_model_from_the_checkpoint(no_gru_run: tuple[Path, Path]
     assert record["model"]["net"]["working_hw"] == [32, 48]
 
 
+@pytest.mark.slow
 def test_resume_typed_without_overrides_keeps_the_record(tmp_path: Path) -> None:
     """`python train.py ckpt_path=last hydra.run.dir=<no_gru run>` restores the run's config
     (it failed and had overwritten .hydra/ with the defaults); the record is untouched, the
