@@ -151,3 +151,36 @@ def test_export_cli_errors(
     assert "not a model key" in capsys.readouterr().err
     assert main(["--checkpoint", str(tmp_path / "none.ckpt"), "--out", "x.onnx"]) == 2
     assert "none.ckpt" in capsys.readouterr().err
+
+
+def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
+    """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match."""
+    pytest.importorskip("onnxruntime")
+    from vimd.export import input_names
+    from vimd.models.refiner import VIMDRefiner
+
+    torch.manual_seed(0)
+    net = VIMDRefiner(
+        working_hw=(32, 48),
+        iterations=2,
+        scaffold_encoding="log",
+        depth_encoding="log_mean",
+        init_base="scaffold",
+        init_scale="exp",
+        output_upsample="scale",
+        cost_hypotheses=(0.9, 1.0, 1.1),
+        cost_validity=True,
+        knot_inputs=True,
+    )
+    net = _perturbed(net.eval())
+    assert input_names(net) == (*INPUT_NAMES, "scaffold_raw", "knots")
+    path = export_onnx(net, tmp_path / "residual.onnx", iters=2, height=48, width=64)
+    model = onnx.load(str(path))
+    # The min-max scaffold is not read by the log encoding, so the exporter drops it.
+    expected = [n for n in (*INPUT_NAMES, "scaffold_raw", "knots") if n != "scaffold"]
+    assert [i.name for i in model.graph.input] == expected
+    x = example_inputs(1, 48, 64, 2, seed=1, names=input_names(net))
+    with torch.no_grad():
+        inv, _ = RefinerExport(net, 2)(*x)
+    errors = check_onnx(net, path, iters=2, height=48, width=64)
+    assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors

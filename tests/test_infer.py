@@ -135,3 +135,17 @@ def test_infer_loads_the_checkpoints_own_config(
     # A model config that does not fit the weights is refused, naming the checkpoint.
     assert main([*argv, "--quiet", "--set", "model.net.feature_dim=7"]) == 2
     assert "model.ckpt" in capsys.readouterr().err
+
+
+def test_scaffold_inference_needs_no_checkpoint(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """`vimd-infer --model scaffold`: GA x scaffold differs from GA and needs no weights."""
+    seq = _test_sequence(tmp_path_factory)
+    assert main(["--input", str(seq), "--model", "scaffold", "--out", str(tmp_path / "s")]) == 0
+    ga = vimd.predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
+    for f in ga:
+        d_ga = np.load(f.depth_npy)
+        d_sc = np.load(tmp_path / "s" / "depth_npy" / Path(f.depth_npy).name)
+        assert d_sc.shape == d_ga.shape and np.isfinite(d_sc).all()
+        assert np.abs(d_sc - d_ga).mean() > 1e-3  # the scaffold corrects GA locally

@@ -408,13 +408,13 @@ def test_knot_inputs_give_density_and_mean_log_ratio() -> None:
     model = VIMDRefiner(working_hw=WORK, iterations=0, knot_inputs=True, **RESIDUAL)
     assert model.context.stem[0].in_channels == 4
     knots = torch.zeros(1, 1, H, W)
-    knots[0, 0, 0, 0], knots[0, 0, 1, 1] = 1.2, 0.9  # both in working pixel (0, 0) (2x2 blocks)
+    knots[0, 0, 20, 20], knots[0, 0, 21, 21] = 1.2, 0.9  # both near working pixel (10, 10)
     density, mean_log = model._encode_knots(knots, WORK)
-    assert float(density[0, 0, 0, 0]) == pytest.approx(2.0)  # two knots in that pixel
-    assert float(density.sum()) == pytest.approx(2.0)
+    assert float(density.sum()) == pytest.approx(2.0, rel=0.05)  # two knots in all
+    assert float(density[0, 0, 10, 10]) == float(density.max()) > 0.2
     expected = (np.log(1.2) + np.log(0.9)) / 2 / 0.25
-    assert float(mean_log[0, 0, 0, 0]) == pytest.approx(expected, rel=1e-5)
-    assert float(mean_log[0, 0, 5, 5]) == 0.0
+    assert float(mean_log[0, 0, 10, 10]) == pytest.approx(expected, rel=0.2)
+    assert float(mean_log[0, 0, 0, 0]) == 0.0 and float(density[0, 0, 0, 0]) == 0.0
     x = with_raw_scaffold(make_inputs(b=1))
     with pytest.raises(ValueError, match="knots"):
         model(**x)

@@ -7,6 +7,11 @@ head)::
     image (B,3,H,W), ga_inv (B,1,H,W), scaffold (B,1,H,W), K (B,3,3),
     ref_images (B,R,3,H,W), T_ref_tgt (B,R,4,4)  ->  inv_depth (B,1,H,W), log_var (B,1,H,W)
 
+plus ``scaffold_raw (B,1,H,W)`` (the un-normalised scaffold) when the refiner reads it (its
+``log`` encoding or the ``scaffold`` init base) and ``knots (B,1,H,W)`` with ``knot_inputs``.
+An input the graph never reads (the min-max ``scaffold`` of the ``log`` encoding) is dropped
+by the exporter; feed a session only the names it lists.
+
 The backbone, GA and scaffold stay outside (they run once per frame in any deployment). The
 export is checked against PyTorch with onnxruntime on a synthetic input and the max abs error
 is printed. Feature warping uses ``grid_sample``, which ONNX has from opset 16.
@@ -31,6 +36,8 @@ from torch import nn
 log = logging.getLogger(__name__)
 
 INPUT_NAMES = ("image", "ga_inv", "scaffold", "K", "ref_images", "T_ref_tgt")
+# Inputs some refiner options add, in this order after INPUT_NAMES.
+OPTIONAL_INPUTS = ("scaffold_raw", "knots")
 OUTPUT_NAMES = ("inv_depth", "log_var")
 MIN_OPSET = 16
 
@@ -163,6 +170,16 @@ def quiet_export() -> Iterator[None]:
         yield
 
 
+def input_names(net: nn.Module) -> tuple[str, ...]:
+    """The graph inputs of ``net``: :data:`INPUT_NAMES` plus the optional ones it reads."""
+    extra = []
+    if getattr(net, "needs_scaffold_raw", False):
+        extra.append("scaffold_raw")
+    if getattr(net, "knot_inputs", False):
+        extra.append("knots")
+    return INPUT_NAMES + tuple(extra)
+
+
 class RefinerExport(nn.Module):
     """The refiner with ``iters`` fixed, returning plain tensors (ONNX has no dataclasses)."""
 
@@ -170,6 +187,7 @@ class RefinerExport(nn.Module):
         super().__init__()
         self.net = net
         self.iters = int(iters)
+        self.extra_names = input_names(net)[len(INPUT_NAMES) :]
 
     def forward(
         self,
@@ -179,18 +197,29 @@ class RefinerExport(nn.Module):
         K: torch.Tensor,
         ref_images: torch.Tensor,
         T_ref_tgt: torch.Tensor,
+        *extra: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Shapes as in the module docstring; returns ``(inv_depth, log_var)``, ``(B,1,H,W)``."""
-        pred = self.net(image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=self.iters)
+        """Shapes as in the module docstring (``extra``: the optional inputs of
+        :func:`input_names`); returns ``(inv_depth, log_var)``, ``(B,1,H,W)``."""
+        kwargs = dict(zip(self.extra_names, extra, strict=True))
+        pred = self.net(
+            image, ga_inv, scaffold, K, ref_images, T_ref_tgt, iters=self.iters, **kwargs
+        )
         inv = pred.final_inv_depth
         log_var = pred.final_log_var
         return inv, (torch.zeros_like(inv) if log_var is None else log_var)
 
 
 def example_inputs(
-    batch: int = 1, height: int = 96, width: int = 128, refs: int = 2, seed: int = 0
+    batch: int = 1,
+    height: int = 96,
+    width: int = 128,
+    refs: int = 2,
+    seed: int = 0,
+    names: Sequence[str] = INPUT_NAMES,
 ) -> tuple[torch.Tensor, ...]:
-    """A plausible synthetic input: depth 0.5-4 m, a pinhole K, references 5 cm to the side."""
+    """A plausible synthetic input: depth 0.5-4 m, a pinhole K, references 5 cm to the side;
+    with ``names`` holding :data:`OPTIONAL_INPUTS`, also scaffold ratios 0.7-1.4 and ~2 % knots."""
     g = torch.Generator().manual_seed(seed)
     image = torch.rand(batch, 3, height, width, generator=g)
     depth = 0.5 + 3.5 * torch.rand(batch, 1, height, width, generator=g)
@@ -203,7 +232,13 @@ def example_inputs(
     T = torch.eye(4).expand(batch, refs, 4, 4).clone()
     for r in range(refs):
         T[:, r, 0, 3] = 0.05 * (1 if r % 2 == 0 else -1)
-    return image, ga_inv, scaffold, K, ref_images, T
+    inputs = [image, ga_inv, scaffold, K, ref_images, T]
+    raw = torch.exp(0.35 * (2.0 * torch.rand(batch, 1, height, width, generator=g) - 1.0))
+    if "scaffold_raw" in names:
+        inputs.append(raw)
+    if "knots" in names:
+        inputs.append(torch.where(torch.rand(raw.shape, generator=g) < 0.02, raw, 0.0))
+    return tuple(inputs)
 
 
 def export_onnx(
@@ -220,7 +255,8 @@ def export_onnx(
     if opset < MIN_OPSET:
         raise ValueError(f"opset {opset} < {MIN_OPSET}: ONNX GridSample needs opset >= 16")
     wrapper = RefinerExport(net, iters).eval()
-    inputs = example_inputs(batch, height, width, refs)
+    names = input_names(net)
+    inputs = example_inputs(batch, height, width, refs, names=names)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), onnx_friendly_inverse(), onnx_friendly_resize(), quiet_export():
@@ -228,7 +264,7 @@ def export_onnx(
             wrapper,
             inputs,
             str(path),
-            input_names=list(INPUT_NAMES),
+            input_names=list(names),
             output_names=list(OUTPUT_NAMES),
             opset_version=opset,
             dynamo=False,
@@ -250,11 +286,15 @@ def check_onnx(
     import onnxruntime as ort
 
     wrapper = RefinerExport(net, iters).eval()
-    inputs = example_inputs(batch, height, width, refs, seed=seed)
+    names = input_names(net)
+    inputs = example_inputs(batch, height, width, refs, seed=seed, names=names)
     with torch.no_grad():
         expected = [t.numpy() for t in wrapper(*inputs)]
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {name: t.numpy() for name, t in zip(INPUT_NAMES, inputs, strict=True)}
+    # The exporter drops inputs the graph never reads (the min-max scaffold of a refiner with
+    # the log encoding): feed what the session asks for.
+    wanted = {i.name for i in sess.get_inputs()}
+    feed = {name: t.numpy() for name, t in zip(names, inputs, strict=True) if name in wanted}
     got = sess.run(list(OUTPUT_NAMES), feed)
     out = {}
     for name, e, o in zip(OUTPUT_NAMES, expected, got, strict=True):

@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 
 PNG_SCALE = 256.0
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+# Models without weights: built from their config, no checkpoint needed.
+PARAMETER_FREE = ("ga", "scaffold")
 
 
 @dataclass
@@ -193,17 +195,18 @@ def load_model(
     (:func:`vimd.runs.load_model`).
 
     Args:
-        checkpoint: Lightning ``.ckpt`` (``None`` only with ``model="ga"``).
+        checkpoint: Lightning ``.ckpt`` (``None`` only with a parameter-free ``model``).
         config: a run config (file or DictConfig) with a ``model`` node to use instead of the
             checkpoint's own (a warning lists where they differ).
         overrides: ``model.KEY=VALUE`` dotlist applied to the checkpoint's model config
             (``model.iterations=0``).
-        model: ``"ga"`` to build the parameter-free GA model from ``conf/model/ga.yaml``.
+        model: a parameter-free model, ``"ga"`` or ``"scaffold"`` (GA x scaffold), built from
+            ``conf/model/<model>.yaml``.
     """
     from vimd.runs import load_model as _load_model
 
-    if model == "ga":
-        cfg = OmegaConf.create({"model": OmegaConf.load(CONF_DIR / "model" / "ga.yaml")})
+    if model in PARAMETER_FREE:
+        cfg = OmegaConf.create({"model": OmegaConf.load(CONF_DIR / "model" / f"{model}.yaml")})
         backbone = OmegaConf.load(CONF_DIR / "model" / "backbone" / "precomputed.yaml")
         cfg.model.pop("defaults", None)
         cfg.model.backbone = backbone
@@ -217,7 +220,7 @@ def load_model(
             load_weights(module, checkpoint)
         return module.eval()
     if checkpoint is None:
-        raise ValueError("load_model: give a checkpoint (or model='ga')")
+        raise ValueError("load_model: give a checkpoint (or model='ga' / 'scaffold')")
     module, _ = _load_model(checkpoint, config=config, overrides=overrides, who="vimd-infer")
     return module
 
@@ -376,7 +379,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--checkpoint", type=Path, default=None, help="Lightning .ckpt of a vimd run")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--config", type=Path, default=None, help="run config (default: from the run)")
-    p.add_argument("--model", choices=["ga"], default=None, help="ga: no checkpoint needed")
+    p.add_argument(
+        "--model",
+        choices=list(PARAMETER_FREE),
+        default=None,
+        help="ga | scaffold (GA x scaffold): no checkpoint needed",
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--prepared-root", type=Path, default=None, help="TartanAir preparation dir")
     p.add_argument("--height", type=int, default=None)
@@ -387,8 +395,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-preview", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    if args.checkpoint is None and args.model != "ga":
-        p.error("--checkpoint is required (or --model ga)")
+    if args.checkpoint is None and args.model not in PARAMETER_FREE:
+        p.error("--checkpoint is required (or --model ga / --model scaffold)")
     try:
         frames = predict(
             args.input,

@@ -427,8 +427,11 @@ class VIMDRefiner(nn.Module):
         mask = (knots > 0).to(knots.dtype)
         log_r = torch.log(knots.clamp(*RATIO_RANGE)) * mask
         scale = knots.shape[-2] * knots.shape[-1] / (work_hw[0] * work_hw[1])
-        density = F.interpolate(mask, size=work_hw, mode="area")
-        mean_log = F.interpolate(log_r, size=work_hw, mode="area") / density.clamp_min(1e-6)
+        # Antialiased bilinear (a triangle filter) rather than "area": same counts on average,
+        # and it exports to ONNX for any size ratio.
+        density = resize(mask, work_hw, "bilinear").clamp_min(0.0)
+        mean_log = resize(log_r, work_hw, "bilinear") / density.clamp_min(1e-6)
+        mean_log = torch.where(density > 1e-6, mean_log, torch.zeros_like(mean_log))
         return [density * scale, mean_log / LOG_RATIO_SCALE]
 
     def _initial_scale(self, x: torch.Tensor) -> torch.Tensor:
