@@ -9,8 +9,11 @@ Extensions beyond the public formats (documented, ignored by readers that do not
 
 * VOID: ``relative_depth/<ts>.npy`` (float32 H x W monocular prior), ``absolute_pose_gt/<ts>.txt``
   (ground-truth 4x4 camera-to-world; ``absolute_pose/`` holds the drifting "VIO" poses like
-  XIVO's in the real release) and ``imu.txt`` per sequence (format of :func:`write_imu_text`).
-* TartanAir: ``relative_depth/NNNNNN_left.npy`` and ``imu.txt`` per trajectory.
+  XIVO's in the real release), ``imu.txt`` per sequence (format of :func:`write_imu_text`) and
+  ``calibration.json`` (:func:`write_calibration`: K, T_cam_imu, IMU noise; what ``vimd-vio``
+  reads).
+* TartanAir: ``relative_depth/NNNNNN_left.npy``, ``imu.txt`` and ``calibration.json`` per
+  trajectory.
 * AR Table: the bag plus ``<bag stem>_groundtruth.txt`` (IMU poses, 100 Hz).
 """
 
@@ -137,6 +140,41 @@ def write_imu_text(path: Path, imu: ImuData, header: str) -> None:
     data = np.column_stack([imu.timestamps, imu.gyro, imu.accel])
     body = "\n".join(" ".join(f"{v:.9f}" for v in row) for row in data)
     path.write_text("\n".join(lines) + "\n" + body + "\n")
+
+
+def write_calibration(
+    path: Path,
+    K: np.ndarray,
+    image_hw: tuple[int, int],
+    T_cam_imu: np.ndarray,
+    imu_noise: Any = None,
+    imu_rate: float | None = None,
+) -> None:
+    """``calibration.json`` for the VIO (:func:`vimd.vio.config.read_calibration`).
+
+    ``K`` at ``image_hw``; ``T_cam_imu`` maps IMU coordinates to camera coordinates; no time
+    shift; ``imu_noise`` (an :class:`~vimd.synthetic.imu.ImuNoise`, ``None`` = noise-free) gives
+    the four continuous-time densities the IMU was simulated with.
+    """
+    data: dict[str, Any] = {
+        "K": np.asarray(K, dtype=np.float64).tolist(),
+        "image_hw": [int(image_hw[0]), int(image_hw[1])],
+        "T_cam_imu": np.asarray(T_cam_imu, dtype=np.float64).tolist(),
+        "time_shift": 0.0,
+    }
+    if imu_noise is not None:
+        data["imu_noise"] = {
+            k: float(getattr(imu_noise, k))
+            for k in (
+                "accel_noise_density",
+                "accel_random_walk",
+                "gyro_noise_density",
+                "gyro_random_walk",
+            )
+        }
+    if imu_rate is not None:
+        data["imu_rate"] = float(imu_rate)
+    Path(path).write_text(json.dumps(data, indent=1))
 
 
 def read_imu_text(path: Path) -> np.ndarray:
@@ -423,7 +461,9 @@ def _write_void_job(job: _VoidJob, on_frame: Callable[[int], None] | None = None
             T_world_cam=data.T_world_cam,
         )
         seq_dir = job.root / f"void_{d}" / "data" / job.name
-        _write_void_sequence(seq_dir, data, stamps, sparse, valid, imu, job.T_cam_imu, opt.gravity)
+        _write_void_sequence(
+            seq_dir, data, stamps, sparse, valid, imu, job.T_cam_imu, opt.gravity, opt.imu_noise
+        )
         if plan.info:
             (seq_dir / "world.json").write_text(json.dumps(plan.info, indent=1))
     return stamps
@@ -438,6 +478,7 @@ def _write_void_sequence(
     imu: ImuData,
     T_cam_imu: np.ndarray,
     gravity: float,
+    imu_noise: Any = None,
 ) -> None:
     for folder in (*VOID_FOLDERS, "absolute_pose_gt", "relative_depth"):
         (seq_dir / folder).mkdir(parents=True, exist_ok=True)
@@ -449,6 +490,14 @@ def _write_void_sequence(
         f"OpenCV axes: x right, y down, z forward); z-up world, gravity {gravity:g} m/s^2 along\n"
         "world -z; timestamps match image/<ts>\n"
         "T_cam_imu (row-major 4x4): " + " ".join(f"{v:.6g}" for v in T_cam_imu.ravel()),
+    )
+    write_calibration(
+        seq_dir / "calibration.json",
+        data.K,
+        data.images.shape[1:3],
+        T_cam_imu,
+        imu_noise,
+        imu.rate,
     )
     for i, ts in enumerate(stamps):
         write_rgb(seq_dir / "image" / f"{ts}.png", data.images[i])
@@ -583,6 +632,9 @@ def write_tartanair(
                 TARTANAIR_IMU_HEADER.format(
                     fps=opt.trajectory.fps, rate=opt.imu_rate, noise=opt.imu_noise
                 ),
+            )
+            write_calibration(
+                out / "calibration.json", K, (height, width), NED_TO_OPENCV, opt.imu_noise, imu.rate
             )
     return root
 

@@ -86,9 +86,11 @@ class BackendConfig:
         integration_sigma: preintegration integration noise (m/s^2 equivalent).
         bias_prior_sigma: prior on the initial accelerometer / gyroscope biases.
         velocity_prior_sigma: prior on the initial velocity (m/s).
-        landmark_covariance: ``"marginal"`` (ISAM2 marginal of each landmark when it leaves the
-            window or at the end) or ``"local"`` (the landmark's own information block with the
-            poses held fixed: cheaper, ignores pose uncertainty).
+        landmark_covariance: ``"local"`` (the landmark's own information block, its
+            projections' ``J^T J / sigma^2`` with the window's poses held fixed: it ignores the
+            pose uncertainty, which within a window is small next to the depth uncertainty) or
+            ``"marginal"`` (the ISAM2 marginal of each landmark when it leaves the window:
+            exact, but about 85 ms per landmark here, i.e. 20x slower than the whole VIO).
     """
 
     window: int = 10
@@ -106,7 +108,7 @@ class BackendConfig:
     integration_sigma: float = 1e-4
     bias_prior_sigma: tuple[float, float] = (0.05, 0.01)
     velocity_prior_sigma: float = 0.1
-    landmark_covariance: str = "marginal"
+    landmark_covariance: str = "local"
 
     def __post_init__(self) -> None:
         if self.robust not in ("huber", "cauchy"):

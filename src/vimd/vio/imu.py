@@ -120,8 +120,8 @@ class ImuStream:
         if gyro_bias is not None:
             gyro = gyro - gyro_bias
         R = np.eye(3)
-        for w, d in zip(gyro, dt, strict=True):
-            R = R @ Rotation.from_rotvec(w * d).as_matrix()
+        for step in Rotation.from_rotvec(gyro * dt[:, None]).as_matrix():
+            R = R @ step
         return R
 
     def window(self, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
