@@ -38,6 +38,10 @@ data:
   pose_source: simulated
   # <openvins_dir>/<sequence>/{loop_depth/,traj_estimate.txt} for the openvins sources.
   openvins_dir: null
+  # gtsam: both sources from vimd.vio (GTSAM VIO on the bag's colour frames + IMU, with the
+  # calibration above); null: sparse_source / pose_source as set. vio_options: vimd.vio.config.
+  vio: null
+  vio_options: {}
   n_points: 150
   error_model: {}
   drift_model: {}

@@ -18,6 +18,14 @@ data:
     width: 320
     densities: [150]
     progress: true
+  # Sparse points and poses: dataset (the tree's own sparse_depth/, validity_map/,
+  # absolute_pose/) or gtsam (vimd.vio run once per sequence on its image/ + imu.txt +
+  # calibration.json; the VOID release has no IMU, so this needs a VOID-like tree with one).
+  vio: dataset
+  # null: <tree>/void_release/vio_gtsam (next to the generated tree).
+  vio_root: null
+  # vimd.vio.config options, e.g. {backend: {window: 15}}.
+  vio_options: {}
   # Input resolution (null = the generated 240x320); K is rescaled, depth resized with nearest.
   height: null
   width: null

@@ -20,6 +20,9 @@ data:
   fps: 10.0
   # Use ground-truth instead of VIO poses for T_ref_tgt.
   use_gt_poses: false
+  # Sparse depth + poses of the preparation: simulated (VIO error/drift models) or gtsam
+  # (vimd.vio on the images + simulated IMU; `vimd-prepare tartanair --vio gtsam`).
+  vio: simulated
   # Run the preparation in prepare_data for unprepared trajectories (slow on the full set).
   auto_prepare: false
   prepare:

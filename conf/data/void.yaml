@@ -7,6 +7,13 @@ data:
   root: ${paths.data_dir}/void_release
   # Sparse points per frame: 150, 500 or 1500.
   density: 150
+  # Sparse points and poses: dataset (the tree's own sparse_depth/, validity_map/,
+  # absolute_pose/) or gtsam (vimd.vio run once per sequence on its image/ + imu.txt +
+  # calibration.json; the VOID release has no IMU, so this needs a VOID-like tree with one).
+  vio: dataset
+  vio_root: ${paths.cache_dir}/vio/void
+  # vimd.vio.config options, e.g. {backend: {window: 15}}.
+  vio_options: {}
   # Input resolution (null = native 480x640); K is rescaled, depth resized with nearest.
   height: null
   width: null

@@ -30,7 +30,9 @@ track_sparse_points`) with the configured VIO error model on the GT depth, or
 ``"openvins"`` imports ``loop_depth`` images from ``openvins_dir/<sequence>/`` (16UC1 mm).
 ``sparse_outlier_m`` (paper: 0.08 m) drops points off GT by more than that at load time.
 Poses for ``T_ref_tgt``: ``pose_source`` ``gt``, ``simulated`` (GT + drift model) or
-``openvins`` (``openvins_dir/<sequence>/traj_estimate.txt``).
+``openvins`` (``openvins_dir/<sequence>/traj_estimate.txt``). ``"gtsam"`` for either source
+runs :mod:`vimd.vio` on the extracted colour frames and IMU with the configured calibration
+(its full output in ``vio/``); ``vio=gtsam`` on the DataModule sets both.
 """
 
 from __future__ import annotations
@@ -171,8 +173,12 @@ def extract_sequence(
     drift_model: dict[str, float] | None = None,
     seed: int = 0,
     chunk: int = 256,
+    vio: dict[str, Any] | None = None,
 ) -> dict[str, int]:
     """Extract one bag into ``out_dir`` (layout in the module docstring).
+
+    ``vio`` (used when a source is ``"gtsam"``): ``{"intrinsics": [fx, fy, cx, cy] at
+    "calibration_hw": [H, W], "options": {vimd.vio.config options}}`` (AR Table defaults).
 
     Returns:
         Counts: ``frames`` written, ``no_depth`` and ``no_pose`` colour frames dropped.
@@ -183,10 +189,12 @@ def extract_sequence(
     """
     from rosbags.highlevel import AnyReader
 
-    if sparse_source not in ("simulated", "openvins"):
-        raise ValueError(f"sparse_source must be 'simulated' or 'openvins', got {sparse_source!r}")
-    if pose_source not in ("gt", "simulated", "openvins"):
-        raise ValueError(f"pose_source must be gt|simulated|openvins, got {pose_source!r}")
+    if sparse_source not in ("simulated", "openvins", "gtsam"):
+        raise ValueError(
+            f"sparse_source must be 'simulated', 'openvins' or 'gtsam', got {sparse_source!r}"
+        )
+    if pose_source not in ("gt", "simulated", "openvins", "gtsam"):
+        raise ValueError(f"pose_source must be gt|simulated|openvins|gtsam, got {pose_source!r}")
     if not bag.is_file():
         raise DatasetError(f"{bag}: bag file not found")
     t_gt, T_world_imu = read_trajectory(trajectory)
@@ -277,7 +285,18 @@ def extract_sequence(
     names = [f"{t:.6f}.png" for t in tc]
     depth_names = [f"{t:.6f}.png" for t in td_match]
     seq_ov = None if openvins_dir is None else Path(openvins_dir)
-    if sparse_source == "simulated":
+    vio_result = None
+    if "gtsam" in (sparse_source, pose_source):
+        vio_result = _run_gtsam_vio(out_dir, names, tc, T_C_I, time_shift, vio or {})
+    if sparse_source == "gtsam":
+        from vimd.vio.io import sparse_maps
+
+        assert vio_result is not None
+        hw_img = read_rgb(out_dir / "image" / names[0]).shape[:2]
+        for n, fr in zip(names, vio_result.frames, strict=True):
+            depth, _ = sparse_maps(fr.uv, fr.depth, hw_img)
+            write_depth_png(out_dir / "sparse_depth" / n, depth, "png256")
+    elif sparse_source == "simulated":
         from vimd.synthetic.vio import VioErrorModel, track_sparse_points
 
         model = VioErrorModel(**(error_model or {}))
@@ -311,7 +330,10 @@ def extract_sequence(
             tolerance=depth_tolerance,
             overwrite=True,
         )
-    if pose_source == "gt":
+    if pose_source == "gtsam":
+        assert vio_result is not None
+        T_vio = vio_result.T_world_cam
+    elif pose_source == "gt":
         T_vio = T_gt
     elif pose_source == "simulated":
         from vimd.synthetic.vio import VioDriftModel, vio_poses
@@ -331,6 +353,39 @@ def extract_sequence(
     )
     counts["frames"] = len(tc)
     return counts
+
+
+def _run_gtsam_vio(
+    out_dir: Path,
+    names: list[str],
+    times: np.ndarray,
+    T_cam_imu: np.ndarray,
+    time_shift: float,
+    vio: dict[str, Any],
+) -> Any:
+    """:mod:`vimd.vio` on the extracted frames and ``imu.txt``; full output in ``vio/``."""
+    from vimd.vio.config import Calibration, vio_config
+    from vimd.vio.io import VioInput, read_imu_file, write_output
+    from vimd.vio.run import run_vio
+
+    hw = read_rgb(out_dir / "image" / names[0]).shape[:2]
+    fx, fy, cx, cy = vio.get("intrinsics", AR_TABLE_INTRINSICS)
+    K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    cal_hw = tuple(vio.get("calibration_hw", AR_TABLE_CALIBRATION_HW))
+    cal = Calibration(K0, cal_hw, T_cam_imu, time_shift, source="AR Table calibration (config)")
+    cfg = vio_config(**vio.get("options", {}))
+    inp = VioInput(
+        name=str(out_dir),
+        kind="bag",
+        frame_names=[n[:-4] for n in names],
+        times=times,
+        calibration=cal.for_image(hw),
+        imu=read_imu_file(out_dir / "imu.txt", cfg.max_imu_gap_periods),
+        load=lambda i: np.round(read_rgb(out_dir / "image" / names[i]) * 255).astype(np.uint8),
+    )
+    result, summary = run_vio(inp, cfg)
+    write_output(out_dir / "vio", result, inp.frame_names, inp.calibration, summary)
+    return result
 
 
 class ARTableDataModule(VimdDataModule):
@@ -354,6 +409,8 @@ class ARTableDataModule(VimdDataModule):
             minute); ``window_s=None`` keeps everything.
         sparse_source, pose_source, openvins_dir, n_points, error_model, drift_model,
         extract_seed: see :func:`extract_sequence`.
+        vio: ``None`` or ``"gtsam"`` (both sources from :mod:`vimd.vio`); ``vio_options``:
+            its :func:`vimd.vio.config.vio_config` options.
         **kwargs: :class:`vimd.data.base.VimdDataModule` options (``sparse_outlier_m``: 0.08).
     """
 
@@ -387,8 +444,14 @@ class ARTableDataModule(VimdDataModule):
         error_model: dict[str, Any] | None = None,
         drift_model: dict[str, float] | None = None,
         extract_seed: int = 0,
+        vio: str | None = None,
+        vio_options: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
+        if vio not in (None, "gtsam"):
+            raise ValueError(f"vio must be null or 'gtsam', got {vio!r}")
+        if vio == "gtsam":
+            sparse_source = pose_source = "gtsam"
         kwargs.setdefault("val_split", "test")
         super().__init__(**kwargs)
         self.root = Path(root).expanduser()
@@ -420,6 +483,13 @@ class ARTableDataModule(VimdDataModule):
             "drift_model": dict(drift_model or {}),
             "seed": int(extract_seed),
         }
+        if "gtsam" in (sparse_source, pose_source):
+            # Only then: the cache keys of the other sources stay as they were.
+            self.extract_options["vio"] = {
+                "intrinsics": list(self.intrinsics),
+                "calibration_hw": list(self.calibration_hw),
+                "options": dict(vio_options or {}),
+            }
 
     def all_sequences(self) -> list[str]:
         if self.sequences is not None:

@@ -4,7 +4,8 @@ Subcommands::
 
     vimd-prepare tartanair --root TARTANAIR --output PREPARED [--trajectories env/Easy/P000 ...]
         Simulated 200 Hz IMU (paper noise), tracked sparse depth with the VIO error model and
-        VIO-like poses (or an OpenVINS run with --openvins-dir) per trajectory; layout in
+        VIO-like poses (or an OpenVINS run with --openvins-dir, or the GTSAM VIO of vimd.vio
+        with --vio gtsam) per trajectory; layout in
         vimd.data.tartanair. Idempotent: finished trajectories with the same options are skipped.
     vimd-prepare openvins --frames IMAGE_DIR --output OUT [--trajectory traj.txt]
                           [--depth-dir loop_depth/] [--layout prepared|void]
@@ -111,6 +112,7 @@ def cmd_tartanair(args: argparse.Namespace) -> int:
             T_cam_imu=T_cam_imu if ov is not None else None,
             seed=args.seed,
             overwrite=args.overwrite,
+            vio=args.vio,
         )
         done += worked
         skipped += not worked
@@ -195,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="import <dir>/<id>/traj_estimate.txt (and loop_depth/ when present) per trajectory",
     )
+    t.add_argument(
+        "--vio",
+        choices=["simulated", "gtsam"],
+        default="simulated",
+        help="sparse depth + poses: the VIO error/drift models, or vimd.vio (GTSAM) run on the "
+        "images and the simulated IMU",
+    )
     _add_extrinsic(t)
     _add_error_model(t)
     t.add_argument("--seed", type=int, default=0)
@@ -253,6 +262,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except DatasetError as err:
+        print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except ValueError as err:  # vimd.vio errors (bad IMU, failed initialisation, ...)
+        from vimd.vio.errors import VioError
+
+        if not isinstance(err, VioError):
+            raise
         print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
         return 2
 

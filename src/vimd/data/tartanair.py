@@ -17,7 +17,11 @@ Preparation output (``prepared_root`` mirrors the trajectory ids ``<env>/<Easy|H
         pose_vio.txt             # timestamp tx ty tz qx qy qz qw, camera-to-world, OpenCV
                                  #   camera axes (simulated drift, or an imported OpenVINS run)
         (sparse_depth/ comes from tracked corners + the VIO error model, or from an imported
-        OpenVINS loop_depth/ folder: ``vimd-prepare tartanair --openvins-dir``)
+        OpenVINS loop_depth/ folder: ``vimd-prepare tartanair --openvins-dir``, or with
+        ``vio="gtsam"`` / ``--vio gtsam`` both sparse_depth/ and pose_vio.txt come from
+        :mod:`vimd.vio` run on the images and the simulated imu.txt; its poses are then in the
+        VIO's own gravity-aligned world, which only relative poses use)
+        vio/                     # with vio="gtsam": the VIO's full output (vimd.vio.io)
         prepare.json             # the options used; written last (marks completion)
 
 Frame ``i`` has timestamp ``i / fps`` (TartanAir has none). Ground-truth poses are converted
@@ -240,6 +244,8 @@ def prepare_trajectory(
     seed: int = 0,
     chunk: int = 256,
     overwrite: bool = False,
+    vio: str = "simulated",
+    vio_options: dict[str, Any] | None = None,
 ) -> bool:
     """Prepare one trajectory (see the module docstring for the output). Idempotent.
 
@@ -259,6 +265,9 @@ def prepare_trajectory(
         seed: seed of noise, tracking errors and drift.
         chunk: frames tracked per chunk (bounds memory; tracks restart between chunks).
         overwrite: redo a finished trajectory.
+        vio: ``"simulated"`` (the VIO error and drift models above) or ``"gtsam"`` (run
+            :mod:`vimd.vio` on the images and the simulated IMU for sparse depth and poses).
+        vio_options: :func:`vimd.vio.config.vio_config` options for ``vio="gtsam"``.
 
     Returns:
         ``True`` when work was done, ``False`` when skipped as already finished.
@@ -279,6 +288,10 @@ def prepare_trajectory(
         "seed": seed,
         "chunk": chunk,
     }
+    if vio not in ("simulated", "gtsam"):
+        raise ValueError(f"vio must be 'simulated' or 'gtsam', got {vio!r}")
+    if vio == "gtsam":  # recorded only when used, so existing preparations keep their options
+        options["vio"] = {"source": vio, **(vio_options or {})}
     if marker.is_file() and not overwrite:
         previous = json.loads(marker.read_text()).get("options")
         if previous == json.loads(json.dumps(options)):
@@ -311,6 +324,10 @@ def prepare_trajectory(
         fmt="%.9f",
         header=header,
     )
+    if vio == "gtsam":
+        _prepare_with_gtsam(images, out_dir, times, imu, vio_options or {})
+        marker.write_text(json.dumps({"trajectory": str(traj), "options": options}, indent=1))
+        return True
     model = VioErrorModel(**(error_model or {}))
     sparse_dir = out_dir / "sparse_depth"
     if openvins_depth_dir is not None:
@@ -344,6 +361,42 @@ def prepare_trajectory(
     return True
 
 
+def _prepare_with_gtsam(
+    images: list[Path],
+    out_dir: Path,
+    times: np.ndarray,
+    imu: Any,
+    vio_options: dict[str, Any],
+) -> None:
+    """``sparse_depth/`` and ``pose_vio.txt`` from :mod:`vimd.vio` (IMU = left camera)."""
+    from vimd.vio.config import Calibration, vio_config
+    from vimd.vio.imu import ImuStream
+    from vimd.vio.io import VioInput, write_output
+    from vimd.vio.run import run_vio
+
+    hw = read_rgb(images[0]).shape[:2]
+    cal = Calibration(tartanair_intrinsics(hw), hw, np.eye(4), source=str(images[0].parent))
+    stream = ImuStream(imu.timestamps, imu.gyro, imu.accel, str(out_dir / "imu.txt"))
+    stream.check()
+    inp = VioInput(
+        name=str(images[0].parent.parent),
+        kind="tartanair",
+        frame_names=[p.stem for p in images],
+        times=times,
+        calibration=cal,
+        imu=stream,
+        load=lambda i: np.round(read_rgb(images[i]) * 255).astype(np.uint8),
+    )
+    result, summary = run_vio(inp, vio_config(**vio_options))
+    write_output(out_dir / "vio", result, inp.frame_names, cal, summary)
+    for name, fr in zip(inp.frame_names, result.frames, strict=True):
+        from vimd.vio.io import sparse_maps
+
+        depth, _ = sparse_maps(fr.uv, fr.depth, hw)
+        write_depth_png(out_dir / "sparse_depth" / f"{name}.png", depth, "png256")
+    write_trajectory(out_dir / "pose_vio.txt", times, result.T_world_cam)
+
+
 class TartanAirDataModule(VimdDataModule):
     """TartanAir DataModule (``conf/data/tartanair.yaml``).
 
@@ -359,6 +412,9 @@ class TartanAirDataModule(VimdDataModule):
         use_gt_poses: use ground-truth instead of VIO poses for ``T_ref_tgt``.
         auto_prepare: run the preparation in :meth:`prepare_data` for unprepared trajectories.
         prepare: options of :func:`prepare_trajectory` for ``auto_prepare``.
+        vio: sparse/pose source of the preparation, ``"simulated"`` or ``"gtsam"``
+            (``vimd-prepare tartanair --vio gtsam``); :meth:`prepare_data` checks that the
+            prepared trajectories used it.
         **kwargs: :class:`vimd.data.base.VimdDataModule` options.
     """
 
@@ -378,9 +434,13 @@ class TartanAirDataModule(VimdDataModule):
         use_gt_poses: bool = False,
         auto_prepare: bool = False,
         prepare: dict[str, Any] | None = None,
+        vio: str = "simulated",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
+        if vio not in ("simulated", "gtsam"):
+            raise ValueError(f"vio must be 'simulated' or 'gtsam', got {vio!r}")
+        self.vio = vio
         self.root = str(root)
         self.prepared_root = str(prepared_root)
         self.train_fraction = float(train_fraction)
@@ -418,11 +478,20 @@ class TartanAirDataModule(VimdDataModule):
             if tid not in found:
                 raise DatasetError(f"{Path(self.root) / tid}: trajectory not found")
             if self.auto_prepare:
-                prepare_trajectory(found[tid], out, fps=self.fps, **self.prepare_options)
+                prepare_trajectory(
+                    found[tid], out, fps=self.fps, **{"vio": self.vio, **self.prepare_options}
+                )
             elif not (out / "prepare.json").is_file():
                 raise DatasetError(
                     f"{out}: not prepared; run `vimd-prepare tartanair --root {self.root} "
                     f"--output {self.prepared_root}` or set data.auto_prepare=true"
+                )
+            used = json.loads((out / "prepare.json").read_text())["options"].get("vio", {})
+            if used.get("source", "simulated") != self.vio:
+                raise DatasetError(
+                    f"{out / 'prepare.json'}: prepared with vio={used.get('source', 'simulated')}"
+                    f" but data.vio={self.vio}; run `vimd-prepare tartanair --vio {self.vio} "
+                    "--overwrite ...` or set data.auto_prepare=true"
                 )
 
     def index_split(self, split: str) -> dict[str, list[Frame]]:

@@ -15,6 +15,13 @@ List lines may be relative to ``void_release/`` (``void_150/data/...``) or to ``
 sibling path is derived by replacing the ``image`` folder component. Every file is checked at
 index time, so a missing sibling fails at once with its path.
 
+Sparse points and poses (``vio``): ``"dataset"`` reads the tree's own ``sparse_depth/``,
+``validity_map/`` and ``absolute_pose/`` (XIVO in the release, the simulated VIO error model
+in the synthetic world); ``"gtsam"`` runs :mod:`vimd.vio` once per sequence in
+:meth:`VoidDataModule.prepare_data` (it needs the sequence's ``imu.txt`` and calibration,
+which the release lacks) into ``<vio_root>/<options hash>/void_<density>/<sequence>/`` and
+reads the sparse depth, validity and poses from there.
+
 Splits: ``train`` and ``test`` are the release lists; validation is carved from ``train``
 (``val_split="sequence"`` by default: ``ceil(val_fraction * n)`` whole sequences, seeded), or
 ``val_split="test"`` validates on the test list.
@@ -189,18 +196,90 @@ class VoidDataModule(VimdDataModule):
     Args:
         root: the ``void_release`` folder.
         density: 150, 500 or 1500.
+        vio: ``"dataset"`` or ``"gtsam"`` (see the module docstring).
+        vio_root: where ``vio="gtsam"`` writes its output (``None``: ``<root>/vio_gtsam``).
+        vio_options: :func:`vimd.vio.config.vio_config` options (``frontend``, ``backend``..).
         **kwargs: :class:`vimd.data.base.VimdDataModule` options.
     """
 
     name = "void"
     allowed_densities: tuple[int, ...] | None = VOID_DENSITIES
 
-    def __init__(self, root: str, density: int = 150, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        root: str,
+        density: int = 150,
+        vio: str = "dataset",
+        vio_root: str | None = None,
+        vio_options: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(**kwargs)
         self.root = str(root)
         self.density = int(density)
         if self.allowed_densities is not None and self.density not in self.allowed_densities:
             raise ValueError(f"density must be one of {VOID_DENSITIES}, got {density}")
+        if vio not in ("dataset", "gtsam"):
+            raise ValueError(f"vio must be 'dataset' or 'gtsam', got {vio!r}")
+        self.vio = vio
+        self.vio_root = vio_root
+        self.vio_options = _plain(vio_options or {})
+
+    def vio_dir(self, sequence: str) -> Path:
+        """Output folder of ``vio="gtsam"`` for ``sequence`` (keyed by the VIO options)."""
+        blob = json.dumps({"density": self.density, **self.vio_options}, sort_keys=True)
+        key = hashlib.sha256(blob.encode()).hexdigest()[:12]
+        root = Path(self.vio_root) if self.vio_root else Path(self.root) / "vio_gtsam"
+        return root / key / f"void_{self.density}" / sequence
+
+    def _prepare_vio(self) -> None:
+        """Run the VIO on every listed sequence without a finished output (``vio="gtsam"``)."""
+        if self.vio != "gtsam":
+            return
+        from vimd.vio.config import vio_config
+        from vimd.vio.io import open_void_sequence
+        from vimd.vio.run import run_and_write
+
+        cfg = vio_config(**self.vio_options)
+        for split in ("train", "test"):
+            for seq, frames in index_void(self.root, self.density, split).items():
+                out = self.vio_dir(seq)
+                if (out / "vio_summary.json").is_file():
+                    continue
+                log.info("running the GTSAM VIO on %s -> %s", seq, out)
+                inp = open_void_sequence(Path(frames[0].image).parent.parent)
+                tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+                shutil.rmtree(tmp, ignore_errors=True)
+                run_and_write(inp, tmp, cfg)
+                shutil.rmtree(out, ignore_errors=True)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                os.rename(tmp, out)
+
+    def _with_vio(self, sequences: dict[str, list[Frame]]) -> dict[str, list[Frame]]:
+        """Frames with the sparse depth, validity and pose of the VIO output."""
+        if self.vio != "gtsam":
+            return sequences
+        from dataclasses import replace
+
+        out: dict[str, list[Frame]] = {}
+        for seq, frames in sequences.items():
+            d = self.vio_dir(seq)
+            if not (d / "vio_summary.json").is_file():
+                raise DatasetError(f"{d}: no VIO output for {seq}; call prepare_data() first")
+            out[seq] = []
+            for f in frames:
+                pose_path = d / "absolute_pose" / f"{f.timestamp}.txt"
+                if not pose_path.is_file():
+                    raise DatasetError(f"{pose_path}: the VIO output has no frame {f.timestamp}")
+                out[seq].append(
+                    replace(
+                        f,
+                        sparse=str(d / "sparse_depth" / f"{f.timestamp}.png"),
+                        validity=str(d / "validity_map" / f"{f.timestamp}.png"),
+                        pose=read_pose(pose_path),
+                    )
+                )
+        return out
 
     def prepare_data(self) -> None:
         """Fail early, with the path, when the release folder or its lists are missing."""
@@ -208,9 +287,10 @@ class VoidDataModule(VimdDataModule):
         for split in ("train", "test"):
             if not (density_dir / f"{split}_image.txt").is_file():
                 raise DatasetError(f"{density_dir / f'{split}_image.txt'}: list file missing")
+        self._prepare_vio()
 
     def index_split(self, split: str) -> dict[str, list[Frame]]:
-        return index_void(self.root, self.density, split, self.relative_depth_root)
+        return self._with_vio(index_void(self.root, self.density, split, self.relative_depth_root))
 
 
 class SyntheticDataModule(VoidDataModule):
@@ -270,6 +350,7 @@ class SyntheticDataModule(VoidDataModule):
         """
         marker = self.tree_dir / ".vimd_complete.json"
         if marker.is_file():
+            self._prepare_vio()
             return
         from vimd.synthetic.writers import write_void
 

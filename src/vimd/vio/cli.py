@@ -70,7 +70,7 @@ def _print_summary(summary: dict[str, Any], out: Path) -> None:
         f"{summary['real_time_factor']:.2f}",
     ]
     tr = summary.get("trajectory")
-    if tr:
+    if tr and "ate_rmse_m_se3" in tr:
         lines.append(
             f"ATE {tr['ate_rmse_m_se3']:.4f} m SE(3) ({tr['ate_percent_se3']:.2f} % of "
             f"{tr['path_length_m']:.2f} m), {tr['ate_rmse_m_sim3']:.4f} m Sim(3) (scale "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from vimd.vio.errors import CalibrationError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -242,20 +245,32 @@ class Calibration:
         check_calibration(self.K, self.T_cam_imu, self.source)
 
     def for_image(self, hw: tuple[int, int]) -> Calibration:
-        """The calibration at image size ``hw``: the same size, or a proportional rescale.
+        """The calibration at image size ``hw``, rows and columns scaled separately.
+
+        Per-axis scaling is the project's convention (:func:`vimd.geometry.scale_intrinsics`;
+        the synthetic bag writer renders AR Table's 848x480 camera at other sizes that way). A
+        changed aspect ratio is logged; one changed by more than 50 % is refused.
 
         Raises:
-            CalibrationError: the images have a different aspect ratio than the calibration.
+            CalibrationError: the images' aspect ratio is far from the calibration's.
         """
         h, w = int(hw[0]), int(hw[1])
         if (h, w) == tuple(self.image_hw):
             return self
         sy, sx = h / self.image_hw[0], w / self.image_hw[1]
-        if abs(sy - sx) > 0.02 * max(sx, sy):
+        if max(sx, sy) / min(sx, sy) > 1.5:
             raise CalibrationError(
                 f"{self.source}: images are {h}x{w} but the calibration is for "
                 f"{self.image_hw[0]}x{self.image_hw[1]} (another aspect ratio); the "
                 "calibration does not belong to these images"
+            )
+        if abs(sy - sx) > 0.02 * max(sx, sy):
+            log.warning(
+                "%s: calibration for %dx%d scaled to %dx%d images (aspect ratio changes)",
+                self.source,
+                *self.image_hw,
+                h,
+                w,
             )
         K = self.K.copy()
         K[0] *= sx

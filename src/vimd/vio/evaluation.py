@@ -28,13 +28,24 @@ from vimd.vio.pipeline import VioResult
 def trajectory_errors(
     t: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, delta: int = 10
 ) -> dict[str, float]:
-    """ATE / RPE of camera poses ``(N, 4, 4)`` against GT ``(N, 4, 4)`` at times ``(N,)``."""
+    """ATE / RPE of camera poses ``(N, 4, 4)`` against GT ``(N, 4, 4)`` at times ``(N,)``.
+
+    Frames whose GT pose is not finite (outside a mocap span) are left out.
+    """
     from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
+    keep = np.all(np.isfinite(np.asarray(T_gt)), axis=(1, 2))
+    t, T_est, T_gt = np.asarray(t)[keep], np.asarray(T_est)[keep], np.asarray(T_gt)[keep]
+    if len(t) < 3:
+        return {"evaluated_frames": float(len(t))}
+
     ref = PoseTrajectory3D(poses_se3=list(np.asarray(T_gt)), timestamps=np.asarray(t))
     est = PoseTrajectory3D(poses_se3=list(np.asarray(T_est)), timestamps=np.asarray(t))
-    out: dict[str, float] = {"path_length_m": float(ref.path_length)}
+    out: dict[str, float] = {
+        "path_length_m": float(ref.path_length),
+        "evaluated_frames": float(len(t)),
+    }
     for name, sim3 in (("se3", False), ("sim3", True)):
         e = copy.deepcopy(est)
         _, _, s = e.align(ref, correct_scale=sim3)

@@ -56,7 +56,8 @@ class VioInput:
         load: ``load(i) -> (H, W, 3) uint8`` RGB of frame ``i`` (or use :attr:`iterate`).
         calibration: at the image size.
         imu: the IMU stream.
-        gt_T_world_cam: ``(N, 4, 4)`` ground-truth camera poses, or ``None``.
+        gt_T_world_cam: ``(N, 4, 4)`` ground-truth camera poses (NaN where unknown), or
+            ``None``.
         gt_depth: ``gt_depth(i) -> (H, W)`` metres (0 = invalid), or ``None``.
         iterate: for streaming sources (bags), yields ``(i, image)`` in order.
     """
@@ -304,12 +305,13 @@ def open_bag(
         from vimd.data.openvins import interpolate_poses
 
         t_gt, T_gt = read_trajectory(gt_path)
-        inside = (t_arr + cal.time_shift >= t_gt[0] - 0.005) & (
-            t_arr + cal.time_shift <= t_gt[-1] + 0.005
-        )
-        if inside.all():
-            T_w_imu = interpolate_poses(t_gt, T_gt, t_arr + cal.time_shift, str(gt_path), 0.005)
-            gt = T_w_imu @ np.linalg.inv(cal.T_cam_imu)
+        t_imu = t_arr + cal.time_shift
+        inside = (t_imu >= t_gt[0]) & (t_imu <= t_gt[-1])
+        if inside.sum() >= 2:
+            # Frames outside the mocap span get NaN poses (left out of the evaluation).
+            gt = np.full((len(t_arr), 4, 4), np.nan)
+            T_w_imu = interpolate_poses(t_gt, T_gt, t_imu[inside], str(gt_path))
+            gt[inside] = T_w_imu @ np.linalg.inv(cal.T_cam_imu)
 
     def iterate() -> Iterator[tuple[int, np.ndarray]]:
         with AnyReader([bag]) as reader:
