@@ -67,6 +67,7 @@ net:
   output_upsample: depth      # depth | scale
   cost_hypotheses: [1.0]      # inverse-depth factors of the cost, e.g. [0.9, 1.0, 1.1]
   cost_validity: false        # append the fraction of valid warps to the cost
+  knot_inputs: false          # knot density + mean knot log ratio as context inputs
 
 loss:
   _target_: vimd.models.losses.DepthLoss
