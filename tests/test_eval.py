@@ -21,6 +21,7 @@ from vimd.evaluate import (
     reduction_key,
     write_metrics_files,
 )
+from vimd.runs import CheckpointError
 
 
 def _eval_prefix(tmp: Path) -> str:
@@ -119,7 +120,7 @@ def test_checkpoint_loading_is_weights_only_and_checked(
     # A checkpoint holding a pickled object is refused by weights_only=True, naming the file.
     bad = tmp_path / "pickled.ckpt"
     torch.save({"state_dict": {}, "obj": Path("x")}, bad)
-    with pytest.raises(RuntimeError, match="pickled.ckpt"):
+    with pytest.raises(CheckpointError, match="pickled.ckpt"):
         load_checkpoint_weights(model, bad)
     sml_overrides = [*tiny(tmp_path_factory), "model=sml", "model.net.working_hw=[64,64]"]
     sml = instantiate(compose("eval", sml_overrides, tmp_path).model)

@@ -23,6 +23,7 @@ from test_train_utils import (
     trained_run,
 )
 
+from vimd.runs import CheckpointError
 from vimd.train import resolve_ckpt_path, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,8 +87,12 @@ def test_resolve_ckpt_path_errors(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         resolve_ckpt_path(str(tmp_path / "nope.ckpt"), tmp_path)
     (tmp_path / "checkpoints").mkdir()
-    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
+    torch.save({"state_dict": {}}, tmp_path / "checkpoints" / "last.ckpt")
     assert resolve_ckpt_path(str(tmp_path), tmp_path).endswith("last.ckpt")
+    # An empty file (an interrupted save) is refused, naming it (tests/test_faults.py).
+    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="last.ckpt is empty"):
+        resolve_ckpt_path(str(tmp_path), tmp_path)
 
 
 class CrashAtEpoch(pl.Callback):
@@ -142,8 +147,13 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPat
     assert not (run / "metrics.json").exists()
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 0
 
-    # The resume restores the run's recorded config (its callbacks included).
+    # The resume restores the run's recorded config (its callbacks included); the test's own
+    # callback classes are allowed because this job's config names them too (a run folder's
+    # config may otherwise only name vimd / torch.optim / Lightning classes).
     resumed = compose("train", [*overrides, "ckpt_path=last"], tmp)
+    with open_dict(resumed):
+        resumed.callbacks.crash = {"_target_": "test_train.CrashAtEpoch", "epoch": 1}
+        resumed.callbacks.count = {"_target_": "test_train.CountTrainBatches"}
     CountTrainBatches.count = 0
     train(resumed)
     assert CountTrainBatches.count == 2  # only epoch 1 ran: it resumed, not restarted

@@ -28,3 +28,8 @@ deterministic: false
 benchmark: false
 fast_dev_run: false
 enable_model_summary: true
+# Checkpoints are written to <path>.tmp in their own folder, synced and renamed over <path>
+# (a crash or a full disk keeps the previous last.ckpt, on any filesystem), with a checksum of
+# the weights that every load verifies.
+plugins:
+  - _target_: vimd.runs.AtomicCheckpointIO

@@ -438,10 +438,11 @@ def evaluate(cfg: DictConfig) -> Results:
         )
         results, unc = run_evaluation(cfg, model, datamodule, trainer)
         if trainer.is_global_zero:
+            # Shown first: a failed write (a full disk) must not lose the numbers.
+            print_results(results, title=f"eval: {method} ({ckpt or 'no checkpoint'})")
             written = list(write_metrics_files(results, output_dir).values())
             if unc is not None:
                 written += write_uncertainty_files(unc, output_dir)
-            print_results(results, title=f"eval: {method} ({ckpt or 'no checkpoint'})")
             print(f"eval.py: wrote {', '.join(p.name for p in written)} to {output_dir}")
     except BaseException:
         from vimd.train import finish_wandb

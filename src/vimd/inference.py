@@ -213,6 +213,9 @@ def load_model(
         cfg.optim = {"lr": 0.0}
         if overrides:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        from vimd.runs import MODEL_MODULES, check_targets
+
+        check_targets(cfg.model, "vimd-infer --set", MODEL_MODULES, prefix="model.")
         module = instantiate(cfg.model)
         if checkpoint is not None:
             from vimd.runs import load_weights
@@ -417,6 +420,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DatasetError, FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         print(f"vimd-infer: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        # WriteError names the file (a full disk, a read-only folder); nothing half-written
+        # is left behind: every output goes through a temporary file and a rename.
+        print(f"vimd-infer: error: {e}", file=sys.stderr)
+        return 1
     print(f"vimd-infer: wrote {len(frames)} frames to {args.out}")
     return 0
 

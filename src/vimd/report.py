@@ -140,48 +140,65 @@ def load_metrics(path: Path) -> dict[str, dict[str, dict[str, float]]]:
     return data
 
 
-def find_runs(sweep_dir: str | Path) -> list[Run]:
-    """Every run below ``sweep_dir`` (sorted by path), with its Hydra metadata when present."""
+def find_runs(
+    sweep_dir: str | Path, return_skipped: bool = False
+) -> list[Run] | tuple[list[Run], list[tuple[Path, str]]]:
+    """Every run below ``sweep_dir`` (sorted by path), with its Hydra metadata when present.
+
+    A run whose ``metrics.json`` or Hydra records cannot be read (an empty file left by a job
+    that died on a full disk, a hand-edited YAML) is skipped, not fatal to the whole sweep:
+    ``return_skipped=True`` also returns ``[(metrics.json path, reason), ...]``.
+    """
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep dir {root} does not exist or is not a directory")
     runs = []
+    skipped: list[tuple[Path, str]] = []
     for mpath in sorted(root.rglob("metrics.json")):
         # Skip W&B/Hydra internals and earlier reports (relative to the sweep dir, so a sweep
         # inside a hidden folder such as ~/.cache still works).
         rel_parts = mpath.relative_to(root).parts[:-1]
         if any(part.startswith(".") or part in ("wandb", "report") for part in rel_parts):
             continue
-        run_dir = mpath.parent
-        hydra_dir = run_dir / ".hydra"
-        overrides = (
-            _load_yaml(hydra_dir / "overrides.yaml") or []
-            if (hydra_dir / "overrides.yaml").is_file()
-            else []
-        )
-        config = (
-            _load_yaml(hydra_dir / "config.yaml") or {}
-            if (hydra_dir / "config.yaml").is_file()
-            else {}
-        )
-        choices: dict[str, str] = {}
-        if (hydra_dir / "hydra.yaml").is_file():
-            hy = _load_yaml(hydra_dir / "hydra.yaml") or {}
-            choices = dict(((hy.get("hydra") or {}).get("runtime") or {}).get("choices") or {})
-        runs.append(
-            Run(
-                path=run_dir,
-                metrics=load_metrics(mpath),
-                overrides=[str(o) for o in overrides],
-                config=config,
-                choices={k: str(v) for k, v in choices.items()},
-            )
-        )
+        try:
+            runs.append(_read_run(mpath))
+        except (ValueError, OSError, AttributeError, UnicodeDecodeError) as e:
+            skipped.append((mpath, str(e)))
     if not runs:
+        if skipped:
+            raise ValueError(
+                f"no readable run below {root}; skipped: "
+                + "; ".join(f"{p}: {why}" for p, why in skipped)
+            )
         raise FileNotFoundError(
             f"no metrics.json below {root}: is it a sweep dir of finished runs?"
         )
-    return runs
+    return (runs, skipped) if return_skipped else runs
+
+
+def _read_run(mpath: Path) -> Run:
+    """One run from its ``metrics.json`` and the ``.hydra/`` records next to it."""
+    run_dir = mpath.parent
+    hydra_dir = run_dir / ".hydra"
+    overrides = (
+        _load_yaml(hydra_dir / "overrides.yaml") or []
+        if (hydra_dir / "overrides.yaml").is_file()
+        else []
+    )
+    config = (
+        _load_yaml(hydra_dir / "config.yaml") or {} if (hydra_dir / "config.yaml").is_file() else {}
+    )
+    choices: dict[str, str] = {}
+    if (hydra_dir / "hydra.yaml").is_file():
+        hy = _load_yaml(hydra_dir / "hydra.yaml") or {}
+        choices = dict(((hy.get("hydra") or {}).get("runtime") or {}).get("choices") or {})
+    return Run(
+        path=run_dir,
+        metrics=load_metrics(mpath),
+        overrides=[str(o) for o in overrides],
+        config=config if isinstance(config, dict) else {},
+        choices={k: str(v) for k, v in choices.items()},
+    )
 
 
 def select(config: dict[str, Any], dotted: str) -> tuple[bool, Any]:
@@ -229,6 +246,30 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
 
 
+def _runs_cell(
+    runs: Sequence[Run],
+    method: str,
+    reduction: str,
+    metrics: Sequence[str],
+    label: str,
+    notes: list[str],
+) -> str:
+    """``"2"``, or ``"1 of 2 (NaN dropped)"`` when a run's metric is NaN/inf and so left out
+    of its mean (the run is then named in ``notes``): the count says what was averaged."""
+    dropped = [
+        r
+        for r in runs
+        if any(
+            not math.isfinite(float(r.metrics[method][reduction].get(k, "nan"))) for k in metrics
+        )
+    ]
+    if not dropped:
+        return str(len(runs))
+    for r in dropped:
+        notes.append(f"{label}: run {r.path} has non-finite (NaN/inf) metrics, not averaged")
+    return f"{len(runs) - len(dropped)} of {len(runs)} (NaN dropped)"
+
+
 def _fmt(mean: float, std: float | None = None, digits: int = 2) -> str:
     if not math.isfinite(mean):
         return "–"
@@ -252,12 +293,14 @@ def method_label(method: str) -> str:
 
 @dataclass
 class Table:
-    """A table as header + rows of strings, plus the numbers behind it for plots."""
+    """A table as header + rows of strings, plus the numbers behind it for plots, and notes
+    (runs left out of a mean) that the CLI prints."""
 
     header: list[str]
     rows: list[list[str]]
     numbers: dict[str, dict[str, float]] = field(default_factory=dict)
     title: str = ""
+    notes: list[str] = field(default_factory=list)
 
     def markdown(self) -> str:
         lines = [f"### {self.title}", ""] if self.title else []
@@ -290,11 +333,12 @@ def ablation_table(
     if not groups:
         raise ValueError(f"no run reports a model (non-GA) method at reduction {reduction!r}")
     base_vals: dict[str, dict[str, float]] = {}
-    base_runs: dict[str, int] = {}
+    base_runs: dict[str, str] = {}
+    notes: list[str] = []
     for b in BASELINES:
         rs = [r for r in runs if reduction in r.metrics.get(b, {})]
         if rs:
-            base_runs[b] = len(rs)
+            base_runs[b] = _runs_cell(rs, b, reduction, metrics, METHOD_LABELS[b], notes)
             base_vals[b] = {
                 k: _mean_std([float(r.metrics[b][reduction].get(k, "nan")) for r in rs])[0]
                 for k in metrics
@@ -307,7 +351,7 @@ def ablation_table(
     n_ratio = len(metrics) * len(base_vals)
     for b, vals in base_vals.items():
         row = ["–", METHOD_LABELS[b], ""] + [_fmt(vals[k]) for k in metrics]
-        rows.append(row + ["–"] * (n_ratio + len(switches)) + [str(base_runs[b])])
+        rows.append(row + ["–"] * (n_ratio + len(switches)) + [base_runs[b]])
     one_method = len({m for _, m in groups}) == 1
     for (abl, method), rs in sorted(groups.items()):
         row = [abl, method_label(method), _loss_name(rs[0].config)]
@@ -330,9 +374,9 @@ def ablation_table(
                         break
                 marks.add(mark)
             row.append(marks.pop() if len(marks) == 1 else UNKNOWN)
-        row.append(str(len(rs)))
+        row.append(_runs_cell(rs, method, reduction, metrics, f"{abl} {method}", notes))
         rows.append(row)
-    return Table(header, rows, numbers, title=f"Ablations (reduction {reduction} %)")
+    return Table(header, rows, numbers, f"Ablations (reduction {reduction} %)", notes)
 
 
 def column_label(method: str, ablation: str | None = None) -> str:
@@ -464,7 +508,9 @@ def write_report(
     for k in metrics:
         if k not in METRICS:
             raise ValueError(f"unknown metric {k!r}; expected one of {METRICS}")
-    runs = find_runs(sweep_dir)
+    runs, skipped = find_runs(sweep_dir, return_skipped=True)
+    for mpath, why in skipped:
+        print(f"vimd-report: skipping the unreadable run {mpath.parent}: {why}", file=sys.stderr)
     out = Path(out_dir) if out_dir is not None else Path(sweep_dir) / "report"
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
@@ -489,6 +535,8 @@ def write_report(
         except ValueError as e:
             print(f"vimd-report: skipping the ablation table: {e}", file=sys.stderr)
         else:
+            for note in t.notes:
+                print(f"vimd-report: {note}", file=sys.stderr)
             atomic_write_text(out / "table_ablation.md", t.markdown())
             t.write_csv(out / "table_ablation.csv")
             groups = list(t.numbers)

@@ -17,14 +17,30 @@ fit. Every start of a run appends its overrides to ``.hydra/overrides_history.ya
 fails before it wrote a checkpoint or metrics is removed again (:func:`remove_failed_run`).
 
 All files are written through a temporary file and a rename (:func:`atomic_write_text`).
+
+**Checkpoint safety.** :class:`AtomicCheckpointIO` (the trainer's ``plugins`` in
+``conf/trainer/default.yaml``) writes every checkpoint to ``<path>.tmp`` in its own folder,
+syncs it and renames it over ``<path>``, so an interrupted save keeps the previous
+``last.ckpt``; it stores a SHA-256 of the state dict under :data:`CHECKSUM_KEY`.
+:func:`read_checkpoint` (every load in vimd) refuses an empty, truncated or foreign file, a
+checksum mismatch and non-finite weights with a :class:`CheckpointError` naming the file and
+the newest good checkpoint next to it.
+
+**No code from a run folder.** A run folder's YAML (and the config inside a checkpoint) is data
+from wherever the folder came from: before anything of it is instantiated,
+:func:`check_targets` allows only classes defined in ``vimd``, ``torch.optim`` and the named
+``torch.nn`` blocks of :data:`TORCH_NN_BLOCKS` (a resume also Lightning's callbacks, loggers and
+``Trainer``, and any target of the job's own composed config).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import shutil
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,9 +48,10 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 from hydra.core.hydra_config import HydraConfig
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from vimd.files import atomic_write_text
+from vimd.files import atomic_open, atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +63,16 @@ _JOB_LOG_SUFFIX = ".log"
 
 class RunConfigError(ValueError):
     """A run's config, record or checkpoint does not allow the requested job."""
+
+
+class CheckpointError(RunConfigError):
+    """A checkpoint file is empty, truncated, corrupted or not a vimd checkpoint; the message
+    names the file and what to do (never torch's advice to unpickle it)."""
+
+
+class UnsafeConfigError(RunConfigError):
+    """A config read from a run folder or checkpoint names a ``_target_`` outside the
+    allow-list (:func:`check_targets`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -139,6 +166,280 @@ def _keys_set_by(group: str, option: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Checkpoint files: atomic writes, checksums, clear errors
+# ---------------------------------------------------------------------------------------------
+
+CHECKSUM_KEY = "vimd_state_dict_sha256"
+CHECKPOINT_SUFFIX = ".ckpt"
+
+
+def state_dict_checksum(state_dict: Mapping[str, Any]) -> str:
+    """SHA-256 over every entry's name, dtype, shape and raw bytes (sorted by name).
+
+    Stored in each checkpoint so that flipped bits (a bad disk, a broken copy) are found on
+    load instead of silently changing predictions.
+    """
+    h = hashlib.sha256()
+    for key in sorted(state_dict):
+        value = state_dict[key]
+        h.update(key.encode())
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{t.dtype}{tuple(t.shape)}".encode())
+            if t.numel():
+                h.update(t.reshape(-1).view(torch.uint8).numpy())
+        else:
+            h.update(repr(value).encode())
+    return h.hexdigest()
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """``None`` for a file that looks like a complete ``torch.save`` archive, else what is
+    wrong with it (cheap: the size and the zip's central directory at its end)."""
+    p = Path(path)
+    if not p.is_file():
+        return "does not exist"
+    try:
+        size = p.stat().st_size
+        if size == 0:
+            return "is empty (0 bytes): a save was interrupted or the disk was full"
+        if not zipfile.is_zipfile(p):
+            return (
+                f"is not a complete PyTorch checkpoint ({size} bytes, no zip archive directory "
+                "at its end): truncated by an interrupted save or a full disk, or not a "
+                "checkpoint at all"
+            )
+    except OSError as err:
+        return f"cannot be read ({err.strerror or err})"
+    return None
+
+
+def newest_good_checkpoint(folder: str | Path, exclude: str | Path | None = None) -> Path | None:
+    """The most recently written ``*.ckpt`` in ``folder`` without a :func:`checkpoint_problem`."""
+    d = Path(folder)
+    if not d.is_dir():
+        return None
+    skip = Path(exclude).resolve() if exclude is not None else None
+    found = [
+        p
+        for p in d.glob(f"*{CHECKPOINT_SUFFIX}")
+        if p.resolve() != skip and checkpoint_problem(p) is None
+    ]
+    return max(found, key=lambda p: p.stat().st_mtime, default=None)
+
+
+def _advice(path: Path) -> str:
+    good = newest_good_checkpoint(path.parent, exclude=path)
+    if good is not None:
+        return f"; the newest good checkpoint next to it is {good} (use ckpt_path={good})"
+    return "; no other complete checkpoint is in that folder: retrain, or restore it from a copy"
+
+
+def _checkpoint_error(path: Path, what: str) -> CheckpointError:
+    return CheckpointError(f"checkpoint {path} {what}{_advice(path)}")
+
+
+def read_checkpoint(
+    path: str | Path,
+    map_location: Any = "cpu",
+    *,
+    verify: bool = True,
+    mmap: bool = False,
+) -> dict[str, Any]:
+    """``torch.load(weights_only=True)`` of a Lightning checkpoint, with checks that name the
+    file: empty/truncated/foreign files, no ``state_dict``, a checksum that does not match
+    (:data:`CHECKSUM_KEY`, written by :class:`AtomicCheckpointIO`) and non-finite weights.
+
+    Raises:
+        CheckpointError: never with torch's "re-run with weights_only=False" advice: a file
+            that needs a full unpickle is not a checkpoint vimd wrote.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {p} does not exist")
+    problem = checkpoint_problem(p)
+    if problem is not None:
+        raise _checkpoint_error(p, problem)
+    try:
+        ckpt = torch.load(p, map_location=map_location, weights_only=True, mmap=mmap)
+    except Exception as err:  # noqa: BLE001 - torch raises many types; the message matters
+        kind = type(err).__name__
+        raise _checkpoint_error(
+            p,
+            f"cannot be read as a vimd checkpoint ({kind}: it is corrupted, or holds objects "
+            "other than tensors and plain containers, which vimd never loads)",
+        ) from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise CheckpointError(f"{p} is not a Lightning checkpoint (no 'state_dict' key)")
+    if verify:
+        verify_state_dict(ckpt, p)
+    return ckpt
+
+
+def verify_state_dict(ckpt: Mapping[str, Any], path: str | Path) -> None:
+    """Refuse a checkpoint whose stored checksum differs from its state dict, or whose
+    floating-point weights hold NaN/inf (a diverged run must not be evaluated silently)."""
+    p = Path(path)
+    sd = ckpt["state_dict"]
+    stored = ckpt.get(CHECKSUM_KEY)
+    if stored is not None and stored != state_dict_checksum(sd):
+        raise _checkpoint_error(
+            p,
+            "is corrupted: its weights do not match the checksum stored when it was written "
+            f"({CHECKSUM_KEY})",
+        )
+    bad = [
+        k
+        for k, v in sd.items()
+        if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()
+    ]
+    if bad:
+        shown = ", ".join(bad[:5]) + (f" (+{len(bad) - 5} more)" if len(bad) > 5 else "")
+        raise _checkpoint_error(p, f"holds non-finite (NaN/inf) weights in {shown}")
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writer, made crash-safe and self-checking.
+
+    ``save_checkpoint`` streams ``torch.save`` into ``<path>.tmp`` in the checkpoint's own
+    folder, fsyncs it and ``os.replace``-s it over ``<path>``: the previous ``last.ckpt``
+    survives a SIGKILL or a full disk whatever filesystem the run dir is on (Lightning's own
+    writer stages the file in ``$TMPDIR`` and moves it, which across filesystems is a copy that
+    truncates the old file first). It adds :data:`CHECKSUM_KEY`; ``load_checkpoint`` (resume,
+    ``trainer.test(ckpt_path=...)``) goes through :func:`read_checkpoint`.
+    """
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None
+    ) -> None:
+        if storage_options is not None:
+            raise TypeError(f"{type(self).__name__} takes no storage_options")
+        target = Path(path)
+        checkpoint[CHECKSUM_KEY] = state_dict_checksum(checkpoint.get("state_dict", {}))
+        with atomic_open(target, tmp_path=target.with_name(target.name + ".tmp")) as f:
+            torch.save(checkpoint, f)
+
+    def load_checkpoint(
+        self, path: Any, map_location: Any = None, weights_only: bool | None = None
+    ) -> dict[str, Any]:
+        # weights_only=False is never honoured: a checkpoint that needs it is not ours.
+        return read_checkpoint(path, map_location="cpu" if map_location is None else map_location)
+
+
+# ---------------------------------------------------------------------------------------------
+# Allowed targets of configs read from run folders and checkpoints
+# ---------------------------------------------------------------------------------------------
+
+# torch.nn building blocks a model config may name (none of the shipped configs does).
+TORCH_NN_BLOCKS: frozenset[str] = frozenset(
+    f"torch.nn.{name}"
+    for name in (
+        "Identity",
+        "ReLU",
+        "LeakyReLU",
+        "GELU",
+        "SiLU",
+        "Sigmoid",
+        "Tanh",
+        "Softplus",
+        "Dropout",
+        "BatchNorm2d",
+        "GroupNorm",
+        "InstanceNorm2d",
+        "LayerNorm",
+        "Conv2d",
+        "Linear",
+    )
+)
+# Modules whose classes a model config may name.
+MODEL_MODULES: tuple[str, ...] = ("vimd", "torch.optim")
+# A resumed training run also rebuilds its trainer, callbacks and loggers.
+TRAINING_MODULES: tuple[str, ...] = (
+    *MODEL_MODULES,
+    "lightning.pytorch.callbacks",
+    "lightning.pytorch.loggers",
+    "lightning.pytorch.trainer",
+)
+
+
+def config_targets(node: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """Every ``(dotted key, target)`` of a config (``_target_`` at any depth, in lists too)."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        node = OmegaConf.to_container(node, resolve=False)
+    out: list[tuple[str, str]] = []
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if k == "_target_":
+                out.append((key, str(v)))
+            else:
+                out += config_targets(v, key + ".")
+    elif isinstance(node, (list, tuple)):
+        for i, v in enumerate(node):
+            out += config_targets(v, f"{prefix[:-1]}[{i}].")
+    return out
+
+
+def _module_of(target: str) -> str:
+    return target.rsplit(".", 1)[0] if "." in target else ""
+
+
+def _in_modules(name: str, modules: Sequence[str]) -> bool:
+    return any(name == m or name.startswith(m + ".") for m in modules)
+
+
+def target_allowed(target: str, modules: Sequence[str] = MODEL_MODULES) -> bool:
+    """Whether ``target`` names a class *defined* in one of ``modules`` (or a named
+    ``torch.nn`` block). The name alone is not trusted: ``vimd.runs.torch.load`` starts with
+    ``vimd.`` but is ``torch.load``, so the object is located and its own module checked.
+    Functions are refused (``vimd.files.atomic_write_text`` would write any file)."""
+    if target in TORCH_NN_BLOCKS:
+        return True
+    if not _in_modules(_module_of(target), modules):
+        return False
+    try:
+        from hydra.utils import get_object
+
+        obj = get_object(target)
+    except Exception:  # noqa: BLE001 - an unknown target is refused, not imported further
+        return False
+    return isinstance(obj, type) and _in_modules(str(getattr(obj, "__module__", "")), modules)
+
+
+def check_targets(
+    cfg: Any,
+    where: str,
+    modules: Sequence[str] = MODEL_MODULES,
+    also_allowed: Sequence[str] = (),
+    prefix: str = "",
+) -> None:
+    """Refuse a config from ``where`` (a run folder's YAML, a checkpoint) that names a
+    ``_target_`` outside the allow-list, before anything of it is instantiated.
+
+    Args:
+        cfg: the config (node) about to be instantiated.
+        where: the file it came from, for the message.
+        modules: packages whose classes are allowed (:data:`MODEL_MODULES`,
+            :data:`TRAINING_MODULES`).
+        also_allowed: exact targets allowed besides (those of the job's own composed config).
+        prefix: the dotted key of ``cfg`` in its file (``model.``), for the message.
+
+    Raises:
+        UnsafeConfigError: naming the key and the target.
+    """
+    extra = set(also_allowed)
+    for key, target in config_targets(cfg, prefix):
+        if target in extra or target_allowed(target, modules):
+            continue
+        raise UnsafeConfigError(
+            f"{where}: refusing to instantiate {key}={target!r}: configs read from a run "
+            f"folder or checkpoint may only name classes of {', '.join(modules)} or the torch.nn "
+            "blocks of vimd.runs.TORCH_NN_BLOCKS. If you trust this file, rebuild the model "
+            "from the package's conf/ with explicit options instead"
+        )
+
+
+# ---------------------------------------------------------------------------------------------
 # The checkpoint's config
 # ---------------------------------------------------------------------------------------------
 
@@ -175,13 +476,9 @@ def find_run_config(checkpoint: str | Path) -> Path:
 def checkpoint_config(checkpoint: str | Path) -> tuple[DictConfig, str]:
     """``(config, where it came from)`` of a checkpoint: its embedded config, else its run's."""
     p = Path(checkpoint)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as e:  # pickle errors name no file; add it
-        raise RuntimeError(f"cannot load checkpoint {p} with weights_only=True: {e}") from e
-    stored = data.get(RUN_CONFIG_KEY) if isinstance(data, dict) else None
+    # Only the config is read here: the weights are verified when they are loaded.
+    data = read_checkpoint(p, verify=False, mmap=True)
+    stored = data.get(RUN_CONFIG_KEY)
     if isinstance(stored, dict) and isinstance(stored.get("config"), dict):
         return OmegaConf.create(stored["config"]), f"{p} ({RUN_CONFIG_KEY})"
     path = find_run_config(p)
@@ -295,17 +592,11 @@ def load_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
     """Load a Lightning checkpoint's ``state_dict`` into ``model`` with ``weights_only=True``.
 
     Returns the checkpoint (for its epoch/global_step). Raises with the file name when the
-    file is not a Lightning checkpoint or its weights do not fit the model.
+    file is not a complete Lightning checkpoint, its checksum or finiteness check fails
+    (:func:`read_checkpoint`) or its weights do not fit the model.
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle errors name no file; add it
-        raise RuntimeError(f"cannot load checkpoint {p} with weights_only=True: {e}") from e
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise KeyError(f"{p} is not a Lightning checkpoint (no 'state_dict' key)")
+    ckpt = read_checkpoint(p)
     try:
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as e:
@@ -355,6 +646,8 @@ def load_model(
     else:
         stored, where = checkpoint_config(checkpoint)
     model_cfg = model_config_for_checkpoint(stored, composed, overrides, where, who)
+    # The stored config comes from the checkpoint or its run folder: never run its code.
+    check_targets(model_cfg, where, MODEL_MODULES, prefix="model.")
     module = instantiate(model_cfg)
     load_weights(module, checkpoint)
     return module.eval(), model_cfg
@@ -400,6 +693,10 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
             "it is not a run dir of train.py"
         )
     restored = OmegaConf.load(path)
+    # The run folder's config is rebuilt wholesale (data, model, trainer, callbacks): only
+    # allowed classes, plus whatever this job's own composed config names.
+    own = [t for _, t in config_targets(cfg)]
+    check_targets(restored, str(path), TRAINING_MODULES, also_allowed=own)
     rec_choices = recorded_choices(output_dir)
     choices = hydra_choices()
     for op, key, _value in parse_overrides(task_overrides()):
@@ -497,8 +794,9 @@ def is_fresh(output_dir: Path) -> bool:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors whose message says all a user needs: printed alone, without a traceback."""
     from vimd.data.io import DatasetError
+    from vimd.files import WriteError
 
-    return (DatasetError, RunConfigError, FileNotFoundError)
+    return (DatasetError, RunConfigError, FileNotFoundError, WriteError)
 
 
 def run_cli(job: Callable[[DictConfig], Any], cfg: DictConfig, prog: str) -> Any:

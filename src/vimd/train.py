@@ -34,13 +34,16 @@ from vimd.callbacks import LogHyperparams
 from vimd.evaluate import clean_metrics, print_results, reduction_key, write_metrics_files
 from vimd.logging_utils import quiet_third_party
 from vimd.runs import (
+    CheckpointError,
     ConfigInCheckpoint,
     RunConfigError,
     atomic_write_text,
+    checkpoint_problem,
     has_record,
     hydra_choices,
     is_fresh,
     load_weights,
+    newest_good_checkpoint,
     remove_failed_run,
     restore_run_config,
     write_records,
@@ -71,7 +74,12 @@ def instantiate_group(node: DictConfig | None, what: str) -> list[Any]:
 
 
 def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
-    """``None`` | ``last`` (-> ``<run dir>/checkpoints/last.ckpt``) | a run dir | a file."""
+    """``None`` | ``last`` (-> ``<run dir>/checkpoints/last.ckpt``) | a run dir | a file.
+
+    A file that is empty or not a complete ``torch.save`` archive (an interrupted save, a full
+    disk) is refused here, before anything of the run is touched, with a
+    :class:`vimd.runs.CheckpointError` naming it and the newest good checkpoint beside it.
+    """
     if ckpt_path is None or str(ckpt_path) == "":
         return None
     p = Path(str(ckpt_path))
@@ -90,6 +98,15 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
         p = found[0]
     elif not p.is_file():
         raise FileNotFoundError(f"ckpt_path={p} does not exist")
+    problem = checkpoint_problem(p)
+    if problem is not None:
+        good = newest_good_checkpoint(p.parent, exclude=p)
+        hint = (
+            f"the newest good checkpoint there is {good}: resume with ckpt_path={good}"
+            if good is not None
+            else "no other complete checkpoint is in that folder: retrain, or restore a copy"
+        )
+        raise CheckpointError(f"ckpt_path: checkpoint {p} {problem}; {hint}")
     return str(p)
 
 
@@ -214,8 +231,9 @@ def train(cfg: DictConfig) -> float | None:
             )
             if trainer.is_global_zero:
                 results = collect_test_results(model, float(getattr(datamodule, "reduction", 0)))
-                written = write_metrics_files(results, output_dir)
+                # Shown first: a failed write (a full disk) must not lose the numbers.
                 print_results(results, title=f"test: {method} ({output_dir})")
+                written = write_metrics_files(results, output_dir)
                 names = ", ".join(p.name for p in written.values())
                 print(f"train.py: wrote {names} to {output_dir}")
             if result is None:
