@@ -292,3 +292,37 @@ def test_run_vio_on_a_bag(tmp_path: Path) -> None:
     bag, _ = write_bag(tmp_path / "seq.bag", n_frames=45, height=H, width=W, fps=15.0)
     result, summary = run_vio(open_input(bag))
     assert summary["frames"] == 45 and summary["trajectory"]["ate_percent_se3"] < 2.0
+
+
+def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
+    """`vimd-prepare tartanair --vio gtsam` -> data.vio=gtsam samples that warp consistently."""
+    from test_data_void import assert_warp_consistent
+
+    from vimd.data.io import DatasetError
+    from vimd.data.prepare import main as prepare_main
+    from vimd.data.tartanair import TartanAirDataModule
+
+    root = write_tartanair(tmp_path / "ta", seed=2, n_frames=30, height=H, width=W)
+    out = tmp_path / "prep"
+    args = ["tartanair", "--root", str(root), "--output", str(out), "--no-progress"]
+    assert prepare_main([*args, "--vio", "gtsam"]) == 0
+    prep = out / "synthroom" / "Easy" / "P000"
+    assert (prep / "vio" / "vio_summary.json").is_file() and (prep / "pose_vio.txt").is_file()
+    kw = {
+        "root": str(root),
+        "prepared_root": str(out),
+        "train_trajectories": ["synthroom/Easy/P000"],
+        "test_trajectories": ["synthroom/Easy/P000"],
+        "batch_size": 4,
+        "min_translation": 0.05,
+        "max_translation": None,
+        "max_rotation_deg": None,
+        "val_split": "none",
+    }
+    with pytest.raises(DatasetError, match="prepared with vio=gtsam but data.vio=simulated"):
+        TartanAirDataModule(**kw).prepare_data()
+    dm = TartanAirDataModule(vio="gtsam", **kw)
+    dm.prepare_data()
+    batch = next(iter(dm.test_dataloader()))
+    assert_warp_consistent(batch, "T_ref_tgt")
+    assert torch_rel_err(batch) < 0.05

@@ -84,7 +84,8 @@ class BackendConfig:
         min_depth, max_depth: landmark depth range accepted at triangulation (metres).
         max_depth_rel_std: landmarks whose depth std / depth exceeds this get no output.
         relinearize_threshold: ISAM2 relinearisation threshold.
-        extra_iterations: additional ISAM2 updates per keyframe (relinearisation steps).
+        extra_iterations: additional ISAM2 updates per keyframe (relinearisation steps; 0:
+            bench_vio measured the same accuracy as with 1 and 1.9x the frames/s).
         imu_noise_scale: multiplies the IMU noise densities (robustness margin; 1 = as given).
         integration_sigma: preintegration integration noise (m/s^2 equivalent).
         bias_prior_sigma: prior on the initial accelerometer / gyroscope biases.
@@ -106,7 +107,7 @@ class BackendConfig:
     max_depth: float = 30.0
     max_depth_rel_std: float = 0.1
     relinearize_threshold: float = 0.01
-    extra_iterations: int = 1
+    extra_iterations: int = 0
     imu_noise_scale: float = 1.0
     integration_sigma: float = 1e-4
     bias_prior_sigma: tuple[float, float] = (0.05, 0.01)
