@@ -107,10 +107,8 @@ def test_sparse_outlier_filter(bags: Path, tmp_path: Path) -> None:
 
 
 def test_missing_topic_names_bag_and_topics(bags: Path, tmp_path: Path) -> None:
-    dm = make_dm(bags, tmp_path / "cache", depth_topic="/d455/aligned_depth_to_color/image_raw")
-    with pytest.raises(
-        DatasetError, match=r"table1.bag: no depth topic '/d455/aligned.*the bag has"
-    ):
+    dm = make_dm(bags, tmp_path / "cache", depth_topic="/cam/aligned_depth/image_raw")
+    with pytest.raises(DatasetError, match=r"table1.bag: no depth topic '/cam/aligned.*bag has"):
         dm.prepare_data()
 
 

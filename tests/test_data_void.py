@@ -328,9 +328,15 @@ def test_corrupt_depth_png(void_copy: Path, damage: str) -> None:
 
 
 def test_skip_mode_counts_and_replaces(void_copy: Path) -> None:
+    """Training samples are replaced; evaluation samples are dropped when the split is built
+    (tests/test_faults.py), and one that breaks after that check raises."""
     dm = make_dm(void_copy, on_invalid="skip")
+    dm.setup("fit")
     dm.setup("test")
-    ds = dm.datasets["test"]
+    with pytest.raises(DatasetError):
+        Path(dm.datasets["test"].items[0][0].image).write_bytes(b"broken")
+        dm.datasets["test"][0]
+    ds = dm.datasets["train"]
     tgt, _ = ds.items[0]
     Path(tgt.image).write_bytes(b"broken")
     s = ds[0]

@@ -340,3 +340,326 @@ def test_infer_on_a_full_disk_names_the_file_and_fails(
     assert code != 0
     assert "depth_npy" in err and ".npy" in err and "no space left" in err
     assert not list(out.rglob("*.npy")) and not list(out.rglob("*.tmp"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Silent wrong results: AR Table ground truth, priors, GA fallbacks, options
+# ---------------------------------------------------------------------------------------------
+
+BAG_H, BAG_W = 48, 84
+# The depth camera of the shifted-depth bag: 15 cm to the side of the colour camera (about 3 px
+# of disparity at 2 m here), with the colour camera's pinhole model.
+T_COLOR_DEPTH_T = (0.15, 0.0, 0.0)
+
+
+def _rewrite_bag(src: Path, dst: Path, depth_topic: str, transform) -> None:  # type: ignore[no-untyped-def]
+    """Copy a bag, with its depth messages passed through ``transform(depth_mm) -> depth_mm``
+    under ``depth_topic``."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with AnyReader([src]) as reader, Writer(dst) as writer:
+        conns = {}
+        for c in reader.connections:
+            topic = depth_topic if "depth" in c.topic else c.topic
+            conns[c.topic] = writer.add_connection(topic, c.msgtype, typestore=ts)
+        for conn, t_ns, raw in reader.messages():
+            if "depth" in conn.topic:
+                msg = reader.deserialize(raw, conn.msgtype)
+                d = np.frombuffer(bytes(msg.data), "<u2").reshape(msg.height, msg.width)
+                out = np.ascontiguousarray(transform(d).astype("<u2"))
+                msg.height, msg.width = out.shape
+                msg.step = 2 * out.shape[1]
+                msg.data = np.frombuffer(out.tobytes(), np.uint8)
+                raw = ts.serialize_ros1(msg, conn.msgtype)
+            writer.write(conns[conn.topic], t_ns, raw)
+
+
+def _to_depth_camera(d_mm: np.ndarray) -> np.ndarray:
+    """Colour-registered depth seen by the shifted depth camera (the inverse registration)."""
+    from vimd.data.ar_table import register_depth
+    from vimd.geometry import invert_pose, pose_from_quat
+    from vimd.synthetic.writers import ar_table_intrinsics
+
+    T_cd = pose_from_quat(np.asarray(T_COLOR_DEPTH_T), np.array([0.0, 0.0, 0.0, 1.0]))
+    K = ar_table_intrinsics(*d_mm.shape)
+    return np.round(register_depth(d_mm / 1000.0, K, invert_pose(T_cd), K, d_mm.shape) * 1000)
+
+
+@pytest.fixture(scope="module")
+def shifted_bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """table1: registered depth under the aligned topic (the synthetic writer's); table2: only
+    the raw topic, holding a shifted depth camera's image; table3: both topics."""
+    import shutil
+
+    from vimd.synthetic.writers import write_bag
+
+    root = tmp_path_factory.mktemp("shifted_bags")
+    write_bag(root / "table1.bag", seed=0, n_frames=12, height=BAG_H, width=BAG_W)
+    raw = "/d455/depth/image_rect_raw"
+    _rewrite_bag(root / "table1.bag", root / "table2.bag", raw, _to_depth_camera)
+    shutil.copy(root / "table1_groundtruth.txt", root / "table2_groundtruth.txt")
+    return root
+
+
+def _ar_dm(root: Path, cache: Path, seq: str, **kw: object):  # type: ignore[no-untyped-def]
+    from vimd.data.ar_table import ARTableDataModule
+
+    opts: dict[str, object] = {"time_shift": 0.0, "min_translation": 0.02, "pose_source": "gt"}
+    return ARTableDataModule(root=str(root), cache_root=str(cache), sequences=[seq], **(opts | kw))
+
+
+def _gt_depth(dm) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
+    from vimd.data.io import read_depth
+
+    frames = dm.index_split("test")
+    (seq,) = frames
+    return [read_depth(f.gt, f.gt_kind) for f in frames[seq]]
+
+
+def test_ar_table_unregistered_depth_is_refused_then_registered(
+    shifted_bags: Path, tmp_path: Path
+) -> None:
+    from vimd.data.io import DatasetError
+
+    truth = _gt_depth(_prepared(_ar_dm(shifted_bags, tmp_path / "c1", "table1")))
+    # The shifted depth camera's image only: refused, with what to configure.
+    dm = _ar_dm(shifted_bags, tmp_path / "c2", "table2")
+    with pytest.raises(DatasetError, match=r"table2.bag: depth topic '/d455/depth/image_rect_raw'"):
+        dm.prepare_data()
+    # Calibrated: registered by z-buffered reprojection, matching the aligned ground truth.
+    from vimd.data.ar_table import AR_TABLE_CALIBRATION_HW, AR_TABLE_INTRINSICS
+
+    dm = _ar_dm(
+        shifted_bags,
+        tmp_path / "c3",
+        "table2",
+        depth_intrinsics=list(AR_TABLE_INTRINSICS),
+        depth_calibration_hw=list(AR_TABLE_CALIBRATION_HW),
+        depth_to_color_translation=list(T_COLOR_DEPTH_T),
+    )
+    got = _gt_depth(_prepared(dm))
+    assert len(got) == len(truth)
+    for g, t in zip(got, truth, strict=True):
+        both = (g > 0) & (t > 0)
+        assert both.mean() > 0.8, "most of the colour frame gets depth back"
+        assert ((g > 0) & (t == 0)).sum() == 0, "no depth where the truth has none"
+        err = np.abs(g[both] - t[both])
+        assert np.median(err) < 0.005 and np.mean(err < 0.05) > 0.95
+    # Taken as registered (the old behaviour), the same image is misaligned by the shift.
+    raw = _to_depth_camera(truth[0] * 1000.0) / 1000.0
+    both = (raw > 0) & (truth[0] > 0)
+    assert np.mean(np.abs(raw[both] - truth[0][both]) > 0.05) > 0.1
+
+
+def _prepared(dm):  # type: ignore[no-untyped-def]
+    dm.prepare_data()
+    return dm
+
+
+def test_ar_table_prefers_the_aligned_topic(shifted_bags: Path, tmp_path: Path) -> None:
+    import json
+
+    dm = _prepared(_ar_dm(shifted_bags, tmp_path / "c", "table1"))
+    meta = json.loads((dm.cache_dir_for("table1") / "extract.json").read_text())
+    assert meta["options"]["depth_topic"] == "auto"
+    assert _gt_depth(dm)[0].shape == (BAG_H, BAG_W)
+
+
+def test_truncated_bag_names_the_file(shifted_bags: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from vimd.data.io import DatasetError
+
+    root = tmp_path / "bags"
+    root.mkdir()
+    data = (shifted_bags / "table1.bag").read_bytes()
+    (root / "table1.bag").write_bytes(data[: len(data) // 2])
+    shutil.copy(shifted_bags / "table1_groundtruth.txt", root)
+    with pytest.raises(DatasetError, match=r"table1\.bag: cannot read the bag.*truncated"):
+        _ar_dm(root, tmp_path / "c", "table1").prepare_data()
+
+
+def _sequence_copy(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> Path:
+    """A private copy of one test sequence of the session's synthetic world (VOID layout)."""
+    import shutil
+
+    trained_run(tmp_path_factory)  # generates the world
+    root = shared_data_root(tmp_path_factory)
+    src = sorted(root.glob("*/void_release/void_*/data/*test*"))[0]
+    return Path(shutil.copytree(src, tmp_path / src.name))
+
+
+class _SequenceDM:
+    """A VimdDataModule over one VOID-like sequence folder (both splits)."""
+
+    @staticmethod
+    def make(seq: Path, **kw: object):  # type: ignore[no-untyped-def]
+        from vimd.data.base import VimdDataModule
+        from vimd.inference import index_void_sequence
+
+        class DM(VimdDataModule):
+            name = "faults"
+
+            def index_split(self, split: str):  # type: ignore[no-untyped-def]
+                return index_void_sequence(seq)
+
+        opts: dict[str, object] = {"val_split": "none", "min_translation": 0.0, "batch_size": 4}
+        return DM(**(opts | kw))
+
+
+@pytest.mark.parametrize(
+    ("case", "match"),
+    [
+        ("aspect", "has another aspect than its image"),
+        ("zeros", "non-positive over the whole frame"),
+        ("negative", "non-positive over the whole frame"),
+        ("constant", "is constant"),
+    ],
+)
+def test_broken_priors_are_rejected_naming_the_file(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, case: str, match: str
+) -> None:
+    from vimd.data.io import DatasetError
+
+    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    prior = sorted((seq / "relative_depth").glob("*.npy"))[0]
+    rel = np.load(prior)
+    broken = {
+        "aspect": np.ones((rel.shape[0], rel.shape[0]), np.float32) + np.eye(rel.shape[0]),
+        "zeros": np.zeros_like(rel),
+        "negative": -np.abs(rel) - 0.1,
+        "constant": np.full_like(rel, 0.5),
+    }[case]
+    np.save(prior, broken.astype(np.float32))
+    dm = _SequenceDM.make(seq)
+    dm.setup("test")
+    ds = dm.datasets["test"]
+    i = next(k for k, (tgt, _) in enumerate(ds.items) if tgt.rel_depth == str(prior))
+    with pytest.raises(DatasetError, match=match) as err:
+        ds[i]
+    assert prior.name in str(err.value)
+
+
+def test_skip_drops_bad_eval_samples_never_duplicates(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    bad = sorted((seq / "sparse_depth").glob("*.png"))[3]
+    bad.write_bytes(b"not a png")
+    dm = _SequenceDM.make(seq, on_invalid="skip")
+    dm.setup("test")
+    ds = dm.datasets["test"]
+    n_all = len(ds.all_items)
+    assert len(ds) == n_all - 1 and ds.skipped["load"] == 1
+    names = [s["meta"]["image_path"] for s in (ds[i] for i in range(len(ds)))]
+    assert len(set(names)) == len(names) == n_all - 1, "no sample counted twice"
+    assert not any(Path(n).name == bad.name for n in names)
+
+
+def test_ga_fallbacks_are_logged_and_counted(
+    tmp_path_factory: pytest.TempPathFactory,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import cv2
+    import lightning as L
+    from hydra.utils import instantiate
+
+    from vimd.data.io import read_depth
+
+    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    # One frame keeps a single sparse point: GA can only fit a scale.
+    sparse_png = sorted((seq / "sparse_depth").glob("*.png"))[2]
+    d = read_depth(sparse_png, "png256")
+    v, u = np.argwhere((d > 0.5) & (d < 4.0))[0]
+    one = np.zeros(d.shape, np.uint16)
+    one[v, u] = int(round(d[v, u] * 256))
+    assert cv2.imwrite(str(sparse_png), one)
+    model = instantiate(compose("eval", [*tiny(tmp_path_factory), "model=ga"], tmp_path).model)
+    trainer = L.Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
+    )
+    with caplog.at_level("WARNING", logger="vimd.lightning"):
+        trainer.test(model, datamodule=_SequenceDM.make(seq), verbose=False)
+    results = model.test_results()
+    for method in ("ga", "scaffold"):
+        assert results[method]["n_ga_scale_only"] == 1 and results[method]["n_ga_identity"] == 0
+    assert any(
+        sparse_png.stem in r.getMessage() and "scale-only" in r.getMessage() for r in caplog.records
+    )
+
+
+def test_option_errors_name_the_key(tmp_path: Path) -> None:
+    from vimd.data.void import VoidDataModule
+    from vimd.evaluate import parse_iters, parse_pose_noise, parse_reductions
+
+    for kw, match in (
+        ({"height": 0}, r"data\.height=0 must be >= 1; use null for the native size"),
+        ({"width": -8}, r"data\.width=-8 must be >= 1"),
+        ({"batch_size": "abc"}, r"data\.batch_size='abc' is not an integer"),
+        ({"num_workers": "1.5"}, r"data\.num_workers='1\.5' is not an integer"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            VoidDataModule(root=str(tmp_path), **kw)
+    with pytest.raises(ValueError, match=r"eval\.iters: 'abc' is not a whole number"):
+        parse_iters(["abc"])
+    with pytest.raises(ValueError, match=r"eval\.reduction: 100 % is outside \[0, 100\)"):
+        parse_reductions([0, 100], 0.0)
+    with pytest.raises(ValueError, match=r"eval\.pose_noise"):
+        parse_pose_noise([["a", 1]])
+    assert parse_iters([0, "3"]) == [0, 3] and parse_reductions(None, 10.0) == [10.0]
+
+
+def test_a_reduction_leaving_under_3_points_is_refused(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    from vimd.data.io import DatasetError
+
+    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    dm = _SequenceDM.make(seq, reduction=99.0)
+    dm.setup("test")
+    with pytest.raises(DatasetError, match=r"reduction 99 % leaves \d of \d+ sparse points"):
+        dm.datasets["test"][0]
+
+
+def test_tartanair_wrong_shape_depth_names_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from vimd.data.prepare import main as prepare_main
+    from vimd.synthetic.writers import write_tartanair
+
+    root = tmp_path / "tartan"
+    write_tartanair(
+        root,
+        seed=1,
+        envs=["room"],
+        difficulties=["Easy"],
+        n_trajectories=1,
+        n_frames=6,
+        height=24,
+        width=32,
+    )
+    depth = sorted(root.rglob("depth_left/*.npy"))[2]
+    np.save(depth, np.ones((10, 10), np.float32))
+    out = tmp_path / "prepared"
+    code = prepare_main(["tartanair", "--root", str(root), "--output", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and depth.name in err and "does not match its image" in err
+    assert "all input arrays" not in err
+
+
+def test_truncated_dpt_weights_name_the_file(tmp_path: Path) -> None:
+    from vimd.models.weights import load_weights_file
+
+    good = tmp_path / "dpt_hybrid-midas-501f0c75.pt"
+    torch.save({"w": torch.ones(256, 256)}, good)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[:70000])
+    with pytest.raises(RuntimeError) as err:
+        load_weights_file(cut, "DPT-Hybrid weights (model.backbone.weights_path)")
+    msg = str(err.value)
+    assert "cut.pt" in msg and "truncated" in msg and "model.backbone.weights_path" in msg
+    assert TORCH_HINT not in msg

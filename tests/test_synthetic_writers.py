@@ -225,7 +225,7 @@ def test_bag_round_trip_with_rosbags(tmp_path: Path) -> None:
         topics = {c.topic: c.msgtype for c in reader.connections}
         assert topics == {
             "/d455/color/image_raw": "sensor_msgs/msg/Image",
-            "/d455/depth/image_rect_raw": "sensor_msgs/msg/Image",
+            "/d455/aligned_depth_to_color/image_raw": "sensor_msgs/msg/Image",
             "/d455/imu": "sensor_msgs/msg/Imu",
         }
         for conn, t_ns, raw in reader.messages():
@@ -235,7 +235,7 @@ def test_bag_round_trip_with_rosbags(tmp_path: Path) -> None:
             if conn.topic == "/d455/color/image_raw":
                 assert msg.encoding == "rgb8" and msg.step == 3 * W
                 images.append(np.asarray(msg.data, np.uint8).reshape(msg.height, msg.width, 3))
-            elif conn.topic == "/d455/depth/image_rect_raw":
+            elif conn.topic == "/d455/aligned_depth_to_color/image_raw":
                 assert msg.encoding == "16UC1" and msg.is_bigendian == 0
                 depths.append(np.frombuffer(bytes(msg.data), "<u2").reshape(msg.height, msg.width))
             else:

@@ -14,10 +14,20 @@ data:
   gt_pattern: "{sequence}_groundtruth.txt"
   gt_root: null
   color_topic: /d455/color/image_raw
-  # Depth must be registered to the colour camera (same size and pixels): prefer an aligned
-  # topic such as /d455/aligned_depth_to_color/image_raw where a bag has one.
-  depth_topic: /d455/depth/image_rect_raw
+  # Ground truth must be registered to the colour camera (same pixels). auto: the bag's
+  # /d455/aligned_depth_to_color/image_raw, else /d455/depth/image_rect_raw (the depth camera's
+  # own image), which is refused unless the depth camera is calibrated below (then registered
+  # by z-buffered reprojection, holes left invalid).
+  depth_topic: auto
   imu_topic: /d455/imu
+  # null: a topic is registered when its name says "aligned"; true/false: say so explicitly.
+  depth_registered: null
+  # Depth camera fx fy cx cy at depth_calibration_hw (null: calibration_hw) and T_color_depth
+  # (the depth camera in the colour camera frame, m / quaternion xyzw), for unregistered depth.
+  depth_intrinsics: null
+  depth_calibration_hw: null
+  depth_to_color_translation: null
+  depth_to_color_rotation_xyzw: [0.0, 0.0, 0.0, 1.0]
   # Colour camera (Kalibr): fx fy cx cy at calibration_hw, scaled to the image size.
   intrinsics: [416.852, 414.921, 421.025, 237.762]
   calibration_hw: [480, 848]

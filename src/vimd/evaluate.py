@@ -77,7 +77,7 @@ def clean_metrics(vals: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in vals.items():
         v = float(v.item() if isinstance(v, torch.Tensor) else v)
-        out[k] = int(round(v)) if k in ("n_images", "n_empty") else v
+        out[k] = int(round(v)) if k.startswith("n_") else v
     return out
 
 
@@ -232,12 +232,52 @@ def parse_pose_noise(value: Any) -> list[tuple[float, float]]:
         items = [items]  # a single [t, r] pair
     out = []
     for it in items:
-        pair = [float(it), 0.0] if isinstance(it, (int, float)) else [float(x) for x in it]
+        try:
+            pair = [float(it), 0.0] if isinstance(it, (int, float)) else [float(x) for x in it]
+        except (TypeError, ValueError):
+            pair = []
         if len(pair) != 2 or pair[0] < 0 or pair[1] < 0:
             raise ValueError(
                 f"eval.pose_noise entries must be [translation_m, rotation_deg] >= 0, got {it!r}"
             )
         out.append((pair[0], pair[1]))
+    return out
+
+
+def parse_reductions(value: Any, default: float) -> list[float]:
+    """``eval.reduction`` as percentages in ``[0, 100)``: 100 % leaves GA no point at all (the
+    fit would silently fall back to the identity), so it is refused with the key named; a level
+    that leaves a frame fewer than 3 points fails on that frame (vimd.data.base)."""
+    out = []
+    for r in _as_list(value, [default]):
+        try:
+            pct = float(r)
+        except (TypeError, ValueError):
+            raise ValueError(f"eval.reduction: {r!r} is not a number (percent)") from None
+        if not 0.0 <= pct < 100.0:
+            raise ValueError(
+                f"eval.reduction: {pct:g} % is outside [0, 100): removing every sparse point "
+                "leaves GA nothing to fit; use levels such as [0,10,50,80]"
+            )
+        out.append(pct)
+    return out
+
+
+def parse_iters(value: Any) -> list[int | None]:
+    """``eval.iters`` as non-negative ints (``null``: the model's own), naming the key."""
+    out: list[int | None] = []
+    for it in _as_list(value, [None]):
+        if it is None:
+            out.append(None)
+            continue
+        try:
+            if isinstance(it, bool) or float(it) != int(float(it)) or int(float(it)) < 0:
+                raise ValueError
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(
+                f"eval.iters: {it!r} is not a whole number >= 0 (refinement iterations)"
+            ) from None
+        out.append(int(float(it)))
     return out
 
 
@@ -315,9 +355,9 @@ def run_evaluation(
     the uncertainty summary (``None`` without a log-variance head or with it switched off)."""
     ev = cfg.get("eval") or {}
     base_red = float(getattr(datamodule, "reduction", 0.0))
-    reductions = [float(r) for r in _as_list(ev.get("reduction"), [base_red])]
+    reductions = parse_reductions(ev.get("reduction"), base_red)
     noises = parse_pose_noise(ev.get("pose_noise"))
-    iters_list = _as_list(ev.get("iters"), [None])
+    iters_list = parse_iters(ev.get("iters"))
     default_iters = getattr(model, "iterations", None)
     method = str(getattr(model, "method_name", "model"))
     results: Results = {}

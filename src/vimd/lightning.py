@@ -24,6 +24,7 @@ A ``ga`` model has no trainable parameter: :meth:`configure_optimizers` returns 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -32,12 +33,16 @@ import lightning as L
 import torch
 from torch import nn
 
-from vimd.alignment import SparseAligner
+from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, SparseAligner
 from vimd.metrics import DepthMetrics
 from vimd.models.base import DepthPrediction
 from vimd.models.losses import DepthLoss, LossOutput
 
 METRIC_METHODS = ("ga", "scaffold", "model")
+# GA fallbacks counted per test pass (metrics.json keys of every method; see vimd.alignment).
+FALLBACK_KEYS = {FIT_SCALE: "n_ga_scale_only", FIT_IDENTITY: "n_ga_identity"}
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -49,6 +54,8 @@ class BatchOutput:
     scaffold: torch.Tensor
     scaffold_raw: torch.Tensor
     prediction: DepthPrediction
+    # (B,) GA fit codes (vimd.alignment.FIT_*): which frames fell back to scale-only/identity.
+    fit: torch.Tensor | None = None
 
 
 class DepthModule(L.LightningModule):
@@ -150,6 +157,7 @@ class DepthModule(L.LightningModule):
             }
         )
         self._test_results: dict[str, dict[str, float]] | None = None
+        self._fallbacks: dict[str, int] = dict.fromkeys(FALLBACK_KEYS.values(), 0)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -188,7 +196,7 @@ class DepthModule(L.LightningModule):
         if pose_key not in batch:
             raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
         rel_inv = self.backbone.predict(batch)
-        ga_inv, scaffold, scaffold_raw, _, knots = self.aligner(
+        ga_inv, scaffold, scaffold_raw, fit, knots = self.aligner(
             rel_inv, batch["sparse_depth"], batch["sparse_valid"]
         )
         iters = self.iterations if iters is None else iters
@@ -215,7 +223,7 @@ class DepthModule(L.LightningModule):
                 f"{self.method_name} predicted NaN/inf inverse depth for images: "
                 f"{self._meta_str(batch)}"
             )
-        return BatchOutput(rel_inv, ga_inv, scaffold, scaffold_raw, pred)
+        return BatchOutput(rel_inv, ga_inv, scaffold, scaffold_raw, pred, fit)
 
     def model_step(self, batch: dict[str, Any], stage: str) -> tuple[LossOutput, BatchOutput]:
         """Forward + loss, shared by train/val/test; raises on a non-finite loss."""
@@ -252,7 +260,24 @@ class DepthModule(L.LightningModule):
         scaffold_inv = (out.ga_inv * out.scaffold_raw).clamp(lo, hi)
         self.metrics[f"{stage}_scaffold"].update(1.0 / scaffold_inv, gt, valid)
         self.metrics[f"{stage}_model"].update(1.0 / out.prediction.final_inv_depth, gt, valid)
+        if stage == "test" and out.fit is not None:
+            self._count_fallbacks(batch, out.fit)
         return out
+
+    def _count_fallbacks(self, batch: dict[str, Any], fit: torch.Tensor) -> None:
+        """Log every test frame whose GA fell back (scale-only / identity) and count them, so
+        a broken prior or too few sparse points never passes as a normal result."""
+        paths = list((batch.get("meta") or {}).get("image_path") or [])
+        for i, code in enumerate(fit.tolist()):
+            key = FALLBACK_KEYS.get(int(code))
+            if key is None or int(code) == FIT_AFFINE:
+                continue
+            self._fallbacks[key] += 1
+            log.warning(
+                "GA fell back to %s for %s",
+                "a scale-only fit" if int(code) == FIT_SCALE else "the identity (no usable point)",
+                paths[i] if i < len(paths) else f"sample {i} of the batch",
+            )
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         """Loss and metrics of GA and the model on a validation batch."""
@@ -280,12 +305,21 @@ class DepthModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
 
+    def on_test_epoch_start(self) -> None:
+        self._fallbacks = dict.fromkeys(FALLBACK_KEYS.values(), 0)
+
     def on_test_epoch_end(self) -> None:
-        self._test_results = self._log_metrics("test")
+        results = self._log_metrics("test")
+        counts = torch.tensor([float(v) for v in self._fallbacks.values()], device=self.device)
+        counts = self.trainer.strategy.reduce(counts, reduce_op="sum")  # summed over ranks
+        for values in results.values():
+            values.update(zip(self._fallbacks, counts.tolist(), strict=True))
+        self._test_results = results
 
     def test_results(self) -> dict[str, dict[str, float]]:
-        """Last test epoch: ``{"ga": {metric: mean, "n_images": n}, "scaffold": {...},
-        "<method_name>": {...}}`` (GA, GA x raw scaffold, the model)."""
+        """Last test epoch: ``{"ga": {metric: mean, "n_images": n, "n_ga_scale_only": k,
+        "n_ga_identity": m}, "scaffold": {...}, "<method_name>": {...}}`` (GA, GA x raw
+        scaffold, the model; the GA fallback counts are the same for all three)."""
         if self._test_results is None:
             raise RuntimeError(
                 "DepthModule.test_results(): no test epoch has run (call trainer.test)"

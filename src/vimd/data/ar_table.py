@@ -37,6 +37,7 @@ runs :mod:`vimd.vio` on the extracted colour frames and IMU with the configured 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -66,6 +67,93 @@ AR_TABLE_CALIBRATION_HW = (480, 848)
 AR_TABLE_CAM_IMU_TRANSLATION = (-0.0275, -0.0031, -0.0236)
 AR_TABLE_TIME_SHIFT = 0.002524
 _FP_BLOCK = 1 << 16
+# Depth topics of a RealSense bag, in order of preference for ``depth_topic: auto``: the
+# driver's depth aligned to the colour camera (same pixels), else the depth camera's own image,
+# which needs registration (:func:`register_depth`) before it can be ground truth.
+ALIGNED_DEPTH_TOPICS = ("/d455/aligned_depth_to_color/image_raw",)
+RAW_DEPTH_TOPICS = ("/d455/depth/image_rect_raw",)
+
+
+def register_depth(
+    depth_m: np.ndarray,
+    K_depth: np.ndarray,
+    T_color_depth: np.ndarray,
+    K_color: np.ndarray,
+    color_hw: tuple[int, int],
+) -> np.ndarray:
+    """Reproject a depth camera's image into the colour camera (pinhole, no distortion).
+
+    Every valid depth pixel is back-projected with ``K_depth``, moved by ``T_color_depth``
+    (depth frame -> colour frame) and projected with ``K_color``; where several land on one
+    colour pixel the nearest wins (z-buffer). Colour pixels nothing lands on stay 0 (invalid):
+    holes are never filled, so the ground truth holds only measured depths.
+
+    Returns:
+        ``(H, W)`` float32 metres at ``color_hw``.
+    """
+    h, w = depth_m.shape
+    v, u = np.nonzero(np.isfinite(depth_m) & (depth_m > 0))
+    z = depth_m[v, u].astype(np.float64)
+    x = (u - K_depth[0, 2]) / K_depth[0, 0] * z
+    y = (v - K_depth[1, 2]) / K_depth[1, 1] * z
+    pts = T_color_depth[:3, :3] @ np.stack([x, y, z]) + T_color_depth[:3, 3:4]
+    zc = pts[2]
+    front = zc > 1e-6
+    pts, zc = pts[:, front], zc[front]
+    uc = np.round(K_color[0, 0] * pts[0] / zc + K_color[0, 2]).astype(np.int64)
+    vc = np.round(K_color[1, 1] * pts[1] / zc + K_color[1, 2]).astype(np.int64)
+    inside = (uc >= 0) & (uc < color_hw[1]) & (vc >= 0) & (vc < color_hw[0])
+    uc, vc, zc = uc[inside], vc[inside], zc[inside]
+    out = np.zeros(color_hw, dtype=np.float32)
+    order = np.argsort(-zc)  # far first: the nearest point is written last and wins
+    out[vc[order], uc[order]] = zc[order]
+    return out
+
+
+def _pinhole(fxfycxcy: Any, calibration_hw: Any, hw: tuple[int, ...]) -> np.ndarray:
+    fx, fy, cx, cy = (float(v) for v in fxfycxcy)
+    K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    cal = (int(calibration_hw[0]), int(calibration_hw[1]))
+    return np.asarray(scale_intrinsics(K0, cal, (int(hw[0]), int(hw[1]))))
+
+
+def resolve_depth_topic(
+    bag: Path,
+    topics: Any,
+    depth_topic: str,
+    depth_registered: bool | None,
+    registration: dict[str, Any] | None,
+) -> tuple[str, bool]:
+    """``(topic, registered)`` of the ground-truth depth, or a :class:`DatasetError`.
+
+    ``depth_topic="auto"`` takes the aligned-to-colour topic when the bag has one, else the raw
+    depth topic. A topic counts as registered when ``depth_registered`` says so, or (``None``)
+    when its name says ``aligned``. Unregistered depth without a ``registration`` calibration is
+    refused: at the colour image's size it would pass every check and misalign every metric.
+    """
+    names = sorted(topics)
+    if depth_topic == "auto":
+        aligned = [t for t in ALIGNED_DEPTH_TOPICS if t in topics]
+        raw = [t for t in RAW_DEPTH_TOPICS if t in topics]
+        if aligned:
+            return aligned[0], True if depth_registered is None else bool(depth_registered)
+        if not raw:
+            raise DatasetError(
+                f"{bag}: no depth topic ({[*ALIGNED_DEPTH_TOPICS, *RAW_DEPTH_TOPICS]}); the bag "
+                f"has {names}; set data.depth_topic"
+            )
+        depth_topic = raw[0]
+    registered = ("aligned" in depth_topic) if depth_registered is None else depth_registered
+    if not registered and registration is None:
+        raise DatasetError(
+            f"{bag}: depth topic {depth_topic!r} is the depth camera's own image, not registered "
+            "to the colour camera, so it cannot be ground truth as is (the bag has "
+            f"{names}). Use a bag with {ALIGNED_DEPTH_TOPICS[0]}, or set data.depth_intrinsics "
+            "(+ data.depth_calibration_hw) and data.depth_to_color_translation / "
+            "depth_to_color_rotation_xyzw to register it, or data.depth_registered=true if this "
+            "topic is registered already"
+        )
+    return depth_topic, bool(registered)
 
 
 def bag_fingerprint(path: Path) -> str:
@@ -174,8 +262,17 @@ def extract_sequence(
     seed: int = 0,
     chunk: int = 256,
     vio: dict[str, Any] | None = None,
+    depth_registered: bool | None = None,
+    depth_registration: dict[str, Any] | None = None,
 ) -> dict[str, int]:
     """Extract one bag into ``out_dir`` (layout in the module docstring).
+
+    Ground-truth depth: ``depth_topic="auto"`` prefers the aligned-to-colour topic; an
+    unregistered depth topic is registered with :func:`register_depth` when
+    ``depth_registration`` = ``{"depth_intrinsics": [fx, fy, cx, cy] at
+    "depth_calibration_hw": [H, W], "T_color_depth": 4x4, "color_intrinsics": ..., at
+    "color_calibration_hw"}`` is given (each scaled to its image size), and refused otherwise
+    (:func:`resolve_depth_topic`).
 
     ``vio`` (used when a source is ``"gtsam"``): ``{"intrinsics": [fx, fy, cx, cy] at
     "calibration_hw": [H, W], "options": {vimd.vio.config options}}`` (AR Table defaults).
@@ -206,8 +303,21 @@ def extract_sequence(
     depth_t: list[float] = []
     imu_rows: list[list[float]] = []
     hw: tuple[int, int] | None = None
-    with AnyReader([bag]) as reader:
+    registered = True
+    reader = AnyReader([bag])
+    try:
+        reader.open()
+    except Exception as err:  # noqa: BLE001 - rosbags' errors name no file
+        raise DatasetError(
+            f"{bag}: cannot read the bag ({type(err).__name__}: {err}); it is truncated or "
+            "damaged (an interrupted copy?): copy it again, or repair it with `rosbag reindex`"
+        ) from None
+    with contextlib.closing(reader):
         topics = {c.topic: c for c in reader.connections}
+        if color_topic in topics:
+            depth_topic, registered = resolve_depth_topic(
+                bag, topics, depth_topic, depth_registered, depth_registration
+            )
         for topic, role in ((color_topic, "colour"), (depth_topic, "depth"), (imu_topic, "imu")):
             if topic not in topics:
                 raise DatasetError(
@@ -218,7 +328,9 @@ def extract_sequence(
         first = next(iter(reader.messages(connections=[topics[color_topic]])), None)
         if first is None:
             raise DatasetError(f"{bag}: colour topic {color_topic!r} has no messages")
-        t_first = _stamp(reader.deserialize(first[2], first[0].msgtype), first[1])
+        first_msg = reader.deserialize(first[2], first[0].msgtype)
+        t_first = _stamp(first_msg, first[1])
+        color_hw = (int(first_msg.height), int(first_msg.width))
         # Read only the window (plus 2 s margins, in bag record time) so a one-minute window
         # of a 16 GB bag does not decompress the whole file; exact limits use header stamps.
         start = first[1] + int((window_start_s - 2.0) * 1e9)
@@ -243,7 +355,19 @@ def extract_sequence(
                 color_t.append(t)
                 hw = arr.shape[:2]
             else:
-                write_depth_png(out_dir / "depth" / name, to_depth_m(arr, enc), "png_mm")
+                depth_m = to_depth_m(arr, enc)
+                if not registered:
+                    assert depth_registration is not None  # resolve_depth_topic checked it
+                    reg = depth_registration
+                    depth_m = register_depth(
+                        depth_m,
+                        _pinhole(reg["depth_intrinsics"], reg["depth_calibration_hw"], arr.shape),
+                        np.asarray(reg["T_color_depth"], float),
+                        _pinhole(reg["color_intrinsics"], reg["color_calibration_hw"], color_hw),
+                        color_hw,
+                    )
+                    arr = depth_m
+                write_depth_png(out_dir / "depth" / name, depth_m, "png_mm")
                 if hw is not None and arr.shape[:2] != hw:
                     raise DatasetError(
                         f"{bag}:{depth_topic}: depth size {arr.shape[:2]} differs from colour "
@@ -398,7 +522,14 @@ class ARTableDataModule(VimdDataModule):
         train_sequences: sequences for fit (default none: the paper evaluates zero-shot).
         bag_pattern, gt_pattern: file names, ``{sequence}`` replaced.
         gt_root: folder of the trajectories (``None``: ``root``).
-        color_topic, depth_topic, imu_topic: bag topics.
+        color_topic, depth_topic, imu_topic: bag topics; ``depth_topic="auto"`` takes the
+            aligned-to-colour depth when the bag has it, else the raw depth topic.
+        depth_registered: whether the depth topic is registered to colour (``None``: when its
+            name says ``aligned``). Unregistered depth is refused unless
+        depth_intrinsics, depth_calibration_hw, depth_to_color_translation,
+            depth_to_color_rotation_xyzw: the depth camera (``[fx, fy, cx, cy]`` at ``[H, W]``,
+            default ``calibration_hw``) and ``T_color_depth`` are given: it is then registered
+            (:func:`register_depth`, z-buffered, holes invalid).
         intrinsics: ``[fx, fy, cx, cy]`` at ``calibration_hw`` (scaled to the image size).
         calibration_hw: ``[H, W]`` of the calibration (480x848).
         cam_imu_translation, cam_imu_rotation_xyzw: ``T_cam_imu`` (IMU frame in the camera).
@@ -426,8 +557,13 @@ class ARTableDataModule(VimdDataModule):
         gt_pattern: str = "{sequence}_groundtruth.txt",
         gt_root: str | None = None,
         color_topic: str = "/d455/color/image_raw",
-        depth_topic: str = "/d455/depth/image_rect_raw",
+        depth_topic: str = "auto",
         imu_topic: str = "/d455/imu",
+        depth_registered: bool | None = None,
+        depth_intrinsics: list[float] | tuple[float, ...] | None = None,
+        depth_calibration_hw: list[int] | tuple[int, int] | None = None,
+        depth_to_color_translation: list[float] | tuple[float, ...] | None = None,
+        depth_to_color_rotation_xyzw: list[float] | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0),
         intrinsics: list[float] | tuple[float, ...] = AR_TABLE_INTRINSICS,
         calibration_hw: list[int] | tuple[int, int] = AR_TABLE_CALIBRATION_HW,
         cam_imu_translation: list[float] | tuple[float, ...] = AR_TABLE_CAM_IMU_TRANSLATION,
@@ -483,6 +619,27 @@ class ARTableDataModule(VimdDataModule):
             "drift_model": dict(drift_model or {}),
             "seed": int(extract_seed),
         }
+        if depth_registered is not None:
+            self.extract_options["depth_registered"] = bool(depth_registered)
+        if (depth_intrinsics is None) != (depth_to_color_translation is None):
+            raise ValueError(
+                "ARTableDataModule: registering the depth camera needs both depth_intrinsics "
+                "and depth_to_color_translation (and depth_to_color_rotation_xyzw)"
+            )
+        if depth_intrinsics is not None and depth_to_color_translation is not None:
+            T_color_depth = pose_from_quat(
+                np.asarray(depth_to_color_translation, float),
+                np.asarray(depth_to_color_rotation_xyzw, float),
+            )
+            self.extract_options["depth_registration"] = {
+                "depth_intrinsics": [float(v) for v in depth_intrinsics],
+                "depth_calibration_hw": [
+                    int(v) for v in (depth_calibration_hw or self.calibration_hw)
+                ],
+                "T_color_depth": T_color_depth.tolist(),
+                "color_intrinsics": list(self.intrinsics),
+                "color_calibration_hw": list(self.calibration_hw),
+            }
         if "gtsam" in (sparse_source, pose_source):
             # Only then: the cache keys of the other sources stay as they were.
             self.extract_options["vio"] = {

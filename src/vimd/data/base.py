@@ -23,8 +23,10 @@ Reference selection (``references`` offsets, default ``[-1, 1]``):
 
 Bad frames found while loading (corrupt PNG, size mismatch, no valid sparse point, ...) raise
 :class:`vimd.data.io.DatasetError` naming the file with ``on_invalid="error"`` (default). With
-``on_invalid="skip"`` the sample is replaced by the next good one, counted in
-``skipped["load"]`` (per worker process) and logged as a warning.
+``on_invalid="skip"`` a training sample is replaced by the next good one, counted in
+``skipped["load"]`` (per worker process) and logged as a warning; validation and test sets are
+checked once when built (:meth:`MultiViewDataset.drop_invalid`) and bad samples are *dropped*,
+never duplicated, so ``n_images`` counts each evaluated frame once.
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ from vimd.geometry import relative_pose, rotation_angle_deg
 log = logging.getLogger(__name__)
 
 Targets = Literal["keyframes", "all"]
+# A reduction level must leave GA at least this many sparse points per frame (two fit scale
+# and shift exactly; fewer fall back to scale-only / identity fits).
+MIN_REDUCED_POINTS = 3
 RelativeDepthMode = Literal["auto", "true", "false"]
 
 
@@ -277,6 +282,9 @@ class MultiViewDataset(Dataset):
                 dict(self.skipped),
                 len(self.items),
             )
+        # Every indexed sample; `items` may drop failing ones (drop_invalid, evaluation).
+        self.all_items = list(self.items)
+        self.evaluation = False
         if not self.items:
             raise DatasetError(
                 f"{dataset}: no usable samples in {len(sequences)} sequence(s) "
@@ -299,9 +307,38 @@ class MultiViewDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def drop_invalid(self) -> int:
+        """Load every sample once and remove those that fail (evaluation with
+        ``on_invalid="skip"``): a metric over a duplicated neighbour would count one frame
+        twice. Returns how many were dropped (also in ``skipped["load"]``, logged)."""
+        self.evaluation = True  # from now on a failing sample raises instead of being replaced
+        self.items = self.all_items
+        keep: list[tuple[Frame, list[Frame]]] = []
+        for i, item in enumerate(self.items):
+            try:
+                self._load(i)
+            except DatasetError as err:
+                self.skipped["load"] += 1
+                log.warning("%s: dropping sample %s (%s)", self.dataset, item[0].image, err)
+                continue
+            keep.append(item)
+        dropped = len(self.items) - len(keep)
+        if not keep:
+            raise DatasetError(f"{self.dataset}: every one of {dropped} samples failed to load")
+        if dropped:
+            log.warning(
+                "%s: dropped %d of %d samples that failed to load; %d remain",
+                self.dataset,
+                dropped,
+                len(self.items),
+                len(keep),
+            )
+        self.items = keep
+        return dropped
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         """Return sample ``index`` (see :mod:`vimd.data.sample` for keys and shapes)."""
-        if self.options.on_invalid == "error":
+        if self.options.on_invalid == "error" or self.evaluation:
             return self._load(index)
         for attempt in range(min(len(self), 16)):
             i = (index + attempt) % len(self)
@@ -385,7 +422,15 @@ class MultiViewDataset(Dataset):
         if rel_path is not None:
             rel = read_relative_depth(rel_path)
             if rel.shape != hw:
-                # A prior cached at another resolution is resampled to the image grid.
+                # A prior cached at another resolution is resampled to the image grid, but
+                # only at the same aspect: another aspect means another image (or a crop) and
+                # resizing it would misplace every pixel silently.
+                if abs(rel.shape[1] / rel.shape[0] - hw[1] / hw[0]) > 0.01 * (hw[1] / hw[0]):
+                    raise DatasetError(
+                        f"{rel_path}: prior size {rel.shape[0]}x{rel.shape[1]} has another "
+                        f"aspect than its image {tgt.image} ({hw[0]}x{hw[1]}); recompute it "
+                        "with `vimd-prepare cache-depth --overwrite`"
+                    )
                 rel = tf.resize_dense_prior(rel, hw)
         K = np.array(tgt.K, dtype=np.float64)
 
@@ -420,8 +465,16 @@ class MultiViewDataset(Dataset):
             # Seeded by sequence and timestamp, not the path: the same points are dropped
             # wherever the dataset is stored.
             seed = tf.stable_seed(self.reduction_seed, self.reduction, tgt.sequence, tgt.timestamp)
+            n_before = int(sparse_valid.sum())
             sparse_valid = tf.reduce_sparse(sparse_valid, self.reduction, seed)
             sparse = np.where(sparse_valid, sparse, 0.0).astype(np.float32)
+            n_after = int(sparse_valid.sum())
+            if n_after < MIN_REDUCED_POINTS:
+                raise DatasetError(
+                    f"{tgt.sparse}: reduction {self.reduction:g} % leaves {n_after} of "
+                    f"{n_before} sparse points; GA needs at least {MIN_REDUCED_POINTS} for a "
+                    "meaningful fit: use a lower reduction (eval.reduction / data.reduction)"
+                )
 
         T_rel = np.stack([relative_pose(r.pose, tgt.pose) for r in refs])
         have_gt_poses = tgt.pose_gt is not None and all(r.pose_gt is not None for r in refs)
@@ -481,6 +534,27 @@ class MultiViewDataset(Dataset):
         if T_rel_gt is not None:
             sample["T_ref_tgt_gt"] = torch.from_numpy(T_rel_gt.astype(np.float32))
         return sample
+
+
+def _int_option(name: str, value: Any, minimum: int, key: str = "data") -> int | None:
+    """``value`` as an int >= ``minimum`` (``None`` stays ``None``), else a ValueError naming
+    ``<key>.<name>``: ``data.height=0`` must not silently mean "native size"."""
+    if value is None:
+        return None
+    try:
+        if isinstance(value, bool) or float(value) != int(float(value)):
+            raise ValueError
+        number = int(float(value))
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(
+            f"{key}.{name}={value!r} is not an integer; give a whole number >= {minimum}"
+        ) from None
+    if number < minimum:
+        raise ValueError(
+            f"{key}.{name}={number} must be >= {minimum}"
+            + ("; use null for the native size" if name in ("height", "width") else "")
+        )
+    return number
 
 
 def split_validation(
@@ -589,6 +663,13 @@ class VimdDataModule(L.LightningDataModule):
         seed: int = 0,
     ) -> None:
         super().__init__()
+        # Options arrive as typed on the command line (`data.batch_size=abc` is a string):
+        # each is checked here so the error names the key instead of `int()`'s message.
+        height, width = _int_option("height", height, 1), _int_option("width", width, 1)
+        crop_height = _int_option("crop_height", crop_height, 1)
+        crop_width = _int_option("crop_width", crop_width, 1)
+        batch_size = _int_option("batch_size", batch_size, 1)
+        num_workers = _int_option("num_workers", num_workers, 0)
         self.batch_size = int(batch_size)
         self.num_workers = int(num_workers)
         self.persistent_workers = bool(persistent_workers) and self.num_workers > 0
@@ -645,6 +726,12 @@ class VimdDataModule(L.LightningDataModule):
     # -- datasets ------------------------------------------------------------------------------
 
     def _make(self, sequences: dict[str, list[Frame]], train: bool) -> MultiViewDataset:
+        ds = self._new_dataset(sequences, train)
+        if not train and self.options.on_invalid == "skip":
+            ds.drop_invalid()
+        return ds
+
+    def _new_dataset(self, sequences: dict[str, list[Frame]], train: bool) -> MultiViewDataset:
         return MultiViewDataset(
             sequences,
             dataset=self.name,
@@ -684,8 +771,10 @@ class VimdDataModule(L.LightningDataModule):
         if not 0.0 <= percent <= 100.0:
             raise ValueError(f"reduction must be in [0, 100], got {percent}")
         self.reduction = float(percent)
-        for ds in self.datasets.values():
+        for ds in {id(d): d for d in self.datasets.values()}.values():
             ds.reduction = self.reduction
+            if ds.evaluation:  # another level may fail other frames: check again
+                ds.drop_invalid()
 
     def set_pose_noise(self, translation_m: float, rotation_deg: float) -> None:
         """Perturb evaluation reference poses by up to these magnitudes (seeded per sample)."""

@@ -171,6 +171,19 @@ def read_relative_depth(path: str | os.PathLike[str]) -> np.ndarray:
         raise DatasetError(
             f"{path}: relative depth holds {int((~np.isfinite(data)).sum())} NaN/inf"
         )
+    # A prior with no positive value or no structure cannot be aligned: GA would fall back to
+    # a constant map at the clamp (8 m everywhere) and every metric would be silently wrong.
+    lo, hi = float(data.min()), float(data.max())
+    if hi <= 0.0:
+        raise DatasetError(
+            f"{path}: relative depth is non-positive over the whole frame (max {hi:g}); the "
+            "prior is broken: recompute it with `vimd-prepare cache-depth --overwrite`"
+        )
+    if hi - lo <= 1e-6 * max(abs(hi), 1e-12):
+        raise DatasetError(
+            f"{path}: relative depth is constant ({hi:g}) over the frame; the prior is broken: "
+            "recompute it with `vimd-prepare cache-depth --overwrite`"
+        )
     return data
 
 

@@ -229,7 +229,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--cache-root", required=True)
     a.add_argument("--sequences", nargs="*", default=None)
     a.add_argument("--color-topic", default="/d455/color/image_raw")
-    a.add_argument("--depth-topic", default="/d455/depth/image_rect_raw")
+    a.add_argument(
+        "--depth-topic",
+        default="auto",
+        help="auto: the aligned-to-colour depth topic when the bag has one (see data=ar_table)",
+    )
     a.add_argument("--imu-topic", default="/d455/imu")
     a.add_argument("--time-shift", type=float, default=0.002524)
     a.add_argument("--window-s", type=float, default=60.0, help="<= 0: whole bag")

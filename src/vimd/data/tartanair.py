@@ -341,7 +341,15 @@ def prepare_trajectory(
     for start in range(0, len(images) if openvins_depth_dir is None else 0, chunk):
         idx = range(start, min(start + chunk, len(images)))
         rgb = np.stack([np.round(read_rgb(images[i]) * 255).astype(np.uint8) for i in idx])
-        gt = np.stack([read_depth(depths[i], "npy") for i in idx])
+        gt_list = [read_depth(depths[i], "npy") for i in idx]
+        for i, d in zip(idx, gt_list, strict=True):
+            # np.stack would only say "all input arrays must have the same shape".
+            if d.shape != rgb.shape[1:3]:
+                raise DatasetError(
+                    f"{depths[i]}: depth shape {d.shape} does not match its image {images[i]} "
+                    f"{rgb.shape[1:3]}; the file is damaged or belongs to another trajectory"
+                )
+        gt = np.stack(gt_list)
         gt = np.where(np.isfinite(gt), gt, 0.0)
         sparse, valid = track_sparse_points(rgb, gt, n_points, error_model=model, seed=seed + start)
         for k, i in enumerate(idx):

@@ -16,6 +16,7 @@ that each fail loudly, naming the file:
 from __future__ import annotations
 
 import pickle
+import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -71,11 +72,25 @@ def load_weights_file(
     try:
         return torch.load(p, map_location="cpu", weights_only=not allow_pickle)
     except pickle.UnpicklingError as err:
-        raise RuntimeError(
-            f"{what}: '{p}' holds objects other than tensors and plain containers, so "
-            "torch.load(weights_only=True) refused it. If you trust the file, load it with "
-            "allow_pickle=true (a full unpickle), or re-save only its state dict."
-        ) from err
+        if zipfile.is_zipfile(p):
+            raise RuntimeError(
+                f"{what}: '{p}' holds objects other than tensors and plain containers, so "
+                "torch.load(weights_only=True) refused it. If you trust the file, load it with "
+                "allow_pickle=true (a full unpickle), or re-save only its state dict."
+            ) from err
+        raise _damaged(p, what, err) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as err:
+        # e.g. "PytorchStreamReader failed reading zip archive": torch names no file.
+        raise _damaged(p, what, err) from None
+
+
+def _damaged(path: Path, what: str, err: BaseException) -> RuntimeError:
+    size = path.stat().st_size if path.is_file() else 0
+    return RuntimeError(
+        f"{what}: '{path}' ({size} bytes) cannot be read: it is truncated or corrupted "
+        f"({type(err).__name__}); download or copy the file again (compare its size and "
+        "checksum with the release)"
+    )
 
 
 def extract_state_dict(

@@ -659,7 +659,7 @@ def write_bag(
     height: int = 480,
     width: int = 640,
     color_topic: str = "/d455/color/image_raw",
-    depth_topic: str = "/d455/depth/image_rect_raw",
+    depth_topic: str = "/d455/aligned_depth_to_color/image_raw",
     imu_topic: str = "/d455/imu",
     imu_rate: float = 400.0,
     overwrite: bool = False,
@@ -674,7 +674,7 @@ def write_bag(
     * ``color_topic``: ``sensor_msgs/Image`` ``rgb8`` at the world's frame rate (default 30 Hz
       here, like the D455 colour stream, unless ``fps`` is passed);
     * ``depth_topic``: ``sensor_msgs/Image`` ``16UC1``, millimetres, registered to the colour
-      camera (same pixels and timestamps);
+      camera (same pixels and timestamps), under the RealSense driver's aligned-depth name;
     * ``imu_topic``: ``sensor_msgs/Imu`` at ``imu_rate`` Hz in the IMU frame, orientation unset
       (``orientation_covariance[0] = -1``, as the RealSense driver does).
 
