@@ -171,6 +171,7 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
         cost_hypotheses=(0.9, 1.0, 1.1),
         cost_validity=True,
         knot_inputs=True,
+        context_image=True,
     )
     net = _perturbed(net.eval())
     assert input_names(net) == (*INPUT_NAMES, "scaffold_raw", "knots")

@@ -68,6 +68,7 @@ net:
   cost_hypotheses: [1.0]      # inverse-depth factors of the cost, e.g. [0.9, 1.0, 1.1]
   cost_validity: false        # append the fraction of valid warps to the cost
   knot_inputs: false          # knot density + mean knot log ratio as context inputs
+  context_image: false        # the target image (grey) as a context input
 
 loss:
   _target_: vimd.models.losses.DepthLoss

@@ -20,3 +20,4 @@ net:
   cost_hypotheses: [1.0]
   cost_validity: false
   knot_inputs: false
+  context_image: false

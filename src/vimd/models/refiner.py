@@ -30,6 +30,9 @@ Beyond the paper (each an option; the paper's choice is the first value):
 * ``knot_inputs``: two more context inputs, the density of scaffold knots and their mean log
   ratio per working pixel, so the network knows where the scaffold is measured and where it is
   only interpolated (or filled with 1 outside the knots' hull).
+* ``context_image``: the target image (grey, contrast-normalised) as one more context input:
+  the context encoder of the paper sees only depth planes, so it cannot tell a depth edge of
+  the prior that the image confirms from one it does not (edge bleeding, texture copy).
 * ``cost_hypotheses``: inverse-depth factors at which the cost is evaluated (``[1.0]``: one
   cost at the current depth; e.g. ``[0.9, 1.0, 1.1]`` shows the GRU in which direction the
   match improves) and ``cost_validity``: append the fraction of references whose warp lands
@@ -143,9 +146,9 @@ class VIMDRefiner(nn.Module):
             research code used 32; 16 halves the heads' cost - 2 instead of 4 GFLOP each at
             288x384 - where they run at full working resolution).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
-        cost_hypotheses, cost_validity, knot_inputs: see the module docstring (paper:
-            ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
-            ``False``).
+        cost_hypotheses, cost_validity, knot_inputs, context_image: see the module docstring
+            (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
+            ``False``, ``False``).
     """
 
     method_name = "vimd"
@@ -183,6 +186,7 @@ class VIMDRefiner(nn.Module):
         cost_hypotheses: Sequence[float] = (1.0,),
         cost_validity: bool = False,
         knot_inputs: bool = False,
+        context_image: bool = False,
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -230,9 +234,13 @@ class VIMDRefiner(nn.Module):
         self.cost_hypotheses = hypotheses
         self.cost_validity = cost_validity
         self.knot_inputs = knot_inputs
+        self.context_image = context_image
 
         self.context = ContextEncoder(
-            4 if knot_inputs else 2, hidden_dim, context_dim, norm=context_norm
+            2 + 2 * int(knot_inputs) + int(context_image),
+            hidden_dim,
+            context_dim,
+            norm=context_norm,
         )
         self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1, head_dim)
         self.fnet: FeatureEncoder | None = None
@@ -330,7 +338,16 @@ class VIMDRefiner(nn.Module):
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
         return self.refine(
-            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw, knots=knots
+            ga_inv,
+            scaffold,
+            K,
+            f_tgt,
+            f_refs,
+            T,
+            iters,
+            scaffold_raw=scaffold_raw,
+            knots=knots,
+            image=image if self.context_image else None,
         )
 
     @property
@@ -422,6 +439,14 @@ class VIMDRefiner(nn.Module):
         return torch.log(raw.clamp(*RATIO_RANGE)) / LOG_RATIO_SCALE
 
     @staticmethod
+    def _encode_image(image: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, h, w)`` RGB -> ``(B, 1, h, w)`` grey with zero mean, unit std per image."""
+        grey = image.mean(dim=1, keepdim=True)
+        mean = grey.mean(dim=(2, 3), keepdim=True)
+        std = grey.std(dim=(2, 3), keepdim=True).clamp_min(1e-3)
+        return (grey - mean) / std
+
+    @staticmethod
     def _encode_knots(knots: torch.Tensor, work_hw: tuple[int, int]) -> list[torch.Tensor]:
         """Knot density (knots per working pixel) and mean knot log ratio, ``(B, 1, h, w)``."""
         mask = (knots > 0).to(knots.dtype)
@@ -451,6 +476,7 @@ class VIMDRefiner(nn.Module):
         *,
         scaffold_raw: torch.Tensor | None = None,
         knots: torch.Tensor | None = None,
+        image: torch.Tensor | None = None,
     ) -> DepthPrediction:
         """Everything after the feature encoder (shared by :meth:`forward` and streaming).
 
@@ -465,12 +491,15 @@ class VIMDRefiner(nn.Module):
             iters: iterations (``None``: ``self.iterations``).
             scaffold_raw: ``(B, 1, H, W)`` un-normalised scaffold (see :meth:`forward`).
             knots: ``(B, 1, H, W)`` knot ratios (see :meth:`forward`).
+            image: ``(B, 3, H, W)`` target RGB in [0, 1] (needed with ``context_image``).
 
         Returns:
             :class:`DepthPrediction` (see :meth:`forward`).
         """
         iters = self.iterations if iters is None else iters
         self._check_iters(iters)
+        if self.context_image and image is None:
+            raise ValueError("VIMDRefiner(context_image=True) needs the target image")
         if self.knot_inputs and knots is None:
             raise ValueError("VIMDRefiner(knot_inputs=True) needs knots (SparseAligner's map)")
         if self.needs_scaffold_raw and scaffold_raw is None:
@@ -495,6 +524,9 @@ class VIMDRefiner(nn.Module):
         if self.knot_inputs:
             assert knots is not None
             planes += self._encode_knots(knots, work_hw)
+        if self.context_image:
+            assert image is not None
+            planes.append(self._encode_image(self.prepare_image(image)))
         ctx_in = torch.cat(planes, dim=1)
         features, hidden, context = self.context(self._nhwc(ctx_in))
         out = self.init_head(features, work_hw)
@@ -680,7 +712,16 @@ class StreamingRefiner:
             f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
             T = T_world_cam.new_zeros(b, 0, 4, 4)
         pred = self.refiner.refine(
-            ga_inv, scaffold, K, f_tgt, f_refs, T, iters, scaffold_raw=scaffold_raw, knots=knots
+            ga_inv,
+            scaffold,
+            K,
+            f_tgt,
+            f_refs,
+            T,
+            iters,
+            scaffold_raw=scaffold_raw,
+            knots=knots,
+            image=image if self.refiner.context_image else None,
         )
         self.cache[frame_id] = (f_tgt, T_world_cam)
         self.cache.move_to_end(frame_id)
