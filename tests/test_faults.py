@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
-from test_train_utils import compose, shared_data_root, tiny, trained_run
+from test_train_utils import compose, read_metrics, shared_data_root, tiny, trained_run
 
 import vimd.files
 from vimd.files import WriteError, atomic_write_bytes
@@ -663,3 +663,159 @@ def test_truncated_dpt_weights_name_the_file(tmp_path: Path) -> None:
     msg = str(err.value)
     assert "cut.pt" in msg and "truncated" in msg and "model.backbone.weights_path" in msg
     assert TORCH_HINT not in msg
+
+
+# ---------------------------------------------------------------------------------------------
+# Concurrency and kills
+# ---------------------------------------------------------------------------------------------
+
+_GENERATE = """
+import logging, sys
+logging.basicConfig(level=logging.INFO, format="%(process)d %(message)s")
+from vimd.data.void import SyntheticDataModule
+gen = dict(height=24, width=32, n_frames=6, n_train_sequences=1, n_test_sequences=1,
+           progress=False)
+dm = SyntheticDataModule(root=sys.argv[1], generation=gen, min_translation=0.0)
+dm.prepare_data()
+dm.setup("test")
+print("samples", len(dm.datasets["test"]))
+"""
+
+
+def test_two_generators_at_once_share_one_tree(tmp_path: Path) -> None:
+    """Two processes prepare the same synthetic tree at the same moment: one generates, the
+    other waits for the lock and reads the finished tree (none deletes the other's tree)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _GENERATE, str(tmp_path / "cache")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert sum(o.count("generating the synthetic VOID tree") for o in outs) == 1, outs
+    assert not any("incomplete synthetic tree" in o for o in outs), outs
+    assert all("samples" in o for o in outs)
+    (tree,) = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]
+    assert (tree / ".vimd_complete.json").is_file()
+
+
+def _tiny_train_overrides(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+    return [
+        *tiny(tmp_path_factory),
+        "trainer.max_epochs=2",
+        "trainer.deterministic=true",
+        "callbacks.image_logger.every_n_steps=0",
+        "callbacks.image_logger.val_batches=0",
+    ]
+
+
+class KillAtEpoch:
+    """A callback that SIGKILLs its own process at the first batch of ``epoch`` (no Python
+    cleanup runs: as a real ``kill -9`` or an OOM kill)."""
+
+    def __new__(cls, epoch: int):  # type: ignore[no-untyped-def]
+        import lightning.pytorch as pl
+
+        class _Kill(pl.Callback):
+            def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:  # type: ignore[no-untyped-def]
+                if trainer.current_epoch == epoch:
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+        return _Kill()
+
+
+_TRAIN_KILLED = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from conftest import compose_config
+from omegaconf import open_dict
+from vimd.train import train
+cfg = compose_config("train", json.loads(sys.argv[3]), __import__("pathlib").Path(sys.argv[2]))
+with open_dict(cfg):
+    cfg.callbacks.kill = {"_target_": "test_faults.KillAtEpoch", "epoch": 1}
+train(cfg)
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_during_training_then_resume_equals_uninterrupted(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    from vimd.train import train
+
+    overrides = _tiny_train_overrides(tmp_path_factory)
+    ref_tmp = tmp_path_factory.mktemp("uninterrupted")
+    ref = compose("train", overrides, ref_tmp)
+    train(ref)
+    expected = read_metrics(Path(ref.paths.output_dir))
+
+    tmp = tmp_path_factory.mktemp("sigkilled")
+    env = dict(os.environ, WANDB_MODE="offline", OMP_NUM_THREADS="2")
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "tests"), env.get("PYTHONPATH", "")])
+    res = subprocess.run(
+        [sys.executable, "-c", _TRAIN_KILLED, str(REPO / "tests"), str(tmp), json.dumps(overrides)],
+        env=env,
+        timeout=600,
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == -signal.SIGKILL, res.stderr[-3000:]
+    run = tmp / "run"
+    assert not (run / "metrics.json").exists()
+    assert read_checkpoint(run / "checkpoints" / "last.ckpt")["epoch"] == 0
+
+    resumed = compose("train", [*overrides, "ckpt_path=last"], tmp)
+    with pytest.MonkeyPatch.context() as mp:
+        # The recorded kill callback is rebuilt on resume; this job allows it and disarms it.
+        mp.setattr(KillAtEpoch, "__new__", lambda cls, epoch: __import__("lightning").Callback())
+        from omegaconf import open_dict
+
+        with open_dict(resumed):
+            resumed.callbacks.kill = {"_target_": "test_faults.KillAtEpoch", "epoch": 1}
+        train(resumed)
+    got = read_metrics(run)
+    final = read_checkpoint(run / "checkpoints" / "last.ckpt")
+    ref_final = read_checkpoint(Path(ref.paths.output_dir) / "checkpoints" / "last.ckpt")
+    assert final["global_step"] == ref_final["global_step"] == 4
+    for k, v in ref_final["state_dict"].items():
+        torch.testing.assert_close(final["state_dict"][k], v, msg=f"weight {k} differs")
+    for method in expected:
+        if method == "units":
+            continue
+        for k, v in expected[method]["0"].items():
+            assert got[method]["0"][k] == pytest.approx(v, rel=1e-6), (method, k)
+
+
+@pytest.mark.slow
+def test_two_trainings_on_one_empty_cache(tmp_path: Path) -> None:
+    """Two `python train.py` jobs start together on an empty cache: both finish, the world is
+    generated once."""
+    from test_train_utils import CLI_TINY, cli_workdir
+
+    cwd = cli_workdir(tmp_path)
+    common = [*CLI_TINY, "logger=none", "trainer=cpu", "data.num_workers=0"]
+    env = dict(os.environ, WANDB_MODE="offline", OMP_NUM_THREADS="1", COLUMNS="200")
+    env.pop("VIMD_ROOT", None)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "train.py", *common, f"hydra.run.dir=logs/job{i}"],
+            cwd=cwd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=900)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[-3000:] for o in outs]
+    for i in range(2):
+        assert (cwd / "logs" / f"job{i}" / "metrics.json").is_file()
+    logs = "".join((cwd / "logs" / f"job{i}" / "train.log").read_text() for i in range(2))
+    assert logs.count("generating the synthetic VOID tree") == 1
