@@ -3,39 +3,47 @@
 At every valid sparse pixel the *knot* value is ``sparse_inv / aligned_inv`` (how much the
 globally aligned inverse depth must be scaled to hit the metric point there). The dense map is
 the linear interpolation of the knots over their Delaunay triangulation, with fill value 1.0
-(no correction) outside the knots' convex hull, exactly what VI-Depth computes with
+(no correction) outside the knots' convex hull, what VI-Depth computes with
 ``scipy.interpolate.griddata(method="linear", fill_value=1.0)``; it is then min-max normalised
 to ``[0, 1]`` per image.
 
-``griddata`` locates every pixel in the triangulation with a point-location walk, which costs
-tens of milliseconds per 480x640 image. Here the triangulation is the same (scipy's
-:class:`~scipy.spatial.Delaunay` with griddata's default Qhull options on the same points in the
-same order, so even ties between cocircular knots are broken identically), but pixels are
-found by *scan-line rasterisation* of the triangles, compiled with numba
-(:func:`_raster_kernel`): every triangle is split at its middle vertex into two halves bounded
-by two straight edges, and along every integer row crossing a half its plane
-``v = a + b x + c y`` is written at the columns between the two edges, boundary included. Pixels
-on an edge shared by two triangles get either plane (equal up to rounding), pixels on hull edges
-are inside (as in griddata), and the knot pixels get the knot values exactly.
+``griddata`` triangulates with Qhull and then locates every pixel with a point-location walk:
+tens of milliseconds per 480x640 image. Here both steps are compiled with numba:
 
-Why Qhull and not a faster triangulator: integer knots are often exactly cocircular (at 1500
-random knots in 480x640 every one of 40 random images had such ties), and which diagonal Qhull
-picks in a tie depends on its internal construction order, which no cheap rule reproduces; the
-two diagonals of a tied quadrilateral interpolate differently. A ``cv2.Subdiv2D``
-triangulation verified exactly to be the unique Delaunay one was tried (1.9 ms + verification
-vs 4.1 ms for Qhull at 1500 knots) and dropped: it applied to none of those images, and at 150
-knots, where ties are rare, the verification cost more than Qhull.
+* **Triangulation** (:func:`_delaunay_kernel`): a sweep-hull Delaunay triangulation (the
+  algorithm of Delaunator: points sorted by distance from the circumcentre of a seed triangle,
+  each one joined to the hull edges it sees, then Lawson flips) with **exact integer
+  predicates**. Knots live on the integer pixel grid, so orientation and in-circle tests are
+  int64 determinants (exact while the knots span less than :data:`MAX_SPAN` pixels), the seed
+  triangle is chosen by exact comparisons so its circumcircle is empty, and the sweep order is
+  an exact integer key; every point is therefore strictly outside the hull when it is added and
+  the result is a true Delaunay triangulation of the points. At 1500 knots it takes ~0.4 ms
+  against ~4 ms for Qhull (which stays as the fallback: knots spread over more than
+  :data:`MAX_SPAN` pixels, duplicate knots).
+* **Rasterisation** (:func:`_raster_kernel`): scan lines instead of a point-location walk.
+  Every triangle is split at its middle vertex into two halves bounded by two straight edges,
+  and along every integer row crossing a half its plane ``v = a + b x + c y`` is written at the
+  columns between the two edges, boundary included. Pixels on an edge shared by two triangles
+  get either plane (equal up to rounding), pixels on hull edges are inside (as in griddata),
+  and the knot pixels get the knot values exactly.
 
-Knots live on the integer pixel grid (sparse depth maps), so edge crossings of a row are
-rationals with denominators below the image height: an integer pixel that is not on an edge
-is at least ``1 / H`` away from it, and the tolerance :data:`EDGE_EPS` (1e-7 px) classifies
-every pixel exactly like griddata's barycentric test. Knots must therefore be integer pixel
-positions (a clear error otherwise).
+Equality with griddata: a Delaunay triangulation is unique except where four or more knots are
+cocircular; there both diagonals of the tied polygon are valid, Qhull picks one by its
+construction order and this triangulator may pick the other, and the two interpolate
+differently inside that polygon. Integer knots are often exactly cocircular (at 1500 random
+knots in 480x640 nearly every image has such ties), so the maps agree to rounding except at a
+small fraction of pixels (measured ~0.01-0.1 % of the pixels at 150-1500 random knots; the
+bar in the tests is 0.5 %); ``benchmarks/bench_scaffold.py`` prints that fraction.
+
+Integer rows crossing a triangle edge meet it at rationals with denominators below the image
+height: an integer pixel that is not on an edge is at least ``1 / H`` away from it, and the
+tolerance :data:`EDGE_EPS` (1e-7 px) classifies every pixel exactly like griddata's
+barycentric test. Knots must therefore be integer pixel positions (a clear error otherwise).
 
 Degenerate inputs (documented behaviour):
 
-* fewer than 3 knots, or all knots collinear (Qhull cannot triangulate them): the raw map is the
-  fill value 1.0 everywhere;
+* fewer than 3 knots, or all knots collinear (no triangle exists): the raw map is the fill
+  value 1.0 everywhere;
 * a (nearly) constant raw map, ``max - min <= CONSTANT_TOL * max(1, |max|)``: the normalised
   map is :data:`CONSTANT_SCAFFOLD` (0.5) everywhere instead of a division by zero.
 """
@@ -55,6 +63,13 @@ CONSTANT_SCAFFOLD = 0.5
 CONSTANT_TOL = 1e-9
 # Value outside the knots' convex hull (griddata's fill_value in VI-Depth).
 FILL_VALUE = 1.0
+# Knot coordinates may span at most this many pixels for the exact int64 predicates: the
+# in-circle determinant is a sum of terms up to 6 * span**4 < 2**63.
+MAX_SPAN = 30_000
+# Bound on |coordinate * d - N| in the exact sweep key (its square, doubled, fits in int64).
+_KEY_BOUND = 2.0e9
+# Status codes of _delaunay_kernel.
+_OK, _DEGENERATE, _FALLBACK = 0, 1, 2
 
 
 def scaffold_knots(
@@ -95,7 +110,9 @@ def interpolate_linear(
     """Linear interpolation of scattered knots over their Delaunay triangulation, on a pixel grid.
 
     Equals ``scipy.interpolate.griddata(points, values, (u, v), method="linear",
-    fill_value=fill_value)`` with ``v, u = np.mgrid[:height, :width]``.
+    fill_value=fill_value)`` with ``v, u = np.mgrid[:height, :width]`` up to rounding, except
+    inside cocircular knot polygons where the two valid triangulations differ (see the module
+    docstring).
 
     Args:
         points: ``(N, 2)`` knot positions ``(u, v)``: integer pixel coordinates (sparse depth
@@ -118,42 +135,377 @@ def interpolate_linear(
     if not (np.all(np.isfinite(points)) and np.all(np.isfinite(values))):
         raise ValueError("interpolate_linear got non-finite knot positions or values")
     if not np.array_equal(points, np.round(points)):
-        # The exact on-edge test relies on knots at pixel centres (see the module docstring).
+        # The exact predicates and on-edge test rely on knots at pixel centres (module docstring).
         raise ValueError("interpolate_linear needs integer pixel positions (u, v) as knots")
     out = np.full((height, width), fill_value, dtype=np.float64)
-    simplices, _ = _triangulate(points)
-    if simplices is not None:
-        _raster_kernel(
-            np.ascontiguousarray(points[:, 0]),
-            np.ascontiguousarray(points[:, 1]),
-            values,
-            np.ascontiguousarray(simplices, dtype=np.int64),
-            EDGE_EPS,
-            out,
-        )
+    _interpolate_into(points[:, 0], points[:, 1], values, out)
     return out
 
 
+def _interpolate_into(u: np.ndarray, v: np.ndarray, values: np.ndarray, out: np.ndarray) -> str:
+    """Rasterise the knots' triangulation into ``out`` (already holding the fill value).
+
+    Args:
+        u, v: ``(N,)`` integer-valued knot columns and rows (any numeric dtype).
+        values: ``(N,)`` float64 knot values.
+        out: ``(H, W)`` float32 or float64 map, written in place (the planes are evaluated in
+            float64 and stored in ``out``'s dtype).
+
+    Returns:
+        the triangulation path of :func:`_triangulate`.
+    """
+    simplices, path = _triangulate_uv(u, v)
+    if simplices is not None:
+        _raster_kernel(
+            np.ascontiguousarray(u, dtype=np.float64),
+            np.ascontiguousarray(v, dtype=np.float64),
+            values,
+            simplices,
+            EDGE_EPS,
+            out,
+        )
+    return path
+
+
 def _triangulate(points: np.ndarray) -> tuple[np.ndarray | None, str]:
-    """The Delaunay triangulation griddata uses, and which way it was found.
+    """The Delaunay triangulation of integer knots, and which way it was found.
 
     Args:
         points: ``(N, 2)`` float64 integer-valued ``(u, v)``.
 
     Returns:
-        ``simplices (T, 3)`` vertex indices (``None`` when the knots cannot be triangulated)
-        and the path taken: ``"qhull"`` (scipy's :class:`~scipy.spatial.Delaunay` with
-        griddata's default options on the same points in the same order, so ties between
-        cocircular knots are broken identically) or ``"none"`` (fewer than 3 knots, or all
-        collinear / coincident).
+        ``simplices (T, 3)`` int64 vertex indices (``None`` when the knots cannot be
+        triangulated) and the path taken: ``"sweep"`` (:func:`_delaunay_kernel`, exact integer
+        predicates), ``"qhull"`` (scipy's :class:`~scipy.spatial.Delaunay` with griddata's
+        default options: knots spanning :data:`MAX_SPAN` pixels or more, duplicate knots) or
+        ``"none"`` (fewer than 3 knots, or all collinear / coincident).
     """
-    if points.shape[0] < 3:
+    return _triangulate_uv(points[:, 0], points[:, 1])
+
+
+def _triangulate_uv(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """:func:`_triangulate` on separate coordinate arrays (no ``(N, 2)`` stack on the fast path)."""
+    n = u.shape[0]
+    if n < 3:
         return None, "none"
+    if (
+        float(np.ptp(u)) < MAX_SPAN
+        and float(np.ptp(v)) < MAX_SPAN
+        and max(float(np.abs(u).max()), float(np.abs(v).max())) < 2.0**52
+    ):
+        simplices, status = _delaunay_kernel(
+            np.ascontiguousarray(u, dtype=np.int64), np.ascontiguousarray(v, dtype=np.int64)
+        )
+        if status == _OK:
+            return simplices, "sweep"
+        if status == _DEGENERATE:
+            return None, "none"
     try:
         # Default options: the triangulation LinearNDInterpolator (griddata) builds.
-        return Delaunay(points).simplices, "qhull"
+        points = np.stack([u, v], axis=1).astype(np.float64)
+        return Delaunay(points).simplices.astype(np.int64), "qhull"
     except QhullError:  # all knots collinear (or coincident): no triangle exists
         return None, "none"
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _orient(X: np.ndarray, Y: np.ndarray, a: int, b: int, c: int) -> int:  # pragma: no cover
+    """Twice the signed area of triangle ``(a, b, c)`` (exact, int64); > 0: counter-clockwise
+    in the ``(x, y)`` frame of the formula."""
+    return (X[b] - X[a]) * (Y[c] - Y[a]) - (Y[b] - Y[a]) * (X[c] - X[a])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _in_circle(
+    X: np.ndarray, Y: np.ndarray, a: int, b: int, c: int, p: int
+) -> bool:  # pragma: no cover
+    """Whether ``p`` is strictly inside the circumcircle of the positive triangle ``(a, b, c)``
+    (exact int64 determinant; cocircular points are not inside, so ties never flip)."""
+    dx, dy = X[a] - X[p], Y[a] - Y[p]
+    ex, ey = X[b] - X[p], Y[b] - Y[p]
+    fx, fy = X[c] - X[p], Y[c] - Y[p]
+    ap, bp, cp = dx * dx + dy * dy, ex * ex + ey * ey, fx * fx + fy * fy
+    return dx * (ey * cp - bp * fy) - dy * (ex * cp - bp * fx) + ap * (ex * fy - ey * fx) > 0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hash_key(x: float, y: float, cx: float, cy: float, size: int) -> int:  # pragma: no cover
+    """Bucket of the pseudo-angle of ``(x, y)`` around the sweep centre (a search hint only)."""
+    dx, dy = x - cx, y - cy
+    s = abs(dx) + abs(dy)
+    if s == 0.0:
+        return 0
+    p = dx / s
+    angle = (3.0 - p if dy > 0 else 1.0 + p) / 4.0
+    return int(np.floor(angle * size)) % size
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _link(halfedges: np.ndarray, a: int, b: int) -> None:  # pragma: no cover
+    halfedges[a] = b
+    if b != -1:
+        halfedges[b] = a
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _add_triangle(
+    triangles: np.ndarray,
+    halfedges: np.ndarray,
+    t: int,
+    i0: int,
+    i1: int,
+    i2: int,
+    a: int,
+    b: int,
+    c: int,
+) -> int:  # pragma: no cover
+    """Write triangle ``t`` (first half-edge index) with its three twins; returns ``t``."""
+    triangles[t], triangles[t + 1], triangles[t + 2] = i0, i1, i2
+    _link(halfedges, t, a)
+    _link(halfedges, t + 1, b)
+    _link(halfedges, t + 2, c)
+    return t
+
+
+@njit(cache=True, nogil=True)
+def _legalize(
+    a: int,
+    triangles: np.ndarray,
+    halfedges: np.ndarray,
+    X: np.ndarray,
+    Y: np.ndarray,
+    hull_start: int,
+    hull_prev: np.ndarray,
+    hull_tri: np.ndarray,
+    stack: np.ndarray,
+) -> tuple[int, bool]:  # pragma: no cover - compiled by numba
+    """Lawson flips from half-edge ``a`` until every edge reached is locally Delaunay.
+
+    Returns the half-edge before ``a`` in its final triangle (the new hull edge of the caller)
+    and False when the flip stack overflowed (then the caller falls back to Qhull).
+    """
+    i = 0
+    ar = 0
+    ok = True
+    while True:
+        b = halfedges[a]
+        a0 = a - a % 3
+        ar = a0 + (a + 2) % 3
+        if b == -1:  # hull edge: nothing to flip
+            if i == 0:
+                break
+            i -= 1
+            a = stack[i]
+            continue
+        b0 = b - b % 3
+        al = a0 + (a + 1) % 3
+        bl = b0 + (b + 2) % 3
+        p0, pr, pl, p1 = triangles[ar], triangles[a], triangles[al], triangles[bl]
+        if _in_circle(X, Y, p0, pr, pl, p1):
+            triangles[a] = p1
+            triangles[b] = p0
+            hbl = halfedges[bl]
+            if hbl == -1:  # the flipped edge was on the hull: repoint the hull's triangle
+                e = hull_start
+                while True:
+                    if hull_tri[e] == bl:
+                        hull_tri[e] = a
+                        break
+                    e = hull_prev[e]
+                    if e == hull_start:
+                        break
+            _link(halfedges, a, hbl)
+            _link(halfedges, b, halfedges[ar])
+            _link(halfedges, ar, bl)
+            if i < stack.shape[0]:
+                stack[i] = b0 + (b + 1) % 3
+                i += 1
+            else:
+                ok = False
+        else:
+            if i == 0:
+                break
+            i -= 1
+            a = stack[i]
+    return ar, ok
+
+
+@njit(cache=True, nogil=True)
+def _delaunay_kernel(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, int]:  # pragma: no cover
+    """Sweep-hull Delaunay triangulation of integer points (Delaunator's algorithm, exact).
+
+    Args:
+        X, Y: ``(N,)`` int64 coordinates, spanning less than :data:`MAX_SPAN`.
+
+    Returns:
+        ``simplices (T, 3)`` int64, every triangle positively oriented, and a status:
+        ``_OK``, ``_DEGENERATE`` (no triangle: fewer than 3 distinct points or all collinear)
+        or ``_FALLBACK`` (duplicate points, or a bound of the exact arithmetic was hit: use
+        Qhull).
+    """
+    n = X.shape[0]
+    empty = np.zeros((0, 3), dtype=np.int64)
+    if n < 3:
+        return empty, _DEGENERATE
+    # Seed i0: the point nearest the bounding-box centre (any point would do).
+    cx = 0.5 * (X.min() + X.max())
+    cy = 0.5 * (Y.min() + Y.max())
+    i0 = 0
+    best_f = np.inf
+    for i in range(n):
+        d = (X[i] - cx) ** 2 + (Y[i] - cy) ** 2
+        if d < best_f:
+            best_f, i0 = d, i
+    # i1: the nearest neighbour of i0 (exact), so every other point sees i0-i1 at <= 90 deg.
+    i1 = -1
+    best = 0
+    for i in range(n):
+        d = (X[i] - X[i0]) ** 2 + (Y[i] - Y[i0]) ** 2
+        if d > 0 and (i1 < 0 or d < best):
+            best, i1 = d, i
+    if i1 < 0:
+        return empty, _DEGENERATE
+    # i2: the smallest circumcircle through i0-i1, compared exactly: its centre's distance
+    # from the edge's midpoint is proportional to (|c|^2 - b.c) / |b x c|. That circle is empty.
+    bx, by = X[i1] - X[i0], Y[i1] - Y[i0]
+    i2 = -1
+    num_best, den_best = 0, 1
+    for i in range(n):
+        if i == i0 or i == i1:  # noqa: SIM109 (plain compares compile best in numba)
+            continue
+        qx, qy = X[i] - X[i0], Y[i] - Y[i0]
+        cr = bx * qy - by * qx
+        if cr == 0:
+            continue
+        num = qx * qx + qy * qy - (bx * qx + by * qy)
+        den = abs(cr)
+        if i2 < 0 or num * den_best < num_best * den:
+            i2, num_best, den_best = i, num, den
+    if i2 < 0:
+        return empty, _DEGENERATE
+    if _orient(X, Y, i0, i1, i2) < 0:
+        i1, i2 = i2, i1
+    # Circumcentre of the seed relative to i0, exactly (Nx / d, Ny / d).
+    bx, by = X[i1] - X[i0], Y[i1] - Y[i0]
+    qx, qy = X[i2] - X[i0], Y[i2] - Y[i0]
+    b2, q2 = bx * bx + by * by, qx * qx + qy * qy
+    d = 2 * (bx * qy - by * qx)
+    nx = qy * b2 - by * q2
+    ny = bx * q2 - qx * b2
+    # Exact sweep key: squared distance to the centre times d^2.
+    lim = 0.0
+    for i in range(n):
+        lim = max(lim, abs(float(X[i] - X[i0]) * d - nx), abs(float(Y[i] - Y[i0]) * d - ny))
+    if lim > _KEY_BOUND:
+        return empty, _FALLBACK
+    keys = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        kx = (X[i] - X[i0]) * d - nx
+        ky = (Y[i] - Y[i0]) * d - ny
+        keys[i] = kx * kx + ky * ky
+    ids = np.argsort(keys)
+    fcx = X[i0] + nx / d
+    fcy = Y[i0] + ny / d
+
+    max_tri = max(2 * n - 5, 1)
+    triangles = np.empty(3 * max_tri, dtype=np.int64)
+    halfedges = np.empty(3 * max_tri, dtype=np.int64)
+    stack = np.empty(3 * max_tri + 16, dtype=np.int64)
+    hull_prev = np.empty(n, dtype=np.int64)
+    hull_next = np.empty(n, dtype=np.int64)
+    hull_tri = np.empty(n, dtype=np.int64)
+    hash_size = max(int(np.ceil(np.sqrt(n))), 1)
+    hull_hash = np.full(hash_size, -1, dtype=np.int64)
+    hull_start = i0
+    hull_next[i0] = i1
+    hull_prev[i2] = i1
+    hull_next[i1] = i2
+    hull_prev[i0] = i2
+    hull_next[i2] = i0
+    hull_prev[i1] = i0
+    hull_tri[i0], hull_tri[i1], hull_tri[i2] = 0, 1, 2
+    hull_hash[_hash_key(X[i0], Y[i0], fcx, fcy, hash_size)] = i0
+    hull_hash[_hash_key(X[i1], Y[i1], fcx, fcy, hash_size)] = i1
+    hull_hash[_hash_key(X[i2], Y[i2], fcx, fcy, hash_size)] = i2
+    n_tri = 3
+    _add_triangle(triangles, halfedges, 0, i0, i1, i2, -1, -1, -1)
+
+    for k in range(n):
+        i = ids[k]
+        if i == i0 or i == i1 or i == i2:  # noqa: SIM109
+            continue
+        # A hull edge the point sees (strictly): the hash gives a nearby hull vertex.
+        key = _hash_key(X[i], Y[i], fcx, fcy, hash_size)
+        start = hull_start
+        for j in range(hash_size):
+            h = hull_hash[(key + j) % hash_size]
+            if h != -1 and h != hull_next[h]:
+                start = h
+                break
+        start = hull_prev[start]
+        e = start
+        while True:
+            q = hull_next[e]
+            if _orient(X, Y, e, q, i) < 0:
+                break
+            e = q
+            if e == start:
+                e = -1
+                break
+        if e == -1:
+            # Not outside the hull: with exact keys only a duplicate point gets here.
+            return empty, _FALLBACK
+        t = _add_triangle(triangles, halfedges, n_tri, e, i, hull_next[e], -1, -1, hull_tri[e])
+        n_tri += 3
+        ar, ok = _legalize(
+            t + 2, triangles, halfedges, X, Y, hull_start, hull_prev, hull_tri, stack
+        )
+        if not ok:
+            return empty, _FALLBACK
+        hull_tri[i] = ar
+        hull_tri[e] = t
+        # Walk forward along the hull, adding the triangles of every further visible edge.
+        nn = hull_next[e]
+        while True:
+            q = hull_next[nn]
+            if _orient(X, Y, nn, q, i) >= 0:
+                break
+            t = _add_triangle(triangles, halfedges, n_tri, nn, i, q, hull_tri[i], -1, hull_tri[nn])
+            n_tri += 3
+            ar, ok = _legalize(
+                t + 2, triangles, halfedges, X, Y, hull_start, hull_prev, hull_tri, stack
+            )
+            if not ok:
+                return empty, _FALLBACK
+            hull_tri[i] = ar
+            hull_next[nn] = nn  # removed from the hull
+            nn = q
+        # And backward, when the first edge tried was already visible.
+        if e == start:
+            while True:
+                q = hull_prev[e]
+                if _orient(X, Y, q, e, i) >= 0:
+                    break
+                t = _add_triangle(
+                    triangles, halfedges, n_tri, q, i, e, -1, hull_tri[e], hull_tri[q]
+                )
+                n_tri += 3
+                _, ok = _legalize(
+                    t + 2, triangles, halfedges, X, Y, hull_start, hull_prev, hull_tri, stack
+                )
+                if not ok:
+                    return empty, _FALLBACK
+                hull_tri[q] = t
+                hull_next[e] = e
+                e = q
+        hull_start = e
+        hull_prev[i] = e
+        hull_next[e] = i
+        hull_prev[nn] = i
+        hull_next[i] = nn
+        hull_hash[_hash_key(X[i], Y[i], fcx, fcy, hash_size)] = i
+        hull_hash[_hash_key(X[e], Y[e], fcx, fcy, hash_size)] = e
+    return triangles[:n_tri].reshape(-1, 3).copy(), _OK
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -229,6 +581,65 @@ def _raster_kernel(
             u, v = int(px[i]), int(py[i])
             if 0 <= u < width and 0 <= v < height:
                 out[v, u] = pv[i]
+
+
+@njit(cache=True, nogil=True)
+def _knots_kernel(
+    depth: np.ndarray,
+    valid: np.ndarray,
+    inv: np.ndarray,
+    min_depth: float,
+    max_depth: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:  # pragma: no cover - compiled by numba
+    """Knots of one image in one pass: :func:`scaffold_knots` plus their ratios.
+
+    Same rule as :func:`scaffold_knots` (valid, ``min_depth < depth < max_depth`` compared in
+    float64, row-major order) and ratios ``(1 / depth) / inv`` in float64.
+
+    Returns:
+        ``rows (N,)``, ``cols (N,)`` int64, ``values (N,)`` float64 and the index of a knot
+        whose ``inv`` is not positive and finite (-1 when none).
+    """
+    h, w = depth.shape
+    flat = np.empty(h * w, dtype=np.int64)
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            if valid[r, c]:
+                d = np.float64(depth[r, c])
+                if d > min_depth and d < max_depth:
+                    flat[n] = r * w + c
+                    n += 1
+    rows = np.empty(n, dtype=np.int64)
+    cols = np.empty(n, dtype=np.int64)
+    values = np.empty(n, dtype=np.float64)
+    bad = -1
+    for k in range(n):
+        r = flat[k] // w
+        c = flat[k] - r * w
+        rows[k], cols[k] = r, c
+        ga = np.float64(inv[r, c])
+        if ga > 0.0 and ga < np.inf:
+            values[k] = (1.0 / np.float64(depth[r, c])) / ga
+        else:  # the caller raises, naming the sample
+            bad = k
+            values[k] = np.nan
+    return rows, cols, values, bad
+
+
+def _normalise_np(raw: np.ndarray, out: np.ndarray, tol: float) -> None:
+    """:func:`normalise_scaffold` of one float32/float64 map with numpy's SIMD kernels.
+
+    Same arithmetic (``(raw - lo) / (hi - lo)`` in ``raw``'s dtype, relative tolerance
+    ``tol``); used on the CPU path because torch's thread pool made the same three ops cost
+    10-20 ms instead of 0.1 ms on a loaded 2-core machine.
+    """
+    lo, hi = raw.min(), raw.max()
+    if float(hi) - float(lo) <= tol * max(1.0, abs(float(hi))):
+        out.fill(CONSTANT_SCAFFOLD)
+        return
+    np.subtract(raw, lo, out=out)
+    np.divide(out, hi - lo, out=out)
 
 
 def normalise_scaffold(raw: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -329,29 +740,44 @@ def scale_scaffold(
                 "like aligned_inv"
             )
     bsz, _, h, w = aligned_inv.shape
-    # Views of CPU tensors (no copies); knot values are taken in float64 below.
-    inv_np = aligned_inv.detach().cpu().numpy()
-    depth_np = sparse_depth.detach().cpu().numpy()
-    valid_np = valid.detach().cpu().numpy().astype(bool, copy=False)
     raw = torch.empty((bsz, 1, h, w), dtype=aligned_inv.dtype)
     norm = torch.empty_like(raw)
+    # float32/float64 maps are read and rasterised in place; other dtypes (half, bfloat16)
+    # go through float64 (an exact conversion).
+    direct = raw.dtype in (torch.float32, torch.float64)
+    inv_t, depth_t = aligned_inv.detach().cpu(), sparse_depth.detach().cpu()
+    if not direct:
+        inv_t, depth_t = inv_t.double(), depth_t.double()
+    inv_np, depth_np = inv_t.numpy(), depth_t.numpy()
+    valid_np = valid.detach().cpu().numpy().astype(bool, copy=False)
+    raw_np = raw.numpy() if direct else np.empty((bsz, 1, h, w), dtype=np.float64)
+    norm_np = norm.numpy() if direct else None
+    norm_tol = max(CONSTANT_TOL, 8.0 * torch.finfo(raw.dtype).eps)
     knot_map = np.zeros((bsz, 1, h, w), dtype=np.float64) if return_knots else None
     for i in range(bsz):
-        points, rows, cols = scaffold_knots(depth_np[i, 0], valid_np[i, 0], min_depth, max_depth)
-        ga = inv_np[i, 0, rows, cols].astype(np.float64)
-        if not np.all(np.isfinite(ga) & (ga > 0)):
+        rows, cols, knots, bad = _knots_kernel(
+            depth_np[i, 0], valid_np[i, 0], inv_np[i, 0], float(min_depth), float(max_depth)
+        )
+        if bad >= 0:
+            ga = inv_np[i, 0, rows, cols].astype(np.float64)
             raise ValueError(
                 f"aligned_inv of sample {i} is not positive and finite at the sparse points "
                 f"(min {ga.min():.3g}); pass the clamped output of global_align"
             )
-        knots = (1.0 / depth_np[i, 0, rows, cols].astype(np.float64)) / ga
         if outlier_threshold is not None:
+            points = np.stack([cols, rows], axis=1).astype(np.float64)
             keep = ~outlier_knots(points, knots, outlier_neighbours, outlier_threshold)
-            points, knots, rows, cols = points[keep], knots[keep], rows[keep], cols[keep]
+            knots, rows, cols = knots[keep], rows[keep], cols[keep]
         if knot_map is not None:
             knot_map[i, 0, rows, cols] = knots
-        raw[i, 0].copy_(torch.from_numpy(interpolate_linear(points, knots, h, w, fill_value)))
-        normalise_scaffold(raw[i, 0], out=norm[i, 0])
+        out = raw_np[i, 0]
+        out.fill(fill_value)
+        _interpolate_into(cols, rows, knots, out)
+        if direct:
+            _normalise_np(out, norm_np[i, 0], norm_tol)
+        else:
+            raw[i, 0].copy_(torch.from_numpy(out))
+            normalise_scaffold(raw[i, 0], out=norm[i, 0])
     device = aligned_inv.device
     if knot_map is not None:
         knots_t = torch.from_numpy(knot_map).to(device=device, dtype=aligned_inv.dtype)
