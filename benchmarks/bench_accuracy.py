@@ -7,7 +7,8 @@ Runs the user's own commands, nothing else:
    (``trainer.max_time``); ``--skip-train`` reuses the run directories.
 2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
    eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py
-   model=ga|scaffold data=<world> ...`` on every world: the held-out sequences of the training
+   model=ga|scaffold data=<world> ...`` (the scaffold also with the knot outlier test VIMD's
+   aligner uses, ``scaffold_robust``) on every world: the held-out sequences of the training
    generator (``synthetic_large``, in distribution) and worlds made with generator settings
    training never used (``synthetic_ood_prior``: a prior-error family and amplitude outside the
    training ranges; ``synthetic_ood_noise``: 8 % outliers, density 500, other scenes/FOV).
@@ -26,6 +27,7 @@ in-distribution split <= 0.6x GA. Ratios are judged at 0 % point reduction.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import json
 import os
@@ -41,57 +43,91 @@ OUT_OF_DISTRIBUTION = ("synthetic_ood_prior", "synthetic_ood_noise")
 REDUCTIONS = (0, 50, 80)
 
 
-def run(cmd: list[str], log: Path) -> float:
+def run(cmd: list[str], log: Path, threads: int | None = None) -> float:
     """Run ``cmd`` in the repository, output to ``log``; seconds taken (raises on failure)."""
     log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if threads is not None:
+        env |= {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     t0 = time.time()
     with log.open("w") as fh:
-        proc = subprocess.run(cmd, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, check=False)
+        proc = subprocess.run(
+            cmd, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, check=False, env=env
+        )
     if proc.returncode != 0:
         tail = log.read_text().splitlines()[-30:]
         raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n" + "\n".join(tail))
     return time.time() - t0
 
 
-def train(model: str, out: Path, budget_min: float, extra: list[str]) -> tuple[Path, float]:
+def train(
+    model: str, out: Path, budget_min: float, extra: list[str], threads: int | None
+) -> tuple[Path, float]:
     run_dir = out / "runs" / model
     minutes = int(budget_min)
     cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark", f"model={model}"]
     cmd += [f"hydra.run.dir={run_dir}", "logger=csv", f"trainer.max_time=00:00:{minutes:02d}:00"]
-    seconds = run(cmd + extra, out / "logs" / f"train_{model}.log")
+    seconds = run(cmd + extra, out / "logs" / f"train_{model}.log", threads)
     return run_dir, seconds
 
 
+# The baselines evaluated without a checkpoint: name -> eval.py model overrides.
+BASELINES = {
+    "ga": ["model=ga"],
+    "scaffold": ["model=scaffold"],
+    "scaffold_robust": ["model=scaffold", "model.aligner.outlier_threshold=0.25"],
+}
+
+
 def evaluate(
-    out: Path, world: str, model: str, ckpt: Path | None, iters: int | None
+    out: Path,
+    world: str,
+    name: str,
+    model_args: list[str],
+    iters: int | None,
+    threads: int | None,
 ) -> dict[str, dict]:
     """``metrics.json`` of one ``eval.py`` run: ``{method: {reduction: {metric: value}}}``."""
-    eval_dir = out / "eval" / f"{model}_{world}"
+    eval_dir = out / "eval" / f"{name}_{world}"
     cmd = [sys.executable, "eval.py", f"data={world}", f"hydra.run.dir={eval_dir}"]
-    cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]"]
-    cmd += [f"ckpt_path={ckpt}"] if ckpt is not None else [f"model={model}"]
+    cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]", *model_args]
     if iters:
         cmd += [f"eval.iters=[0,{iters}]"]
-    run(cmd, out / "logs" / f"eval_{model}_{world}.log")
+    run(cmd, out / "logs" / f"eval_{name}_{world}.log", threads)
     return json.loads((eval_dir / "metrics.json").read_text())
 
 
-def collect(out: Path, runs: dict[str, Path], iters: int) -> list[dict]:
-    """One row per (world, reduction, method)."""
+def collect(out: Path, runs: dict[str, Path], iters: int, jobs: int) -> list[dict]:
+    """One row per (world, reduction, method); ``jobs`` evaluations run at once."""
+    threads = 1 if jobs > 1 else None
+    worlds = (IN_DISTRIBUTION, *OUT_OF_DISTRIBUTION)
+    tasks: dict[tuple[str, str], tuple[list[str], int | None]] = {}
+    for world in worlds:
+        for name, args in BASELINES.items():
+            tasks[(world, name)] = (args, None)
+        for model, ckpt in runs.items():
+            tasks[(world, model)] = ([f"ckpt_path={ckpt}"], iters if model == "vimd" else None)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {
+            key: pool.submit(evaluate, out, key[0], key[1], args, it, threads)
+            for key, (args, it) in tasks.items()
+        }
+        done = {key: f.result() for key, f in futures.items()}
     rows: list[dict] = []
-    for world in (IN_DISTRIBUTION, *OUT_OF_DISTRIBUTION):
+    for world in worlds:
         results: dict[str, dict] = {}
-        for baseline in ("ga", "scaffold"):
-            results[baseline] = evaluate(out, world, baseline, None, None)[baseline]
+        for name in BASELINES:
+            results[name] = done[(world, name)]["scaffold" if "scaffold" in name else name]
         if "sml" in runs:
-            results["sml"] = evaluate(out, world, "sml", runs["sml"], None)["sml"]
+            results["sml"] = done[(world, "sml")]["sml"]
         if "vimd" in runs:
-            res = evaluate(out, world, "vimd", runs["vimd"], iters)
+            res = done[(world, "vimd")]
             results["vimd[0 it]"] = res["vimd[iters=0]"]
             results[f"vimd[{iters} it]"] = res[f"vimd[iters={iters}]"]
         for red in REDUCTIONS:
             key = str(red)
             base = {m: results[m][key]["imae"] for m in results}
+            best = min(base["ga"], base["scaffold"], base["scaffold_robust"])
             for method, per_red in results.items():
                 m = per_red[key]
                 row = {"world": world, "reduction": red, "method": method}
@@ -99,7 +135,7 @@ def collect(out: Path, runs: dict[str, Path], iters: int) -> list[dict]:
                 row["n_images"] = m.get("n_images")
                 row["vs_ga"] = m["imae"] / base["ga"]
                 row["vs_scaffold"] = m["imae"] / base["scaffold"]
-                row["vs_best_baseline"] = m["imae"] / min(base["ga"], base["scaffold"])
+                row["vs_best_baseline"] = m["imae"] / best
                 row["vs_sml"] = m["imae"] / base["sml"] if "sml" in base else float("nan")
                 rows.append(row)
     return rows
@@ -117,7 +153,7 @@ def targets(rows: list[dict], iters: int) -> list[tuple[str, bool]]:
         checks.append((f"{world}: VIMD iMAE <= 0.75x GA ({v['vs_ga']:.3f})", v["vs_ga"] <= 0.75))
         checks.append(
             (
-                f"{world}: VIMD <= 0.85x best of GA/scaffold ({v['vs_best_baseline']:.3f})",
+                f"{world}: VIMD <= 0.85x best of GA/scaffolds ({v['vs_best_baseline']:.3f})",
                 v["vs_best_baseline"] <= 0.85,
             )
         )
@@ -126,7 +162,7 @@ def targets(rows: list[dict], iters: int) -> list[tuple[str, bool]]:
             s = at0[(world, "sml")]
             checks.append(
                 (
-                    f"{world}: SML <= 0.85x best of GA/scaffold ({s['vs_best_baseline']:.3f})",
+                    f"{world}: SML <= 0.85x best of GA/scaffolds ({s['vs_best_baseline']:.3f})",
                     s["vs_best_baseline"] <= 0.85,
                 )
             )
@@ -143,9 +179,10 @@ def targets(rows: list[dict], iters: int) -> list[tuple[str, bool]]:
 
 
 def write_report(out: Path, rows: list[dict], checks: list[tuple[str, bool]], info: str) -> None:
-    cols = ["world", "reduction", "method", *METRICS, "vs_ga", "vs_scaffold", "vs_sml"]
+    cols = ["world", "reduction", "method", *METRICS, "vs_ga", "vs_scaffold"]
+    cols += ["vs_best_baseline", "vs_sml"]
     with (out / "report.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=[*cols, "vs_best_baseline", "n_images"])
+        writer = csv.DictWriter(fh, fieldnames=[*cols, "n_images"])
         writer.writeheader()
         writer.writerows(rows)
     lines = [
@@ -161,7 +198,7 @@ def write_report(out: Path, rows: list[dict], checks: list[tuple[str, bool]], in
     for r in rows:
         cells = [r["world"], str(r["reduction"]), r["method"]]
         cells += [f"{r[k]:.4f}" if "absrel" in k else f"{r[k]:.2f}" for k in METRICS]
-        cells += [f"{r[k]:.3f}" for k in ("vs_ga", "vs_scaffold", "vs_sml")]
+        cells += [f"{r[k]:.3f}" for k in ("vs_ga", "vs_scaffold", "vs_best_baseline", "vs_sml")]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Targets (0 % reduction)", ""]
     lines += [f"- {'PASS' if ok else 'MISS'}: {text}" for text, ok in checks]
@@ -200,21 +237,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-train", action="store_true", help="reuse <out>/runs/<model>")
     parser.add_argument("--iters", type=int, default=3, help="VIMD iterations compared with 0")
     parser.add_argument("--train-arg", action="append", default=[], help="extra train.py override")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="trainings/evaluations at once (1 thread each if > 1)"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("WANDB_MODE", "offline")
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     runs: dict[str, Path] = {}
     timings: list[str] = []
-    for model in [m for m in args.models.split(",") if m]:
-        if args.skip_train:
-            runs[model] = out / "runs" / model / "checkpoints" / "last.ckpt"
-            continue
-        run_dir, seconds = train(model, out, args.budget_min, args.train_arg)
-        runs[model] = run_dir / "checkpoints" / "last.ckpt"
-        timings.append(f"{model} trained in {seconds / 60:.1f} min")
-        print(timings[-1], flush=True)
-    rows = collect(out, runs, args.iters)
+    models = [m for m in args.models.split(",") if m]
+    threads = 1 if args.jobs > 1 else None
+    if args.skip_train:
+        runs = {m: out / "runs" / m / "checkpoints" / "last.ckpt" for m in models}
+    else:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = {
+                m: pool.submit(train, m, out, args.budget_min, args.train_arg, threads)
+                for m in models
+            }
+            for m, future in futures.items():
+                run_dir, seconds = future.result()
+                runs[m] = run_dir / "checkpoints" / "last.ckpt"
+                timings.append(f"{m} trained in {seconds / 60:.1f} min")
+                print(timings[-1], flush=True)
+    rows = collect(out, runs, args.iters, args.jobs)
     checks = targets(rows, args.iters)
     info = (
         f"Training budget {args.budget_min:g} min per model on {os.cpu_count()} CPU cores "

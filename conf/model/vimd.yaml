@@ -28,7 +28,8 @@ aligner:
   sparse_max_depth: ${..sparse_max_depth}
   min_depth: ${..min_depth}
   max_depth: ${..max_depth}
-  outlier_threshold: null
+  # 0.25: knots whose log ratio is 0.25 (28 %) off their 8 neighbours' median are dropped.
+  outlier_threshold: 0.25
   outlier_neighbours: 8
 
 net:
@@ -58,16 +59,17 @@ net:
   channels_last: true
   input_resize: bicubic   # bicubic | bilinear | area
   head_dim: 16            # 32 = research code
-  # How the refiner reads its inputs and starts (vimd.models.refiner docstring); the paper's
-  # choices are the first of each list (`model=vimd_paper` sets them all).
-  scaffold_encoding: minmax   # minmax | log
-  depth_encoding: fixed       # fixed | log_mean
-  init_base: ga               # ga | scaffold
-  init_scale: relu            # relu | exp
-  output_upsample: depth      # depth | scale
-  cost_hypotheses: [1.0]      # inverse-depth factors of the cost, e.g. [0.9, 1.0, 1.1]
-  cost_validity: false        # append the fraction of valid warps to the cost
-  knot_inputs: false          # knot density + mean knot log ratio as context inputs
+  # How the refiner reads its inputs and starts (vimd.models.refiner docstring). Defaults: the
+  # residual recipe that starts from GA x scaffold; the paper's choice is the first of each
+  # list (`model=vimd_paper` sets them all). The accuracy benchmark measured each.
+  scaffold_encoding: log      # minmax | log
+  depth_encoding: log_mean    # fixed | log_mean
+  init_base: scaffold         # ga | scaffold
+  init_scale: exp             # relu | exp
+  output_upsample: scale      # depth | scale
+  cost_hypotheses: [0.9, 1.0, 1.1]  # inverse-depth factors of the cost ([1.0]: the paper's one)
+  cost_validity: true         # append the fraction of valid warps to the cost
+  knot_inputs: true           # knot density + mean knot log ratio as context inputs
   context_image: false        # the target image (grey) as a context input
 
 loss:
