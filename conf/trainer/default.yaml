@@ -13,6 +13,8 @@ num_nodes: 1
 precision: 32-true
 min_epochs: 1
 max_epochs: 25
+# Wall-clock cap "DD:HH:MM:SS" (null: none); training stops there and keeps its checkpoints.
+max_time: null
 # null: all batches; an int or fraction limits each epoch (tests use 1-2 batches).
 limit_train_batches: null
 limit_val_batches: null
