@@ -185,3 +185,38 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
         inv, _ = RefinerExport(net, 2)(*x)
     errors = check_onnx(net, path, iters=2, height=48, width=64)
     assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
+
+
+def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path) -> None:
+    """OnnxRefiner (vimd-infer --runtime onnxruntime): the refiner's call signature, a batch
+    of 3 through the batch-1 graph, only the inputs the graph lists fed (this one drops the
+    min-max scaffold and reads scaffold_raw and knots), one cached graph per input size and
+    weights, and the torch result within 1e-4 relative."""
+    pytest.importorskip("onnxruntime")
+    from vimd.export import OnnxRefiner, input_names
+    from vimd.models.refiner import VIMDRefiner
+
+    torch.manual_seed(0)
+    net = VIMDRefiner(working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True)
+    net = _perturbed(net.eval())
+    names = input_names(net)
+    x = dict(zip(names, example_inputs(3, 48, 64, 2, seed=2, names=names), strict=True))
+    extra = {k: x.pop(k) for k in ("scaffold_raw", "knots")}
+    runner = OnnxRefiner(net, tmp_path / "cache", threads=1)
+    with torch.no_grad():
+        ref = net(**x, iters=2, **extra)
+        got = runner(**x, iters=2, **extra)
+    assert len(got.inv_depth) == 1 and got.final_inv_depth.shape == (3, 1, 48, 64)
+    torch.testing.assert_close(got.final_inv_depth, ref.final_inv_depth, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(got.final_log_var, ref.final_log_var, rtol=1e-4, atol=1e-4)
+    graphs = list((tmp_path / "cache").glob("*.onnx"))
+    assert [g.name for g in graphs] == [runner.graph_path(48, 64, 2, 2).name]
+    # Other weights: another digest, so a stale graph is never reused.
+    other = _perturbed(
+        VIMDRefiner(
+            working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True
+        ).eval()
+    )
+    assert OnnxRefiner(other, tmp_path / "cache").digest != runner.digest
+    with pytest.raises(ValueError, match="knots"):
+        runner(**x, iters=2, scaffold_raw=extra["scaffold_raw"])

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from test_train_utils import shared_data_root, trained_run
 
 import vimd
@@ -149,3 +150,46 @@ def test_scaffold_inference_needs_no_checkpoint(
         d_sc = np.load(tmp_path / "s" / "depth_npy" / Path(f.depth_npy).name)
         assert d_sc.shape == d_ga.shape and np.isfinite(d_sc).all()
         assert np.abs(d_sc - d_ga).mean() > 1e-3  # the scaffold corrects GA locally
+
+
+def test_onnxruntime_runtime_matches_torch(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """``--runtime onnxruntime`` exports the refiner on the fly into the cache folder, feeds
+    the session only its inputs, and gives the torch depth and uncertainty within 1e-4
+    relative (float32 kernels of the two runtimes differ in summation order, ~1e-5 here);
+    a second run reuses the cached graph. One thread for both: the comparison does not depend
+    on it, and on a loaded 2-core machine 2-thread torch ran 10x slower (24 s vs 2 s)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _compare_runtimes(tmp_path_factory, tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _compare_runtimes(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+    seq = _test_sequence(tmp_path_factory)
+    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    common = dict(progress=False, previews=False, device="cpu")
+    ref = predict(seq, ckpt, tmp_path / "torch", **common)
+    cache = tmp_path / "graphs"
+    argv = ["--input", str(seq), "--checkpoint", str(ckpt), "--quiet", "--no-preview"]
+    argv += ["--device", "cpu", "--runtime", "onnxruntime", "--onnx-cache", str(cache)]
+    assert main([*argv, "--out", str(tmp_path / "ort")]) == 0
+    graphs = sorted(cache.glob("refiner-*.onnx"))
+    assert len(graphs) == 1 and "-48x64-" in graphs[0].name
+    for f in ref:
+        got = np.load(tmp_path / "ort" / "depth_npy" / f"{f.name}.npy")
+        np.testing.assert_allclose(got, np.load(f.depth_npy), rtol=1e-4, atol=0)
+        unc = np.load(tmp_path / "ort" / "uncertainty" / f"{f.name}.npy")
+        np.testing.assert_allclose(unc, np.load(f.uncertainty_npy), rtol=1e-4, atol=1e-6)
+    stamp = graphs[0].stat().st_mtime_ns
+    frames = predict(
+        seq, ckpt, tmp_path / "ort2", runtime="onnxruntime", onnx_cache=cache, **common
+    )
+    assert len(frames) == len(ref) and graphs[0].stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="none to export"):
+        predict(seq, None, tmp_path / "ga", model="ga", runtime="onnxruntime", **common)
+    with pytest.raises(ValueError, match="runtime 'tensorrt'"):
+        predict(seq, ckpt, tmp_path / "x", runtime="tensorrt", **common)

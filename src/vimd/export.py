@@ -306,6 +306,129 @@ def check_onnx(
     return out
 
 
+def onnx_session(path: str | Path, threads: int | None = None) -> Any:
+    """An onnxruntime CPU session for ``path`` with ``threads`` intra-op threads (``None``:
+    torch's count, so both runtimes compete for the same cores) and all graph optimisations."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads or torch.get_num_threads())
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def weights_digest(net: nn.Module) -> str:
+    """A short SHA-256 of the net's class, graph inputs and state dict: the cache key that
+    keeps an exported graph from being reused for other weights or options."""
+    import hashlib
+
+    h = hashlib.sha256(f"{type(net).__module__}.{type(net).__qualname__}".encode())
+    h.update(repr(input_names(net)).encode())
+    for name, t in net.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+class OnnxRefiner(nn.Module):
+    """A refiner run by onnxruntime, called like the refiner (``vimd-infer --runtime
+    onnxruntime``).
+
+    The graph is exported on first use for each input signature (height, width, references,
+    iterations), at batch 1, into ``cache_dir`` as ``refiner-<weights digest>-<H>x<W>-r<R>-
+    it<iters>.onnx``, and reused from there by later runs; a batch is run one sample at a
+    time, so the last, smaller batch of a sequence needs no second graph. Only the inputs the
+    session lists are fed (the exporter drops the ones the graph never reads).
+
+    Args:
+        net: the PyTorch refiner (``DepthModule.net``), kept for the export.
+        cache_dir: folder of the exported graphs.
+        threads: onnxruntime intra-op threads (``None``: torch's count).
+    """
+
+    def __init__(self, net: nn.Module, cache_dir: str | Path, threads: int | None = None) -> None:
+        super().__init__()
+        self.net = net.eval()
+        self.cache_dir = Path(cache_dir)
+        self.threads = threads
+        self.digest = weights_digest(net)
+        self.names = input_names(net)
+        self._sessions: dict[tuple[int, int, int, int], Any] = {}
+        # Whether the net predicts a log-variance (the graph returns zeros when it does not).
+        self.has_log_var: bool | None = getattr(net, "uncertainty", None)
+
+    def graph_path(self, height: int, width: int, refs: int, iters: int) -> Path:
+        """Where the graph of one input signature is cached."""
+        return self.cache_dir / f"refiner-{self.digest}-{height}x{width}-r{refs}-it{iters}.onnx"
+
+    def session(self, height: int, width: int, refs: int, iters: int) -> Any:
+        """The session of one input signature, exporting its graph when it is not cached."""
+        key = (height, width, refs, iters)
+        if key not in self._sessions:
+            path = self.graph_path(*key)
+            if not path.is_file():
+                import os
+
+                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+                log.info("vimd-infer: exporting the refiner to %s", path)
+                try:
+                    export_onnx(self.net, tmp, iters, height, width, 1, refs)
+                    os.replace(tmp, path)  # a concurrent run sees the whole file or none
+                finally:
+                    tmp.unlink(missing_ok=True)
+            self._sessions[key] = onnx_session(path, self.threads)
+        return self._sessions[key]
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        ref_images: torch.Tensor,
+        T_ref_tgt: torch.Tensor,
+        iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
+    ) -> Any:
+        """The refiner's signature; returns a ``DepthPrediction`` holding the final prediction
+        only (the graph returns no intermediate iterations)."""
+        from vimd.models.base import DepthPrediction
+
+        iters = int(getattr(self.net, "iterations", 0) if iters is None else iters)
+        tensors = dict(
+            image=image,
+            ga_inv=ga_inv,
+            scaffold=scaffold,
+            K=K,
+            ref_images=ref_images,
+            T_ref_tgt=T_ref_tgt,
+            scaffold_raw=scaffold_raw,
+            knots=knots,
+        )
+        missing = [n for n in self.names if tensors[n] is None]
+        if missing:
+            raise ValueError(f"OnnxRefiner: the graph needs {missing} (SparseAligner's outputs)")
+        if self.has_log_var is None:  # no attribute says: ask the net once
+            with torch.no_grad():
+                pred = self.net(**{k: v[:1] for k, v in tensors.items() if v is not None})
+            self.has_log_var = pred.final_log_var is not None
+        h, w = int(image.shape[-2]), int(image.shape[-1])
+        sess = self.session(h, w, int(ref_images.shape[1]), iters)
+        wanted = [i.name for i in sess.get_inputs()]
+        inv_out, var_out = [], []
+        for b in range(image.shape[0]):
+            feed = {n: tensors[n][b : b + 1].detach().cpu().float().numpy() for n in wanted}
+            inv, log_var = sess.run(list(OUTPUT_NAMES), feed)
+            inv_out.append(torch.from_numpy(inv))
+            var_out.append(torch.from_numpy(log_var))
+        inv_t = torch.cat(inv_out).to(image.device)
+        var_t = torch.cat(var_out).to(image.device) if self.has_log_var else None
+        return DepthPrediction(inv_depth=[inv_t], log_var=None if var_t is None else [var_t])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point of ``vimd-export``."""
     from vimd.inference import load_model

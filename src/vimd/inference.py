@@ -56,6 +56,8 @@ PNG_SCALE = 256.0
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 # Models without weights: built from their config, no checkpoint needed.
 PARAMETER_FREE = ("ga", "scaffold")
+# Runtimes of the refiner in vimd-infer (see predict's ``runtime``).
+RUNTIMES = ("torch", "onnxruntime")
 
 
 @dataclass
@@ -271,6 +273,8 @@ def predict(
     depth_range: tuple[float, float] = (0.2, 5.0),
     previews: bool = True,
     progress: bool = True,
+    runtime: str = "torch",
+    onnx_cache: str | Path | None = None,
 ) -> list[PredictedFrame]:
     """Predict dense metric depth (and uncertainty) for every frame of a sequence.
 
@@ -283,6 +287,11 @@ def predict(
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
         depth_range: colour range of the previews (m).
+        runtime: ``torch`` or ``onnxruntime``: the refiner (``model.net``) exported to ONNX on
+            the fly (:class:`vimd.export.OnnxRefiner`) and run by onnxruntime on the CPU; the
+            backbone, GA and scaffold stay in torch.
+        onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
+            a graph is reused while the weights, options and input size are the same.
 
     Returns:
         one :class:`PredictedFrame` per target frame, in input order.
@@ -308,7 +317,20 @@ def predict(
         if device
         else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     )
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
     module = load_model(checkpoint, config, overrides, model).to(dev)
+    if runtime == "onnxruntime":
+        from vimd.export import OnnxRefiner
+
+        net = getattr(module, "net", None)
+        if not isinstance(net, torch.nn.Module) or not any(True for _ in net.parameters()):
+            raise ValueError(
+                f"--runtime onnxruntime runs the model's network; {module.method_name!r} has "
+                "none to export (use --runtime torch)"
+            )
+        cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
+        module.net = OnnxRefiner(net, cache)
     eps = float(getattr(getattr(module, "loss", None), "eps", 1e-3))
     out = Path(out_dir)
     results: list[PredictedFrame] = []
@@ -396,6 +418,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
     p.add_argument("--no-preview", action="store_true")
+    p.add_argument(
+        "--runtime",
+        choices=list(RUNTIMES),
+        default="torch",
+        help="run the refiner in torch or, exported to ONNX on the fly, in onnxruntime (CPU)",
+    )
+    p.add_argument(
+        "--onnx-cache",
+        type=Path,
+        default=None,
+        help="folder of the exported ONNX graphs (default: OUT/.onnx_cache)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.checkpoint is None and args.model not in PARAMETER_FREE:
@@ -416,6 +450,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             device=args.device,
             previews=not args.no_preview,
             progress=not args.quiet,
+            runtime=args.runtime,
+            onnx_cache=args.onnx_cache,
         )
     except (DatasetError, FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         print(f"vimd-infer: {e}", file=sys.stderr)
