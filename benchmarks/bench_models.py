@@ -1,15 +1,41 @@
-"""Model benchmark: parameters, fp32 MB, GFLOP and CPU forward time of vimd, sml and DPT-Hybrid.
+"""Model benchmark: parameters, GFLOP and forward time of vimd, sml and DPT-Hybrid, per runtime.
 
 Usage::
 
     .venv/bin/python benchmarks/bench_models.py [--threads 2] [--runs 10] [--warmup 3] [--quick]
+        [--runtimes torch torch-bf16 compile onnxruntime ...] [--device cpu|cuda]
 
 All models run on one 480x640 frame (batch 1) with 2 reference frames; the refiner and SML at
 the 288x384 working size with native 480x640 output, DPT-Hybrid at its own input size
-(MiDaS "minimal": 384x512). Times are the median of ``--runs`` forwards after ``--warmup``
-(``torch.inference_mode``, ``torch.set_num_threads(--threads)``). FLOPs are counted with
+(MiDaS "minimal": 384x512). Times are the median and minimum of ``--runs`` forwards after
+``--warmup`` (``torch.inference_mode``, ``torch.set_num_threads(--threads)``; onnxruntime and
+OpenVINO get the same thread count). FLOPs are counted with
 ``torch.utils.flop_counter.FlopCounterMode`` (2 FLOP per multiply-add; convolutions, matmuls
-and their kin only - grid_sample, interpolation and elementwise ops are not counted).
+and their kin only - grid_sample, interpolation and elementwise ops are not counted); every
+runtime row of a model shows the eager model's count.
+
+**Runtimes** (``--runtimes``; each row is the refiner with BatchNorm folded, 3 iterations, and
+SML, both with the fixed graph the runtime needs):
+
+* ``torch``: eager PyTorch fp32; ``torch-bf16``: eager under ``torch.autocast`` bfloat16;
+* ``compile``: ``torch.compile`` (inductor; its compile time is printed, not timed);
+* ``cudagraph`` (CUDA only): the fixed-iteration forward captured once in a CUDA graph and
+  replayed (static input buffers), which removes the per-kernel launch cost;
+* ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes (:func:`vimd.export.
+  export_onnx`), fp32; ``onnxruntime-int8``: that graph with static int8 quantization (QDQ,
+  per-channel Conv weights, activations calibrated on 4 synthetic inputs);
+  ``onnxruntime-int8-dyn``: dynamic int8 quantization (weights only; ConvInteger);
+* ``openvino``: OpenVINO on the same ONNX graph, fp32; ``openvino-bf16``: OpenVINO's bf16
+  inference precision (AMX/AVX512-BF16 where the CPU has them); ``openvino-int8``: OpenVINO on
+  the QDQ int8 graph.
+
+A runtime that is not installed or fails is reported as such in the table instead of stopping
+the benchmark. The ``Δ vs fp32`` column is the mean relative change of the final inverse
+depth against eager fp32 of the same model, and ``of update`` that change as a share of the
+refinement itself (mean |Z - Z_fp32| / mean |Z_fp32 - Z_GA|); for it the zero-initialised
+heads and every weight are perturbed (else an untrained refiner returns its GA input and
+every runtime agrees trivially). Accuracy on the benchmark worlds needs trained checkpoints
+(``benchmarks/bench_accuracy.py``).
 
 Streaming: a :class:`vimd.models.refiner.StreamingRefiner` (BatchNorm folded) over a sequence of
 frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
@@ -22,20 +48,42 @@ and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
+import os
 import statistics
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 NATIVE_HW = (480, 640)
 REFERENCE_MS = 716.0
+ITERS = 3
+CPU_RUNTIMES = (
+    "torch",
+    "torch-bf16",
+    "compile",
+    "onnxruntime",
+    "onnxruntime-int8",
+    "onnxruntime-int8-dyn",
+    "openvino",
+    "openvino-bf16",
+    "openvino-int8",
+)
+CUDA_RUNTIMES = ("torch", "torch-bf16", "compile", "cudagraph")
 
 
-def inputs(batch: int = 1, refs: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+def inputs(
+    batch: int = 1, refs: int = 2, seed: int = 0, device: str | torch.device = "cpu"
+) -> dict[str, torch.Tensor]:
     """One synthetic 480x640 frame with references (content is irrelevant for timing)."""
     g = torch.Generator().manual_seed(seed)
     h, w = NATIVE_HW
@@ -44,7 +92,7 @@ def inputs(batch: int = 1, refs: int = 2, seed: int = 0) -> dict[str, torch.Tens
     )
     T = torch.eye(4).repeat(batch, refs, 1, 1)
     T[..., 0, 3] = 0.1
-    return {
+    x = {
         "image": torch.rand(batch, 3, h, w, generator=g),
         "ga_inv": 0.3 + torch.rand(batch, 1, h, w, generator=g),
         "scaffold": torch.rand(batch, 1, h, w, generator=g),
@@ -52,17 +100,28 @@ def inputs(batch: int = 1, refs: int = 2, seed: int = 0) -> dict[str, torch.Tens
         "ref_images": torch.rand(batch, refs, 3, h, w, generator=g),
         "T_ref_tgt": T,
     }
+    return {k: v.to(device) for k, v in x.items()}
 
 
-def time_ms(fn: Callable[[], Any], runs: int, warmup: int) -> tuple[float, float]:
-    """Median and minimum wall time of ``fn`` in milliseconds (the minimum shows the noise)."""
+def _sync(device: torch.device | str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def time_ms(
+    fn: Callable[[], Any], runs: int, warmup: int, device: str | torch.device = "cpu"
+) -> tuple[float, float]:
+    """Median and minimum wall time of ``fn`` in milliseconds (the minimum shows the noise);
+    CUDA work is synchronised before every clock read."""
     with torch.inference_mode():
         for _ in range(warmup):
             fn()
+        _sync(device)
         times = []
         for _ in range(runs):
             t0 = time.perf_counter()
             fn()
+            _sync(device)
             times.append((time.perf_counter() - t0) * 1000.0)
     return statistics.median(times), min(times)
 
@@ -79,6 +138,16 @@ def size(model: nn.Module) -> tuple[float, float]:
     nbytes = sum(p.numel() * 4 for p in model.parameters())
     nbytes += sum(b.numel() * 4 for b in model.buffers() if b.is_floating_point())
     return n / 1e6, nbytes / 2**20
+
+
+def perturbed(net: nn.Module, scale: float = 0.01, seed: int = 0) -> nn.Module:
+    """Add ``scale`` x N(0, 1) to every weight (as tests/test_export.py does), so the refiner's
+    output depends on its whole graph and runtimes can be compared on it."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g).to(p.device))
+    return net
 
 
 def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
@@ -101,71 +170,400 @@ def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float
     return statistics.median(times), min(times)
 
 
+# --------------------------------------------------------------------------------------------
+# Runtimes: each builder returns a callable running one forward and returning the final
+# inverse depth (B, 1, H, W) as a float32 CPU-comparable tensor or array.
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Row:
+    """One table row."""
+
+    model: str
+    runtime: str
+    params: float | None = None
+    gflop: float | None = None
+    ms: float | None = None
+    ms_min: float | None = None
+    delta: float | None = None  # mean relative change of the inverse depth vs eager fp32
+    of_update: float | None = None  # that change as a share of the refinement
+    note: str = ""
+
+
+def _final(out: Any) -> torch.Tensor:
+    """The final inverse depth of a DepthPrediction, an ORT/OV output or a tensor, float32."""
+    if hasattr(out, "final_inv_depth"):
+        out = out.final_inv_depth
+    if isinstance(out, np.ndarray):
+        out = torch.from_numpy(out)
+    return out.detach().float().cpu()
+
+
+def _clean_identity_initializers(src: Path, dst: Path) -> Path:
+    """Copy of the ONNX graph where ``Identity(initializer)`` nodes (the exporter's dedup of
+    equal weights) are replaced by initializers: the quantizers need Conv weights to be
+    initializers ("Expected onnx::Conv_... to be an initializer")."""
+    import onnx
+
+    model = onnx.load(str(src))
+    inits = {i.name: i for i in model.graph.initializer}
+    keep = []
+    for node in model.graph.node:
+        if node.op_type == "Identity" and node.input[0] in inits:
+            t = onnx.TensorProto()
+            t.CopyFrom(inits[node.input[0]])
+            t.name = node.output[0]
+            model.graph.initializer.append(t)
+        else:
+            keep.append(node)
+    del model.graph.node[:]
+    model.graph.node.extend(keep)
+    onnx.save(model, str(dst))
+    return dst
+
+
+@contextlib.contextmanager
+def _quiet_quantizer() -> Iterator[None]:
+    """No "consider pre-processing" warnings from onnxruntime's quantizer (root logger)."""
+    logging.disable(logging.WARNING)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+class _Calibration:
+    """onnxruntime CalibrationDataReader over a few synthetic inputs."""
+
+    def __init__(self, names: list[str], n: int = 4) -> None:
+        self.batches = iter(
+            [{k: v.numpy() for k, v in inputs(seed=10 + s).items() if k in names} for s in range(n)]
+        )
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self.batches, None)
+
+
+class OnnxGraphs:
+    """The fp32 / int8 ONNX graphs of one model, written once into a temporary folder."""
+
+    def __init__(self, net: nn.Module, name: str, folder: Path) -> None:
+        self.net, self.name, self.folder = net, name, folder
+        self._paths: dict[str, Path] = {}
+
+    def fp32(self) -> Path:
+        if "fp32" not in self._paths:
+            from vimd.export import export_onnx
+
+            path = self.folder / f"{self.name}.onnx"
+            # The model's own iteration count, so the graph computes what eager torch does.
+            iters = getattr(self.net, "iterations", None)
+            export_onnx(self.net, path, ITERS if iters is None else iters, *NATIVE_HW)
+            self._paths["fp32"] = path
+        return self._paths["fp32"]
+
+    def clean(self) -> Path:
+        if "clean" not in self._paths:
+            dst = self.folder / f"{self.name}.clean.onnx"
+            self._paths["clean"] = _clean_identity_initializers(self.fp32(), dst)
+        return self._paths["clean"]
+
+    def int8_static(self) -> Path:
+        if "int8" not in self._paths:
+            import onnxruntime as ort
+            from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
+
+            src = self.clean()
+            names = [i.name for i in ort.InferenceSession(str(src)).get_inputs()]
+            dst = self.folder / f"{self.name}.int8.onnx"
+            with _quiet_quantizer():
+                quantize_static(
+                    str(src),
+                    str(dst),
+                    _Calibration(names),
+                    quant_format=QuantFormat.QDQ,
+                    op_types_to_quantize=["Conv"],
+                    per_channel=True,
+                    activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8,
+                )
+            self._paths["int8"] = dst
+        return self._paths["int8"]
+
+    def int8_dynamic(self) -> Path:
+        if "int8dyn" not in self._paths:
+            from onnxruntime.quantization import QuantType, quantize_dynamic
+
+            dst = self.folder / f"{self.name}.int8dyn.onnx"
+            with _quiet_quantizer():
+                quantize_dynamic(str(self.clean()), str(dst), weight_type=QuantType.QInt8)
+            self._paths["int8dyn"] = dst
+        return self._paths["int8dyn"]
+
+
+def _ort_call(path: Path, x: dict[str, torch.Tensor], threads: int) -> Callable[[], Any]:
+    from vimd.export import onnx_session
+
+    sess = onnx_session(path, threads)
+    feed = {i.name: x[i.name].cpu().numpy() for i in sess.get_inputs()}
+    return lambda: sess.run(["inv_depth"], feed)[0]
+
+
+def _ov_call(
+    path: Path, x: dict[str, torch.Tensor], threads: int, precision: str
+) -> Callable[[], Any]:
+    import openvino as ov
+
+    core = ov.Core()
+    compiled = core.compile_model(
+        core.read_model(str(path)),
+        "CPU",
+        {
+            "INFERENCE_PRECISION_HINT": precision,
+            "INFERENCE_NUM_THREADS": threads,
+            "PERFORMANCE_HINT": "LATENCY",
+        },
+    )
+    request = compiled.create_infer_request()
+    names = {p.get_any_name() for p in compiled.inputs}
+    feed = {k: v.cpu().numpy() for k, v in x.items() if k in names}
+    out = compiled.output("inv_depth")
+    return lambda: request.infer(feed)[out]
+
+
+def _cudagraph_call(model: nn.Module, x: dict[str, torch.Tensor]) -> Callable[[], Any]:
+    """Capture one forward in a CUDA graph (static inputs) and return its replay."""
+    static = {k: v.clone() for k, v in x.items()}
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.inference_mode(), torch.cuda.stream(stream):
+        for _ in range(3):  # warm-up on a side stream (cuDNN autotuning, allocations)
+            model(**static)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.inference_mode(), torch.cuda.graph(graph):
+        out = _final_device(model(**static))
+
+    def replay() -> torch.Tensor:
+        graph.replay()
+        return out
+
+    return replay
+
+
+def _final_device(out: Any) -> torch.Tensor:
+    return out.final_inv_depth if hasattr(out, "final_inv_depth") else out
+
+
+def build_runtime(
+    runtime: str,
+    model: nn.Module,
+    x: dict[str, torch.Tensor],
+    graphs: OnnxGraphs,
+    threads: int,
+) -> tuple[Callable[[], Any], str]:
+    """The timed callable of ``model`` under ``runtime`` and a note (compile time...)."""
+    call_model = lambda: model(**x)  # noqa: E731
+    if runtime == "torch":
+        return call_model, ""
+    if runtime == "torch-bf16":
+        dev = next(model.parameters()).device.type
+
+        def bf16() -> Any:
+            with torch.autocast(dev, dtype=torch.bfloat16):
+                return model(**x)
+
+        return bf16, "autocast"
+    if runtime == "compile":
+        compiled = torch.compile(model, dynamic=False)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            compiled(**x)
+        return lambda: compiled(**x), f"compile {time.perf_counter() - t0:.0f} s"
+    if runtime == "cudagraph":
+        return _cudagraph_call(model, x), "static inputs"
+    if runtime == "onnxruntime":
+        return _ort_call(graphs.fp32(), x, threads), ""
+    if runtime == "onnxruntime-int8":
+        return _ort_call(graphs.int8_static(), x, threads), "static QDQ"
+    if runtime == "onnxruntime-int8-dyn":
+        return _ort_call(graphs.int8_dynamic(), x, threads), "dynamic"
+    if runtime == "openvino":
+        return _ov_call(graphs.fp32(), x, threads, "f32"), ""
+    if runtime == "openvino-bf16":
+        return _ov_call(graphs.fp32(), x, threads, "bf16"), ""
+    if runtime == "openvino-int8":
+        return _ov_call(graphs.int8_static(), x, threads, "f32"), "QDQ graph"
+    raise ValueError(f"unknown runtime {runtime!r}")
+
+
+def bench_runtimes(
+    models: dict[str, nn.Module],
+    runtimes: list[str],
+    args: argparse.Namespace,
+    device: torch.device,
+) -> list[Row]:
+    """One row per model and runtime; failures become rows with the reason."""
+    torch.set_num_threads(args.threads)  # every runtime gets the same thread count
+    x = inputs(device=device)
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="vimd-bench-") as tmp:
+        for name, model in models.items():
+            model.eval()
+            params, _ = size(model)
+            flops = gflop(lambda model=model: model(**x))
+            with torch.inference_mode():
+                ref = _final(model(**x))
+            ga = x["ga_inv"].float().cpu()
+            update = float((ref - ga).abs().mean())
+            graphs = OnnxGraphs(model, name.split()[0], Path(tmp))
+            for runtime in runtimes:
+                row = Row(name, runtime, params, flops)
+                try:
+                    call, row.note = build_runtime(runtime, model, x, graphs, args.threads)
+                    with torch.inference_mode():
+                        out = _final(call())
+                    diff = (out - ref).abs()
+                    row.delta = 100.0 * float((diff / ref.abs().clamp_min(1e-6)).mean())
+                    row.of_update = 100.0 * float(diff.mean()) / update if update > 0 else None
+                    row.ms, row.ms_min = time_ms(call, args.runs, args.warmup, device)
+                except ImportError as e:
+                    row.note = f"not installed ({e.name})"
+                except Exception as e:  # a failing runtime is a table entry, not a crash
+                    row.note = f"failed: {type(e).__name__}: {str(e).splitlines()[0][:80]}"
+                rows.append(row)
+                ms = "-" if row.ms is None else f"{row.ms:.1f} ms (min {row.ms_min:.1f})"
+                print(f"  {name} / {runtime}: {ms} {row.note}", flush=True)
+    return rows
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "" if v is None else format(v, spec)
+
+
+def print_table(rows: list[Row], sml_ms: float | None, title: str) -> None:
+    """The markdown table: model / runtime / params / GFLOP / ms median (min) / ratios."""
+    sml_by_runtime = {r.runtime: r.ms for r in rows if r.model.startswith("sml") and r.ms}
+    print(title)
+    print(
+        "| model | runtime | params (M) | GFLOP | median ms | min ms | vs sml (torch fp32) | "
+        "vs sml (same runtime) | Δ vs fp32 | of update | note |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    for r in rows:
+        ratio = r.ms / sml_ms if (r.ms and sml_ms) else None
+        same = sml_by_runtime.get(r.runtime)
+        ratio_same = r.ms / same if (r.ms and same) else None
+        print(
+            f"| {r.model} | {r.runtime} | {_fmt(r.params, '.2f')} | {_fmt(r.gflop, '.1f')} | "
+            f"{_fmt(r.ms, '.1f')} | {_fmt(r.ms_min, '.1f')} | {_fmt(ratio, '.2f')} | "
+            f"{_fmt(ratio_same, '.2f')} | "
+            f"{'' if r.delta is None else f'{r.delta:.3f} %'} | "
+            f"{'' if r.of_update is None else f'{r.of_update:.1f} %'} | {r.note} |"
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--quick", action="store_true", help="skip DPT-Hybrid and the extras")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda")
+    parser.add_argument(
+        "--runtimes",
+        nargs="+",
+        default=None,
+        help=f"CPU: {' '.join(CPU_RUNTIMES)}; CUDA: {' '.join(CUDA_RUNTIMES)} (default: all)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="skip DPT-Hybrid, the extras and torch.compile"
+    )
     args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("bench_models: --device cuda but torch sees no CUDA device")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+    runtimes = args.runtimes or list(CUDA_RUNTIMES if device.type == "cuda" else CPU_RUNTIMES)
+    if args.quick and args.runtimes is None:
+        runtimes = [r for r in runtimes if r not in ("compile", "onnxruntime-int8-dyn")]
 
     from vimd.models.refiner import VIMDRefiner
     from vimd.models.sml import SMLModel
 
-    x = inputs()
-    rows: list[tuple[str, float, float, float, float, float]] = []
+    x = inputs(device=device)
+    rows: list[Row] = []
 
     def run(name: str, model: nn.Module, call: Callable[[], Any]) -> float:
         model.eval()
-        params, mb = size(model)
+        params, _ = size(model)
         flops = gflop(call)
-        ms, ms_min = time_ms(call, args.runs, args.warmup)
-        rows.append((name, params, mb, flops, ms, ms_min))
+        ms, ms_min = time_ms(call, args.runs, args.warmup, device)
+        rows.append(Row(name, "torch", params, flops, ms, ms_min))
         print(f"  {name}: {ms:.1f} ms (min {ms_min:.1f})", flush=True)
         return ms
 
-    vimd = VIMDRefiner()
+    load0 = os.getloadavg()[0]
+    vimd = VIMDRefiner().to(device)
     ms_vimd = run("vimd (paper, 3 it, 2 refs)", vimd, lambda: vimd(**x))
-    vimd_fused = vimd.fused_for_inference()
-    run("vimd (paper, BN folded)", vimd_fused, lambda: vimd_fused(**x))
-    vimd0 = VIMDRefiner(iterations=0)
+    vimd0 = VIMDRefiner(iterations=0).to(device)
     run("vimd 0 iterations", vimd0, lambda: vimd0(**x))
     if not args.quick:
-        vimd_nchw = VIMDRefiner(channels_last=False)
+        vimd_nchw = VIMDRefiner(channels_last=False).to(device)
         vimd_nchw.load_state_dict(vimd.state_dict())
         run("vimd (paper, NCHW)", vimd_nchw, lambda: vimd_nchw(**x))
-        vimd_all = VIMDRefiner(upsample_intermediate=True)
+        vimd_all = VIMDRefiner(upsample_intermediate=True).to(device)
         vimd_all.load_state_dict(vimd.state_dict())
         run("vimd (upsample every it)", vimd_all, lambda: vimd_all(**x))
-    sml = SMLModel()
+    sml = SMLModel().to(device)
     ms_sml = run("sml", sml, lambda: sml(**x))
     if not args.quick:
         from vimd.models.backbones import DPTHybridBackbone
 
-        dpt = DPTHybridBackbone()
+        dpt = DPTHybridBackbone().to(device)
         image = x["image"]
         run("dpt_hybrid (384x512 input)", dpt, lambda: dpt(image))
+    stream = None
+    if device.type == "cpu":
+        stream = bench_streaming(vimd, frames=args.runs, warmup=args.warmup)
 
-    stream_ms, stream_min = bench_streaming(vimd, frames=args.runs, warmup=args.warmup)
+    # Runtimes: the deployable forms (BN folded refiner, SML) with perturbed weights.
+    print("runtimes:", " ".join(runtimes), flush=True)
+    deploy = {
+        "vimd (paper, BN folded)": perturbed(VIMDRefiner()).fused_for_inference().to(device),
+        "sml": perturbed(SMLModel()).to(device),
+    }
+    runtime_rows = bench_runtimes(deploy, runtimes, args, device)
+    load1 = os.getloadavg()[0]
 
-    print()
-    print(
-        f"CPU: {args.threads} threads, batch 1, 480x640 native, 288x384 working, "
-        f"median of {args.runs}"
+    where = (
+        f"CUDA {torch.cuda.get_device_name(device)}"
+        if device.type == "cuda"
+        else f"CPU ({os.cpu_count()} cores): {args.threads} threads"
     )
-    print("| model | params (M) | fp32 MB | GFLOP | median ms | min ms |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for name, params, mb, flops, ms, ms_min in rows:
-        print(f"| {name} | {params:.2f} | {mb:.1f} | {flops:.1f} | {ms:.1f} | {ms_min:.1f} |")
-    print(f"| vimd streaming, per frame | | | | {stream_ms:.1f} | {stream_min:.1f} |")
-    print()
-    print(f"ratio vimd / sml: {ms_vimd / ms_sml:.2f}")
-    print(
-        f"vimd vs the 716 ms straightforward implementation: {ms_vimd / REFERENCE_MS:.2f}x "
-        f"(target <= 0.60x = {0.6 * REFERENCE_MS:.0f} ms); streaming target <= 320 ms/frame"
+    common = (
+        f"{where}, batch 1, 480x640 native, 288x384 working, median of {args.runs}, "
+        f"load average {load0:.2f} -> {load1:.2f}"
     )
+    print()
+    print_table(rows, ms_sml, f"Models, eager torch fp32 ({common})")
+    if stream is not None:
+        print(
+            f"| vimd streaming, per frame | torch | | | {stream[0]:.1f} | {stream[1]:.1f} | "
+            f"{stream[0] / ms_sml:.2f} | | | | |"
+        )
+    print()
+    print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
+    print()
+    print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
+    if device.type == "cpu":
+        print(
+            f"vimd vs the 716 ms straightforward implementation: {ms_vimd / REFERENCE_MS:.2f}x "
+            f"(target <= 0.60x = {0.6 * REFERENCE_MS:.0f} ms); streaming target <= 320 ms/frame"
+        )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,58 @@
+"""The benchmark tooling of issue 14: gpu_check.sh fails clearly without CUDA, and
+bench_models' runtime rows (eager, onnxruntime fp32/int8, OpenVINO) work on a tiny refiner."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_models  # noqa: E402
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA path")
+def test_gpu_check_fails_clearly_without_cuda(tmp_path: Path) -> None:
+    """Exit status 2 and one line naming the cause, within seconds (no hang, no benchmark)."""
+    env = {**os.environ, "PY": sys.executable, "OUT": str(tmp_path / "out")}
+    env["CUDA_VISIBLE_DEVICES"] = ""
+    proc = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "gpu_check.sh")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "no CUDA device" in proc.stderr
+    assert "model benchmark" not in proc.stdout
+
+
+def test_bench_runtimes_on_a_tiny_refiner(capsys: pytest.CaptureFixture[str]) -> None:
+    """Every CPU runtime row of a small refiner either has a time and an output close to eager
+    fp32, or names why it is missing; the table prints the ratio columns."""
+    from vimd.models.refiner import VIMDRefiner
+
+    torch.manual_seed(0)
+    net = bench_models.perturbed(VIMDRefiner(working_hw=(32, 48), iterations=2).eval())
+    models = {"tiny (BN folded)": net.fused_for_inference()}
+    runtimes = ["torch", "onnxruntime", "onnxruntime-int8", "openvino"]
+    args = argparse.Namespace(threads=1, runs=2, warmup=1)
+    rows = bench_models.bench_runtimes(models, runtimes, args, torch.device("cpu"))
+    by = {r.runtime: r for r in rows}
+    assert by["torch"].ms is not None and by["torch"].delta == 0.0
+    assert by["onnxruntime"].ms is not None and by["onnxruntime"].delta < 1e-2  # percent
+    assert by["onnxruntime-int8"].ms is not None, by["onnxruntime-int8"].note
+    assert by["onnxruntime-int8"].of_update < 50.0  # int8 keeps most of the refinement
+    ov = by["openvino"]
+    assert ov.ms is not None or ov.note.startswith("not installed"), ov.note
+    bench_models.print_table(rows, by["torch"].ms, "tiny")
+    out = capsys.readouterr().out
+    assert "| tiny (BN folded) | onnxruntime-int8 |" in out and "vs sml" in out
