@@ -21,6 +21,7 @@ SML, both with the fixed graph the runtime needs):
 * ``compile``: ``torch.compile`` (inductor; its compile time is printed, not timed);
 * ``cudagraph`` (CUDA only): the fixed-iteration forward captured once in a CUDA graph and
   replayed (static input buffers), which removes the per-kernel launch cost;
+  ``compile-cudagraphs``: ``torch.compile(mode="reduce-overhead")`` (inductor + CUDA graphs);
 * ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes (:func:`vimd.export.
   export_onnx`), fp32; ``onnxruntime-int8``: that graph with static int8 quantization (QDQ,
   per-channel Conv weights, activations calibrated on 4 synthetic inputs);
@@ -30,12 +31,14 @@ SML, both with the fixed graph the runtime needs):
   the QDQ int8 graph.
 
 A runtime that is not installed or fails is reported as such in the table instead of stopping
-the benchmark. The ``Δ vs fp32`` column is the mean relative change of the final inverse
-depth against eager fp32 of the same model, and ``of update`` that change as a share of the
-refinement itself (mean |Z - Z_fp32| / mean |Z_fp32 - Z_GA|); for it the zero-initialised
-heads and every weight are perturbed (else an untrained refiner returns its GA input and
-every runtime agrees trivially). Accuracy on the benchmark worlds needs trained checkpoints
-(``benchmarks/bench_accuracy.py``).
+the benchmark. The ``Δ vs fp32`` column is the mean relative change of the final inverse depth
+against eager fp32 of the same model on the synthetic input, with every weight perturbed
+(else the zero-initialised heads make an untrained refiner return its GA input and every
+runtime agrees trivially). It flags a runtime that computes something else (a wrong input
+binding showed as 82 %), but on random weights and inputs most of the refiner's output is
+the resampled GA input, so its small int8/bf16 changes say little about accuracy after
+training; SML's (5 % for int8) is the more telling figure. Accuracy on the benchmark worlds
+needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 
 Streaming: a :class:`vimd.models.refiner.StreamingRefiner` (BatchNorm folded) over a sequence of
 frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
@@ -78,7 +81,7 @@ CPU_RUNTIMES = (
     "openvino-bf16",
     "openvino-int8",
 )
-CUDA_RUNTIMES = ("torch", "torch-bf16", "compile", "cudagraph")
+CUDA_RUNTIMES = ("torch", "torch-bf16", "compile", "cudagraph", "compile-cudagraphs")
 
 
 def inputs(
@@ -187,7 +190,6 @@ class Row:
     ms: float | None = None
     ms_min: float | None = None
     delta: float | None = None  # mean relative change of the inverse depth vs eager fp32
-    of_update: float | None = None  # that change as a share of the refinement
     note: str = ""
 
 
@@ -326,8 +328,11 @@ def _ov_call(
         },
     )
     request = compiled.create_infer_request()
-    names = {p.get_any_name() for p in compiled.inputs}
+    # A port may carry several tensor names (OpenVINO's own first): match on all of them.
+    names = set().union(*(p.get_names() for p in compiled.inputs))
     feed = {k: v.cpu().numpy() for k, v in x.items() if k in names}
+    if len(feed) != len(compiled.inputs):
+        raise ValueError(f"OpenVINO inputs {sorted(names)} do not match {sorted(x)}")
     out = compiled.output("inv_depth")
     return lambda: request.infer(feed)[out]
 
@@ -383,6 +388,13 @@ def build_runtime(
         return lambda: compiled(**x), f"compile {time.perf_counter() - t0:.0f} s"
     if runtime == "cudagraph":
         return _cudagraph_call(model, x), "static inputs"
+    if runtime == "compile-cudagraphs":
+        compiled = torch.compile(model, mode="reduce-overhead", dynamic=False)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for _ in range(3):  # records the CUDA graph after the warm-up runs
+                compiled(**x)
+        return lambda: compiled(**x), f"compile {time.perf_counter() - t0:.0f} s"
     if runtime == "onnxruntime":
         return _ort_call(graphs.fp32(), x, threads), ""
     if runtime == "onnxruntime-int8":
@@ -415,8 +427,6 @@ def bench_runtimes(
             flops = gflop(lambda model=model: model(**x))
             with torch.inference_mode():
                 ref = _final(model(**x))
-            ga = x["ga_inv"].float().cpu()
-            update = float((ref - ga).abs().mean())
             graphs = OnnxGraphs(model, name.split()[0], Path(tmp))
             for runtime in runtimes:
                 row = Row(name, runtime, params, flops)
@@ -426,7 +436,6 @@ def bench_runtimes(
                         out = _final(call())
                     diff = (out - ref).abs()
                     row.delta = 100.0 * float((diff / ref.abs().clamp_min(1e-6)).mean())
-                    row.of_update = 100.0 * float(diff.mean()) / update if update > 0 else None
                     row.ms, row.ms_min = time_ms(call, args.runs, args.warmup, device)
                 except ImportError as e:
                     row.note = f"not installed ({e.name})"
@@ -448,9 +457,9 @@ def print_table(rows: list[Row], sml_ms: float | None, title: str) -> None:
     print(title)
     print(
         "| model | runtime | params (M) | GFLOP | median ms | min ms | vs sml (torch fp32) | "
-        "vs sml (same runtime) | Δ vs fp32 | of update | note |"
+        "vs sml (same runtime) | Δ vs fp32 | note |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in rows:
         ratio = r.ms / sml_ms if (r.ms and sml_ms) else None
         same = sml_by_runtime.get(r.runtime)
@@ -459,8 +468,7 @@ def print_table(rows: list[Row], sml_ms: float | None, title: str) -> None:
             f"| {r.model} | {r.runtime} | {_fmt(r.params, '.2f')} | {_fmt(r.gflop, '.1f')} | "
             f"{_fmt(r.ms, '.1f')} | {_fmt(r.ms_min, '.1f')} | {_fmt(ratio, '.2f')} | "
             f"{_fmt(ratio_same, '.2f')} | "
-            f"{'' if r.delta is None else f'{r.delta:.3f} %'} | "
-            f"{'' if r.of_update is None else f'{r.of_update:.1f} %'} | {r.note} |"
+            f"{'' if r.delta is None else f'{r.delta:.3f} %'} | {r.note} |"
         )
 
 
@@ -477,7 +485,9 @@ def main(argv: list[str] | None = None) -> None:
         help=f"CPU: {' '.join(CPU_RUNTIMES)}; CUDA: {' '.join(CUDA_RUNTIMES)} (default: all)",
     )
     parser.add_argument(
-        "--quick", action="store_true", help="skip DPT-Hybrid, the extras and torch.compile"
+        "--quick",
+        action="store_true",
+        help="skip DPT-Hybrid, the extras and (on the CPU) torch.compile and dynamic int8",
     )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
@@ -488,7 +498,8 @@ def main(argv: list[str] | None = None) -> None:
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     runtimes = args.runtimes or list(CUDA_RUNTIMES if device.type == "cuda" else CPU_RUNTIMES)
-    if args.quick and args.runtimes is None:
+    if args.quick and args.runtimes is None and device.type == "cpu":
+        # A CPU compile takes about a minute per model; on CUDA it is the point of the check.
         runtimes = [r for r in runtimes if r not in ("compile", "onnxruntime-int8-dyn")]
 
     from vimd.models.refiner import VIMDRefiner
@@ -553,7 +564,7 @@ def main(argv: list[str] | None = None) -> None:
     if stream is not None:
         print(
             f"| vimd streaming, per frame | torch | | | {stream[0]:.1f} | {stream[1]:.1f} | "
-            f"{stream[0] / ms_sml:.2f} | | | | |"
+            f"{stream[0] / ms_sml:.2f} | | | |"
         )
     print()
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")

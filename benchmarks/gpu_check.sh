@@ -5,8 +5,9 @@
 #
 # 1. checks that torch sees a CUDA device (and exits 2 with one clear line when it does not:
 #    no hang, no half-run benchmark);
-# 2. runs benchmarks/bench_models.py on CUDA: eager fp32, bf16 autocast, torch.compile and a
-#    CUDA graph of the fixed-iteration refiner (BN folded, 3 iterations), with SML beside it,
+# 2. runs benchmarks/bench_models.py on CUDA: eager fp32, bf16 autocast, torch.compile, a CUDA
+#    graph of the fixed-iteration refiner (BN folded, 3 iterations) and torch.compile with CUDA
+#    graphs (mode=reduce-overhead), with SML beside it,
 #    and prints its table (target: vimd <= 10 ms per 480x640 frame on an H100; paper 19.6 ms
 #    on an RTX 2080 Ti);
 # 3. runs a short training on the synthetic world (trainer=gpu, 1 epoch, 20 batches, csv

@@ -50,7 +50,7 @@ def test_bench_runtimes_on_a_tiny_refiner(capsys: pytest.CaptureFixture[str]) ->
     assert by["torch"].ms is not None and by["torch"].delta == 0.0
     assert by["onnxruntime"].ms is not None and by["onnxruntime"].delta < 1e-2  # percent
     assert by["onnxruntime-int8"].ms is not None, by["onnxruntime-int8"].note
-    assert by["onnxruntime-int8"].of_update < 50.0  # int8 keeps most of the refinement
+    assert by["onnxruntime-int8"].delta < 5.0  # percent
     ov = by["openvino"]
     assert ov.ms is not None or ov.note.startswith("not installed"), ov.note
     bench_models.print_table(rows, by["torch"].ms, "tiny")

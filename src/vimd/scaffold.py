@@ -17,7 +17,7 @@ tens of milliseconds per 480x640 image. Here both steps are compiled with numba:
   int64 determinants (exact while the knots span less than :data:`MAX_SPAN` pixels), the seed
   triangle is chosen by exact comparisons so its circumcircle is empty, and the sweep order is
   an exact integer key; every point is therefore strictly outside the hull when it is added and
-  the result is a true Delaunay triangulation of the points. At 1500 knots it takes ~0.4 ms
+  the result is a true Delaunay triangulation of the points. At 1500 knots it takes ~0.5 ms
   against ~4 ms for Qhull (which stays as the fallback: knots spread over more than
   :data:`MAX_SPAN` pixels, duplicate knots).
 * **Rasterisation** (:func:`_raster_kernel`): scan lines instead of a point-location walk.
@@ -32,8 +32,10 @@ cocircular; there both diagonals of the tied polygon are valid, Qhull picks one 
 construction order and this triangulator may pick the other, and the two interpolate
 differently inside that polygon. Integer knots are often exactly cocircular (at 1500 random
 knots in 480x640 nearly every image has such ties), so the maps agree to rounding except at a
-small fraction of pixels (measured ~0.01-0.1 % of the pixels at 150-1500 random knots; the
-bar in the tests is 0.5 %); ``benchmarks/bench_scaffold.py`` prints that fraction.
+small fraction of pixels (measured at 480x640 with random knot values, the worst case for
+it: 0.000 / 0.014 / 0.09 % of the pixels on average at 150 / 500 / 1500 knots, at most 0.35 %
+over 60 images at 1500; the bar in the tests is 0.5 %); ``benchmarks/bench_scaffold.py``
+prints that fraction.
 
 Integer rows crossing a triangle edge meet it at rationals with denominators below the image
 height: an integer pixel that is not on an edge is at least ``1 / H`` away from it, and the
