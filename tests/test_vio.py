@@ -326,3 +326,17 @@ def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
     batch = next(iter(dm.test_dataloader()))
     assert_warp_consistent(batch, "T_ref_tgt")
     assert torch_rel_err(batch) < 0.05
+
+
+def test_one_missing_end_sample_is_held_not_refused() -> None:
+    """Recorders (and our VOID writer) stop the IMU one sample before the last frame: that
+    frame is integrated with the last sample held; a frame further out is still refused."""
+    t = np.arange(0.0, 1.0, 0.005)  # 200 Hz, last sample at 0.995 s
+    gyro = np.tile([0.0, 0.0, 0.3], (t.size, 1))
+    accel = np.tile([0.0, 0.0, 9.81], (t.size, 1))
+    imu = ImuStream(t, gyro, accel, "imu.txt")
+    R = imu.rotation(0.9, t[-1] + 0.005)  # the frame one period after the last sample
+    angle = Rotation.from_matrix(R).magnitude()
+    assert angle == pytest.approx(0.3 * 0.1, rel=1e-6)  # 0.9 s -> 1.0 s, rate held to the end
+    with pytest.raises(VioInputError, match="IMU covers"):
+        imu.rotation(0.9, t[-1] + 0.02)

@@ -20,6 +20,10 @@ from scipy.spatial.transform import Rotation
 from vimd.vio.config import BackendConfig, ImuNoiseConfig
 from vimd.vio.errors import VioInputError
 
+# How far (in IMU sample periods) a frame may lie outside the IMU stream: one missing end
+# sample is held, anything more is a gap or a clock mismatch.
+END_TOLERANCE_SAMPLES = 1.5
+
 
 @dataclass
 class ImuStream:
@@ -87,7 +91,9 @@ class ImuStream:
         """Midpoint gyro ``(P, 3)``, accel ``(P, 3)`` and ``dt (P,)`` of the pieces of [t0, t1]."""
         if t1 <= t0:
             raise ValueError(f"preintegration needs t1 > t0, got {t0} and {t1}")
-        tol = 0.5 / self.rate
+        # Up to one sample period past either end is held at the end sample (np.interp clamps):
+        # recorders often stop the IMU one sample before the last camera frame.
+        tol = END_TOLERANCE_SAMPLES / self.rate
         if t0 < self.t[0] - tol or t1 > self.t[-1] + tol:
             raise VioInputError(
                 f"{self.source}: the IMU covers [{self.t[0]:.6f}, {self.t[-1]:.6f}] s but "

@@ -30,7 +30,7 @@ from vimd.vio.backend import KeyframeState, SlidingWindowSmoother
 from vimd.vio.config import Calibration, VioConfig
 from vimd.vio.errors import InitializationError, VioInputError
 from vimd.vio.frontend import FeatureTracker
-from vimd.vio.imu import ImuStream, preintegration_params
+from vimd.vio.imu import END_TOLERANCE_SAMPLES, ImuStream, preintegration_params
 from vimd.vio.initialization import (
     align_visual_inertial,
     gravity_aligned_rotation,
@@ -173,7 +173,7 @@ class VisualInertialOdometry:
                 f"{self.frames[-1].t:.6f} s"
             )
         ti = self._t_imu(t)
-        tol = 0.5 / self.imu.rate
+        tol = END_TOLERANCE_SAMPLES / self.imu.rate
         if ti < self.imu.t[0] - tol or ti > self.imu.t[-1] + tol:
             raise VioInputError(
                 f"{self.source}: frame at {t:.6f} s (IMU time {ti:.6f} s) is outside the IMU "
