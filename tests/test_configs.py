@@ -179,7 +179,7 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
     """`python train.py` is the demo; another dataset gets the paper's schedule, not the demo's."""
     demo = cfg_factory("train", [])
     assert demo.data._target_.endswith("SyntheticDataModule")
-    assert (demo.trainer.max_epochs, demo.optim.lr) == (4, 1.0e-3)
+    assert (demo.trainer.max_epochs, demo.optim.lr) == (4, 1.0e-4)
     assert list(demo.model.net.working_hw) == [128, 160]
     explicit = cfg_factory("train", ["experiment=demo"])
     assert explicit.data._target_.endswith("SyntheticDataModule")

@@ -1,10 +1,16 @@
-"""Learning works: a short CPU training run on the synthetic world beats global alignment.
+"""Learning works: a short CPU training run on the synthetic world beats where it started.
 
-The refiner starts as an exact copy of GA (zero-initialised output layers), so any gain over GA
-on the held-out test room (a room never seen in training) is learned. Setting: 48x64 frames,
-3 training rooms x 16 frames, the ``fullres_gru_l1`` ablation with 1 GRU iteration, 40 AdamW
-steps of batch 4 at lr 2e-3, seed 0. Measured: GA iMAE 89.21 1/km, vimd 71.16 1/km (20.2 %
-lower); the test asks for ``MIN_GAIN`` = 10 %. About 130 s of CPU time (2 threads).
+Both refiners start as an exact copy of their base (zero-initialised output layers), so any gain
+on the held-out test room (a room never seen in training) over that base is learned.
+
+* ``model=vimd_paper`` starts from GA: after training it must be ``MIN_GAIN`` (10 %) below GA.
+* ``model=vimd`` (the residual recipe) starts from GA x robust scaffold: before training it
+  equals the scaffold row exactly; after training it must keep that gain (no more than
+  ``MAX_LOSS`` above it) and so stay far below GA.
+
+Setting: 48x64 frames, 3 training rooms x 16 frames, the ``fullres_gru_l1`` ablation with 1 GRU
+iteration, 40 AdamW steps of batch 4 at lr 2e-3, seed 0. Measured (paper refiner): GA iMAE
+89.21 1/km, vimd 71.16 1/km (20.2 % lower). About 130 s of CPU time each (2 threads).
 """
 
 from __future__ import annotations
@@ -14,8 +20,10 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-# The refiner's test iMAE must be at least this fraction below GA's.
+# The paper refiner's test iMAE must be at least this fraction below GA's.
 MIN_GAIN = 0.10
+# The residual refiner may end at most this fraction above the scaffold it starts from.
+MAX_LOSS = 0.03
 
 OVERRIDES = [
     "data.generation.height=48",
@@ -34,15 +42,14 @@ OVERRIDES = [
 ]
 
 
-@pytest.mark.slow
-def test_refiner_learns_to_beat_ga_on_held_out_rooms(cfg_factory, tmp_path) -> None:
-    cfg = cfg_factory("train", OVERRIDES)
+def _train_and_test(cfg_factory, tmp_path, model: str, steps: int = 40) -> dict:
+    cfg = cfg_factory("train", [f"model={model}", *OVERRIDES])
     L.seed_everything(0, workers=True)
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
     trainer = L.Trainer(
         accelerator="cpu",
-        max_steps=40,
+        max_steps=steps,
         limit_val_batches=0,
         logger=False,
         enable_checkpointing=False,
@@ -50,13 +57,32 @@ def test_refiner_learns_to_beat_ga_on_held_out_rooms(cfg_factory, tmp_path) -> N
         enable_model_summary=False,
         default_root_dir=tmp_path,
     )
-    trainer.fit(module, datamodule=datamodule)
+    if steps:
+        trainer.fit(module, datamodule=datamodule)
     trainer.test(module, datamodule=datamodule, verbose=False)
     results = module.test_results()
+    assert results["vimd"]["n_images"] == results["ga"]["n_images"] > 0
+    assert torch.isfinite(torch.tensor(results["vimd"]["imae"]))
+    return results
+
+
+@pytest.mark.slow
+def test_paper_refiner_learns_to_beat_ga_on_held_out_rooms(cfg_factory, tmp_path) -> None:
+    results = _train_and_test(cfg_factory, tmp_path, "vimd_paper")
     ga, vimd = results["ga"]["imae"], results["vimd"]["imae"]
     print(f"held-out iMAE (1/km): GA {ga:.2f}, vimd {vimd:.2f}, gain {(ga - vimd) / ga:.1%}")
-    assert results["vimd"]["n_images"] == results["ga"]["n_images"] > 0
-    assert torch.isfinite(torch.tensor(vimd))
     assert vimd < (1.0 - MIN_GAIN) * ga, (
         f"vimd iMAE {vimd:.2f} not {MIN_GAIN:.0%} below GA {ga:.2f}"
     )
+
+
+@pytest.mark.slow
+def test_residual_refiner_starts_at_and_keeps_the_scaffold_gain(cfg_factory, tmp_path) -> None:
+    start = _train_and_test(cfg_factory, tmp_path, "vimd", steps=0)
+    for key in ("mae", "rmse", "imae", "irmse"):
+        assert start["vimd"][key] == pytest.approx(start["scaffold"][key], rel=1e-5), key
+    results = _train_and_test(cfg_factory, tmp_path, "vimd")
+    ga, sc, vimd = (results[m]["imae"] for m in ("ga", "scaffold", "vimd"))
+    print(f"held-out iMAE (1/km): GA {ga:.2f}, scaffold {sc:.2f}, vimd {vimd:.2f}")
+    assert vimd <= (1.0 + MAX_LOSS) * sc, f"vimd {vimd:.2f} lost the scaffold's gain ({sc:.2f})"
+    assert sc < ga and vimd < (1.0 - MIN_GAIN) * ga

@@ -3,8 +3,9 @@
 # 2-core CPU. conf/train.yaml picks the experiment named like the dataset, so this applies to
 # `data=synthetic` only; `experiment=demo` selects it together with the data.
 optim:
-  # A short run: 10x the VOID rate (1e-4); the StepLR schedule halves it every 8 epochs.
-  lr: 1.0e-3
+  # The refiner starts at GA x scaffold: the VOID rate keeps that gain (1e-3 drifted away from
+  # it on held-out worlds, see the accuracy benchmark in the README).
+  lr: 1.0e-4
 trainer:
   max_epochs: 4
   num_sanity_val_steps: 0
