@@ -20,6 +20,10 @@ The speed targets (issue 14): ``scale_scaffold`` <= 3 ms at 1500 points, <= 1 ms
 absolute times on a shared machine move with it. The first call, which compiles the numba
 kernels (or loads them from numba's cache), is timed separately and reported above the table.
 
+On a loaded machine run it with ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1``: griddata's
+BLAS thread pool otherwise contends with the other processes and its median jumped from 12 ms
+to over 1 s at 150 points (the scaffold's kernels are single-threaded either way).
+
 Usage: ``python benchmarks/bench_scaffold.py [--repeats 30] [--points 150 500 1500]``
 """
 
