@@ -41,6 +41,8 @@ METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 IN_DISTRIBUTION = "synthetic_large"
 OUT_OF_DISTRIBUTION = ("synthetic_ood_prior", "synthetic_ood_noise")
 REDUCTIONS = (0, 50, 80)
+# --reuse-evals: keep the metrics.json of evaluations that already finished (set by main).
+REUSE_EVALS = False
 
 
 def run(cmd: list[str], log: Path, threads: int | None = None) -> float:
@@ -89,6 +91,8 @@ def evaluate(
 ) -> dict[str, dict]:
     """``metrics.json`` of one ``eval.py`` run: ``{method: {reduction: {metric: value}}}``."""
     eval_dir = out / "eval" / f"{name}_{world}"
+    if REUSE_EVALS and (eval_dir / "metrics.json").is_file():
+        return json.loads((eval_dir / "metrics.json").read_text())
     cmd = [sys.executable, "eval.py", f"data={world}", f"hydra.run.dir={eval_dir}"]
     cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]", *model_args]
     if iters:
@@ -238,9 +242,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iters", type=int, default=3, help="VIMD iterations compared with 0")
     parser.add_argument("--train-arg", action="append", default=[], help="extra train.py override")
     parser.add_argument(
+        "--reuse-evals", action="store_true", help="keep evaluations that already finished"
+    )
+    parser.add_argument(
         "--jobs", type=int, default=2, help="trainings/evaluations at once (1 thread each if > 1)"
     )
     args = parser.parse_args(argv)
+    global REUSE_EVALS
+    REUSE_EVALS = args.reuse_evals
     os.environ.setdefault("WANDB_MODE", "offline")
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,7 @@ from vimd.export import (
     check_onnx,
     example_inputs,
     export_onnx,
+    input_names,
     inverse_3x3,
     main,
     onnx_friendly_resize,
@@ -36,14 +37,18 @@ def test_export_matches_pytorch(tmp_path_factory: pytest.TempPathFactory, tmp_pa
     pytest.importorskip("onnxruntime")
     run = trained_run(tmp_path_factory)
     net = _perturbed(load_model(run / "checkpoints" / "last.ckpt").net.eval())
-    x = example_inputs(1, 48, 64, 2, seed=3)
+    names = input_names(net)  # the default refiner also reads scaffold_raw and knots
+    x = example_inputs(1, 48, 64, 2, seed=3, names=names)
     with torch.no_grad():
         inv, log_var = RefinerExport(net, 2)(*x)
     assert (inv - x[1]).abs().max() > 1e-3, "the refiner must change the GA input"
     path = export_onnx(net, tmp_path / "refiner.onnx", iters=2, height=48, width=64)
     model = onnx.load(str(path))
     onnx.checker.check_model(model)
-    assert [i.name for i in model.graph.input] == list(INPUT_NAMES)
+    graph_inputs = [i.name for i in model.graph.input]
+    # The exporter drops inputs the graph never reads (the min-max scaffold of the log encoding).
+    assert graph_inputs == [n for n in names if n in graph_inputs]
+    assert {"image", "ga_inv", "K", "ref_images", "T_ref_tgt"} <= set(graph_inputs)
     assert any(n.op_type == "GridSample" for n in model.graph.node)
     errors = check_onnx(net, path, iters=2, height=48, width=64)
     # float32 through 2 GRU iterations and bicubic upsampling: ~1e-5 of values around 1 / m.
@@ -129,7 +134,7 @@ def test_export_void_setup_matches_pytorch(
     pytest.importorskip("onnxruntime")
     ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
     net = _perturbed(load_model(ckpt, overrides=["model.net.working_hw=[288,384]"]).net.eval())
-    x = example_inputs(1, 480, 640, 2, seed=1)
+    x = example_inputs(1, 480, 640, 2, seed=1, names=input_names(net))
     with torch.no_grad():
         inv, log_var = RefinerExport(net, 3)(*x)
     assert (inv - x[1]).abs().max() > 1e-3, "the refiner must change the GA input"
@@ -156,7 +161,6 @@ def test_export_cli_errors(
 def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match."""
     pytest.importorskip("onnxruntime")
-    from vimd.export import input_names
     from vimd.models.refiner import VIMDRefiner
 
     torch.manual_seed(0)

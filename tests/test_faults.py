@@ -613,16 +613,21 @@ def test_option_errors_name_the_key(tmp_path: Path) -> None:
     assert parse_iters([0, "3"]) == [0, 3] and parse_reductions(None, 10.0) == [10.0]
 
 
-def test_a_reduction_leaving_under_3_points_is_refused(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+def test_a_reduction_never_leaves_under_3_points_and_says_so(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from vimd.data.io import DatasetError
-
+    """A level that would leave a frame with < 3 points keeps 3 of them (seeded), with a
+    warning naming the frame: GA is never fitted on nothing, and one sparse frame does not fail
+    a whole evaluation."""
     seq = _sequence_copy(tmp_path_factory, tmp_path)
     dm = _SequenceDM.make(seq, reduction=99.0)
     dm.setup("test")
-    with pytest.raises(DatasetError, match=r"reduction 99 % leaves \d of \d+ sparse points"):
-        dm.datasets["test"][0]
+    with caplog.at_level("WARNING", logger="vimd.data.base"):
+        a = dm.datasets["test"][0]
+    b = dm.datasets["test"][0]
+    assert int(a["sparse_valid"].sum()) == 3
+    torch.testing.assert_close(a["sparse_valid"], b["sparse_valid"])  # seeded
+    assert "reduction 99 % would leave" in caplog.text and "sparse_depth" in caplog.text
 
 
 def test_tartanair_wrong_shape_depth_names_the_file(

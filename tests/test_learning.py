@@ -9,8 +9,9 @@ on the held-out test room (a room never seen in training) over that base is lear
   ``MAX_LOSS`` above it) and so stay far below GA.
 
 Setting: 48x64 frames, 3 training rooms x 16 frames, the ``fullres_gru_l1`` ablation with 1 GRU
-iteration, 40 AdamW steps of batch 4 at lr 2e-3, seed 0. Measured (paper refiner): GA iMAE
-89.21 1/km, vimd 71.16 1/km (20.2 % lower). About 130 s of CPU time each (2 threads).
+iteration, 40 AdamW steps of batch 4 at lr 2e-3 (the residual recipe at its own 1e-4), seed 0.
+Measured: paper refiner GA iMAE 89.21 1/km -> vimd 76.88 (13.8 % lower); residual refiner
+scaffold 28.79 -> vimd 28.85 (+0.2 %). About 130 s of CPU time each (2 threads).
 """
 
 from __future__ import annotations
@@ -42,8 +43,10 @@ OVERRIDES = [
 ]
 
 
-def _train_and_test(cfg_factory, tmp_path, model: str, steps: int = 40) -> dict:
-    cfg = cfg_factory("train", [f"model={model}", *OVERRIDES])
+def _train_and_test(
+    cfg_factory, tmp_path, model: str, steps: int = 40, extra: tuple[str, ...] = ()
+) -> dict:
+    cfg = cfg_factory("train", [f"model={model}", *OVERRIDES, *extra])
     L.seed_everything(0, workers=True)
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
@@ -78,10 +81,12 @@ def test_paper_refiner_learns_to_beat_ga_on_held_out_rooms(cfg_factory, tmp_path
 
 @pytest.mark.slow
 def test_residual_refiner_starts_at_and_keeps_the_scaffold_gain(cfg_factory, tmp_path) -> None:
-    start = _train_and_test(cfg_factory, tmp_path, "vimd", steps=0)
+    # The recipe's rate (the demo's and VOID's): the refiner refines a good start.
+    extra = ("optim.lr=1e-4",)
+    start = _train_and_test(cfg_factory, tmp_path, "vimd", steps=0, extra=extra)
     for key in ("mae", "rmse", "imae", "irmse"):
         assert start["vimd"][key] == pytest.approx(start["scaffold"][key], rel=1e-5), key
-    results = _train_and_test(cfg_factory, tmp_path, "vimd")
+    results = _train_and_test(cfg_factory, tmp_path, "vimd", extra=extra)
     ga, sc, vimd = (results[m]["imae"] for m in ("ga", "scaffold", "vimd"))
     print(f"held-out iMAE (1/km): GA {ga:.2f}, scaffold {sc:.2f}, vimd {vimd:.2f}")
     assert vimd <= (1.0 + MAX_LOSS) * sc, f"vimd {vimd:.2f} lost the scaffold's gain ({sc:.2f})"

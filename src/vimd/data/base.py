@@ -466,15 +466,28 @@ class MultiViewDataset(Dataset):
             # wherever the dataset is stored.
             seed = tf.stable_seed(self.reduction_seed, self.reduction, tgt.sequence, tgt.timestamp)
             n_before = int(sparse_valid.sum())
-            sparse_valid = tf.reduce_sparse(sparse_valid, self.reduction, seed)
-            sparse = np.where(sparse_valid, sparse, 0.0).astype(np.float32)
-            n_after = int(sparse_valid.sum())
-            if n_after < MIN_REDUCED_POINTS:
-                raise DatasetError(
-                    f"{tgt.sparse}: reduction {self.reduction:g} % leaves {n_after} of "
-                    f"{n_before} sparse points; GA needs at least {MIN_REDUCED_POINTS} for a "
-                    "meaningful fit: use a lower reduction (eval.reduction / data.reduction)"
+            reduced = tf.reduce_sparse(sparse_valid, self.reduction, seed)
+            n_after = int(reduced.sum())
+            if n_after < MIN_REDUCED_POINTS <= n_before:
+                # A frame with few VIO points (tracking loss, a low density) would be left with
+                # fewer points than GA needs: keep MIN_REDUCED_POINTS of them (seeded) and say
+                # so, instead of fitting GA on nothing or failing the whole evaluation.
+                idx = np.flatnonzero(sparse_valid)
+                keep = np.random.default_rng(seed).choice(idx, MIN_REDUCED_POINTS, replace=False)
+                reduced = np.zeros_like(sparse_valid)
+                reduced.flat[keep] = True
+                log.warning(
+                    "%s: reduction %g %% would leave %d of %d sparse points; kept %d (GA needs "
+                    "at least %d)",
+                    tgt.sparse,
+                    self.reduction,
+                    n_after,
+                    n_before,
+                    MIN_REDUCED_POINTS,
+                    MIN_REDUCED_POINTS,
                 )
+            sparse_valid = reduced
+            sparse = np.where(sparse_valid, sparse, 0.0).astype(np.float32)
 
         T_rel = np.stack([relative_pose(r.pose, tgt.pose) for r in refs])
         have_gt_poses = tgt.pose_gt is not None and all(r.pose_gt is not None for r in refs)
