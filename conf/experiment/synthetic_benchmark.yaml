@@ -11,7 +11,10 @@ defaults:
 task_name: synthetic_benchmark
 tags: [benchmark]
 optim:
-  lr: 1.0e-3
+  # Measured at 1e-3 (README, "Accuracy on unseen worlds"): the GRU iterations then drifted
+  # 14 % above the GA x robust-scaffold start in-distribution; at 1e-4 the no-GRU recipe kept
+  # it (harness run C). The benchmark has not been re-run at 1e-4.
+  lr: 1.0e-4
 trainer:
   max_epochs: 6
   num_sanity_val_steps: 0
