@@ -33,11 +33,15 @@ class GlobalAlignmentModel(nn.Module):
         super().__init__()
         if not 0 < min_depth < max_depth:
             raise ValueError(
-                f"GlobalAlignmentModel: need 0 < min_depth ({min_depth}) < max_depth ({max_depth})"
+                f"{type(self).__name__}: need 0 < min_depth ({min_depth}) < max_depth ({max_depth})"
             )
         self.min_depth = min_depth
         self.max_depth = max_depth
         self.working_hw = None if working_hw is None else (int(working_hw[0]), int(working_hw[1]))
+
+    def base(self, ga_inv: torch.Tensor, scaffold_raw: torch.Tensor | None) -> torch.Tensor:
+        """The prediction before the clamp, ``(B, 1, H, W)``: GA itself."""
+        return ga_inv
 
     def forward(
         self,
@@ -56,7 +60,7 @@ class GlobalAlignmentModel(nn.Module):
 
         The other inputs are accepted for the common signature and ignored.
         """
-        inv = ga_inv.clamp(1.0 / self.max_depth, 1.0 / self.min_depth)
+        inv = self.base(ga_inv, scaffold_raw).clamp(1.0 / self.max_depth, 1.0 / self.min_depth)
         low = inv
         if self.working_hw is not None and tuple(inv.shape[-2:]) != self.working_hw:
             low = F.interpolate(inv, size=self.working_hw, mode="area")
