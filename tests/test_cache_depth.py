@@ -87,6 +87,14 @@ def test_cache_depth_writes_skips_and_feeds_the_loader(tmp_path: Path) -> None:
     assert not list(priors.rglob(".*.tmp")), "no temporary files left behind"
 
     # The data module loads the cache as rel_depth, and the precomputed backbone returns it.
+    # The untrained DPT head ends in a ReLU and can output 0 over a whole frame, which the
+    # loader rightly refuses as a broken prior: give the files a trained network's positive
+    # range (the values stay distinct per pixel, so the comparisons below keep their meaning).
+    for path in files:
+        np.save(
+            path,
+            (np.load(path) + 1.0 + np.linspace(0, 0.1, 48 * 64).reshape(48, 64)).astype(np.float32),
+        )
     dm.setup("test")
     sample = dm.datasets["test"][0]
     batch = collate_samples([sample])
