@@ -72,7 +72,10 @@ def load_weights_file(
     try:
         return torch.load(p, map_location="cpu", weights_only=not allow_pickle)
     except pickle.UnpicklingError as err:
-        if zipfile.is_zipfile(p):
+        # torch's weights_only unpickler says "Weights only load failed" when it meets an object
+        # it refuses (a file that reads fine but holds more than tensors), in the zip format and
+        # in the legacy pickle format alike; anything else is a damaged file.
+        if zipfile.is_zipfile(p) or "Weights only load failed" in str(err):
             raise RuntimeError(
                 f"{what}: '{p}' holds objects other than tensors and plain containers, so "
                 "torch.load(weights_only=True) refused it. If you trust the file, load it with "
