@@ -698,8 +698,15 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
     own = [t for _, t in config_targets(cfg)]
     check_targets(restored, str(path), TRAINING_MODULES, also_allowed=own)
     rec_choices = recorded_choices(output_dir)
-    choices = hydra_choices()
-    for op, key, _value in parse_overrides(task_overrides()):
+    # This job's own Hydra node when the config carries it (compose API, tests): the global
+    # HydraConfig may still describe an earlier job of the same process.
+    job = cfg.get("hydra") if isinstance(cfg, DictConfig) else None
+    if job is not None and job.get("runtime") is not None and job.get("overrides") is not None:
+        choices = dict(OmegaConf.to_container(job.runtime.choices, resolve=False) or {})
+        task = [str(o) for o in job.overrides.task]
+    else:
+        choices, task = hydra_choices(), task_overrides()
+    for op, key, _value in parse_overrides(task):
         if key.startswith("hydra.") or key.startswith("hydra/") or key == "ckpt_path":
             continue
         if _is_group(key, choices):
