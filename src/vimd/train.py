@@ -54,8 +54,13 @@ log = logging.getLogger(__name__)
 
 def ensure_hydra_config(cfg: DictConfig) -> None:
     """Make ``${hydra:...}`` interpolations resolvable when ``cfg`` was composed outside
-    ``@hydra.main`` (the compose API of tests and notebooks)."""
-    if not HydraConfig.initialized() and "hydra" in cfg:
+    ``@hydra.main`` (the compose API of tests and notebooks).
+
+    A config that carries its own ``hydra`` node always installs it, even when an earlier job
+    of the same process left one behind: the run records, the resume checks and the
+    interpolations must all describe this job.
+    """
+    if "hydra" in cfg:
         HydraConfig.instance().set_config(cfg)
 
 
