@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_train_utils import CLI_TINY, cli_workdir, methods, only_run_dir, run_cli
+from helpers.workflow import CLI_TINY, cli_workdir, methods, only_run_dir, run_cli
 
 METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 

@@ -18,7 +18,7 @@ from lightning.pytorch.loggers import CSVLogger, WandbLogger
 from omegaconf import DictConfig
 
 from vimd.callbacks import DepthImageLogger, RNGStateCheckpoint
-from vimd.train import instantiate_group
+from vimd.runtime import instantiate_group
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"

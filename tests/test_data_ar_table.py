@@ -11,8 +11,8 @@ import torch
 
 from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
 from vimd.data.io import DatasetError, read_trajectory
-from vimd.data.prepare import main as prepare_main
 from vimd.geometry import invert_pose
+from vimd.prepare_cli import main as prepare_main
 from vimd.synthetic.writers import AR_TABLE_T_CAM_IMU, ar_table_intrinsics, write_bag
 
 H, W = 48, 84

@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from vimd.data.io import DatasetError, read_trajectory, write_trajectory
-from vimd.data.prepare import main as prepare_main
 from vimd.data.tartanair import (
     CV_WORLD_TO_ZUP,
     TartanAirDataModule,
@@ -23,6 +22,7 @@ from vimd.data.tartanair import (
     split_trajectories,
 )
 from vimd.geometry import NED_TO_OPENCV, invert_pose, pose_from_quat
+from vimd.prepare_cli import main as prepare_main
 from vimd.synthetic.imu import simulate_imu
 from vimd.synthetic.writers import read_imu_text, tartanair_intrinsics, write_tartanair
 

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_train_utils import methods, tiny
+from helpers.workflow import methods
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,9 +23,11 @@ def _eval(run_dir: Path, overrides: list[str]) -> tuple[dict, str]:
 
 
 @pytest.mark.slow
-def test_ddp_two_cpu_processes_match_one(tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_ddp_two_cpu_processes_match_one(
+    tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]
+) -> None:
     base = [
-        *(o for o in tiny(tmp_path_factory) if not o.startswith("trainer.limit_test_batches")),
+        *(o for o in tiny_overrides if not o.startswith("trainer.limit_test_batches")),
         "model=ga",
         "trainer.limit_test_batches=null",  # every test image exactly once in both runs
         f"paths.log_dir={tmp_path_factory.mktemp('logs')}",

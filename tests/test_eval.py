@@ -10,31 +10,21 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
+from helpers.workflow import METRIC_KEYS, compose, methods, read_metrics
 from hydra.utils import instantiate
-from test_train_utils import METRIC_KEYS, compose, methods, read_metrics, tiny, trained_run
 
-from vimd.evaluate import (
-    evaluate,
-    load_checkpoint_weights,
-    parse_pose_noise,
-    print_results,
-    reduction_key,
-    write_metrics_files,
-)
+from vimd.evaluate import evaluate, parse_pose_noise
+from vimd.results import print_results, reduction_key, write_metrics_files
 from vimd.runs import CheckpointError
-
-
-def _eval_prefix(tmp: Path) -> str:
-    """`eval.` when conf/eval.yaml defines the node, else `+eval.` (adds it)."""
-    return "eval." if "eval" in compose("eval", [], tmp) else "+eval."
+from vimd.runtime import load_checkpoint_weights
 
 
 def test_ga_eval_over_reductions_writes_documented_metrics(
     tmp_path_factory: pytest.TempPathFactory,
+    tiny_overrides: tuple[str, ...],
 ) -> None:
     tmp = tmp_path_factory.mktemp("eval_ga")
-    ev = _eval_prefix(tmp)
-    cfg = compose("eval", [*tiny(tmp_path_factory), "model=ga", f"{ev}reduction=[0,80]"], tmp)
+    cfg = compose("eval", [*tiny_overrides, "model=ga", "eval.reduction=[0,80]"], tmp)
     results = evaluate(cfg)
     metrics = read_metrics(Path(cfg.paths.output_dir))
     assert {m: metrics[m] for m in methods(metrics)} == results
@@ -51,18 +41,19 @@ def test_ga_eval_over_reductions_writes_documented_metrics(
 
 def test_eval_of_a_checkpoint_reproduces_the_training_test(
     tmp_path_factory: pytest.TempPathFactory,
+    trained_run: Path,
+    tiny_overrides: tuple[str, ...],
 ) -> None:
-    run = trained_run(tmp_path_factory)
+    run = trained_run
     ckpt = sorted((run / "checkpoints").glob("epoch_*.ckpt"))[0]
     tmp = tmp_path_factory.mktemp("eval_vimd")
-    ev = _eval_prefix(tmp)
     cfg = compose(
         "eval",
         [
-            *tiny(tmp_path_factory),
+            *tiny_overrides,
             f"ckpt_path={ckpt}",
-            f"{ev}iters=[0,2]",
-            f"{ev}pose_noise=[[0,0],[0.1,5]]",
+            "eval.iters=[0,2]",
+            "eval.pose_noise=[[0,0],[0.1,5]]",
         ],
         tmp,
     )
@@ -97,11 +88,13 @@ def test_eval_of_a_checkpoint_reproduces_the_training_test(
 
 def test_eval_default_settings_match_training_metrics(
     tmp_path_factory: pytest.TempPathFactory,
+    trained_run: Path,
+    tiny_overrides: tuple[str, ...],
 ) -> None:
-    run = trained_run(tmp_path_factory)
+    run = trained_run
     ckpt = sorted((run / "checkpoints").glob("epoch_*.ckpt"))[0]
     tmp = tmp_path_factory.mktemp("eval_default")
-    cfg = compose("eval", [*tiny(tmp_path_factory), f"ckpt_path={ckpt}"], tmp)
+    cfg = compose("eval", [*tiny_overrides, f"ckpt_path={ckpt}"], tmp)
     got = evaluate(cfg)
     trained = read_metrics(run)
     assert set(got) - {"scaffold"} == {"ga", "vimd"}
@@ -110,10 +103,10 @@ def test_eval_default_settings_match_training_metrics(
 
 
 def test_checkpoint_loading_is_weights_only_and_checked(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+    tmp_path: Path, trained_run: Path, tiny_overrides: tuple[str, ...]
 ) -> None:
-    run = trained_run(tmp_path_factory)
-    cfg = compose("eval", tiny(tmp_path_factory), tmp_path)
+    run = trained_run
+    cfg = compose("eval", tiny_overrides, tmp_path)
     model = instantiate(cfg.model)
     ckpt = load_checkpoint_weights(model, run / "checkpoints" / "last.ckpt")
     assert ckpt["global_step"] == 2
@@ -122,12 +115,19 @@ def test_checkpoint_loading_is_weights_only_and_checked(
     torch.save({"state_dict": {}, "obj": Path("x")}, bad)
     with pytest.raises(CheckpointError, match="pickled.ckpt"):
         load_checkpoint_weights(model, bad)
-    sml_overrides = [*tiny(tmp_path_factory), "model=sml", "model.net.working_hw=[64,64]"]
+    sml_overrides = [*tiny_overrides, "model=sml", "model.net.working_hw=[64,64]"]
     sml = instantiate(compose("eval", sml_overrides, tmp_path).model)
     with pytest.raises(RuntimeError, match="does not fit"):
         load_checkpoint_weights(sml, run / "checkpoints" / "last.ckpt")
     with pytest.raises(ValueError, match="needs ckpt_path"):
-        evaluate(compose("eval", tiny(tmp_path_factory), tmp_path))
+        evaluate(compose("eval", tiny_overrides, tmp_path))
+
+
+def test_eval_yaml_defines_the_test_protocol(tmp_path: Path) -> None:
+    """conf/eval.yaml carries the `eval` node, so every test protocol option is a plain
+    `eval.KEY=...` override (never `+eval.KEY=...`)."""
+    cfg = compose("eval", [], tmp_path)
+    assert set(cfg.eval) == {"reduction", "pose_noise", "iters", "uncertainty"}
 
 
 def test_option_parsing() -> None:
@@ -202,7 +202,7 @@ def test_model_config_from_checkpoint_then_only_the_users_keys(
     from omegaconf import OmegaConf
 
     from vimd.runs import model_config_for_checkpoint
-    from vimd.train import ensure_hydra_config
+    from vimd.runtime import ensure_hydra_config
 
     stored = compose("eval", ["ablation=no_gru", "model.net.working_hw=[128,160]"], tmp_path)
     user = ["ablation=full", "model.net.working_hw=[32,48]"]

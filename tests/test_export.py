@@ -10,7 +10,6 @@ from pathlib import Path
 import onnx
 import pytest
 import torch
-from test_train_utils import trained_run
 
 from vimd.export import (
     INPUT_NAMES,
@@ -24,7 +23,7 @@ from vimd.export import (
     main,
     onnx_friendly_resize,
 )
-from vimd.inference import load_model
+from vimd.runtime import load_model
 
 
 def test_inverse_3x3_matches_linalg() -> None:
@@ -33,9 +32,9 @@ def test_inverse_3x3_matches_linalg() -> None:
 
 
 @pytest.mark.slow
-def test_export_matches_pytorch(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+def test_export_matches_pytorch(tmp_path: Path, trained_run: Path) -> None:
     pytest.importorskip("onnxruntime")
-    run = trained_run(tmp_path_factory)
+    run = trained_run
     net = _perturbed(load_model(run / "checkpoints" / "last.ckpt").net.eval())
     names = input_names(net)  # the default refiner also reads scaffold_raw and knots
     x = example_inputs(1, 48, 64, 2, seed=3, names=names)
@@ -90,12 +89,12 @@ def _perturbed(net: torch.nn.Module) -> torch.nn.Module:
     return net
 
 
-def test_readme_export_command(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+def test_readme_export_command(tmp_path: Path, trained_run: Path) -> None:
     """The README's `vimd-export ... --iters 3 --height 240 --width 320` on a run whose working
     size is smaller (48x64): the refiner shrinks its inputs with antialiasing, which had no
     ONNX export. Three lines of output, no warnings, no TorchScript graph."""
     pytest.importorskip("onnxruntime")
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     exe = Path(sys.executable).parent / "vimd-export"
     cmd = [str(exe), "--checkpoint", str(ckpt), "--out", "refiner.onnx", "--iters", "3"]
     res = subprocess.run(
@@ -125,14 +124,12 @@ def test_readme_export_command(tmp_path_factory: pytest.TempPathFactory, tmp_pat
 
 
 @pytest.mark.slow
-def test_export_void_setup_matches_pytorch(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
-) -> None:
+def test_export_void_setup_matches_pytorch(tmp_path: Path, trained_run: Path) -> None:
     """VOID's setup: 480x640 frames, refiner at 288x384, 3 iterations; onnxruntime equals
     PyTorch. Measured here: max abs error 4.2e-5 on inverse depth (values up to ~2 1/m) and
     2.6e-6 on the log-variance (perturbed weights, float32 through 3 GRU iterations)."""
     pytest.importorskip("onnxruntime")
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     net = _perturbed(load_model(ckpt, overrides=["model.net.working_hw=[288,384]"]).net.eval())
     x = example_inputs(1, 480, 640, 2, seed=1, names=input_names(net))
     with torch.no_grad():
@@ -145,10 +142,8 @@ def test_export_void_setup_matches_pytorch(
     assert errors["log_var"] < 1e-3 * float(log_var.abs().max()) + 1e-5, errors
 
 
-def test_export_cli_errors(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, capsys
-) -> None:  # type: ignore[no-untyped-def]
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+def test_export_cli_errors(tmp_path: Path, capsys, trained_run: Path) -> None:  # type: ignore[no-untyped-def]
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     argv = ["--checkpoint", str(ckpt), "--out", str(tmp_path / "r.onnx"), "--iters", "1"]
     assert main([*argv, "--opset", "13"]) == 2
     assert "opset" in capsys.readouterr().err

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers.workflow import compose, read_metrics
 from omegaconf import OmegaConf
-from test_train_utils import compose, read_metrics, shared_data_root, tiny, trained_run
 
 import vimd.files
 from vimd.files import WriteError, atomic_write_bytes
@@ -36,7 +36,7 @@ from vimd.runs import (
     read_checkpoint,
     state_dict_checksum,
 )
-from vimd.train import resolve_ckpt_path
+from vimd.runtime import resolve_ckpt_path
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_HINT = "weights_only=False"
@@ -120,9 +120,9 @@ def test_sigkill_during_checkpoint_write_on_another_filesystem(tmp_path: Path) -
 
 
 def test_trained_checkpoints_carry_a_verified_checksum(
-    tmp_path_factory: pytest.TempPathFactory,
+    trained_run: Path,
 ) -> None:
-    run = trained_run(tmp_path_factory)
+    run = trained_run
     ckpts = sorted((run / "checkpoints").iterdir())
     assert ckpts and not [p for p in ckpts if p.suffix == ".tmp"]
     for p in ckpts:
@@ -209,7 +209,7 @@ def _payload_run(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 
 def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
-    from vimd.inference import load_model
+    from vimd.runtime import load_model
 
     run, ckpt, marker = _payload_run(tmp_path)
     with pytest.raises(UnsafeConfigError) as err:
@@ -257,14 +257,14 @@ def test_full_disk_keeps_the_old_file_and_names_the_new(
 
 
 def test_eval_prints_its_table_before_a_failed_write(
-    tmp_path_factory: pytest.TempPathFactory,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
+    tiny_overrides: tuple[str, ...],
 ) -> None:
     from vimd.evaluate import evaluate
 
-    cfg = compose("eval", [*tiny(tmp_path_factory), "model=ga"], tmp_path)
+    cfg = compose("eval", [*tiny_overrides, "model=ga"], tmp_path)
     real = vimd.files._write_all
 
     def full_for_metrics(f, data):  # type: ignore[no-untyped-def]
@@ -315,16 +315,14 @@ def test_report_counts_only_averaged_runs(
 
 
 def test_infer_on_a_full_disk_names_the_file_and_fails(
-    tmp_path_factory: pytest.TempPathFactory,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
+    sequence_copy: Path,
 ) -> None:
     from vimd.inference import main
 
-    trained_run(tmp_path_factory)
-    root = shared_data_root(tmp_path_factory)
-    seq = sorted(root.glob("*/void_release/void_*/data/*test*"))[0]
+    seq = sequence_copy
     real = vimd.files._write_all
 
     def full_for_npy(f, data):  # type: ignore[no-untyped-def]
@@ -482,13 +480,13 @@ def test_truncated_bag_names_the_file(shifted_bags: Path, tmp_path: Path) -> Non
         _ar_dm(root, tmp_path / "c", "table1").prepare_data()
 
 
-def _sequence_copy(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> Path:
-    """A private copy of one test sequence of the session's synthetic world (VOID layout)."""
+@pytest.fixture
+def sequence_copy(trained_run: Path, synthetic_root: Path, tmp_path: Path) -> Path:
+    """A private copy of one test sequence of the session's synthetic world (VOID layout; the
+    trained run generated it)."""
     import shutil
 
-    trained_run(tmp_path_factory)  # generates the world
-    root = shared_data_root(tmp_path_factory)
-    src = sorted(root.glob("*/void_release/void_*/data/*test*"))[0]
+    src = sorted(synthetic_root.glob("*/void_release/void_*/data/*test*"))[0]
     return Path(shutil.copytree(src, tmp_path / src.name))
 
 
@@ -498,7 +496,8 @@ class _SequenceDM:
     @staticmethod
     def make(seq: Path, **kw: object):  # type: ignore[no-untyped-def]
         from vimd.data.base import VimdDataModule
-        from vimd.inference import index_void_sequence
+
+        from vimd.data.indexers import index_void_sequence
 
         class DM(VimdDataModule):
             name = "faults"
@@ -520,11 +519,11 @@ class _SequenceDM:
     ],
 )
 def test_broken_priors_are_rejected_naming_the_file(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, case: str, match: str
+    tmp_path: Path, case: str, match: str, sequence_copy: Path
 ) -> None:
     from vimd.data.io import DatasetError
 
-    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    seq = sequence_copy
     prior = sorted((seq / "relative_depth").glob("*.npy"))[0]
     rel = np.load(prior)
     broken = {
@@ -543,10 +542,8 @@ def test_broken_priors_are_rejected_naming_the_file(
     assert prior.name in str(err.value)
 
 
-def test_skip_drops_bad_eval_samples_never_duplicates(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
-) -> None:
-    seq = _sequence_copy(tmp_path_factory, tmp_path)
+def test_skip_drops_bad_eval_samples_never_duplicates(tmp_path: Path, sequence_copy: Path) -> None:
+    seq = sequence_copy
     bad = sorted((seq / "sparse_depth").glob("*.png"))[3]
     bad.write_bytes(b"not a png")
     dm = _SequenceDM.make(seq, on_invalid="skip")
@@ -560,9 +557,10 @@ def test_skip_drops_bad_eval_samples_never_duplicates(
 
 
 def test_ga_fallbacks_are_logged_and_counted(
-    tmp_path_factory: pytest.TempPathFactory,
     tmp_path: Path,
     caplog: pytest.LogCaptureFixture,
+    tiny_overrides: tuple[str, ...],
+    sequence_copy: Path,
 ) -> None:
     import cv2
     import lightning as L
@@ -570,7 +568,7 @@ def test_ga_fallbacks_are_logged_and_counted(
 
     from vimd.data.io import read_depth
 
-    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    seq = sequence_copy
     # One frame keeps a single sparse point: GA can only fit a scale.
     sparse_png = sorted((seq / "sparse_depth").glob("*.png"))[2]
     d = read_depth(sparse_png, "png256")
@@ -578,7 +576,7 @@ def test_ga_fallbacks_are_logged_and_counted(
     one = np.zeros(d.shape, np.uint16)
     one[v, u] = int(round(d[v, u] * 256))
     assert cv2.imwrite(str(sparse_png), one)
-    model = instantiate(compose("eval", [*tiny(tmp_path_factory), "model=ga"], tmp_path).model)
+    model = instantiate(compose("eval", [*tiny_overrides, "model=ga"], tmp_path).model)
     trainer = L.Trainer(
         accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
     )
@@ -614,12 +612,12 @@ def test_option_errors_name_the_key(tmp_path: Path) -> None:
 
 
 def test_a_reduction_never_leaves_under_3_points_and_says_so(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, sequence_copy: Path
 ) -> None:
     """A level that would leave a frame with < 3 points keeps 3 of them (seeded), with a
     warning naming the frame: GA is never fitted on nothing, and one sparse frame does not fail
     a whole evaluation."""
-    seq = _sequence_copy(tmp_path_factory, tmp_path)
+    seq = sequence_copy
     dm = _SequenceDM.make(seq, reduction=99.0)
     dm.setup("test")
     with caplog.at_level("WARNING", logger="vimd.data.base"):
@@ -633,7 +631,7 @@ def test_a_reduction_never_leaves_under_3_points_and_says_so(
 def test_tartanair_wrong_shape_depth_names_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from vimd.data.prepare import main as prepare_main
+    from vimd.prepare_cli import main as prepare_main
     from vimd.synthetic.writers import write_tartanair
 
     root = tmp_path / "tartan"
@@ -710,9 +708,9 @@ def test_two_generators_at_once_share_one_tree(tmp_path: Path) -> None:
     assert (tree / ".vimd_complete.json").is_file()
 
 
-def _tiny_train_overrides(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+def _tiny_train_overrides(tiny_overrides: tuple[str, ...]) -> list[str]:
     return [
-        *tiny(tmp_path_factory),
+        *tiny_overrides,
         "trainer.max_epochs=2",
         "trainer.deterministic=true",
         "callbacks.image_logger.every_n_steps=0",
@@ -738,7 +736,7 @@ class KillAtEpoch:
 _TRAIN_KILLED = """
 import json, sys
 sys.path.insert(0, sys.argv[1])
-from conftest import compose_config
+from helpers.workflow import compose_config
 from omegaconf import open_dict
 from vimd.train import train
 cfg = compose_config("train", json.loads(sys.argv[3]), __import__("pathlib").Path(sys.argv[2]))
@@ -751,10 +749,11 @@ train(cfg)
 @pytest.mark.slow
 def test_sigkill_during_training_then_resume_equals_uninterrupted(
     tmp_path_factory: pytest.TempPathFactory,
+    tiny_overrides: tuple[str, ...],
 ) -> None:
     from vimd.train import train
 
-    overrides = _tiny_train_overrides(tmp_path_factory)
+    overrides = _tiny_train_overrides(tiny_overrides)
     ref_tmp = tmp_path_factory.mktemp("uninterrupted")
     ref = compose("train", overrides, ref_tmp)
     train(ref)
@@ -801,7 +800,7 @@ def test_sigkill_during_training_then_resume_equals_uninterrupted(
 def test_two_trainings_on_one_empty_cache(tmp_path: Path) -> None:
     """Two `python train.py` jobs start together on an empty cache: both finish, the world is
     generated once."""
-    from test_train_utils import CLI_TINY, cli_workdir
+    from helpers.workflow import CLI_TINY, cli_workdir
 
     cwd = cli_workdir(tmp_path)
     common = [*CLI_TINY, "logger=none", "trainer=cpu", "data.num_workers=0"]

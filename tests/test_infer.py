@@ -9,25 +9,26 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_train_utils import shared_data_root, trained_run
 
 import vimd
-from vimd.inference import detect_input, main, predict
+from vimd.data.indexers import detect_input
+from vimd.inference import main, predict
 
 
-def _test_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    trained_run(tmp_path_factory)  # generates the synthetic world as a side effect
-    seqs = sorted(shared_data_root(tmp_path_factory).glob("*/void_release/void_*/data/*test*"))
+@pytest.fixture
+def infer_sequence(trained_run: Path, synthetic_root: Path) -> Path:
+    """A test sequence of the session's synthetic world (the trained run generated it)."""
+    seqs = sorted(synthetic_root.glob("*/void_release/void_*/data/*test*"))
     assert seqs, "the synthetic world has no test sequence"
     return seqs[0]
 
 
 def test_vimd_infer_writes_readable_outputs(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+    tmp_path: Path, trained_run: Path, infer_sequence: Path
 ) -> None:
-    seq = _test_sequence(tmp_path_factory)
+    seq = infer_sequence
     assert detect_input(seq) == "void"
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     out = tmp_path / "pred"
     assert main(["--input", str(seq), "--checkpoint", str(ckpt), "--out", str(out), "--quiet"]) == 0
     n_images = len(list((seq / "image").glob("*.png")))
@@ -47,10 +48,8 @@ def test_vimd_infer_writes_readable_outputs(
         assert prev is not None and prev.shape[1] > 3 * 64
 
 
-def test_ga_inference_needs_no_checkpoint(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
-) -> None:
-    seq = _test_sequence(tmp_path_factory)
+def test_ga_inference_needs_no_checkpoint(tmp_path: Path, infer_sequence: Path) -> None:
+    seq = infer_sequence
     # Through the package-level API users call (`vimd.predict` -> `vimd.inference.predict`).
     frames = vimd.predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
     assert frames and all(f.uncertainty_npy is None and f.preview is None for f in frames)
@@ -75,8 +74,8 @@ def test_infer_on_a_bag(tmp_path: Path) -> None:
     """A synthetic AR Table bag; the prior cache is filled with inverse ground truth (what
     `vimd-prepare cache-depth` would write with a perfect network), so GA must recover the
     ground-truth depth from the sparse points."""
+    from vimd.data.indexers import index_bag
     from vimd.data.io import read_depth
-    from vimd.inference import index_bag
     from vimd.synthetic.writers import write_bag
 
     bag, _gt = write_bag(tmp_path / "table_synth.bag", n_frames=10, height=48, width=64)
@@ -99,7 +98,7 @@ def test_infer_on_a_bag(tmp_path: Path) -> None:
 
 
 def test_infer_loads_the_checkpoints_own_config(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], trained_run: Path, infer_sequence: Path
 ) -> None:
     """A checkpoint carries its run's config: copied away from its run dir it still loads
     (vimd.predict, the same loader as eval.py / vimd-export); `--set model.KEY=VALUE` applies on
@@ -108,8 +107,8 @@ def test_infer_loads_the_checkpoints_own_config(
 
     import torch
 
-    seq = _test_sequence(tmp_path_factory)
-    src = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    seq = infer_sequence
+    src = trained_run / "checkpoints" / "last.ckpt"
     stored = torch.load(src, weights_only=True, map_location="cpu")["vimd_config"]
     assert stored["config"]["model"]["net"]["working_hw"] == [48, 64]
     alone = tmp_path / "elsewhere" / "model.ckpt"
@@ -138,11 +137,9 @@ def test_infer_loads_the_checkpoints_own_config(
     assert "model.ckpt" in capsys.readouterr().err
 
 
-def test_scaffold_inference_needs_no_checkpoint(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
-) -> None:
+def test_scaffold_inference_needs_no_checkpoint(tmp_path: Path, infer_sequence: Path) -> None:
     """`vimd-infer --model scaffold`: GA x scaffold differs from GA and needs no weights."""
-    seq = _test_sequence(tmp_path_factory)
+    seq = infer_sequence
     assert main(["--input", str(seq), "--model", "scaffold", "--out", str(tmp_path / "s")]) == 0
     ga = vimd.predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
     for f in ga:
@@ -153,7 +150,7 @@ def test_scaffold_inference_needs_no_checkpoint(
 
 
 def test_onnxruntime_runtime_matches_torch(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+    tmp_path: Path, trained_run: Path, infer_sequence: Path
 ) -> None:
     """``--runtime onnxruntime`` exports the refiner on the fly into the cache folder, feeds
     the session only its inputs, and gives the torch depth and uncertainty within 1e-4
@@ -163,14 +160,13 @@ def test_onnxruntime_runtime_matches_torch(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _compare_runtimes(tmp_path_factory, tmp_path)
+        _compare_runtimes(infer_sequence, trained_run, tmp_path)
     finally:
         torch.set_num_threads(threads)
 
 
-def _compare_runtimes(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
-    seq = _test_sequence(tmp_path_factory)
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+def _compare_runtimes(seq: Path, trained_run: Path, tmp_path: Path) -> None:
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     common = dict(progress=False, previews=False, device="cpu")
     ref = predict(seq, ckpt, tmp_path / "torch", **common)
     cache = tmp_path / "graphs"

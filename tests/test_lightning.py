@@ -6,15 +6,18 @@ import math
 from contextlib import nullcontext
 
 import lightning as L
+import numpy as np
 import pytest
 import torch
 from hydra.utils import instantiate
 from omegaconf import open_dict
 from torch.utils.data import DataLoader
 
+from vimd.callbacks import panels_from_output
 from vimd.data.sample import collate_samples
 from vimd.lightning import BatchOutput, DepthModule
 from vimd.models.refiner import VIMDRefiner
+from vimd.visualisation import depth_panels, inverse_to_depth
 
 H, W = 48, 64
 ABLATIONS = [
@@ -242,16 +245,17 @@ def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
     assert res["ga"]["imae"] < 1.0  # exact affine prior
 
 
-def test_visual_batch(cfg_factory) -> None:
+def test_dashboard_tiles_of_a_forward_pass(cfg_factory) -> None:
+    """The dashboard callback's panels of the module's own output: every tile, and one colour
+    scale for all metric depths (identical depth maps give identical tiles)."""
     module = build(cfg_factory, []).eval()
     randomise_zero_inits(module)
     batch = make_batch()
     out = module.forward_batch(batch)
-    images = module.visual_batch(batch, out)
-    assert {"rgb", "prior", "ga", "scaffold", "pred", "gt", "error", "uncertainty"} <= set(images)
-    for img in images.values():
-        assert img.shape == (3, H, W) and img.min() >= 0 and img.max() <= 1
-    # one colour scale for all metric depths: identical depth maps give identical images
-    same = BatchOutput(out.rel_inv, out.ga_inv, out.scaffold, out.scaffold_raw, out.prediction)
-    same.prediction.inv_depth[-1] = out.ga_inv
-    assert torch.equal(module.visual_batch(batch, same)["pred"], images["ga"])
+    depth_range = (module.eval_min_depth, module.eval_max_depth)
+    image, names = panels_from_output(batch, out, max_images=1, depth_range=depth_range)
+    assert {"rgb", "prior", "ga", "scaffold", "pred", "gt", "error", "uncertainty"} <= set(names)
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    ga = inverse_to_depth(out.ga_inv[0])
+    tiles = depth_panels({"ga_depth": ga, "pred_depth": ga.clone()}, depth_range)
+    assert np.array_equal(tiles["pred"], tiles["ga"])

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import nbformat
 import pytest
-from test_train_utils import tiny, trained_run
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ["01_quickstart", "02_evaluate", "03_ablations"]
@@ -17,15 +16,16 @@ NOTEBOOKS = ["01_quickstart", "02_evaluate", "03_ablations"]
 def test_notebook_executes(
     name: str,
     tmp_path: Path,
-    tmp_path_factory: pytest.TempPathFactory,
     monkeypatch: pytest.MonkeyPatch,
+    trained_run: Path,
+    tiny_overrides: tuple[str, ...],
 ) -> None:
     from nbclient import NotebookClient
 
-    ckpt = trained_run(tmp_path_factory) / "checkpoints" / "last.ckpt"
+    ckpt = trained_run / "checkpoints" / "last.ckpt"
     monkeypatch.setenv("VIMD_REPO", str(REPO))
     monkeypatch.setenv("VIMD_NB_OUT", str(tmp_path))
-    monkeypatch.setenv("VIMD_NB_OVERRIDES", " ".join(tiny(tmp_path_factory)))
+    monkeypatch.setenv("VIMD_NB_OVERRIDES", " ".join(tiny_overrides))
     monkeypatch.setenv("VIMD_NB_CKPT", str(ckpt))
     monkeypatch.setenv("VIMD_NB_ABLATIONS", "lowres_l1,full")
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from vimd.callbacks import DepthImageLogger
-from vimd.logging_utils import (
+from vimd.visualisation import (
     annotate_tile,
     annotated_row,
     colorize,

@@ -10,8 +10,7 @@ import cv2
 import lightning.pytorch as pl
 import pytest
 import torch
-from omegaconf import OmegaConf, open_dict
-from test_train_utils import (
+from helpers.workflow import (
     CLI_TINY,
     METRIC_KEYS,
     cli_workdir,
@@ -19,19 +18,19 @@ from test_train_utils import (
     methods,
     read_metrics,
     run_cli,
-    tiny,
-    trained_run,
 )
+from omegaconf import OmegaConf, open_dict
 
 from vimd.runs import CheckpointError
-from vimd.train import resolve_ckpt_path, train
+from vimd.runtime import resolve_ckpt_path
+from vimd.train import train
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_default_run_end_to_end(trained_run: Path) -> None:
     """The default config (model=vimd, data=synthetic, ablation=full), fit + test."""
-    run = trained_run(tmp_path_factory)
+    run = trained_run
     metrics = read_metrics(run)
     assert methods(metrics) - {"scaffold"} == {"ga", "vimd"}
     for method in methods(metrics):
@@ -62,21 +61,29 @@ def test_default_run_end_to_end(tmp_path_factory: pytest.TempPathFactory) -> Non
     assert panels and all(cv2.imread(str(p)) is not None for p in panels)
 
 
-def test_fast_dev_run_and_ga_skip_fit(tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_fast_dev_run_and_ga_skip_fit(
+    tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]
+) -> None:
     tmp = tmp_path_factory.mktemp("fdr")
-    cfg = compose("train", [*tiny(tmp_path_factory), "debug=fdr"], tmp)
+    cfg = compose("train", [*tiny_overrides, "debug=fdr"], tmp)
     assert cfg.trainer.fast_dev_run is True
     train(cfg)
     assert methods(read_metrics(Path(cfg.paths.output_dir))) - {"scaffold"} == {"ga", "vimd"}
 
     tmp2 = tmp_path_factory.mktemp("ga")
-    cfg = compose("train", [*tiny(tmp_path_factory), "model=ga"], tmp2)
+    cfg = compose("train", [*tiny_overrides, "model=ga"], tmp2)
+    with open_dict(cfg):
+        cfg.callbacks.keep = {"_target_": "test_train.KeepTestMetrics"}
+    KeepTestMetrics.metrics = {}
     train(cfg)
     run = Path(cfg.paths.output_dir)
-    metrics = read_metrics(run)
-    # GA as "the model" equals the GA baseline computed in the same pass.
+    assert methods(read_metrics(run)) - {"scaffold"} == {"ga"}
+    # GA as "the model" equals the GA baseline computed in the same pass: metrics.json has one
+    # "ga" entry for both, so compare the two rows the module logged.
+    logged = KeepTestMetrics.metrics
     for k in ("mae", "rmse", "imae"):
-        assert metrics["ga"]["0"][k] == pytest.approx(metrics[cfg.model.method_name]["0"][k])
+        assert f"test/ga/{k}" in logged and f"test/model/{k}" in logged
+        assert logged[f"test/model/{k}"] == pytest.approx(logged[f"test/ga/{k}"])
     assert not (run / "checkpoints").exists() or not list((run / "checkpoints").glob("*.ckpt"))
 
 
@@ -93,6 +100,16 @@ def test_resolve_ckpt_path_errors(tmp_path: Path) -> None:
     (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="last.ckpt is empty"):
         resolve_ckpt_path(str(tmp_path), tmp_path)
+
+
+class KeepTestMetrics(pl.Callback):
+    """Keeps the trainer's ``callback_metrics`` at the end of the test (class-level, read by
+    the test)."""
+
+    metrics: dict[str, float] = {}
+
+    def on_test_end(self, trainer, pl_module) -> None:  # type: ignore[no-untyped-def]
+        KeepTestMetrics.metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
 
 
 class CrashAtEpoch(pl.Callback):
@@ -119,9 +136,11 @@ class CountTrainBatches(pl.Callback):
 
 
 @pytest.mark.slow
-def test_resume_after_kill_equals_uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_resume_after_kill_equals_uninterrupted(
+    tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]
+) -> None:
     overrides = [
-        *tiny(tmp_path_factory),
+        *tiny_overrides,
         "trainer.max_epochs=2",
         "trainer.deterministic=true",
         "callbacks.image_logger.every_n_steps=0",
@@ -200,12 +219,14 @@ def test_multirun_over_every_ablation(tmp_path: Path) -> None:
     assert lowres.rstrip().endswith("| ✗ | ✗ | ✗ | 1 |")
 
 
-def test_last_checkpoint_follows_every_epoch(tmp_path_factory: pytest.TempPathFactory) -> None:
+def test_last_checkpoint_follows_every_epoch(
+    tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]
+) -> None:
     """With lr 0 the validation metric never improves after epoch 0, yet last.ckpt must hold
     the final epoch (so `ckpt_path=last` resumes from the latest state, not the best one)."""
     tmp = tmp_path_factory.mktemp("last_ckpt")
     overrides = [
-        *tiny(tmp_path_factory),
+        *tiny_overrides,
         "trainer.max_epochs=3",
         "optim.lr=0.0",
         "test=false",

@@ -299,8 +299,8 @@ def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
     from test_data_void import assert_warp_consistent
 
     from vimd.data.io import DatasetError
-    from vimd.data.prepare import main as prepare_main
     from vimd.data.tartanair import TartanAirDataModule
+    from vimd.prepare_cli import main as prepare_main
 
     root = write_tartanair(tmp_path / "ta", seed=2, n_frames=30, height=H, width=W)
     out = tmp_path / "prep"

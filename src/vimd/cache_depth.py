@@ -30,23 +30,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from vimd.runtime import compose_config, ensure_hydra_config
+
 log = logging.getLogger(__name__)
 
 DEFAULT_SPLITS = ("train", "test")
-
-
-def find_conf_dir() -> Path:
-    """The repository's ``conf/`` (``$VIMD_CONF_DIR`` overrides, for an installed package)."""
-    env = os.environ.get("VIMD_CONF_DIR")
-    candidates = [Path(env)] if env else []
-    candidates += [Path(__file__).resolve().parents[2] / "conf", Path.cwd() / "conf"]
-    for c in candidates:
-        if (c / "train.yaml").is_file():
-            return c
-    raise FileNotFoundError(
-        f"cannot find conf/train.yaml (looked in {[str(c) for c in candidates]}); "
-        "set VIMD_CONF_DIR to the vimd config folder"
-    )
 
 
 def translate_overrides(overrides: Sequence[str]) -> list[str]:
@@ -62,23 +50,11 @@ def translate_overrides(overrides: Sequence[str]) -> list[str]:
 
 
 def compose_cache_config(overrides: Sequence[str], config_name: str = "train") -> Any:
-    """Compose ``conf/<config_name>.yaml`` with ``overrides`` as Hydra would (no run dir)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import open_dict
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(
-        config_dir=str(find_conf_dir()), version_base="1.3", job_name="cache_depth"
-    ):
-        cfg = compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)
-    with open_dict(cfg):
-        # ${hydra:runtime.*} is only filled by a Hydra app; this tool writes no run dir.
-        cfg.hydra.runtime.cwd = os.getcwd()
-        cfg.hydra.runtime.output_dir = os.getcwd()
-        cfg.hydra.job.num = 0
-    HydraConfig.instance().set_config(cfg)
+    """Compose ``conf/<config_name>.yaml`` with ``overrides`` as Hydra would and install it; this
+    tool writes no run dir, so the working directory fills ``${hydra:runtime.*}``."""
+    cwd = os.getcwd()
+    cfg = compose_config(config_name, overrides, job_name="cache_depth", run_dir=cwd, cwd=cwd)
+    ensure_hydra_config(cfg)
     return cfg
 
 

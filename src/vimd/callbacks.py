@@ -1,7 +1,7 @@
 """Lightning callbacks of the dashboard: depth image panels every N steps and at validation.
 
 The panels of one sample, left to right: RGB, monocular prior, GA depth, scaffold, predicted
-depth, ground truth, error map and uncertainty, coloured as :mod:`vimd.logging_utils` fixes
+depth, ground truth, error map and uncertainty, coloured as :mod:`vimd.visualisation` fixes
 (one colormap and one depth range for all depth tiles). They are logged to every logger that
 can take images (W&B ``log_image``; TensorBoard ``add_image``) and, with ``save_dir``, written
 as PNG files (``val_epoch003.png``) so ``logger=csv``/``none`` runs get pictures too.
@@ -17,7 +17,8 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
-from vimd.logging_utils import (
+from vimd.uncertainty import laplace_scale
+from vimd.visualisation import (
     annotated_row,
     depth_panels,
     inverse_to_depth,
@@ -25,7 +26,6 @@ from vimd.logging_utils import (
     tile_legends,
     uncertainty_range,
 )
-from vimd.uncertainty import laplace_scale
 
 
 def panels_from_output(

@@ -431,7 +431,7 @@ class OnnxRefiner(nn.Module):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point of ``vimd-export``."""
-    from vimd.inference import load_model
+    from vimd.runtime import load_model
 
     p = argparse.ArgumentParser(
         prog="vimd-export",

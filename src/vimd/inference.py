@@ -1,6 +1,6 @@
 """`vimd.predict(...)` and the ``vimd-infer`` CLI: dense metric depth for a sequence.
 
-Input (detected from the path):
+Input (detected from the path, :mod:`vimd.data.indexers`):
 
 * a **VOID-like sequence folder**: ``image/*.png``, ``sparse_depth/*.png`` (m x 256),
   ``validity_map/*.png`` (optional), ``absolute_pose/*.txt`` (camera-to-world), ``K.txt``,
@@ -29,20 +29,25 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import torch
-from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch.utils.data import DataLoader
 
-from vimd.data.base import Frame, MultiViewDataset, ViewOptions
-from vimd.data.io import DatasetError, read_intrinsics, read_pose
+from vimd.data.base import MultiViewDataset, ViewOptions
+from vimd.data.indexers import (
+    detect_input,
+    index_bag,
+    index_tartanair_trajectory,
+    index_void_sequence,
+)
+from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
 from vimd.files import atomic_write_bytes
-from vimd.logging_utils import (
+from vimd.runtime import PARAMETER_FREE, load_model, to_device
+from vimd.visualisation import (
     annotated_row,
     colorize,
     image_to_uint8,
@@ -53,9 +58,6 @@ from vimd.logging_utils import (
 log = logging.getLogger(__name__)
 
 PNG_SCALE = 256.0
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
-# Models without weights: built from their config, no checkpoint needed.
-PARAMETER_FREE = ("ga", "scaffold")
 # Runtimes of the refiner in vimd-infer (see predict's ``runtime``).
 RUNTIMES = ("torch", "onnxruntime")
 
@@ -83,154 +85,6 @@ class PredictedFrame:
 
 
 # --------------------------------------------------------------------------------------------
-# Inputs
-# --------------------------------------------------------------------------------------------
-
-
-def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
-    """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (sorted by name).
-
-    Frames without ``ground_truth/`` are given their sparse map in the ground-truth slot: the
-    loader needs a depth there and inference never reads it (no metrics, no outlier filter).
-    """
-    root = Path(folder)
-    images = sorted((root / "image").glob("*.png"))
-    if not images:
-        raise DatasetError(f"{root / 'image'}: no *.png images (is {root} a VOID sequence?)")
-    k_path = root / "K.txt"
-    if not k_path.is_file():
-        raise DatasetError(f"{k_path}: missing intrinsics of the VOID-like sequence {root}")
-    K = read_intrinsics(k_path)
-    frames = []
-    for img in images:
-        sparse = root / "sparse_depth" / img.name
-        pose = root / "absolute_pose" / f"{img.stem}.txt"
-        for p in (sparse, pose):
-            if not p.is_file():
-                raise DatasetError(f"{p}: missing file for image {img}")
-        validity = root / "validity_map" / img.name
-        gt = root / "ground_truth" / img.name
-        frames.append(
-            Frame(
-                sequence=root.name,
-                timestamp=img.stem,
-                image=str(img),
-                gt=str(gt if gt.is_file() else sparse),
-                gt_kind="png256",
-                sparse=str(sparse),
-                sparse_kind="png256",
-                validity=str(validity) if validity.is_file() else None,
-                K=K,
-                pose=read_pose(pose),
-                rel_depth=str(root / "relative_depth" / f"{img.stem}.npy"),
-            )
-        )
-    return {root.name: frames}
-
-
-def index_tartanair_trajectory(
-    folder: str | Path, prepared_root: str | Path | None
-) -> dict[str, list[Frame]]:
-    """Index one TartanAir trajectory ``<root>/<env>/<Easy|Hard>/<P000>`` with its prepared
-    sparse depth and VIO poses under ``prepared_root``."""
-    from vimd.data.tartanair import index_tartanair
-
-    traj = Path(folder).resolve()
-    if len(traj.parts) < 4:
-        raise DatasetError(f"{traj}: expected <root>/<env>/<Easy|Hard>/<P...> for TartanAir")
-    root = traj.parents[2]
-    tid = "/".join(traj.parts[-3:])
-    return index_tartanair(root, prepared_root, [tid])
-
-
-def index_bag(path: str | Path, cache_root: str | Path, **options: Any) -> dict[str, list[Frame]]:
-    """Index an AR Table-style ROS bag: extract it (cached) with
-    :class:`vimd.data.ar_table.ARTableDataModule` and return its frames.
-
-    The bag's ground-truth trajectory ``<stem>_groundtruth.txt`` must sit next to it (the
-    extraction simulates sparse VIO depth and poses from it); ``options`` are further
-    ``ARTableDataModule`` arguments (topics, intrinsics, ``window_s``...).
-    """
-    from vimd.data.ar_table import ARTableDataModule
-
-    bag = Path(path).resolve()
-    options.setdefault("window_s", None)  # inference: the whole bag, not the paper's minute
-    dm = ARTableDataModule(
-        root=str(bag.parent),
-        cache_root=str(cache_root),
-        sequences=[bag.stem],
-        bag_pattern="{sequence}" + bag.suffix,
-        **options,
-    )
-    dm.prepare_data()
-    return dm.index_split("test")
-
-
-def detect_input(path: str | Path) -> str:
-    """``void`` | ``tartanair`` | ``bag`` for an input path, with a clear error otherwise."""
-    p = Path(path)
-    if p.is_file() and p.suffix == ".bag":
-        return "bag"
-    if (p / "image").is_dir() and (p / "K.txt").is_file():
-        return "void"
-    if (p / "image_left").is_dir() and (p / "pose_left.txt").is_file():
-        return "tartanair"
-    raise DatasetError(
-        f"{p}: not a VOID-like sequence (image/ + K.txt), a TartanAir trajectory "
-        "(image_left/ + pose_left.txt) or a .bag file"
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# Model
-# --------------------------------------------------------------------------------------------
-
-
-def load_model(
-    checkpoint: str | Path | None,
-    config: str | Path | DictConfig | None = None,
-    overrides: Sequence[str] = (),
-    model: str | None = None,
-) -> torch.nn.Module:
-    """Instantiate ``DepthModule`` for a checkpoint and load its weights: the one loader of
-    ``eval.py``, ``vimd-infer``, :func:`vimd.predict` and ``vimd-export``
-    (:func:`vimd.runs.load_model`).
-
-    Args:
-        checkpoint: Lightning ``.ckpt`` (``None`` only with a parameter-free ``model``).
-        config: a run config (file or DictConfig) with a ``model`` node to use instead of the
-            checkpoint's own (a warning lists where they differ).
-        overrides: ``model.KEY=VALUE`` dotlist applied to the checkpoint's model config
-            (``model.iterations=0``).
-        model: a parameter-free model, ``"ga"`` or ``"scaffold"`` (GA x scaffold), built from
-            ``conf/model/<model>.yaml``.
-    """
-    from vimd.runs import load_model as _load_model
-
-    if model in PARAMETER_FREE:
-        cfg = OmegaConf.create({"model": OmegaConf.load(CONF_DIR / "model" / f"{model}.yaml")})
-        backbone = OmegaConf.load(CONF_DIR / "model" / "backbone" / "precomputed.yaml")
-        cfg.model.pop("defaults", None)
-        cfg.model.backbone = backbone
-        cfg.optim = {"lr": 0.0}
-        if overrides:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-        from vimd.runs import MODEL_MODULES, check_targets
-
-        check_targets(cfg.model, "vimd-infer --set", MODEL_MODULES, prefix="model.")
-        module = instantiate(cfg.model)
-        if checkpoint is not None:
-            from vimd.runs import load_weights
-
-            load_weights(module, checkpoint)
-        return module.eval()
-    if checkpoint is None:
-        raise ValueError("load_model: give a checkpoint (or model='ga' / 'scaffold')")
-    module, _ = _load_model(checkpoint, config=config, overrides=overrides, who="vimd-infer")
-    return module
-
-
-# --------------------------------------------------------------------------------------------
 # Prediction
 # --------------------------------------------------------------------------------------------
 
@@ -249,10 +103,6 @@ def write_npy(path: Path, array: np.ndarray) -> None:
     buf = io.BytesIO()
     np.save(buf, array)
     atomic_write_bytes(path, buf.getvalue())
-
-
-def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 @torch.no_grad()
@@ -282,7 +132,7 @@ def predict(
         input_path: VOID-like sequence folder, TartanAir trajectory or ``.bag``.
         checkpoint: Lightning checkpoint of a vimd/sml run (``None`` with ``model="ga"``).
         out_dir: output folder (``depth/``, ``depth_npy/``, ``uncertainty/``, ``preview/``).
-        config, overrides, model: see :func:`load_model`.
+        config, overrides, model: see :func:`vimd.runtime.load_model`.
         prepared_root: TartanAir preparation output (sparse depth, VIO poses).
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
@@ -339,7 +189,7 @@ def predict(
 
     batches = track(loader, description=f"vimd-infer {Path(input_path).name}", disable=not progress)
     for batch in batches:
-        batch = _to_device(batch, dev)
+        batch = to_device(batch, dev)
         res = module.forward_batch(batch, iters=iters)
         depth = (1.0 / res.prediction.final_inv_depth).float().cpu().numpy()[:, 0]
         log_var = res.prediction.final_log_var

@@ -73,12 +73,12 @@ class DepthModule(L.LightningModule):
             ablation configs set it for every model; models without iterations ignore it.
         uncertainty: whether the net has an uncertainty head. The ``vimd`` config wires its
             net's ``uncertainty`` to this key, so ablations can switch it for every model
-            (for ``sml``/``ga`` it only controls whether ``visual_batch`` looks for one).
+            (for ``sml``/``ga`` it only controls whether ``eval.py`` looks for one).
         min_depth, max_depth: prediction clamp (m); inverse depths leave the module in
             ``[1/max_depth, 1/min_depth]``.
         sparse_min_depth, sparse_max_depth: open range of sparse points used by GA/scaffold.
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
-        image_log_every_n_steps: how often the logging callback should call :meth:`visual_batch`.
+        image_log_every_n_steps: unused (the dashboard callback has its own ``every_n_steps``).
         use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
         aligner: the GA + scaffold front (:class:`vimd.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
@@ -338,39 +338,4 @@ class DepthModule(L.LightningModule):
         return {
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": "epoch", "frequency": 1},
-        }
-
-    # ------------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def visual_batch(
-        self, batch: dict[str, Any], out: BatchOutput, index: int = 0, error_range: float = 0.5
-    ) -> dict[str, torch.Tensor]:
-        """Dashboard images of sample ``index``: each ``(3, H, W)`` float RGB in [0, 1].
-
-        Uses the project's one colour convention (:func:`vimd.logging_utils.depth_panels`):
-        ``rgb``, ``prior`` (relative, min-max), ``ga``, ``scaffold``, ``pred``, ``gt`` (all
-        metric depths on ONE range ``[eval_min_depth, eval_max_depth]`` with ``turbo``), ``error``
-        (``pred - gt`` on ``[-error_range, error_range]`` m) and ``uncertainty`` (the Laplace scale
-        ``b = exp(log_var) + eps`` in m; only when the model predicts it).
-        """
-        from vimd.logging_utils import depth_panels, inverse_to_depth
-
-        pred = out.prediction
-        sample: dict[str, Any] = {
-            "image": batch["image"][index],
-            "rel_inv": out.rel_inv[index],
-            "ga_depth": inverse_to_depth(out.ga_inv[index]),
-            "scaffold": out.scaffold[index],
-            "pred_depth": inverse_to_depth(pred.final_inv_depth[index]),
-            "gt_depth": batch["gt_depth"][index],
-            "gt_valid": batch["gt_valid"][index],
-        }
-        if pred.final_log_var is not None and self.uncertainty:
-            eps = float(getattr(self.loss, "eps", 0.0))
-            sample["uncertainty"] = torch.exp(pred.final_log_var[index].float()) + eps
-        tiles = depth_panels(sample, (self.eval_min_depth, self.eval_max_depth), error_range)
-        device = batch["image"].device
-        return {
-            k: torch.from_numpy(v).permute(2, 0, 1).float().div(255.0).to(device)
-            for k, v in tiles.items()
         }

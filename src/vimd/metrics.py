@@ -28,7 +28,7 @@ import warnings
 import torch
 from torchmetrics import Metric
 
-METRIC_KEYS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
+from vimd.results import METRIC_KEYS
 
 
 def metric_mask(

@@ -34,8 +34,9 @@ import numpy as np
 import yaml
 
 from vimd.files import atomic_write_bytes, atomic_write_text
+from vimd.results import BASELINES, METRIC_KEYS
+from vimd.results import METRIC_UNITS as RESULT_UNITS
 
-METRICS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 TABLE_METRICS: tuple[str, ...] = ("rmse", "mae", "irmse", "imae")
 METRIC_LABELS = {
     "mae": "MAE",
@@ -45,17 +46,9 @@ METRIC_LABELS = {
     "irmse": "iRMSE",
     "iabsrel": "iAbsRel",
 }
-METRIC_UNITS = {
-    "mae": "mm",
-    "rmse": "mm",
-    "absrel": "",
-    "imae": "1/km",
-    "irmse": "1/km",
-    "iabsrel": "",
-}
+# The units metrics.json declares for the depth metrics (vimd.results.METRIC_UNITS).
+METRIC_UNITS = {k: RESULT_UNITS[k] for k in METRIC_KEYS}
 METHOD_LABELS = {"ga": "GA", "scaffold": "scaffold", "sml": "SML", "vimd": "Ours"}
-# Parameter-free baselines: the same in every run of a sweep, pooled into one column each.
-BASELINES: tuple[str, ...] = ("ga", "scaffold")
 # Where each ablation switch of Tab. IV lives in a run's resolved config: the first path that
 # exists wins. `--switch NAME=dotted.path` adds or replaces one.
 DEFAULT_SWITCHES: dict[str, tuple[str, ...]] = {
@@ -506,8 +499,8 @@ def write_report(
     the same for ``reduction``, and ``runs_csv`` listing every run found).
     """
     for k in metrics:
-        if k not in METRICS:
-            raise ValueError(f"unknown metric {k!r}; expected one of {METRICS}")
+        if k not in METRIC_KEYS:
+            raise ValueError(f"unknown metric {k!r}; expected one of {METRIC_KEYS}")
     runs, skipped = find_runs(sweep_dir, return_skipped=True)
     for mpath, why in skipped:
         print(f"vimd-report: skipping the unreadable run {mpath.parent}: {why}", file=sys.stderr)
@@ -517,13 +510,13 @@ def write_report(
 
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["run", "ablation", "seed", "method", "reduction", *METRICS, "n_images"])
+    w.writerow(["run", "ablation", "seed", "method", "reduction", *METRIC_KEYS, "n_images"])
     for r in runs:
         for m, per_red in r.metrics.items():
             for red, vals in sorted(per_red.items(), key=lambda kv: _reduction_key(kv[0])):
                 w.writerow(
                     [str(r.path), r.ablation, r.seed, m, red]
-                    + [vals.get(k, "") for k in METRICS]
+                    + [vals.get(k, "") for k in METRIC_KEYS]
                     + [vals.get("n_images", "")]
                 )
     atomic_write_text(out / "runs.csv", buf.getvalue())
@@ -606,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--metrics",
         nargs="+",
         default=list(TABLE_METRICS),
-        help=f"metric columns, from {list(METRICS)}",
+        help=f"metric columns, from {list(METRIC_KEYS)}",
     )
     p.add_argument(
         "--switch",

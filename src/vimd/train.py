@@ -23,104 +23,34 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
-from lightning.pytorch.loggers import Logger, WandbLogger
+from lightning.pytorch.loggers import Logger
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from vimd.callbacks import LogHyperparams
-from vimd.evaluate import clean_metrics, print_results, reduction_key, write_metrics_files
-from vimd.logging_utils import quiet_third_party
+from vimd.results import clean_metrics, print_results, reduction_key, write_metrics_files
 from vimd.runs import (
-    CheckpointError,
     ConfigInCheckpoint,
     RunConfigError,
-    atomic_write_text,
-    checkpoint_problem,
     has_record,
     hydra_choices,
     is_fresh,
     load_weights,
-    newest_good_checkpoint,
     remove_failed_run,
     restore_run_config,
     write_records,
 )
+from vimd.runtime import (
+    ensure_hydra_config,
+    finish_wandb,
+    instantiate_group,
+    quiet_third_party,
+    resolve_ckpt_path,
+)
 
 log = logging.getLogger(__name__)
-
-
-def ensure_hydra_config(cfg: DictConfig) -> None:
-    """Make ``${hydra:...}`` interpolations resolvable when ``cfg`` was composed outside
-    ``@hydra.main`` (the compose API of tests and notebooks).
-
-    A config that carries its own ``hydra`` node always installs it, even when an earlier job
-    of the same process left one behind: the run records, the resume checks and the
-    interpolations must all describe this job.
-    """
-    if "hydra" in cfg:
-        HydraConfig.instance().set_config(cfg)
-
-
-def instantiate_group(node: DictConfig | None, what: str) -> list[Any]:
-    """Instantiate every ``_target_`` entry of a config group node (callbacks, loggers)."""
-    if not node:
-        return []
-    if not isinstance(node, DictConfig):
-        raise TypeError(f"{what} config must be a mapping of name -> config, got {type(node)}")
-    out = []
-    for name, conf in node.items():
-        if isinstance(conf, DictConfig) and "_target_" in conf:
-            log.info("Instantiating %s <%s> (%s)", what, conf._target_, name)
-            out.append(instantiate(conf))
-    return out
-
-
-def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
-    """``None`` | ``last`` (-> ``<run dir>/checkpoints/last.ckpt``) | a run dir | a file.
-
-    A file that is empty or not a complete ``torch.save`` archive (an interrupted save, a full
-    disk) is refused here, before anything of the run is touched, with a
-    :class:`vimd.runs.CheckpointError` naming it and the newest good checkpoint beside it.
-    """
-    if ckpt_path is None or str(ckpt_path) == "":
-        return None
-    p = Path(str(ckpt_path))
-    if str(ckpt_path) == "last":
-        p = output_dir / "checkpoints" / "last.ckpt"
-        if not p.is_file():
-            raise FileNotFoundError(
-                f"ckpt_path=last but {p} does not exist; resume with the old run dir: "
-                "`python train.py ckpt_path=last hydra.run.dir=<that run dir>`"
-            )
-    elif p.is_dir():
-        candidates = [p / "checkpoints" / "last.ckpt", p / "last.ckpt"]
-        found = [c for c in candidates if c.is_file()]
-        if not found:
-            raise FileNotFoundError(f"ckpt_path={p} is a directory without checkpoints/last.ckpt")
-        p = found[0]
-    elif not p.is_file():
-        raise FileNotFoundError(f"ckpt_path={p} does not exist")
-    problem = checkpoint_problem(p)
-    if problem is not None:
-        good = newest_good_checkpoint(p.parent, exclude=p)
-        hint = (
-            f"the newest good checkpoint there is {good}: resume with ckpt_path={good}"
-            if good is not None
-            else "no other complete checkpoint is in that folder: retrain, or restore a copy"
-        )
-        raise CheckpointError(f"ckpt_path: checkpoint {p} {problem}; {hint}")
-    return str(p)
-
-
-def save_resolved_config(cfg: DictConfig, output_dir: Path) -> Path:
-    """Write the config with all interpolations resolved (minus Hydra's own node)."""
-    container = plain_config(cfg)
-    return atomic_write_text(
-        output_dir / "config_resolved.yaml", OmegaConf.to_yaml(OmegaConf.create(container))
-    )
 
 
 def plain_config(cfg: DictConfig) -> dict[str, Any]:
@@ -131,8 +61,8 @@ def plain_config(cfg: DictConfig) -> dict[str, Any]:
     return container
 
 
-def test_checkpoint(callbacks: list[Callback]) -> str | None:
-    """Best checkpoint of the ModelCheckpoint callback, else its last, else ``None``."""
+def best_or_last_checkpoint(callbacks: list[Callback]) -> str | None:
+    """The checkpoint to test: the ModelCheckpoint callback's best, else its last, else ``None``."""
     for cb in callbacks:
         if isinstance(cb, ModelCheckpoint):
             if cb.best_model_path and Path(cb.best_model_path).is_file():
@@ -148,14 +78,6 @@ def collect_test_results(
     """``{method: {reduction: metrics}}`` of the module's last test epoch."""
     per_method = model.test_results()
     return {m: {reduction_key(reduction): clean_metrics(v)} for m, v in per_method.items()}
-
-
-def finish_wandb(loggers: list[Logger], exit_code: int | None = None) -> None:
-    """Close the W&B run so the next multirun job starts its own (``exit_code=1``: failed)."""
-    if any(isinstance(lg, WandbLogger) for lg in loggers):
-        import wandb
-
-        wandb.finish(exit_code=exit_code)
 
 
 def train(cfg: DictConfig) -> float | None:
@@ -228,7 +150,7 @@ def train(cfg: DictConfig) -> float | None:
             if trainer.fast_dev_run:
                 ckpt = None  # fast_dev_run writes no checkpoint: test the in-memory weights
             else:
-                ckpt = test_checkpoint(callbacks) if trainable else None
+                ckpt = best_or_last_checkpoint(callbacks) if trainable else None
             log.info("Testing with %s", ckpt or "the in-memory weights")
             # verbose=False: our table below replaces Lightning's.
             trainer.test(

@@ -1,6 +1,6 @@
-"""``vimd-prepare``: one-time dataset preparation.
+"""The dataset commands of ``vimd-prepare`` (the CLI itself is :mod:`vimd.prepare_cli`).
 
-Subcommands::
+Subcommands (:func:`add_commands`)::
 
     vimd-prepare tartanair --root TARTANAIR --output PREPARED [--trajectories env/Easy/P000 ...]
         Simulated 200 Hz IMU (paper noise), tracked sparse depth with the VIO error model and
@@ -13,17 +13,14 @@ Subcommands::
         sparse depth for any sequence (layouts in vimd.data.openvins).
     vimd-prepare ar_table --root BAGS --cache-root CACHE [--sequences table1 ...]
         Extract bags explicitly (the ar_table DataModule does it on first use otherwise).
-    vimd-prepare cache-depth ...
-        Precompute monocular priors (implemented in vimd.cache_depth).
 
-Exit status: 0 on success, 2 on a dataset error (the message names the file and problem).
+Each command raises :class:`vimd.data.io.DatasetError` naming the file and problem.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -170,18 +167,9 @@ def cmd_ar_table(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_cache_depth(argv: list[str]) -> int:
-    # Imported lazily: the backbone stack (timm, weights) is only needed for this subcommand.
-    from vimd.cache_depth import main as cache_depth_main
-
-    result = cache_depth_main(argv)
-    return int(result or 0)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vimd-prepare", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add the ``tartanair``, ``openvins`` and ``ar_table`` subcommands to ``sub`` (each sets
+    ``func``, called with the parsed arguments)."""
     t = sub.add_parser("tartanair", help="simulate IMU, sparse depth and VIO poses")
     t.add_argument("--root", required=True, help="TartanAir folder (<env>/<Easy|Hard>/P*)")
     t.add_argument("--output", required=True, help="preparation output folder")
@@ -241,9 +229,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_error_model(a)
     a.set_defaults(func=cmd_ar_table)
 
-    sub.add_parser("cache-depth", help="precompute monocular priors (vimd.cache_depth)")
-    return parser
-
 
 def _add_extrinsic(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cam-imu-translation", type=float, nargs=3, default=[0.0, 0.0, 0.0])
@@ -254,28 +239,3 @@ def _add_extrinsic(p: argparse.ArgumentParser) -> None:
         default=[0.0, 0.0, 0.0, 1.0],
         help="T_cam_imu rotation quaternion x y z w",
     )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``vimd-prepare``; returns the exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if argv and argv[0] == "cache-depth":
-        return cmd_cache_depth(argv[1:])
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args))
-    except DatasetError as err:
-        print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except ValueError as err:  # vimd.vio errors (bad IMU, failed initialisation, ...)
-        from vimd.vio.errors import VioError
-
-        if not isinstance(err, VioError):
-            raise
-        print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Pictures and tables shared by the dashboard callback, evaluation, inference and notebooks.
+"""Pictures of depth maps shared by the dashboard callback, inference and notebooks.
 
 One colour convention everywhere, so panels of different runs compare at a glance:
 
@@ -286,44 +286,3 @@ def stack_rows(rows: Sequence[np.ndarray], pad: int = 2) -> np.ndarray:
             r = np.concatenate([r, np.full((r.shape[0], width - r.shape[1], 3), 255, np.uint8)], 1)
         out += [r, np.full((pad, width, 3), 255, np.uint8)]
     return np.concatenate(out[:-1], axis=0)
-
-
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A GitHub-flavoured Markdown table."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------
-# Loggers and console noise
-# ---------------------------------------------------------------------------------------------
-
-
-class _DropMessages:
-    """A logging filter dropping records whose message starts with one of ``prefixes``."""
-
-    def __init__(self, prefixes: Sequence[str]) -> None:
-        self.prefixes = tuple(prefixes)
-
-    def filter(self, record: Any) -> bool:
-        return not str(record.getMessage()).lstrip().startswith(self.prefixes)
-
-
-_QUIET = {"done": False}
-
-
-def quiet_third_party() -> None:
-    """Silence what every run printed and no user acts on: Lightning's litlogger/litmodels
-    tips, the ``LeafSpec`` deprecation warning of Lightning's pytree helper, ONNX tracer
-    warnings. Our own messages and real warnings stay. Idempotent."""
-    import logging
-    import warnings
-
-    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
-    if _QUIET["done"]:
-        return
-    _QUIET["done"] = True
-    tips = _DropMessages(["💡 Tip:"])
-    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
-        logging.getLogger(name).addFilter(tips)
