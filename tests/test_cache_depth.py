@@ -62,15 +62,15 @@ def test_cache_depth_writes_skips_and_feeds_the_loader(tmp_path: Path) -> None:
     backbone = instantiate(cfg.model.backbone)
     dm = instantiate(cfg.data)
     frames = [f for split in ("train", "test") for fs in dm.index_split(split).values() for f in fs]
-    assert sorted(Path(f.rel_depth) for f in frames) == files
+    assert sorted(Path(f.rel_depth_path) for f in frames) == files
     for f in frames[:3]:
         # Mirrors the dataset's relative layout: <root>/void_150/data/<seq>/relative_depth/<ts>.npy
-        assert Path(f.rel_depth).parent.name == "relative_depth"
-        assert Path(f.rel_depth).parent.parent.name == f.sequence
-        img = torch.from_numpy(read_rgb(f.image).transpose(2, 0, 1).copy())[None]
+        assert Path(f.rel_depth_path).parent.name == "relative_depth"
+        assert Path(f.rel_depth_path).parent.parent.name == f.sequence
+        img = torch.from_numpy(read_rgb(f.image_path).transpose(2, 0, 1).copy())[None]
         with torch.no_grad():
             expected = backbone.predict({"image": img})[0, 0].numpy()
-        got = np.load(f.rel_depth)
+        got = np.load(f.rel_depth_path)
         assert got.dtype == np.float32 and got.shape == (48, 64)
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
 

@@ -1,4 +1,4 @@
-"""AR Table DataModule on ROS1 bags written by `vimd.synthetic.writers.write_bag` (rosbags)."""
+"""AR Table DataModule on ROS1 bags written by `vimd.synthetic.writers.bag.write_bag` (rosbags)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,11 @@ import pytest
 import torch
 
 from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
+from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
 from vimd.data.io import DatasetError, read_trajectory
 from vimd.geometry import invert_pose
 from vimd.prepare_cli import main as prepare_main
-from vimd.synthetic.writers import AR_TABLE_T_CAM_IMU, ar_table_intrinsics, write_bag
+from vimd.synthetic.writers.bag import ar_table_intrinsics, write_bag
 
 H, W = 48, 84
 

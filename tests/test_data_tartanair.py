@@ -1,6 +1,6 @@
 """TartanAir preparation (`vimd-prepare tartanair` / `openvins`) and the TartanAir DataModule.
 
-Fixtures are written by `vimd.synthetic.writers.write_tartanair` in the TartanAir layout.
+Fixtures are written by `vimd.synthetic.writers.tartanair.write_tartanair` in the TartanAir layout.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from vimd.data.tartanair import (
 from vimd.geometry import NED_TO_OPENCV, invert_pose, pose_from_quat
 from vimd.prepare_cli import main as prepare_main
 from vimd.synthetic.imu import simulate_imu
-from vimd.synthetic.writers import read_imu_text, tartanair_intrinsics, write_tartanair
+from vimd.synthetic.writers.common import read_imu_text
+from vimd.synthetic.writers.tartanair import tartanair_intrinsics, write_tartanair
 
 H, W = 48, 64
 FPS = 10.0
@@ -388,16 +389,16 @@ def test_sky_masked_and_negative_depth_rejected(tartan_copy: tuple[Path, Path]) 
     dm = make_dm(root, prep, test_trajectories=["synthroom/Easy/P001"])
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
-    depth = np.load(tgt.gt)
+    depth = np.load(tgt.gt_path)
     depth[:4] = np.inf
     depth[4:6] = np.nan
     depth[6:8] = 1e4  # sky
-    np.save(tgt.gt, depth)
+    np.save(tgt.gt_path, depth)
     s = dm.datasets["test"][0]
     assert not s["gt_valid"][0, :8].any() and torch.isfinite(s["gt_depth"]).all()
     depth[10, 10] = -1.0
-    np.save(tgt.gt, depth)
-    with pytest.raises(DatasetError, match=rf"{Path(tgt.gt).name}: 1 negative depth values"):
+    np.save(tgt.gt_path, depth)
+    with pytest.raises(DatasetError, match=rf"{Path(tgt.gt_path).name}: 1 negative depth values"):
         dm.datasets["test"][0]
 
 

@@ -1,4 +1,4 @@
-"""VOID / synthetic DataModules on VOID trees written by `vimd.synthetic.writers.write_void`.
+"""VOID / synthetic DataModules on VOID trees written by `vimd.synthetic.writers.void.write_void`.
 
 Known answers come from the synthetic world: its intrinsics, its ground-truth depth and poses,
 and photometric consistency (warping a reference with GT depth and the sample's relative pose
@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from vimd.data.base import MultiViewDataset, select_references
+from vimd.data.dataset import MultiViewDataset
 from vimd.data.io import DatasetError
+from vimd.data.references import select_references
 from vimd.data.void import SyntheticDataModule, VoidDataModule, index_void
 from vimd.geometry import relative_pose, scale_intrinsics, warp
-from vimd.synthetic.writers import void_intrinsics, write_void
+from vimd.synthetic.writers.void import void_intrinsics, write_void
 
 H, W = 48, 64
 
@@ -210,7 +211,7 @@ def test_list_prefixes_and_3x4_poses(void_copy: Path) -> None:
     out = index_void(void_copy, 150, "test")
     assert list(out) == list(ref)
     for a, b in zip(out["synth_test_000"], ref["synth_test_000"], strict=True):
-        assert Path(a.image).name == Path(b.image).name
+        assert Path(a.image_path).name == Path(b.image_path).name
         np.testing.assert_allclose(a.pose, b.pose, atol=1e-6)
 
 
@@ -312,7 +313,7 @@ def test_corrupt_depth_png(void_copy: Path, damage: str) -> None:
     dm = make_dm(void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
-    victim = Path(tgt.gt)
+    victim = Path(tgt.gt_path)
     if damage == "truncate":
         data = victim.read_bytes()
         victim.write_bytes(data[: len(data) // 2])
@@ -334,16 +335,16 @@ def test_skip_mode_counts_and_replaces(void_copy: Path) -> None:
     dm.setup("fit")
     dm.setup("test")
     with pytest.raises(DatasetError):
-        Path(dm.datasets["test"].items[0][0].image).write_bytes(b"broken")
+        Path(dm.datasets["test"].items[0][0].image_path).write_bytes(b"broken")
         dm.datasets["test"][0]
     ds = dm.datasets["train"]
     tgt, _ = ds.items[0]
-    Path(tgt.image).write_bytes(b"broken")
+    Path(tgt.image_path).write_bytes(b"broken")
     s = ds[0]
     # The replacement is the next sample whose target and references avoid the broken image.
-    uses = [tgt.image in (t.image, *(r.image for r in refs)) for t, refs in ds.items]
+    uses = [tgt.image_path in (t.image_path, *(r.image_path for r in refs)) for t, refs in ds.items]
     first_ok = uses.index(False)
-    assert s["meta"]["image_path"] == ds.items[first_ok][0].image
+    assert s["meta"]["image_path"] == ds.items[first_ok][0].image_path
     assert ds.skipped["load"] == first_ok
 
 
@@ -373,7 +374,7 @@ def test_image_depth_size_mismatch(void_copy: Path) -> None:
     dm = make_dm(void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
-    cv2.imwrite(tgt.sparse, np.zeros((H // 2, W), np.uint16))
+    cv2.imwrite(tgt.sparse_path, np.zeros((H // 2, W), np.uint16))
     with pytest.raises(DatasetError, match=r"depth size \(24, 64\) does not match image"):
         dm.datasets["test"][0]
 
@@ -382,8 +383,10 @@ def test_zero_valid_sparse_points(void_copy: Path) -> None:
     dm = make_dm(void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
-    cv2.imwrite(tgt.validity, np.zeros((H, W), np.uint16))
-    with pytest.raises(DatasetError, match=rf"{Path(tgt.sparse).name}: zero valid sparse points"):
+    cv2.imwrite(tgt.validity_path, np.zeros((H, W), np.uint16))
+    with pytest.raises(
+        DatasetError, match=rf"{Path(tgt.sparse_path).name}: zero valid sparse points"
+    ):
         dm.datasets["test"][0]
 
 

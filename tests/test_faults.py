@@ -379,7 +379,7 @@ def _to_depth_camera(d_mm: np.ndarray) -> np.ndarray:
     """Colour-registered depth seen by the shifted depth camera (the inverse registration)."""
     from vimd.data.ar_table import register_depth
     from vimd.geometry import invert_pose, pose_from_quat
-    from vimd.synthetic.writers import ar_table_intrinsics
+    from vimd.synthetic.writers.bag import ar_table_intrinsics
 
     T_cd = pose_from_quat(np.asarray(T_COLOR_DEPTH_T), np.array([0.0, 0.0, 0.0, 1.0]))
     K = ar_table_intrinsics(*d_mm.shape)
@@ -392,7 +392,7 @@ def shifted_bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
     the raw topic, holding a shifted depth camera's image; table3: both topics."""
     import shutil
 
-    from vimd.synthetic.writers import write_bag
+    from vimd.synthetic.writers.bag import write_bag
 
     root = tmp_path_factory.mktemp("shifted_bags")
     write_bag(root / "table1.bag", seed=0, n_frames=12, height=BAG_H, width=BAG_W)
@@ -414,7 +414,7 @@ def _gt_depth(dm) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
 
     frames = dm.index_split("test")
     (seq,) = frames
-    return [read_depth(f.gt, f.gt_kind) for f in frames[seq]]
+    return [read_depth(f.gt_path, f.gt_kind) for f in frames[seq]]
 
 
 def test_ar_table_unregistered_depth_is_refused_then_registered(
@@ -428,14 +428,14 @@ def test_ar_table_unregistered_depth_is_refused_then_registered(
     with pytest.raises(DatasetError, match=r"table2.bag: depth topic '/d455/depth/image_rect_raw'"):
         dm.prepare_data()
     # Calibrated: registered by z-buffered reprojection, matching the aligned ground truth.
-    from vimd.data.ar_table import AR_TABLE_CALIBRATION_HW, AR_TABLE_INTRINSICS
+    from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_INTRINSICS
 
     dm = _ar_dm(
         shifted_bags,
         tmp_path / "c3",
         "table2",
         depth_intrinsics=list(AR_TABLE_INTRINSICS),
-        depth_calibration_hw=list(AR_TABLE_CALIBRATION_HW),
+        depth_calibration_hw=list(AR_TABLE_HW),
         depth_to_color_translation=list(T_COLOR_DEPTH_T),
     )
     got = _gt_depth(_prepared(dm))
@@ -495,8 +495,7 @@ class _SequenceDM:
 
     @staticmethod
     def make(seq: Path, **kw: object):  # type: ignore[no-untyped-def]
-        from vimd.data.base import VimdDataModule
-
+        from vimd.data.datamodule import VimdDataModule
         from vimd.data.indexers import index_void_sequence
 
         class DM(VimdDataModule):
@@ -536,7 +535,7 @@ def test_broken_priors_are_rejected_naming_the_file(
     dm = _SequenceDM.make(seq)
     dm.setup("test")
     ds = dm.datasets["test"]
-    i = next(k for k, (tgt, _) in enumerate(ds.items) if tgt.rel_depth == str(prior))
+    i = next(k for k, (tgt, _) in enumerate(ds.items) if tgt.rel_depth_path == str(prior))
     with pytest.raises(DatasetError, match=match) as err:
         ds[i]
     assert prior.name in str(err.value)
@@ -620,7 +619,7 @@ def test_a_reduction_never_leaves_under_3_points_and_says_so(
     seq = sequence_copy
     dm = _SequenceDM.make(seq, reduction=99.0)
     dm.setup("test")
-    with caplog.at_level("WARNING", logger="vimd.data.base"):
+    with caplog.at_level("WARNING", logger="vimd.data.views"):
         a = dm.datasets["test"][0]
     b = dm.datasets["test"][0]
     assert int(a["sparse_valid"].sum()) == 3
@@ -632,7 +631,7 @@ def test_tartanair_wrong_shape_depth_names_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from vimd.prepare_cli import main as prepare_main
-    from vimd.synthetic.writers import write_tartanair
+    from vimd.synthetic.writers.tartanair import write_tartanair
 
     root = tmp_path / "tartan"
     write_tartanair(

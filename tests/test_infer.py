@@ -76,21 +76,22 @@ def test_infer_on_a_bag(tmp_path: Path) -> None:
     ground-truth depth from the sparse points."""
     from vimd.data.indexers import index_bag
     from vimd.data.io import read_depth
-    from vimd.synthetic.writers import write_bag
+    from vimd.synthetic.writers.bag import write_bag
 
     bag, _gt = write_bag(tmp_path / "table_synth.bag", n_frames=10, height=48, width=64)
     assert detect_input(bag) == "bag"
     out = tmp_path / "out"
     frames = index_bag(bag, out / ".bag_cache")[bag.stem]
     for f in frames:
-        gt = read_depth(f.gt, f.gt_kind)
-        Path(f.rel_depth).parent.mkdir(parents=True, exist_ok=True)
-        np.save(f.rel_depth, np.where(gt > 0, 1.0 / np.maximum(gt, 1e-3), 0.0).astype(np.float32))
+        gt = read_depth(f.gt_path, f.gt_kind)
+        Path(f.rel_depth_path).parent.mkdir(parents=True, exist_ok=True)
+        inverse_gt = np.where(gt > 0, 1.0 / np.maximum(gt, 1e-3), 0.0).astype(np.float32)
+        np.save(f.rel_depth_path, inverse_gt)
     pred = predict(bag, None, out, model="ga", progress=False, previews=False, device="cpu")
     assert len(pred) == len(frames)
     raw = cv2.imread(str(pred[0].depth_png), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == (48, 64)
-    gt = read_depth(frames[0].gt, frames[0].gt_kind)
+    gt = read_depth(frames[0].gt_path, frames[0].gt_kind)
     depth = np.load(pred[0].depth_npy)
     ok = (gt > 0.2) & (gt < 5.0)
     assert ok.mean() > 0.5

@@ -9,7 +9,7 @@ from scipy.stats import spearmanr
 from vimd.synthetic.prior import PriorOptions, global_fit_error, monocular_prior
 from vimd.synthetic.vio import VioDriftModel, VioErrorModel, track_sparse_points, vio_poses
 from vimd.synthetic.world import WorldOptions, generate_sequence, world_options
-from vimd.synthetic.writers import void_intrinsics
+from vimd.synthetic.writers.void import void_intrinsics
 
 H, W = 96, 128
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from hydra.utils import instantiate
 
+from vimd.data.io import encode_depth_png
 from vimd.synthetic.prior import PriorOptions, monocular_prior
 from vimd.synthetic.randomize import (
     PRIOR_FAMILIES,
@@ -33,7 +34,7 @@ from vimd.synthetic.world import (
     generate_sequence,
     world_options,
 )
-from vimd.synthetic.writers import encode_depth_png, void_intrinsics, write_void
+from vimd.synthetic.writers.void import void_intrinsics, write_void
 
 H, W = 64, 96
 N_DRAWS = 300
@@ -379,7 +380,7 @@ def _demo_digest() -> str:
     )
     h = hashlib.sha256()
     h.update(data.images.tobytes())
-    h.update(encode_depth_png(data.depths).tobytes())
+    h.update(encode_depth_png(data.depths, "png256", overflow="clip").tobytes())
     h.update(np.round(data.priors.astype(np.float64) * 1e4).astype(np.int64).tobytes())
     h.update(np.round(data.T_world_cam_vio * 1e6).astype(np.int64).tobytes())
     return h.hexdigest()

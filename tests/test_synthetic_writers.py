@@ -9,21 +9,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
 from vimd.geometry import NED_TO_OPENCV, is_rigid, ned_to_opencv, pose_from_quat
 from vimd.synthetic.cli import main as synth_main
 from vimd.synthetic.world import derive_seed, generate_sequence, world_options
-from vimd.synthetic.writers import (
-    AR_TABLE_T_CAM_IMU,
-    ZUP_TO_NED,
-    ar_table_intrinsics,
-    demo_dataset_options,
-    read_imu_text,
-    tartanair_intrinsics,
-    void_intrinsics,
-    write_bag,
-    write_tartanair,
-    write_void,
-)
+from vimd.synthetic.writers.bag import ar_table_intrinsics, write_bag
+from vimd.synthetic.writers.common import read_imu_text
+from vimd.synthetic.writers.tartanair import ZUP_TO_NED, tartanair_intrinsics, write_tartanair
+from vimd.synthetic.writers.void import demo_dataset_options, void_intrinsics, write_void
 
 H, W = 48, 64
 N = 5
@@ -180,7 +173,7 @@ def test_tartanair_round_trip_with_ned_poses_and_imu(tmp_path: Path) -> None:
     assert rows.shape == (N, 7)
     P = pose_from_quat(rows[:, :3], rows[:, 3:])  # NED camera-to-world, xyzw
     np.testing.assert_allclose(P[:, :3, 3], (ZUP_TO_NED @ data.T_world_cam)[:, :3, 3], atol=1e-8)
-    T_cv = ned_to_opencv(P)  # the datasets.md conversion
+    T_cv = ned_to_opencv(P)  # the conversion of docs/datasets.md §2
     np.testing.assert_allclose(T_cv, NED_TO_OPENCV @ ZUP_TO_NED @ data.T_world_cam, atol=1e-8)
     # Relative poses (what multi-view uses) survive the conversion unchanged.
     rel_cv = np.linalg.inv(T_cv[0]) @ T_cv[3]

@@ -20,7 +20,9 @@ from vimd.synthetic.imu import ImuNoise, fit_pose_splines, simulate_imu
 from vimd.synthetic.scene import random_scene
 from vimd.synthetic.trajectory import random_trajectory
 from vimd.synthetic.world import generate_sequence
-from vimd.synthetic.writers import void_intrinsics, write_bag, write_tartanair, write_void
+from vimd.synthetic.writers.bag import write_bag
+from vimd.synthetic.writers.tartanair import write_tartanair
+from vimd.synthetic.writers.void import void_intrinsics, write_void
 from vimd.vio import (
     Calibration,
     CalibrationError,
@@ -162,7 +164,7 @@ def test_data_vio_gtsam_samples_warp_onto_the_target(void_seq: Path, tmp_path: P
     assert_warp_consistent(batch, "T_ref_tgt")  # the VIO's relative poses
     # Sparse points come from the VIO output, not from the tree's simulated points.
     frames = dm.index_split("test")["synth_test_000"]
-    assert "/vio/" in frames[0].sparse and Path(frames[0].sparse).is_file()
+    assert "/vio/" in frames[0].sparse_path and Path(frames[0].sparse_path).is_file()
     sv = batch["sparse_depth"][batch["sparse_valid"]]
     assert sv.numel() > 100
     assert torch_rel_err(batch) < 0.05

@@ -2,6 +2,12 @@
 # AR Table (Chen et al. 2023): ROS1 bags + ground-truth trajectories, extracted once into
 # paths.cache_dir (keyed by bag content and options). Evaluation only, as in the paper:
 # `python eval.py data=ar_table data.root=/data/ar_table ckpt_path=...`.
+# The loader options every dataset shares are in shared/datamodule.yaml; the ones set below
+# override them.
+defaults:
+  - shared/datamodule
+  - _self_
+
 data:
   _target_: vimd.data.ar_table.ARTableDataModule
   # Folder with <sequence>.bag and <sequence>_groundtruth.txt (patterns below).
@@ -56,60 +62,16 @@ data:
   error_model: {}
   drift_model: {}
   extract_seed: 0
-  # Input resolution (null = native 480x848); K is rescaled, depth resized with nearest.
-  height: null
-  width: null
-  # Centred crop before resizing (null = none); K's principal point follows.
-  crop_height: null
-  crop_width: null
+  # Input resolution: null = the native 480x848 (shared/datamodule.yaml).
   batch_size: 4
   num_workers: 2
   persistent_workers: false
-  pin_memory: false
-  # Reference offsets in the keyframe index and its motion threshold (metres).
-  references: [-1, 1]
-  min_translation: 0.10
-  # Skip targets whose references are farther than this (null = off).
-  max_translation: null
-  max_rotation_deg: null
-  # keyframes: filtered index (training); all: every listed frame (VI-Depth evaluation).
-  train_targets: keyframes
-  eval_targets: all
-  reference_fallback: true
-  # Percent of valid sparse points dropped, seeded per sample (paper: 10/50/80).
-  reduction: 0.0
-  reduction_seed: 0
-  # Test-time reference-pose noise (also `datamodule.set_pose_noise(t, r)`).
-  pose_noise_translation: 0.0
-  pose_noise_rotation_deg: 0.0
+  # Evaluation only: no training augmentation.
   augmentation:
     enabled: false
-    brightness: 0.2
-    contrast: 0.2
-    saturation: 0.2
-    gamma: 0.1
-    # Geometry-consistent flip (K cx' = W-1-cx, poses mirror-conjugated).
-    hflip_prob: 0.5
-    # Reference-pose perturbation (off, as in the paper); when on, up to this translation (m) /
-    # rotation (deg): the size of real VIO relative-pose error between keyframes.
-    pose_noise: false
-    pose_translation: 0.01
-    pose_rotation_deg: 0.3
-  sparse_min_depth: 0.2
-  sparse_max_depth: 5.0
-  gt_min_depth: 0.2
-  gt_max_depth: 5.0
   # The paper removed sparse points more than 8 cm off the ground truth.
   sparse_outlier_m: 0.08
-  # auto: load relative_depth/<ts>.npy when it exists; true: required; false: never.
-  load_relative_depth: auto
-  # Folder mirroring the dataset's relative paths with relative_depth/<ts>.npy (null: in place).
-  relative_depth_root: null
-  # error: bad frames raise with the file named; skip: replaced by the next, counted, logged.
-  on_invalid: error
-  # Validation: `sequence` (hold out whole train sequences), `frames`, `test` or `none`.
+  # Validate on the test sequences (there is no training split by default).
   val_split: test
-  val_fraction: 0.1
-  seed: 0
 optim:
   lr: 1.0e-5

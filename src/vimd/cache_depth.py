@@ -107,18 +107,18 @@ def collect_targets(datamodule: Any, splits: Sequence[str]) -> list[tuple[str, s
     if not hasattr(datamodule, "index_split"):
         raise TypeError(
             f"{type(datamodule).__name__} has no index_split(split); cache-depth needs a "
-            "vimd.data.base.VimdDataModule"
+            "vimd.data.datamodule.VimdDataModule"
         )
     seen: dict[str, str] = {}
     for split in splits:
         for seq, frames in datamodule.index_split(split).items():
             for f in frames:
-                if f.rel_depth is None:
+                if f.rel_depth_path is None:
                     raise ValueError(
-                        f"{f.image} (sequence {seq}, split {split}): the data module gives "
+                        f"{f.image_path} (sequence {seq}, split {split}): the data module gives "
                         "no relative-depth path for this frame"
                     )
-                seen.setdefault(str(f.rel_depth), str(f.image))
+                seen.setdefault(str(f.rel_depth_path), str(f.image_path))
     return [(img, rel) for rel, img in seen.items()]
 
 

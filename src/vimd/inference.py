@@ -36,7 +36,7 @@ import torch
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader
 
-from vimd.data.base import MultiViewDataset, ViewOptions
+from vimd.data.dataset import MultiViewDataset
 from vimd.data.indexers import (
     detect_input,
     index_bag,
@@ -45,6 +45,7 @@ from vimd.data.indexers import (
 )
 from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
+from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.runtime import PARAMETER_FREE, load_model, to_device
 from vimd.visualisation import (

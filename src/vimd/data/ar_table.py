@@ -4,7 +4,8 @@ Input (``root``): ``<sequence>.bag`` (colour ``rgb8``/``bgr8``/..., depth ``16UC
 ``32FC1`` m registered to colour, IMU) and a ground-truth trajectory
 ``<sequence>_groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, IMU pose, mocap frame);
 file name patterns and topics are options. Calibration (colour K, ``T_cam_imu``, camera-IMU
-time shift) comes from the config; defaults are the Kalibr values in ``datasets.md``.
+time shift) comes from the config; the defaults are the Kalibr values of
+:mod:`vimd.data.calibrations` (``docs/datasets.md``).
 
 Extraction (:func:`extract_sequence`, run once by :meth:`ARTableDataModule.prepare_data`) writes
 ``<cache_root>/<sequence>-<key>/`` where ``key`` hashes the bag's content fingerprint
@@ -47,7 +48,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vimd.data.base import Frame, VimdDataModule
+from vimd.data.calibrations import (
+    AR_TABLE_CAM_IMU_TRANSLATION,
+    AR_TABLE_HW,
+    AR_TABLE_INTRINSICS,
+    AR_TABLE_TIME_SHIFT,
+)
+from vimd.data.datamodule import VimdDataModule
+from vimd.data.frame import Frame
 from vimd.data.io import (
     DatasetError,
     check_intrinsics,
@@ -62,10 +70,6 @@ from vimd.geometry import invert_pose, pose_from_quat, scale_intrinsics
 
 log = logging.getLogger(__name__)
 
-AR_TABLE_INTRINSICS = (416.852, 414.921, 421.025, 237.762)  # fx fy cx cy at 480x848
-AR_TABLE_CALIBRATION_HW = (480, 848)
-AR_TABLE_CAM_IMU_TRANSLATION = (-0.0275, -0.0031, -0.0236)
-AR_TABLE_TIME_SHIFT = 0.002524
 _FP_BLOCK = 1 << 16
 # Depth topics of a RealSense bag, in order of preference for ``depth_topic: auto``: the
 # driver's depth aligned to the colour camera (same pixels), else the depth camera's own image,
@@ -495,7 +499,7 @@ def _run_gtsam_vio(
     hw = read_rgb(out_dir / "image" / names[0]).shape[:2]
     fx, fy, cx, cy = vio.get("intrinsics", AR_TABLE_INTRINSICS)
     K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-    cal_hw = tuple(vio.get("calibration_hw", AR_TABLE_CALIBRATION_HW))
+    cal_hw = tuple(vio.get("calibration_hw", AR_TABLE_HW))
     cal = Calibration(K0, cal_hw, T_cam_imu, time_shift, source="AR Table calibration (config)")
     cfg = vio_config(**vio.get("options", {}))
     inp = VioInput(
@@ -542,7 +546,7 @@ class ARTableDataModule(VimdDataModule):
         extract_seed: see :func:`extract_sequence`.
         vio: ``None`` or ``"gtsam"`` (both sources from :mod:`vimd.vio`); ``vio_options``:
             its :func:`vimd.vio.config.vio_config` options.
-        **kwargs: :class:`vimd.data.base.VimdDataModule` options (``sparse_outlier_m``: 0.08).
+        **kwargs: :class:`vimd.data.datamodule.VimdDataModule` options (``sparse_outlier_m``: 0.08).
     """
 
     name = "ar_table"
@@ -565,7 +569,7 @@ class ARTableDataModule(VimdDataModule):
         depth_to_color_translation: list[float] | tuple[float, ...] | None = None,
         depth_to_color_rotation_xyzw: list[float] | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0),
         intrinsics: list[float] | tuple[float, ...] = AR_TABLE_INTRINSICS,
-        calibration_hw: list[int] | tuple[int, int] = AR_TABLE_CALIBRATION_HW,
+        calibration_hw: list[int] | tuple[int, int] = AR_TABLE_HW,
         cam_imu_translation: list[float] | tuple[float, ...] = AR_TABLE_CAM_IMU_TRANSLATION,
         cam_imu_rotation_xyzw: list[float] | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0),
         time_shift: float = AR_TABLE_TIME_SHIFT,
@@ -726,15 +730,15 @@ class ARTableDataModule(VimdDataModule):
                 Frame(
                     sequence=seq,
                     timestamp=n[:-4],
-                    image=str(d / "image" / n),
-                    gt=str(d / "depth" / dn),
+                    image_path=str(d / "image" / n),
+                    gt_path=str(d / "depth" / dn),
                     gt_kind="png_mm",
-                    sparse=str(d / "sparse_depth" / n),
+                    sparse_path=str(d / "sparse_depth" / n),
                     sparse_kind="png256",
                     K=K,
                     pose=meta["T_world_cam"][i],
                     pose_gt=meta["T_world_cam_gt"][i],
-                    rel_depth=str(rel_dir / f"{n[:-4]}.npy"),
+                    rel_depth_path=str(rel_dir / f"{n[:-4]}.npy"),
                 )
                 for i, (n, dn) in enumerate(zip(names, depth_names, strict=True))
             ]

@@ -48,15 +48,15 @@ def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
             Frame(
                 sequence=root.name,
                 timestamp=img.stem,
-                image=str(img),
-                gt=str(gt if gt.is_file() else sparse),
+                image_path=str(img),
+                gt_path=str(gt if gt.is_file() else sparse),
                 gt_kind="png256",
-                sparse=str(sparse),
+                sparse_path=str(sparse),
                 sparse_kind="png256",
-                validity=str(validity) if validity.is_file() else None,
+                validity_path=str(validity) if validity.is_file() else None,
                 K=K,
                 pose=read_pose(pose),
-                rel_depth=str(root / "relative_depth" / f"{img.stem}.npy"),
+                rel_depth_path=str(root / "relative_depth" / f"{img.stem}.npy"),
             )
         )
     return {root.name: frames}

@@ -3,6 +3,11 @@
 Every reader validates what it reads and raises :class:`DatasetError` naming the file and the
 problem (a truncated PNG, an 8-bit depth map, a non-rigid pose, a K of the wrong shape, ...),
 so bad data fails where it is read and never deep inside a collate function or as a NaN.
+The writers (:func:`encode_depth_png`, :func:`write_depth_png`, :func:`write_validity`,
+:func:`write_rgb`) are the one home of each encoding, used by the dataset preparation and the
+synthetic world alike. This module imports numpy and OpenCV only (:mod:`vimd.geometry`, which
+imports torch, is imported where a pose is checked), so the synthetic generation workers stay
+light.
 
 Depth encodings (``kind`` strings used by the dataset records):
 
@@ -20,8 +25,6 @@ from typing import Literal
 
 import cv2
 import numpy as np
-
-from vimd.geometry import is_rigid, pose_from_quat
 
 DepthKind = Literal["png256", "png_mm", "npy"]
 DEPTH_KINDS: tuple[str, ...] = ("png256", "png_mm", "npy")
@@ -223,6 +226,8 @@ def read_pose(path: str | os.PathLike[str]) -> np.ndarray:
 
 def check_pose(T: np.ndarray, source: str) -> np.ndarray:
     """Validate a 3x4/4x4 pose and return it as 4x4; the error names ``source``."""
+    from vimd.geometry import is_rigid
+
     T = np.asarray(T, dtype=np.float64)
     if T.shape not in ((3, 4), (4, 4)):
         raise DatasetError(f"{source}: a pose must be 3x4 or 4x4, got shape {T.shape}")
@@ -243,6 +248,8 @@ def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarra
     Returns:
         ``timestamps (N,)`` float64 seconds and poses ``(N, 4, 4)``.
     """
+    from vimd.geometry import pose_from_quat
+
     path = Path(path)
     try:
         data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
@@ -286,23 +293,69 @@ def write_trajectory(
     return path
 
 
-def write_depth_png(path: str | os.PathLike[str], depth_m: np.ndarray, kind: DepthKind) -> Path:
-    """Write metres ``(H, W)`` as a 16-bit PNG (``png256`` or ``png_mm``); 0 where not finite.
+DepthOverflow = Literal["raise", "clip"]
+_PNG_DEPTH_SCALE = {"png256": 256.0, "png_mm": 1000.0}
 
-    Values beyond the 16-bit range raise instead of wrapping around.
+
+def encode_depth_png(
+    depth_m: np.ndarray,
+    kind: DepthKind = "png256",
+    overflow: DepthOverflow = "raise",
+    source: str | os.PathLike[str] = "depth",
+) -> np.ndarray:
+    """Metres ``(H, W)`` -> the ``uint16`` values of a ``png256`` (VOID) or ``png_mm`` PNG.
+
+    Non-finite values become 0 (= no value). The value is ``round(depth * scale)``, computed in
+    the input's float type. Values outside ``[0, 65535]`` after scaling (negative depth, or
+    beyond 256 m / 65.5 m) are handled by ``overflow``:
+
+    * ``"raise"``: :class:`DatasetError` naming ``source`` (data a loader will read back: a
+      wrapped-around or saturated value would be a wrong depth);
+    * ``"clip"``: negative values become 0 (no value), larger ones saturate at 65535.
     """
-    path = Path(path)
-    scale = {"png256": 256.0, "png_mm": 1000.0}.get(kind)
+    scale = _PNG_DEPTH_SCALE.get(kind)
     if scale is None:
-        raise DatasetError(f"{path}: cannot write depth kind {kind!r} as PNG")
+        raise DatasetError(f"{source}: cannot write depth kind {kind!r} as PNG")
+    if overflow not in ("raise", "clip"):
+        raise ValueError(f"overflow must be 'raise' or 'clip', got {overflow!r}")
     depth = np.where(np.isfinite(depth_m), depth_m, 0.0)
     scaled = np.round(depth * scale)
-    if scaled.min() < 0 or scaled.max() > 65535:
-        raise DatasetError(f"{path}: depth out of the 16-bit range of {kind} ({depth.max():.2f} m)")
+    if overflow == "clip":
+        scaled = np.clip(scaled, 0, 65535)
+    elif scaled.min() < 0 or scaled.max() > 65535:
+        raise DatasetError(
+            f"{source}: depth out of the 16-bit range of {kind} ({depth.max():.2f} m)"
+        )
+    return scaled.astype(np.uint16)
+
+
+def write_png16(path: str | os.PathLike[str], values: np.ndarray) -> Path:
+    """Write a ``uint16 (H, W)`` array as a 16-bit PNG (creating the folder)."""
+    path = Path(path)
+    if values.dtype != np.uint16 or values.ndim != 2:
+        raise DatasetError(
+            f"{path}: expected a (H, W) uint16 array, got {values.dtype} {values.shape}"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), scaled.astype(np.uint16)):
+    if not cv2.imwrite(str(path), values):
         raise DatasetError(f"{path}: OpenCV failed to write the PNG")
     return path
+
+
+def write_depth_png(
+    path: str | os.PathLike[str],
+    depth_m: np.ndarray,
+    kind: DepthKind,
+    overflow: DepthOverflow = "raise",
+) -> Path:
+    """Write metres ``(H, W)`` as a 16-bit PNG (:func:`encode_depth_png`; by default values
+    beyond the 16-bit range raise instead of wrapping around)."""
+    return write_png16(path, encode_depth_png(depth_m, kind, overflow, source=path))
+
+
+def write_validity(path: str | os.PathLike[str], valid: np.ndarray) -> Path:
+    """Write a ``(H, W)`` bool map as a VOID validity map (16-bit PNG, {0, 256})."""
+    return write_png16(path, np.asarray(valid).astype(np.uint16) * 256)
 
 
 def write_rgb(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:

@@ -39,7 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from vimd.data.base import Frame, VimdDataModule
+from vimd.data.calibrations import TARTANAIR_HW, TARTANAIR_K
+from vimd.data.datamodule import VimdDataModule
+from vimd.data.frame import Frame
 from vimd.data.io import (
     DatasetError,
     check_intrinsics,
@@ -54,8 +56,6 @@ from vimd.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat
 
 log = logging.getLogger(__name__)
 
-TARTANAIR_K = (320.0, 320.0, 320.0, 240.0)  # fx, fy, cx, cy at 480x640
-TARTANAIR_HW = (480, 640)
 DIFFICULTIES = ("Easy", "Hard")
 # NED world (z down) -> z-up world: a rotation of 180 deg about x, as IMU simulation needs.
 NED_WORLD_TO_ZUP = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -208,15 +208,15 @@ def index_tartanair(
                 Frame(
                     sequence=tid,
                     timestamp=f"{i / fps:.6f}",
-                    image=str(img),
-                    gt=str(dep),
+                    image_path=str(img),
+                    gt_path=str(dep),
                     gt_kind="npy",
-                    sparse=str(sparse),
+                    sparse_path=str(sparse),
                     sparse_kind="png256",
                     K=K,
                     pose=poses[i],
                     pose_gt=poses_gt[i],
-                    rel_depth=str(rel_dir / f"{img.stem}.npy"),
+                    rel_depth_path=str(rel_dir / f"{img.stem}.npy"),
                 )
             )
         out[tid] = frames
@@ -423,7 +423,7 @@ class TartanAirDataModule(VimdDataModule):
         vio: sparse/pose source of the preparation, ``"simulated"`` or ``"gtsam"``
             (``vimd-prepare tartanair --vio gtsam``); :meth:`prepare_data` checks that the
             prepared trajectories used it.
-        **kwargs: :class:`vimd.data.base.VimdDataModule` options.
+        **kwargs: :class:`vimd.data.datamodule.VimdDataModule` options.
     """
 
     name = "tartanair"

@@ -41,7 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from vimd.data.base import Frame, VimdDataModule
+from vimd.data.datamodule import VimdDataModule
+from vimd.data.frame import Frame
 from vimd.data.io import DatasetError, read_intrinsics, read_pose
 
 log = logging.getLogger(__name__)
@@ -169,17 +170,17 @@ def index_void(
             Frame(
                 sequence=sequence,
                 timestamp=image.stem,
-                image=str(image),
-                gt=str(paths["ground_truth"]),
+                image_path=str(image),
+                gt_path=str(paths["ground_truth"]),
                 gt_kind="png256",
-                sparse=str(paths["sparse_depth"]),
+                sparse_path=str(paths["sparse_depth"]),
                 sparse_kind="png256",
-                validity=str(paths["validity_map"]),
+                validity_path=str(paths["validity_map"]),
                 K=K_cache[K_path],
                 pose=pose,
                 # VOID's poses come from the VIO (XIVO); the release has no ground truth.
                 pose_gt=pose_gt,
-                rel_depth=str(rel_path),
+                rel_depth_path=str(rel_path),
             )
         )
 
@@ -201,7 +202,7 @@ class VoidDataModule(VimdDataModule):
         vio: ``"dataset"`` or ``"gtsam"`` (see the module docstring).
         vio_root: where ``vio="gtsam"`` writes its output (``None``: ``<root>/vio_gtsam``).
         vio_options: :func:`vimd.vio.config.vio_config` options (``frontend``, ``backend``..).
-        **kwargs: :class:`vimd.data.base.VimdDataModule` options.
+        **kwargs: :class:`vimd.data.datamodule.VimdDataModule` options.
     """
 
     name = "void"
@@ -249,7 +250,7 @@ class VoidDataModule(VimdDataModule):
                 if (out / "vio_summary.json").is_file():
                     continue
                 log.info("running the GTSAM VIO on %s -> %s", seq, out)
-                inp = open_void_sequence(Path(frames[0].image).parent.parent)
+                inp = open_void_sequence(Path(frames[0].image_path).parent.parent)
                 tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
                 shutil.rmtree(tmp, ignore_errors=True)
                 run_and_write(inp, tmp, cfg)
@@ -276,8 +277,8 @@ class VoidDataModule(VimdDataModule):
                 out[seq].append(
                     replace(
                         f,
-                        sparse=str(d / "sparse_depth" / f"{f.timestamp}.png"),
-                        validity=str(d / "validity_map" / f"{f.timestamp}.png"),
+                        sparse_path=str(d / "sparse_depth" / f"{f.timestamp}.png"),
+                        validity_path=str(d / "validity_map" / f"{f.timestamp}.png"),
                         pose=read_pose(pose_path),
                     )
                 )
@@ -298,7 +299,7 @@ class VoidDataModule(VimdDataModule):
 class SyntheticDataModule(VoidDataModule):
     """The synthetic visual-inertial world, generated once in VOID layout and read as VOID.
 
-    :meth:`prepare_data` calls :func:`vimd.synthetic.writers.write_void` into
+    :meth:`prepare_data` calls :func:`vimd.synthetic.writers.void.write_void` into
     ``<root>/<key>/`` where ``key`` hashes every generation option, so a changed option
     generates a new tree and an unchanged one is reused (a ``.vimd_complete.json`` marker is
     written last, so an interrupted generation is redone).
@@ -309,7 +310,7 @@ class SyntheticDataModule(VoidDataModule):
         generation: keyword arguments of ``write_void`` (seed, n_train_sequences,
             n_test_sequences, n_frames, height, width, densities, world options ...).
         density: which generated density to read (must be in ``generation.densities``).
-        **kwargs: :class:`vimd.data.base.VimdDataModule` options (``height``/``width`` here
+        **kwargs: :class:`vimd.data.datamodule.VimdDataModule` options (``height``/``width`` here
             are the *loader's* input resolution, independent of the generated one).
     """
 
@@ -367,7 +368,7 @@ class SyntheticDataModule(VoidDataModule):
 
     def _generate(self, marker: Path) -> None:
         """Generate the tree (the caller holds the generation lock)."""
-        from vimd.synthetic.writers import write_void
+        from vimd.synthetic.writers.void import write_void
 
         if self.tree_dir.exists():
             log.warning("%s: incomplete synthetic tree, regenerating", self.tree_dir)

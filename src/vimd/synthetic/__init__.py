@@ -16,8 +16,8 @@ The default data of ``python train.py`` and the source of every loader test's fi
   everything above: the ``data=synthetic_large`` world), :func:`plan_sequence`.
 * :mod:`~vimd.synthetic.raycast` - the compiled (numba) ray caster behind :func:`render`.
 * :mod:`~vimd.synthetic.parallel` - :func:`run_parallel`, worker processes for the writers.
-* :mod:`~vimd.synthetic.writers` - :func:`write_void`, :func:`write_tartanair`,
-  :func:`write_bag`, :func:`demo_dataset_options`.
+* :mod:`~vimd.synthetic.writers` - one module per format: :func:`write_void`,
+  :func:`write_tartanair`, :func:`write_bag`, :func:`demo_dataset_options`.
 """
 
 from vimd.synthetic.imu import ImuData, ImuNoise, integrate_imu, simulate_imu
@@ -28,13 +28,9 @@ from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory
 from vimd.synthetic.vio import VioDriftModel, VioErrorModel, track_sparse_points, vio_poses
 from vimd.synthetic.world import SequenceData, WorldOptions, generate_sequence, world_options
-from vimd.synthetic.writers import (
-    DemoWorldConfig,
-    demo_dataset_options,
-    write_bag,
-    write_tartanair,
-    write_void,
-)
+from vimd.synthetic.writers.bag import write_bag
+from vimd.synthetic.writers.tartanair import write_tartanair
+from vimd.synthetic.writers.void import DemoWorldConfig, demo_dataset_options, write_void
 
 __all__ = [
     "DemoWorldConfig",

@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vimd.synthetic.writers import demo_dataset_options, write_bag, write_tartanair, write_void
+from vimd.synthetic.writers.bag import write_bag
+from vimd.synthetic.writers.tartanair import write_tartanair
+from vimd.synthetic.writers.void import demo_dataset_options, write_void
 
 
 def build_parser() -> argparse.ArgumentParser:

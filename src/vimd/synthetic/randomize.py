@@ -27,7 +27,7 @@ What is drawn per sequence (the defaults are the training ranges of ``data=synth
 * VIO pose drift and noise.
 
 The drawn values are written next to each sequence (``world.json``) by
-:func:`vimd.synthetic.writers.write_void`.
+:func:`vimd.synthetic.writers.void.write_void`.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ class WorldOptions:
         image_noise: std of Gaussian sensor noise in 8-bit grey levels (0 = none).
         randomize: per-sequence domain randomisation
             (:class:`~vimd.synthetic.randomize.DomainRandomization`; ``None`` = off). Only
-            :func:`~vimd.synthetic.writers.write_void` applies it (per sequence, through
+            :func:`~vimd.synthetic.writers.void.write_void` applies it (per sequence, through
             :func:`~vimd.synthetic.randomize.plan_sequence`); it is never a shortcut target.
     """
 

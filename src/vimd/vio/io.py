@@ -3,13 +3,14 @@
 Inputs (:func:`open_input` picks by what the path holds):
 
 * **VOID-like sequence** (a ``data/<seq>`` folder): ``image/<timestamp>.png``, ``imu.txt``
-  (``t wx wy wz ax ay az``, ``#`` comments; :func:`vimd.synthetic.writers.write_imu_text`),
+  (``t wx wy wz ax ay az``, ``#`` comments; :func:`vimd.synthetic.writers.common.write_imu_text`),
   and ``calibration.json`` (:func:`vimd.vio.config.read_calibration`) or, without it,
   ``K.txt`` plus the ``T_cam_imu (row-major 4x4): ...`` line of the ``imu.txt`` header.
   Ground truth when present: ``absolute_pose_gt/`` (poses), ``ground_truth/`` (depth).
 * **TartanAir trajectory** (``.../P000``): ``image_left/NNNNNN_left.png`` at ``i / fps``,
-  ``imu.txt`` and ``calibration.json`` (written by :func:`vimd.synthetic.writers.
-  write_tartanair`); ground truth ``pose_left.txt`` and ``depth_left/``.
+  ``imu.txt`` and ``calibration.json`` (written by
+  :func:`vimd.synthetic.writers.tartanair.write_tartanair`); ground truth ``pose_left.txt``
+  and ``depth_left/``.
 * **ROS1 bag**: colour and IMU topics (AR Table names by default); calibration from
   ``calibration`` (a ``calibration.json``) or the AR Table Kalibr values scaled to the image
   size; ground truth ``<stem>_groundtruth.txt`` (IMU poses) when present.
@@ -249,7 +250,7 @@ def open_tartanair_trajectory(
 
 def ar_table_calibration(hw: tuple[int, int]) -> Calibration:
     """The AR Table colour camera (Kalibr) and ``T_cam_imu``, scaled to ``hw``."""
-    from vimd.synthetic.writers import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
+    from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
 
     cal = Calibration(
         AR_TABLE_K, AR_TABLE_HW, AR_TABLE_T_CAM_IMU, time_shift=0.0, source="AR Table defaults"
