@@ -529,3 +529,32 @@ def test_reduction_independent_of_dataset_location(void_root: Path, void_copy: P
     assert not torch.equal(
         a.datasets["test"][3]["sparse_valid"], c.datasets["test"][3]["sparse_valid"]
     )
+
+
+def test_frames_without_ground_truth_give_samples_without_it(void_root: Path) -> None:
+    """``Frame.gt_path=None``: the sample has no gt_depth/gt_valid (not the sparse map in their
+    place), everything else equals the sample with GT, and such samples collate; with a sparse
+    outlier test there is nothing to test against, so every sparse point is kept."""
+    from dataclasses import replace
+
+    from vimd.data.sample import collate_samples
+
+    sequences = index_void(void_root, 150, "test")
+    no_gt = {k: [replace(f, gt_path=None) for f in v] for k, v in sequences.items()}
+    kw: dict[str, object] = {"dataset": "void", "min_translation": 0.05, "targets": "all"}
+    with_gt = MultiViewDataset(sequences, **kw)[0]
+    without = MultiViewDataset(no_gt, **kw)[0]
+    assert "gt_depth" not in without and "gt_valid" not in without
+    assert set(with_gt) - set(without) == {"gt_depth", "gt_valid"}
+    for key in without:
+        if key != "meta":
+            torch.testing.assert_close(without[key], with_gt[key])
+    batch = collate_samples([without, without])
+    assert "gt_depth" not in batch and batch["sparse_depth"].shape == (2, 1, H, W)
+    with pytest.raises(ValueError, match="gt_depth/gt_valid"):
+        collate_samples([with_gt, without])
+    from vimd.data.views import ViewOptions
+
+    strict = ViewOptions(sparse_outlier_m=1e-6)
+    kept = MultiViewDataset(no_gt, options=strict, **kw)[0]
+    torch.testing.assert_close(kept["sparse_valid"], without["sparse_valid"])

@@ -175,7 +175,7 @@ def pose_to_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def ned_to_opencv(T_ned: np.ndarray) -> np.ndarray:
     """Convert TartanAir NED camera-to-world pose(s) ``(..., 4, 4)`` to OpenCV axes.
 
-    ``T_cv = M @ P @ inv(M)`` with ``M`` = :data:`NED_TO_OPENCV` (datasets.md).
+    ``T_cv = M @ P @ inv(M)`` with ``M`` = :data:`NED_TO_OPENCV` (docs/datasets.md §2).
     """
     return NED_TO_OPENCV @ np.asarray(T_ned, dtype=np.float64) @ NED_TO_OPENCV.T
 

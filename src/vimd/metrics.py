@@ -1,4 +1,4 @@
-"""Depth metrics of the paper's protocol (VI-Depth's evaluation, datasets.md).
+"""Depth metrics of the paper's protocol (VI-Depth's evaluation, docs/datasets.md §1).
 
 Per image, over the pixels where the ground truth is valid (``min_gt < gt < max_gt``, strict,
 and the optional validity mask) and with the prediction clamped to ``[min_pred, max_pred]``:
