@@ -26,7 +26,7 @@ from vimd.data.base import VimdDataModule
 
 def build_fixtures(root: Path, frames: int, hw: tuple[int, int]) -> None:
     """Write the VOID, TartanAir (+ preparation) and AR Table fixtures under ``root``."""
-    from vimd.data.prepare import main as prepare_main
+    from vimd.prepare_cli import main as prepare_main
     from vimd.synthetic.writers import write_bag, write_tartanair, write_void
 
     h, w = hw

@@ -419,3 +419,85 @@ def test_knot_inputs_give_density_and_mean_log_ratio() -> None:
     with pytest.raises(ValueError, match="knots"):
         model(**x)
     assert torch.isfinite(model(**x, knots=knots).final_inv_depth).all()
+
+
+def _rendered_views(hw: tuple[int, int] = (96, 128)) -> dict[str, torch.Tensor]:
+    """Target + 2 references of the synthetic world as refiner tensors (ground-truth poses)."""
+    data = render_pair(hw)
+    imgs = torch.from_numpy(data["rgb"]).permute(0, 3, 1, 2).float() / 255.0
+    T = torch.stack(
+        [
+            torch.from_numpy(relative_pose(data["poses"][i], data["poses"][0])).float()
+            for i in (1, 2)
+        ]
+    )[None]
+    return {
+        "images": imgs,
+        "K": torch.from_numpy(data["K"]).float()[None],
+        "T": T,
+        "depth": torch.from_numpy(data["depth"][0]).float()[None, None],
+    }
+
+
+def test_image_cost_resolves_ten_percent_of_depth() -> None:
+    # The patch cost at the working resolution must tell a 10 % depth error from the truth:
+    # its channel at the true inverse depth is the lowest of the 0.9 / 1.0 / 1.1 hypotheses
+    # over most feature cells, and a depth that is 10 % too far moves the minimum to 1.1.
+    v = _rendered_views()
+    h, w = v["images"].shape[-2:]
+    model = VIMDRefiner(
+        working_hw=(h, w), iterations=1, image_cost=True, cost_hypotheses=(0.9, 1.0, 1.1)
+    ).eval()
+    with torch.no_grad():
+        packed = model.encode_images(model.prepare_image(v["images"]))[:, model.feature_dim :]
+        assert packed.shape == (3, 9 * 16, h // 4, w // 4)
+        inv = 1.0 / v["depth"]
+
+        def lowest(inv_depth: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+            cost = model._image_cost(packed[:1], packed[1:][None], inv_depth, v["K"], T)
+            return cost.argmin(dim=1)[cost.amax(dim=1) > 0]
+
+        at_truth = lowest(inv, v["T"])
+        too_far = lowest(inv / 1.1, v["T"])
+        inverted = lowest(inv, torch.linalg.inv(v["T"]))
+    assert at_truth.numel() > 0.5 * (h // 4) * (w // 4)
+    assert (at_truth == 1).float().mean() > 0.7
+    assert (too_far == 2).float().mean() > 0.6
+    assert (inverted == 1).float().mean() < 0.5  # the poses matter
+
+
+def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size() -> None:
+    with pytest.raises(ValueError, match="multiple of 4"):
+        VIMDRefiner(working_hw=(30, 48), image_cost=True)
+    with pytest.raises(ValueError, match="working_hw"):
+        VIMDRefiner(working_hw=None, image_cost=True)
+    torch.manual_seed(0)
+    model = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True).eval()
+    x = make_inputs(b=1)
+    with torch.no_grad():
+        pred = model(**x)
+    # zero-initialised update head: the iterations leave the initial prediction unchanged
+    assert len(pred.inv_depth_lowres) == 3
+    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    # update block sized for the extra channels; streaming caches the packed tensor per frame
+    perturb_heads(model)
+    n = 3
+    poses = torch.eye(4).repeat(n, 1, 1, 1)
+    poses[:, 0, 0, 3] = torch.arange(n) * 0.1
+    frames = torch.rand(n, 1, 3, H, W, generator=torch.Generator().manual_seed(2))
+    stream = StreamingRefiner(model, cache_size=3, fuse=False)
+    preds = [stream.step(frames[i], x["ga_inv"], x["scaffold"], x["K"], poses[i]) for i in range(n)]
+    T = torch.stack([relative_pose(poses[j], poses[2]) for j in (1, 0)], dim=1)
+    with torch.no_grad():
+        ref = model(frames[2], x["ga_inv"], x["scaffold"], x["K"], frames[[1, 0], 0][None], T)
+    torch.testing.assert_close(preds[2].final_inv_depth, ref.final_inv_depth, atol=1e-5, rtol=1e-4)
+
+
+def test_training_forward_exposes_encoder_features_only() -> None:
+    model = VIMDRefiner(working_hw=WORK, iterations=1, image_cost=True).train()
+    pred = model(**make_inputs())
+    assert pred.features is not None
+    f_tgt, f_refs = pred.features
+    assert f_tgt.shape == (2, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
+    assert f_refs.shape == (2, 2, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
+    assert model.eval()(**make_inputs()).features is None

@@ -14,7 +14,6 @@ sparse_min_depth: 0.2
 sparse_max_depth: 5.0
 eval_min_depth: 0.2
 eval_max_depth: 5.0
-image_log_every_n_steps: 500
 use_gt_poses: false
 
 # GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=

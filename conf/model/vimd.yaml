@@ -1,6 +1,8 @@
 # The VIMD refiner (paper defaults): `python train.py model=vimd`.
 defaults:
   - backbone: precomputed
+  # null | correspondence (conf/model/feature_loss/): an extra training loss on the encoder.
+  - feature_loss: null
   - _self_
 
 _target_: vimd.lightning.DepthModule
@@ -15,7 +17,6 @@ sparse_min_depth: 0.2
 sparse_max_depth: 5.0
 eval_min_depth: 0.2
 eval_max_depth: 5.0
-image_log_every_n_steps: 500
 use_gt_poses: false
 
 # GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=
@@ -71,6 +72,7 @@ net:
   cost_validity: true         # append the fraction of valid warps to the cost
   knot_inputs: true           # knot density + mean knot log ratio as context inputs
   context_image: false        # the target image (grey) as a context input
+  image_cost: false           # + a 3x3 patch cost at the working resolution per hypothesis
 
 loss:
   _target_: vimd.models.losses.DepthLoss

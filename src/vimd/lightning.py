@@ -36,6 +36,7 @@ from torch import nn
 from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, SparseAligner
 from vimd.metrics import DepthMetrics
 from vimd.models.base import DepthPrediction
+from vimd.models.correspondence import CorrespondenceLoss
 from vimd.models.losses import DepthLoss, LossOutput
 
 METRIC_METHODS = ("ga", "scaffold", "model")
@@ -78,7 +79,6 @@ class DepthModule(L.LightningModule):
             ``[1/max_depth, 1/min_depth]``.
         sparse_min_depth, sparse_max_depth: open range of sparse points used by GA/scaffold.
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
-        image_log_every_n_steps: unused (the dashboard callback has its own ``every_n_steps``).
         use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
         aligner: the GA + scaffold front (:class:`vimd.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
@@ -101,9 +101,9 @@ class DepthModule(L.LightningModule):
         sparse_max_depth: float = 5.0,
         eval_min_depth: float = 0.2,
         eval_max_depth: float = 5.0,
-        image_log_every_n_steps: int = 500,
         use_gt_poses: bool = False,
         aligner: SparseAligner | None = None,
+        feature_loss: CorrespondenceLoss | None = None,
     ) -> None:
         super().__init__()
         for name, (lo, hi) in {
@@ -125,8 +125,10 @@ class DepthModule(L.LightningModule):
                 f"{sparse_min_depth}-{sparse_max_depth} m, clamp {min_depth}-{max_depth} m)"
             )
         self.aligner = aligner
+        self.feature_loss = feature_loss
         self.save_hyperparameters(
-            ignore=["backbone", "net", "loss", "optimizer", "scheduler", "aligner"], logger=False
+            ignore=["backbone", "net", "loss", "optimizer", "scheduler", "aligner", "feature_loss"],
+            logger=False,
         )
         self.backbone = backbone
         self.net = net
@@ -142,7 +144,6 @@ class DepthModule(L.LightningModule):
         self.sparse_max_depth = sparse_max_depth
         self.eval_min_depth = eval_min_depth
         self.eval_max_depth = eval_max_depth
-        self.image_log_every_n_steps = image_log_every_n_steps
         self.use_gt_poses = use_gt_poses
         self.metrics = nn.ModuleDict(
             {
@@ -217,6 +218,7 @@ class DepthModule(L.LightningModule):
             inv_depth_lowres=[x.clamp(lo, hi) for x in pred.inv_depth_lowres],
             log_var=pred.log_var,
             log_var_lowres=pred.log_var_lowres,
+            features=pred.features,
         )
         if not torch.isfinite(pred.final_inv_depth).all():
             raise FloatingPointError(
@@ -229,6 +231,25 @@ class DepthModule(L.LightningModule):
         """Forward + loss, shared by train/val/test; raises on a non-finite loss."""
         out = self.forward_batch(batch)
         loss = self.loss(out.prediction, batch["gt_depth"], batch["gt_valid"])
+        features = out.prediction.features
+        if self.feature_loss is not None and stage == "train" and features is not None:
+            if "T_ref_tgt_gt" not in batch:
+                raise KeyError(
+                    "model.feature_loss needs ground-truth relative poses (T_ref_tgt_gt) in the "
+                    "batch; this dataset has none: set model.feature_loss=null"
+                )
+            corr = self.feature_loss(
+                features[0],
+                features[1],
+                batch["gt_depth"],
+                batch["gt_valid"],
+                batch["K"],
+                batch["T_ref_tgt_gt"][:, : features[1].shape[1]],
+            )
+            bs = int(batch["image"].shape[0])
+            self.log("train/feature_loss", corr.loss, on_step=True, on_epoch=True, batch_size=bs)
+            self.log("train/feature_acc", corr.accuracy, on_step=True, on_epoch=True, batch_size=bs)
+            loss = LossOutput(loss.total + corr.loss, loss.per_prediction, loss.weights)
         if not torch.isfinite(loss.total):
             raise FloatingPointError(
                 f"non-finite {stage} loss {loss.total.item()} (per prediction: "

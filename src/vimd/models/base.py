@@ -36,13 +36,16 @@ class DepthPrediction:
 
     ``inv_depth[i]`` and ``log_var[i]`` are ``(B, 1, H, W)`` at the native resolution;
     ``*_lowres`` the same at the model's working resolution (for low-resolution supervision).
-    ``log_var`` is ``None`` for models without an uncertainty head.
+    ``log_var`` is ``None`` for models without an uncertainty head. ``features`` holds the
+    refiner's target ``(B, C, h, w)`` and reference ``(B, R, C, h, w)`` features in training
+    (for :class:`vimd.models.correspondence.CorrespondenceLoss`), ``None`` otherwise.
     """
 
     inv_depth: list[torch.Tensor]
     inv_depth_lowres: list[torch.Tensor] = field(default_factory=list)
     log_var: list[torch.Tensor] | None = None
     log_var_lowres: list[torch.Tensor] | None = None
+    features: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def final_inv_depth(self) -> torch.Tensor:

@@ -37,6 +37,12 @@ Beyond the paper (each an option; the paper's choice is the first value):
   cost at the current depth; e.g. ``[0.9, 1.0, 1.1]`` shows the GRU in which direction the
   match improves) and ``cost_validity``: append the fraction of references whose warp lands
   inside the image (an invalid warp has cost 0, which otherwise reads as a perfect match).
+* ``image_cost``: one more cost per hypothesis from zero-mean 3x3 grey patches at the *working*
+  resolution, averaged over each feature cell. At a 128x160 working size a 10 % depth error
+  moves a pixel by a fraction of a stride-4 feature pixel for a 0.10 m baseline, below what the
+  stride-4 features resolve; at stride 1 the patch cost's minimum lies at the true depth (the
+  accuracy report measures both). The descriptors are packed space-to-depth behind the
+  features (``encode_images``), so a frame is still one cached / exported tensor.
 """
 
 from __future__ import annotations
@@ -71,6 +77,21 @@ LOG_DEPTH_SCALE = 1.0
 LOG_RATIO_SCALE = 0.25
 # Bounds of scaffold ratios fed to the log (a ratio of 0 or inf is no measurement).
 RATIO_RANGE = (1e-2, 1e2)
+# Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
+FEATURE_STRIDE = 4
+PATCH_CHANNELS = 9
+
+
+def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
+    """``(N, 3, H, W)`` RGB -> ``(N, 9, H, W)`` zero-mean 3x3 grey patches (brightness-invariant).
+
+    With the cosine cost they compare local texture, not absolute intensity, so exposure changes
+    between views do not read as a mismatch.
+    """
+    grey = images.mean(dim=1, keepdim=True)
+    patches = F.unfold(F.pad(grey, (1, 1, 1, 1), mode="replicate"), 3)
+    patches = patches.unflatten(2, tuple(grey.shape[-2:]))
+    return patches - patches.mean(dim=1, keepdim=True)
 
 
 def resize(x: torch.Tensor, size: tuple[int, int], mode: ResizeMode = "bicubic") -> torch.Tensor:
@@ -187,6 +208,7 @@ class VIMDRefiner(nn.Module):
         cost_validity: bool = False,
         knot_inputs: bool = False,
         context_image: bool = False,
+        image_cost: bool = False,
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -213,6 +235,11 @@ class VIMDRefiner(nn.Module):
             )
         if num_refs < 0:
             raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
+        if image_cost and (working_hw is None or any(int(x) % FEATURE_STRIDE for x in working_hw)):
+            raise ValueError(
+                f"VIMDRefiner(image_cost=True): working_hw={working_hw} must be set and a "
+                f"multiple of {FEATURE_STRIDE} (the patch descriptors are packed per feature cell)"
+            )
         self.working_hw = None if working_hw is None else (int(working_hw[0]), int(working_hw[1]))
         self.iterations = iterations
         self.cost = cost
@@ -235,6 +262,8 @@ class VIMDRefiner(nn.Module):
         self.cost_validity = cost_validity
         self.knot_inputs = knot_inputs
         self.context_image = context_image
+        self.image_cost = image_cost
+        self.feature_dim = feature_dim
 
         self.context = ContextEncoder(
             2 + 2 * int(knot_inputs) + int(context_image),
@@ -249,6 +278,7 @@ class VIMDRefiner(nn.Module):
             self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
             cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
             cost_dim += 1 if cost_validity else 0
+            cost_dim += len(hypotheses) if image_cost else 0
             self.update = UpdateBlock(
                 cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim
             )
@@ -281,11 +311,16 @@ class VIMDRefiner(nn.Module):
             images: ``(N, 3, H_w, W_w)`` RGB in [0, 1].
 
         Returns:
-            ``(N, feature_dim, ceil(H_w/4), ceil(W_w/4))``.
+            ``(N, feature_dim, ceil(H_w/4), ceil(W_w/4))``; with ``image_cost`` followed by the
+            ``9 * 16`` channels of the working-resolution patch descriptors, space-to-depth.
         """
         if self.fnet is None:
             raise RuntimeError("VIMDRefiner was built with iterations=0: it has no feature encoder")
-        return self.fnet(self._nhwc(images))
+        feats = self.fnet(self._nhwc(images))
+        if not self.image_cost:
+            return feats
+        packed = F.pixel_unshuffle(patch_descriptors(images), FEATURE_STRIDE)
+        return torch.cat([feats, packed.to(feats.dtype)], dim=1)
 
     def prepare_image(self, image: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` -> ``(N, 3, H_w, W_w)`` at the working resolution, clamped to [0, 1]."""
@@ -337,7 +372,7 @@ class VIMDRefiner(nn.Module):
             feats = self.encode_images(self.prepare_image(frames))
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
-        return self.refine(
+        pred = self.refine(
             ga_inv,
             scaffold,
             K,
@@ -349,6 +384,10 @@ class VIMDRefiner(nn.Module):
             knots=knots,
             image=image if self.context_image else None,
         )
+        if self.training and f_tgt is not None and f_refs is not None:
+            c = self.feature_dim  # the encoder's part (without packed patch descriptors)
+            pred.features = (f_tgt[:, :c], f_refs[:, :, :c])
+        return pred
 
     @property
     def needs_scaffold_raw(self) -> bool:
@@ -425,6 +464,46 @@ class VIMDRefiner(nn.Module):
             return torch.cat(costs, dim=1)
         centre = min(range(len(costs)), key=lambda i: abs(self.cost_hypotheses[i] - 1.0))
         return torch.cat([c[:, :-1] for c in costs] + [costs[centre][:, -1:]], dim=1)
+
+    def _image_cost(
+        self,
+        packed_tgt: torch.Tensor,
+        packed_refs: torch.Tensor,
+        inv_depth: torch.Tensor,
+        K: torch.Tensor,
+        T: torch.Tensor,
+    ) -> torch.Tensor:
+        """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
+
+        Args:
+            packed_tgt: ``(B, 144, h, w)`` the target's packed descriptors.
+            packed_refs: ``(B, R, 144, h, w)``.
+            inv_depth: ``(B, 1, H_w, W_w)`` current inverse depth at the working resolution.
+            K: ``(B, 3, 3)`` intrinsics at the working resolution.
+            T: ``(B, R, 4, 4)`` target-to-reference poses.
+
+        Returns:
+            ``(B, len(cost_hypotheses), h, w)``: the mean of ``mean_r (1 - cos) * valid`` over
+            each feature cell.
+        """
+        b, r = packed_refs.shape[:2]
+        h, w = packed_tgt.shape[-2:]
+        if r == 0:
+            return packed_tgt.new_zeros(b, len(self.cost_hypotheses), h, w)
+        d_tgt = F.normalize(F.pixel_shuffle(packed_tgt, FEATURE_STRIDE), dim=1)
+        d_refs = F.pixel_shuffle(packed_refs.flatten(0, 1), FEATURE_STRIDE)
+        costs = []
+        for factor in self.cost_hypotheses:
+            warped, valid = warp(
+                d_refs,
+                (inv_depth * factor).repeat_interleave(r, 0),
+                K.repeat_interleave(r, 0),
+                T.flatten(0, 1).to(d_refs.dtype),
+            )
+            sim = (d_tgt.repeat_interleave(r, 0) * F.normalize(warped, dim=1)).sum(1, keepdim=True)
+            cost = ((1.0 - sim) * valid).unflatten(0, (b, r)).mean(dim=1)
+            costs.append(F.avg_pool2d(cost, FEATURE_STRIDE))
+        return torch.cat(costs, dim=1)
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
         """Network encoding of inverse depth ``(B, 1, h, w)`` (``ref``: ``(B, 1, 1, 1)``)."""
@@ -544,11 +623,20 @@ class VIMDRefiner(nn.Module):
             assert f_tgt is not None and f_refs is not None and T_ref_tgt is not None
             feat_hw = (int(f_tgt.shape[-2]), int(f_tgt.shape[-1]))
             K_feat = self.feature_intrinsics(K, native_hw, work_hw, feat_hw)
+            K_work = scale_intrinsics(K, native_hw, work_hw)
+            packed_tgt = packed_refs = None
+            if self.image_cost:
+                c = self.feature_dim
+                packed_tgt, packed_refs = f_tgt[:, c:], f_refs[:, :, c:]
+                f_tgt, f_refs = f_tgt[:, :c], f_refs[:, :, :c]
             for _ in range(iters):
                 z_in = z.detach() if self.detach else z
                 # area = mean over each 4x4 block: the feature pixel's footprint.
                 z_feat = F.interpolate(z_in, size=feat_hw, mode="area")
                 cost = self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt)
+                if packed_tgt is not None and packed_refs is not None:
+                    image_cost = self._image_cost(packed_tgt, packed_refs, z_in, K_work, T_ref_tgt)
+                    cost = torch.cat([cost, image_cost], dim=1)
                 z_feat_n = self._encode_depth(z_feat, ref)
                 hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
                 z = (z_in * delta).clamp(lo, hi)
