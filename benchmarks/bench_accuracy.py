@@ -41,6 +41,9 @@ METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 IN_DISTRIBUTION = "synthetic_large"
 OUT_OF_DISTRIBUTION = ("synthetic_ood_prior", "synthetic_ood_noise")
 REDUCTIONS = (0, 50, 80)
+# Reference-pose perturbation of the sensitivity pass (m, deg): about half the 0.10 m keyframe
+# baseline, so a model that uses its poses must get clearly worse with them.
+POSE_NOISE = (0.05, 1.0)
 # --reuse-evals: keep the metrics.json of evaluations that already finished (set by main).
 REUSE_EVALS = False
 
@@ -88,14 +91,22 @@ def evaluate(
     model_args: list[str],
     iters: int | None,
     threads: int | None,
+    pose_noise: bool = False,
 ) -> dict[str, dict]:
-    """``metrics.json`` of one ``eval.py`` run: ``{method: {reduction: {metric: value}}}``."""
+    """``metrics.json`` of one ``eval.py`` run: ``{method: {reduction: {metric: value}}}``.
+
+    ``pose_noise``: the sensitivity pass instead (``iters`` iterations, 0 % reduction, the
+    references' poses perturbed by :data:`POSE_NOISE`)."""
     eval_dir = out / "eval" / f"{name}_{world}"
     if REUSE_EVALS and (eval_dir / "metrics.json").is_file():
         return json.loads((eval_dir / "metrics.json").read_text())
-    cmd = [sys.executable, "eval.py", f"data={world}", f"hydra.run.dir={eval_dir}"]
-    cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]", *model_args]
-    if iters:
+    cmd = [sys.executable, "eval.py", f"data={world}", f"hydra.run.dir={eval_dir}", *model_args]
+    if pose_noise:
+        cmd += ["eval.reduction=[0]", f"eval.pose_noise=[[{POSE_NOISE[0]},{POSE_NOISE[1]}]]"]
+        cmd += [f"eval.iters=[{iters}]", "eval.uncertainty=false"]
+    else:
+        cmd += [f"eval.reduction=[{','.join(map(str, REDUCTIONS))}]"]
+    if iters and not pose_noise:
         cmd += [f"eval.iters=[0,{iters}]"]
     run(cmd, out / "logs" / f"eval_{name}_{world}.log", threads)
     return json.loads((eval_dir / "metrics.json").read_text())
@@ -111,9 +122,13 @@ def collect(out: Path, runs: dict[str, Path], iters: int, jobs: int) -> list[dic
             tasks[(world, name)] = (args, None)
         for model, ckpt in runs.items():
             tasks[(world, model)] = ([f"ckpt_path={ckpt}"], iters if model == "vimd" else None)
+            if model == "vimd":
+                tasks[(world, "vimd_pose_noise")] = ([f"ckpt_path={ckpt}"], iters)
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         futures = {
-            key: pool.submit(evaluate, out, key[0], key[1], args, it, threads)
+            key: pool.submit(
+                evaluate, out, key[0], key[1], args, it, threads, key[1] == "vimd_pose_noise"
+            )
             for key, (args, it) in tasks.items()
         }
         done = {key: f.result() for key, f in futures.items()}
@@ -128,11 +143,18 @@ def collect(out: Path, runs: dict[str, Path], iters: int, jobs: int) -> list[dic
             res = done[(world, "vimd")]
             results["vimd[0 it]"] = res["vimd[iters=0]"]
             results[f"vimd[{iters} it]"] = res[f"vimd[iters={iters}]"]
+            noisy = done[(world, "vimd_pose_noise")]
+            t, r = POSE_NOISE
+            results[f"vimd[{iters} it, poses +{t:g}m/{r:g}deg]"] = noisy[
+                f"vimd[iters={iters},pose_noise={t:g}m/{r:g}deg]"
+            ]
         for red in REDUCTIONS:
             key = str(red)
             base = {m: results[m][key]["imae"] for m in results}
             best = min(base["ga"], base["scaffold"], base["scaffold_robust"])
             for method, per_red in results.items():
+                if key not in per_red:  # the pose-noise pass runs at 0 % only
+                    continue
                 m = per_red[key]
                 row = {"world": world, "reduction": red, "method": method}
                 row |= {k: m[k] for k in METRICS}
@@ -174,6 +196,20 @@ def targets(rows: list[dict], iters: int) -> list[tuple[str, bool]]:
         checks.append((f"{world}: {iters} it <= 0.97x 0 it ({ratio:.3f})", ratio <= 0.97))
         worse = [k for k in METRICS if v[k] > ga[k]]
         checks.append((f"{world}: never worse than GA (worse in: {worse or 'none'})", not worse))
+    for world in (IN_DISTRIBUTION, *OUT_OF_DISTRIBUTION):
+        noisy = next(
+            (r for (w, m), r in at0.items() if w == world and m.startswith(f"{vimd[:-1]}, poses")),
+            None,
+        )
+        if noisy is not None and (world, vimd) in at0:
+            ratio = noisy["imae"] / at0[(world, vimd)]["imae"]
+            checks.append(
+                (
+                    f"{world}: perturbed poses ({POSE_NOISE[0]:g} m / {POSE_NOISE[1]:g} deg) "
+                    f"make VIMD >= 1.03x worse ({ratio:.3f}): the poses matter",
+                    ratio >= 1.03,
+                )
+            )
     v = at0.get((IN_DISTRIBUTION, vimd))
     if v is not None:
         checks.append(

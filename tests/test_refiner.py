@@ -469,8 +469,9 @@ def test_image_cost_resolves_ten_percent_of_depth() -> None:
 def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size() -> None:
     with pytest.raises(ValueError, match="multiple of 4"):
         VIMDRefiner(working_hw=(30, 48), image_cost=True)
-    with pytest.raises(ValueError, match="working_hw"):
-        VIMDRefiner(working_hw=None, image_cost=True)
+    native = VIMDRefiner(working_hw=None, iterations=1, image_cost=True)
+    with pytest.raises(ValueError, match=r"\(30, 48\) at the working size"):
+        native.encode_images(torch.rand(1, 3, 30, 48))
     torch.manual_seed(0)
     model = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True).eval()
     x = make_inputs(b=1)
@@ -501,3 +502,28 @@ def test_training_forward_exposes_encoder_features_only() -> None:
     assert f_tgt.shape == (2, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
     assert f_refs.shape == (2, 2, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
     assert model.eval()(**make_inputs()).features is None
+
+
+def test_patch_cost_alone_needs_no_feature_encoder() -> None:
+    with pytest.raises(ValueError, match="feature_cost=False needs image_cost"):
+        VIMDRefiner(working_hw=WORK, feature_cost=False)
+    torch.manual_seed(0)
+    model = VIMDRefiner(
+        working_hw=WORK,
+        iterations=2,
+        image_cost=True,
+        feature_cost=False,
+        cost_hypotheses=(0.9, 1.0, 1.1),
+        cost_validity=True,
+    )
+    assert model.fnet is None and model.feature_dim == 0
+    x = make_inputs()
+    packed = model.encode_images(model.prepare_image(x["image"]))
+    assert packed.shape == (2, 9 * 16, WORK[0] // 4, WORK[1] // 4)
+    perturb_heads(model)
+    pred = model.train()(**x)
+    assert pred.features is None and len(pred.inv_depth) == 3
+    sum(p.mean() for p in pred.inv_depth).backward()
+    assert model.update is not None and model.update.head.out.weight.grad is not None
+    # 3 hypotheses + the validity channel feed the update block
+    assert model.update.projection.cost_stream[0].in_channels == 4

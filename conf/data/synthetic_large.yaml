@@ -32,8 +32,11 @@ data:
     # Ranges per sequence; {} = the defaults of DomainRandomization (listed in its docstring).
     # Any field may be overridden, e.g. data.generation.randomize.hfov_deg=[60,70].
     randomize: {}
-  # Slow sequences (1 cm per frame) still give keyframes every few frames.
-  min_translation: 0.03
+  # References at least 0.10 m away, as VOID's keyframes: VIO's relative-pose error between
+  # frames is ~0.5 cm / 0.15 deg here (realistic), which at 3 cm baselines is 11 % of the
+  # parallax the multi-view cost measures, at 0.10 m 5 % (docs/accuracy_benchmark_2026-12-17.md).
+  # Slow sequences then lose their first and last frames as targets (182 of 538 remain).
+  min_translation: 0.10
   # Halls are up to ~12 m deep and VIO points reach 5-10 m (VOID itself is evaluated at 5 m).
   sparse_max_depth: 10.0
   gt_max_depth: 10.0

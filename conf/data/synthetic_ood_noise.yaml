@@ -34,6 +34,6 @@ data:
       outlier_factor: [1.5, 5.0]
       rel_noise: [0.02, 0.05]
       noise_growth_depth: [1.0, 2.0]
-  min_translation: 0.03
+  min_translation: 0.10  # as synthetic_large
   sparse_max_depth: 10.0
   gt_max_depth: 10.0

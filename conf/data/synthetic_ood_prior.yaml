@@ -29,6 +29,6 @@ data:
       detail_field_std: [0.3, 0.4]
       detail_grid: [16, 24]
       tilt: [0.45, 0.6]
-  min_translation: 0.03
+  min_translation: 0.10  # as synthetic_large
   sparse_max_depth: 10.0
   gt_max_depth: 10.0

@@ -1,27 +1,27 @@
 # @package _global_
 # The accuracy benchmark's training recipe (benchmarks/bench_accuracy.py), sized for a 2-core
-# CPU: the large randomised synthetic world at a 128x160 working size.
+# CPU: the large randomised synthetic world (0.10 m keyframes) at a 128x160 working size.
 #   python train.py experiment=synthetic_benchmark                 # VIMD
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
-# The benchmark caps each training with trainer.max_time (its --budget-min).
+# The benchmark caps each training with trainer.max_time (its --budget-min); max_epochs is
+# above what 45 min reach on 2 cores, so the time cap ends training.
 defaults:
   - override /data: synthetic_large
 
 task_name: synthetic_benchmark
 tags: [benchmark]
 optim:
-  # Measured at 1e-3 (README, "Accuracy on unseen worlds"): the GRU iterations then drifted
-  # 14 % above the GA x robust-scaffold start in-distribution; at 1e-4 the no-GRU recipe kept
-  # it (harness run C). The benchmark has not been re-run at 1e-4.
-  lr: 1.0e-4
+  # 1e-3 let the GRU drift above its GA x robust-scaffold start (2026-12-15 report); 1e-4 kept
+  # the start but learned nothing in a CPU budget; 3e-4 with the patch cost is this recipe.
+  lr: 3.0e-4
 trainer:
-  max_epochs: 6
+  max_epochs: 40
   num_sanity_val_steps: 0
   log_every_n_steps: 10
 model:
   scheduler:
-    step_size: 3
+    step_size: 10
     gamma: 0.5
   net:
     # 240x320 frames: half resolution for the networks (multiples of 32 for the SML encoder).

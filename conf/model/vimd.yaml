@@ -72,7 +72,10 @@ net:
   cost_validity: true         # append the fraction of valid warps to the cost
   knot_inputs: true           # knot density + mean knot log ratio as context inputs
   context_image: false        # the target image (grey) as a context input
-  image_cost: false           # + a 3x3 patch cost at the working resolution per hypothesis
+  # + a 3x3 patch cost at the working resolution per hypothesis (working size a multiple of
+  # 4): at 128x160 and a 0.10 m baseline the stride-4 features cannot resolve a 10 % error.
+  image_cost: true
+  feature_cost: true          # the stride-4 feature cost (false: patch cost only, no ResNet)
 
 loss:
   _target_: vimd.models.losses.DepthLoss

@@ -21,3 +21,4 @@ net:
   cost_validity: false
   knot_inputs: false
   context_image: false
+  image_cost: false

@@ -43,6 +43,8 @@ Beyond the paper (each an option; the paper's choice is the first value):
   stride-4 features resolve; at stride 1 the patch cost's minimum lies at the true depth (the
   accuracy report measures both). The descriptors are packed space-to-depth behind the
   features (``encode_images``), so a frame is still one cached / exported tensor.
+  ``feature_cost=False`` then drops the stride-4 feature cost and its encoder (the ResNet-18
+  trunk is most of a training step's time): the GRU sees only the patch cost and its validity.
 """
 
 from __future__ import annotations
@@ -209,6 +211,7 @@ class VIMDRefiner(nn.Module):
         knot_inputs: bool = False,
         context_image: bool = False,
         image_cost: bool = False,
+        feature_cost: bool = True,
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -235,10 +238,18 @@ class VIMDRefiner(nn.Module):
             )
         if num_refs < 0:
             raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
-        if image_cost and (working_hw is None or any(int(x) % FEATURE_STRIDE for x in working_hw)):
+        if not feature_cost and not image_cost:
             raise ValueError(
-                f"VIMDRefiner(image_cost=True): working_hw={working_hw} must be set and a "
-                f"multiple of {FEATURE_STRIDE} (the patch descriptors are packed per feature cell)"
+                "VIMDRefiner: feature_cost=False needs image_cost=True (the GRU needs a cost)"
+            )
+        if (
+            image_cost
+            and working_hw is not None
+            and any(int(x) % FEATURE_STRIDE for x in working_hw)
+        ):
+            raise ValueError(
+                f"VIMDRefiner(image_cost=True): working_hw={list(working_hw)} must be a multiple "
+                f"of {FEATURE_STRIDE} (the patch descriptors are packed per feature cell)"
             )
         self.working_hw = None if working_hw is None else (int(working_hw[0]), int(working_hw[1]))
         self.iterations = iterations
@@ -263,7 +274,9 @@ class VIMDRefiner(nn.Module):
         self.knot_inputs = knot_inputs
         self.context_image = context_image
         self.image_cost = image_cost
-        self.feature_dim = feature_dim
+        self.feature_cost = feature_cost
+        # Channels of the encoder's part of a frame's features (0 without the feature cost).
+        self.feature_dim = feature_dim if feature_cost else 0
 
         self.context = ContextEncoder(
             2 + 2 * int(knot_inputs) + int(context_image),
@@ -275,8 +288,10 @@ class VIMDRefiner(nn.Module):
         self.fnet: FeatureEncoder | None = None
         self.update: UpdateBlock | None = None
         if iterations > 0:
-            self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
-            cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
+            cost_dim = 0
+            if feature_cost:
+                self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
+                cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
             cost_dim += 1 if cost_validity else 0
             cost_dim += len(hypotheses) if image_cost else 0
             self.update = UpdateBlock(
@@ -314,13 +329,17 @@ class VIMDRefiner(nn.Module):
             ``(N, feature_dim, ceil(H_w/4), ceil(W_w/4))``; with ``image_cost`` followed by the
             ``9 * 16`` channels of the working-resolution patch descriptors, space-to-depth.
         """
-        if self.fnet is None:
+        if self.update is None:
             raise RuntimeError("VIMDRefiner was built with iterations=0: it has no feature encoder")
-        feats = self.fnet(self._nhwc(images))
-        if not self.image_cost:
-            return feats
-        packed = F.pixel_unshuffle(patch_descriptors(images), FEATURE_STRIDE)
-        return torch.cat([feats, packed.to(feats.dtype)], dim=1)
+        parts = [] if self.fnet is None else [self.fnet(self._nhwc(images))]
+        if self.image_cost:
+            if any(int(x) % FEATURE_STRIDE for x in images.shape[-2:]):
+                raise ValueError(
+                    f"VIMDRefiner(image_cost=True): images of {tuple(images.shape[-2:])} at the "
+                    f"working size; it must be a multiple of {FEATURE_STRIDE} (set working_hw)"
+                )
+            parts.append(F.pixel_unshuffle(patch_descriptors(images), FEATURE_STRIDE))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     def prepare_image(self, image: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` -> ``(N, 3, H_w, W_w)`` at the working resolution, clamped to [0, 1]."""
@@ -384,7 +403,7 @@ class VIMDRefiner(nn.Module):
             knots=knots,
             image=image if self.context_image else None,
         )
-        if self.training and f_tgt is not None and f_refs is not None:
+        if self.training and self.fnet is not None and f_tgt is not None and f_refs is not None:
             c = self.feature_dim  # the encoder's part (without packed patch descriptors)
             pred.features = (f_tgt[:, :c], f_refs[:, :, :c])
         return pred
@@ -484,15 +503,18 @@ class VIMDRefiner(nn.Module):
 
         Returns:
             ``(B, len(cost_hypotheses), h, w)``: the mean of ``mean_r (1 - cos) * valid`` over
-            each feature cell.
+            each feature cell; without the feature cost (which gives it otherwise) and with
+            ``cost_validity`` one more channel, the valid fraction at the current depth.
         """
         b, r = packed_refs.shape[:2]
         h, w = packed_tgt.shape[-2:]
+        with_validity = self.cost_validity and not self.feature_cost
         if r == 0:
-            return packed_tgt.new_zeros(b, len(self.cost_hypotheses), h, w)
+            return packed_tgt.new_zeros(b, len(self.cost_hypotheses) + int(with_validity), h, w)
         d_tgt = F.normalize(F.pixel_shuffle(packed_tgt, FEATURE_STRIDE), dim=1)
         d_refs = F.pixel_shuffle(packed_refs.flatten(0, 1), FEATURE_STRIDE)
-        costs = []
+        costs, centre_valid = [], None
+        centre = min(self.cost_hypotheses, key=lambda f: abs(f - 1.0))
         for factor in self.cost_hypotheses:
             warped, valid = warp(
                 d_refs,
@@ -503,6 +525,10 @@ class VIMDRefiner(nn.Module):
             sim = (d_tgt.repeat_interleave(r, 0) * F.normalize(warped, dim=1)).sum(1, keepdim=True)
             cost = ((1.0 - sim) * valid).unflatten(0, (b, r)).mean(dim=1)
             costs.append(F.avg_pool2d(cost, FEATURE_STRIDE))
+            if with_validity and factor == centre:
+                centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), FEATURE_STRIDE)
+        if centre_valid is not None:
+            costs.append(centre_valid)
         return torch.cat(costs, dim=1)
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
@@ -633,10 +659,12 @@ class VIMDRefiner(nn.Module):
                 z_in = z.detach() if self.detach else z
                 # area = mean over each 4x4 block: the feature pixel's footprint.
                 z_feat = F.interpolate(z_in, size=feat_hw, mode="area")
-                cost = self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt)
+                costs = []
+                if self.feature_cost:
+                    costs.append(self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt))
                 if packed_tgt is not None and packed_refs is not None:
-                    image_cost = self._image_cost(packed_tgt, packed_refs, z_in, K_work, T_ref_tgt)
-                    cost = torch.cat([cost, image_cost], dim=1)
+                    costs.append(self._image_cost(packed_tgt, packed_refs, z_in, K_work, T_ref_tgt))
+                cost = costs[0] if len(costs) == 1 else torch.cat(costs, dim=1)
                 z_feat_n = self._encode_depth(z_feat, ref)
                 hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
                 z = (z_in * delta).clamp(lo, hi)
@@ -721,7 +749,7 @@ class StreamingRefiner:
         min_baseline: float = 0.0,
         fuse: bool = True,
     ) -> None:
-        if refiner.fnet is None:
+        if refiner.update is None:
             raise ValueError("StreamingRefiner needs a refiner with iterations > 0")
         self.refiner = refiner.fused_for_inference() if fuse else refiner.eval()
         self.cache_size = max(int(cache_size), 1)
