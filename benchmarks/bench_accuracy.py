@@ -70,7 +70,9 @@ def train(
 ) -> tuple[Path, float]:
     run_dir = out / "runs" / model
     minutes = int(budget_min)
-    cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark", f"model={model}"]
+    # VIMD is the experiment's own model (model=vimd_cpu); any other is named.
+    cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark"]
+    cmd += [] if model == "vimd" else [f"model={model}"]
     cmd += [f"hydra.run.dir={run_dir}", "logger=csv", f"trainer.max_time=00:00:{minutes:02d}:00"]
     seconds = run(cmd + extra, out / "logs" / f"train_{model}.log", threads)
     return run_dir, seconds

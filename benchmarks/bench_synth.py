@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/bench_synth.py [--worlds demo synthetic_large] [--workers N]
 [--out DIR] [--keep]``. For each world it writes the VOID tree of that data config's
-``generation`` options (``demo`` = :func:`vimd.synthetic.writers.demo_dataset_options`, i.e.
+``generation`` options (``demo`` = :func:`vimd.synthetic.writers.void.demo_dataset_options`, i.e.
 ``data=synthetic``; any other name = ``conf/data/<name>.yaml``) to a temporary folder (or
 ``--out/<world>``) with ``--workers`` processes (default: all cores), prints the wall-clock
 time and frames per second of the whole pipeline (render, prior, tracking, IMU, writing) and
@@ -28,7 +28,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from vimd.synthetic.prior import global_fit_error
-from vimd.synthetic.writers import demo_dataset_options, write_void
+from vimd.synthetic.writers.void import demo_dataset_options, write_void
 
 CONF_DATA = Path(__file__).resolve().parents[1] / "conf" / "data"
 

@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from vimd.synthetic.writers import write_tartanair, write_void
+from vimd.synthetic.writers.tartanair import write_tartanair
+from vimd.synthetic.writers.void import write_void
 from vimd.vio.cli import parse_overrides
 from vimd.vio.config import vio_config
 from vimd.vio.io import open_input

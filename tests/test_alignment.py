@@ -35,7 +35,7 @@ def _scene(
 def test_recovers_known_scale_and_shift_exactly() -> None:
     scales, shifts = [0.7, 1.3, 2.5], [0.05, -0.02, 0.3]
     rel, inv_true, sparse, valid = _scene(scales, shifts)
-    aligned, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    aligned, s, t, fit = global_align(rel, sparse, valid)
     assert torch.allclose(s, torch.tensor(scales, dtype=s.dtype), rtol=1e-10)
     assert torch.allclose(t, torch.tensor(shifts, dtype=t.dtype), atol=1e-10)
     assert fit.tolist() == [FIT_AFFINE] * 3
@@ -44,11 +44,13 @@ def test_recovers_known_scale_and_shift_exactly() -> None:
     assert aligned.shape == rel.shape and s.shape == t.shape == (3,)
 
 
-def test_float32_inputs_and_three_outputs() -> None:
+def test_float32_inputs_and_named_outputs() -> None:
     rel, _, sparse, valid = _scene([1.7], [0.1])
     out = global_align(rel.float(), sparse.float(), valid)
-    assert len(out) == 3 and out[0].dtype == torch.float32
-    assert abs(out[1].item() - 1.7) < 1e-4 and abs(out[2].item() - 0.1) < 1e-4
+    assert out._fields == ("aligned", "scale", "shift", "fit")
+    assert out.aligned.dtype == out.scale.dtype == torch.float32
+    assert abs(out.scale.item() - 1.7) < 1e-4 and abs(out.shift.item() - 0.1) < 1e-4
+    assert out.fit.tolist() == [FIT_AFFINE]
 
 
 def test_output_is_clamped_and_points_outside_range_ignored() -> None:
@@ -59,11 +61,11 @@ def test_output_is_clamped_and_points_outside_range_ignored() -> None:
     far = valid & (sparse > 2.0)
     assert far.sum() > 10
     corrupted = torch.where(far, sparse * 1.5, sparse)
-    aligned, s, t = global_align(rel, corrupted, valid, min_depth=0.2, max_depth=2.0)
+    aligned, s, t, _ = global_align(rel, corrupted, valid, min_depth=0.2, max_depth=2.0)
     assert abs(s.item() - 0.6) < 1e-9 and abs(t.item()) < 1e-9
     assert aligned.min() >= 1 / 2.0 - 1e-12 and aligned.max() <= 1 / 0.2 + 1e-12
     assert (aligned == 0.5).any()  # some pixels are deeper than 2 m and were clamped
-    aligned2, _, _ = global_align(
+    aligned2, _, _, _ = global_align(
         rel, corrupted, valid, min_depth=0.2, max_depth=2.0, clamp_depth=(0.1, 8.0)
     )
     inside = (inv_true > 1 / 8.0) & (inv_true < 10.0)
@@ -76,7 +78,7 @@ def test_fallback_single_point_scale_only() -> None:
     valid = torch.zeros_like(rel, dtype=torch.bool)
     valid[0, 0, 10, 20] = True
     sparse = torch.where(valid, torch.full_like(rel, 2.0), torch.zeros_like(rel))
-    aligned, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    aligned, s, t, fit = global_align(rel, sparse, valid)
     assert fit.item() == FIT_SCALE and t.item() == 0.0
     assert abs(s.item() - 0.5 / rel[0, 0, 10, 20].item()) < 1e-12
     assert abs(aligned[0, 0, 10, 20].item() - 0.5) < 1e-12
@@ -88,7 +90,7 @@ def test_fallback_singular_system_scale_only() -> None:
     valid = torch.zeros_like(rel, dtype=torch.bool)
     valid[0, 0, ::7, ::5] = True
     sparse = torch.where(valid, torch.full_like(rel, 1.25), torch.zeros_like(rel))
-    aligned, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    aligned, s, t, fit = global_align(rel, sparse, valid)
     assert fit.item() == FIT_SCALE
     assert abs(s.item() - 1.0) < 1e-12 and t.item() == 0.0
     assert torch.allclose(aligned, torch.full_like(rel, 0.8))
@@ -103,7 +105,7 @@ def test_fallback_negative_scale() -> None:
     rel[0, 0, 5, 5], rel[0, 0, 30, 40] = 1.0, 2.0
     sparse = torch.zeros_like(rel)
     sparse[0, 0, 5, 5], sparse[0, 0, 30, 40] = 1.0 / 2.0, 1.0 / 1.5  # inverse depths 2, 1.5
-    _, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    _, s, t, fit = global_align(rel, sparse, valid)
     assert fit.item() == FIT_SCALE and t.item() == 0.0
     assert abs(s.item() - (1.0 * 2.0 + 2.0 * 1.5) / (1.0 + 4.0)) < 1e-12
 
@@ -113,7 +115,7 @@ def test_fallback_identity_without_points() -> None:
     rel, _, sparse, valid = _scene([1.0, 1.0], [0.0, 0.0])
     valid[0] = False
     sparse[1] = torch.where(valid[1], torch.full_like(sparse[1], 20.0), sparse[1])  # > max
-    aligned, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    aligned, s, t, fit = global_align(rel, sparse, valid)
     assert fit.tolist() == [FIT_IDENTITY, FIT_IDENTITY]
     assert s.tolist() == [1.0, 1.0] and t.tolist() == [0.0, 0.0]
     assert torch.allclose(aligned, rel.clamp(1 / 8.0, 10.0))
@@ -122,7 +124,7 @@ def test_fallback_identity_without_points() -> None:
 def test_mixed_batch_fits_are_independent() -> None:
     rel, _, sparse, valid = _scene([2.0, 0.5], [0.1, 0.0])
     valid[1] = False
-    _, s, t, fit = global_align(rel, sparse, valid, return_fit=True)
+    _, s, t, fit = global_align(rel, sparse, valid)
     assert fit.tolist() == [FIT_AFFINE, FIT_IDENTITY]
     assert abs(s[0].item() - 2.0) < 1e-10 and abs(t[0].item() - 0.1) < 1e-10
 
@@ -161,9 +163,9 @@ def test_robust_variant_survives_20_percent_outliers(method: str) -> None:
     assert 0.17 < frac < 0.23
     s_true = torch.tensor(scales, dtype=torch.float64)
     # Plain least squares is visibly wrong on these points: the test has teeth.
-    _, s_ls, _ = global_align(rel, corrupted, valid)
+    _, s_ls, _, _ = global_align(rel, corrupted, valid)
     assert ((s_ls - s_true).abs() / s_true).max() > 0.05
-    aligned, s, t, fit = robust_global_align(rel, corrupted, valid, method=method, return_fit=True)
+    aligned, s, t, fit = robust_global_align(rel, corrupted, valid, method=method)
     assert fit.tolist() == [FIT_AFFINE] * 3
     assert ((s - s_true).abs() / s_true).max() < 0.01
     rel_err = ((aligned - inv_true).abs() / inv_true).mean(dim=(1, 2, 3))
@@ -173,7 +175,7 @@ def test_robust_variant_survives_20_percent_outliers(method: str) -> None:
 def test_robust_variant_is_exact_without_outliers_and_reproducible() -> None:
     rel, _, sparse, valid = _scene([1.1], [0.2])
     for method in ("huber", "ransac"):
-        _, s, t = robust_global_align(rel, sparse, valid, method=method)
+        _, s, t, _ = robust_global_align(rel, sparse, valid, method=method)
         assert abs(s.item() - 1.1) < 1e-8 and abs(t.item() - 0.2) < 1e-8
     corrupted, _ = _with_outliers(sparse, valid, seed=3)
     a = robust_global_align(rel, corrupted, valid, method="ransac", seed=7)
@@ -185,5 +187,5 @@ def test_robust_variant_keeps_fallbacks() -> None:
     rel, _, sparse, valid = _scene([1.0, 1.0], [0.0, 0.0])
     valid[0] = False
     for method in ("huber", "ransac"):
-        _, _, _, fit = robust_global_align(rel, sparse, valid, method=method, return_fit=True)
+        _, _, _, fit = robust_global_align(rel, sparse, valid, method=method)
         assert fit.tolist() == [FIT_IDENTITY, FIT_AFFINE]

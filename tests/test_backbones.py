@@ -60,9 +60,9 @@ def describe(sd: dict[str, torch.Tensor]) -> list[tuple[str, str, str]]:
 @pytest.mark.parametrize(
     ("hw", "method", "expected"),
     [
-        ((480, 640), "minimal", (384, 512)),  # VOID/TartanAir through DPT (dpt_hybrid.md §5)
+        ((480, 640), "minimal", (384, 512)),  # VOID/TartanAir through DPT (docs/dpt_hybrid.md §5)
         ((480, 640), "lower_bound", (384, 512)),
-        ((480, 640), "upper_bound", (288, 384)),  # the SML working size (sml.md §5)
+        ((480, 640), "upper_bound", (288, 384)),  # the SML working size (docs/sml.md §5)
         ((384, 384), "minimal", (384, 384)),
         ((640, 480), "minimal", (512, 384)),  # portrait
         ((100, 200), "minimal", (192, 384)),  # scale 1.92 is closer to 1 than 3.84
@@ -221,7 +221,7 @@ def test_dpt_hybrid_state_dict_matches_official_listing(dpt: DPTHybridBackbone) 
 
 
 def test_dpt_hybrid_taps_and_output_shapes(dpt: DPTHybridBackbone) -> None:
-    # The verified table of dpt_hybrid.md §4 at the paper's 224x384.
+    # The verified table of docs/dpt_hybrid.md §4 at the paper's 224x384.
     with torch.no_grad():
         feats = dpt.forward_features(torch.randn(1, 3, 224, 384))
         out = dpt.scratch(feats)

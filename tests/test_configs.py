@@ -60,7 +60,7 @@ def test_option_composes(
 ) -> None:
     cfg = cfg_factory(config_name, [f"{group}={option}"])
     assert cfg.data._target_.startswith("vimd.")
-    assert cfg.model._target_ == "vimd.lightning.DepthModule"
+    assert cfg.model._target_ == "vimd.depth_module.DepthModule"
     assert cfg.trainer._target_ == "lightning.pytorch.trainer.Trainer"
     assert cfg.optim.lr > 0
     choices = cfg.hydra.runtime.choices
@@ -162,7 +162,7 @@ def test_train_py_cfg_job_composes() -> None:
         env=env,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "_target_: vimd.lightning.DepthModule" in out.stdout
+    assert "_target_: vimd.depth_module.DepthModule" in out.stdout
     assert "iterations: 0" in out.stdout  # the no_gru ablation reached the model
 
 
@@ -193,3 +193,23 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
     # Training pose noise is off by default in every dataset config.
     for name in ("synthetic", "void", "tartanair", "ar_table"):
         assert cfg_factory("train", [f"data={name}"]).data.augmentation.pose_noise is False
+
+
+def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
+    """`experiment=synthetic_benchmark` trains the CPU-sized refiner, `model=sml` under it gets
+    only the shared sizing, and the paper's refiner keeps the paper's single cost."""
+    bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
+    net = bench.model.net
+    assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
+    assert net.hidden_dim == 64 and list(net.working_hw) == [128, 160]
+    assert bench.data.min_translation == 0.10 and bench.optim.lr == 3.0e-4
+    sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
+    assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
+    assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
+    full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
+    assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost
+    paper = cfg_factory("train", ["model=vimd_paper"]).model.net
+    assert not paper.image_cost and list(paper.cost_hypotheses) == [1.0]
+    # the out-of-distribution test worlds use the training world's keyframe spacing
+    for world in ("synthetic_ood_prior", "synthetic_ood_noise"):
+        assert cfg_factory("eval", [f"data={world}"]).data.min_translation == 0.10

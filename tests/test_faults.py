@@ -579,7 +579,7 @@ def test_ga_fallbacks_are_logged_and_counted(
     trainer = L.Trainer(
         accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
     )
-    with caplog.at_level("WARNING", logger="vimd.lightning"):
+    with caplog.at_level("WARNING", logger="vimd.depth_module"):
         trainer.test(model, datamodule=_SequenceDM.make(seq), verbose=False)
     results = model.test_results()
     for method in ("ga", "scaffold"):

@@ -32,7 +32,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         ),
     ),
     ("data", ("vimd.data", "vimd.synthetic", "vimd.vio")),  # datasets, worlds, VIO
-    ("models", ("vimd.models", "vimd.lightning", "vimd.callbacks", "vimd.loggers")),
+    ("models", ("vimd.models", "vimd.depth_module", "vimd.callbacks", "vimd.loggers")),
     ("runs", ("vimd.runs", "vimd.runtime")),  # run dirs, checkpoints, Hydra/Lightning plumbing
     ("tools", ("vimd.export", "vimd.cache_depth", "vimd.report")),
     ("jobs", ("vimd.train", "vimd.evaluate", "vimd.inference")),
@@ -148,9 +148,10 @@ def test_the_check_catches_an_upward_import() -> None:
         "vimd": "",
     }
     assert violations(fake, {"vimd"}) == ["vimd.metrics (core) imports vimd.train (jobs)"]
-    fake["vimd.data.io"] = "from ..models import base\n"
-    fake["vimd.models.base"] = ""
-    assert violations(fake, {"vimd"})[0] == "vimd.data.io (data) imports vimd.models.base (models)"
+    fake["vimd.data.io"] = "from ..models import prediction\n"
+    fake["vimd.models.prediction"] = ""
+    expected = "vimd.data.io (data) imports vimd.models.prediction (models)"
+    assert violations(fake, {"vimd"})[0] == expected
     cyc = {"vimd.runs": "import vimd.runtime\n", "vimd.runtime": "from vimd.runs import x\n"}
     assert workflow_cycles(cyc) == ["vimd.runs -> vimd.runtime -> vimd.runs"]
     with pytest.raises(KeyError, match="in no layer"):

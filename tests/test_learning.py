@@ -92,3 +92,44 @@ def test_residual_refiner_starts_at_and_keeps_the_scaffold_gain(cfg_factory, tmp
     print(f"held-out iMAE (1/km): GA {ga:.2f}, scaffold {sc:.2f}, vimd {vimd:.2f}")
     assert vimd <= (1.0 + MAX_LOSS) * sc, f"vimd {vimd:.2f} lost the scaffold's gain ({sc:.2f})"
     assert sc < ga and vimd < (1.0 - MIN_GAIN) * ga
+
+
+@pytest.mark.slow
+def test_trained_refiner_reads_its_reference_poses(cfg_factory, tmp_path) -> None:
+    """After training, the refiner's prediction depends on the reference poses: the dead
+    multi-view branch of the first recipe changed its depth by 2e-7 m for a 0.5 m pose error.
+    The benchmark's CPU refiner (patch cost, no feature encoder) is trained briefly, then the
+    held-out room is predicted with its VIO poses and with poses perturbed by 0.2 m / 3 deg."""
+    base = [o for o in OVERRIDES if not o.startswith(("ablation=", "model.iterations="))]
+    cfg = cfg_factory("train", [*base, "model=vimd_cpu", "model.iterations=2"])
+    L.seed_everything(0, workers=True)
+    datamodule = instantiate(cfg.data)
+    module = instantiate(cfg.model)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=30,
+        limit_val_batches=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
+    trainer.fit(module, datamodule=datamodule)
+    module.eval()
+    datamodule.setup("test")
+
+    def predict(noise: tuple[float, float]) -> torch.Tensor:
+        datamodule.set_pose_noise(*noise)
+        with torch.no_grad():
+            return torch.cat(
+                [
+                    module.forward_batch(b).prediction.final_inv_depth
+                    for b in datamodule.test_dataloader()
+                ]
+            )
+
+    clean, perturbed = predict((0.0, 0.0)), predict((0.2, 3.0))
+    change = (1.0 / perturbed - 1.0 / clean).abs().mean().item()
+    print(f"mean depth change with perturbed poses: {change * 1000:.2f} mm")
+    assert change > 1e-3, f"the prediction ignores the poses ({change:.2e} m)"

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from vimd.models.base import DepthPrediction
 from vimd.models.losses import DepthLoss, downsample_gt, pixel_loss, sequence_weights
+from vimd.models.prediction import DepthPrediction
 
 
 def gt_2x2() -> tuple[torch.Tensor, torch.Tensor]:

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from vimd.geometry import relative_pose, scale_intrinsics
-from vimd.models.base import DepthPrediction
 from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
+from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import StreamingRefiner, VIMDRefiner
 from vimd.models.update import SepConvGRU
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from scipy.interpolate import griddata
-from test_lightning import build
+from test_depth_module import build
 
 from vimd.alignment import SparseAligner
 from vimd.scaffold import outlier_knots

@@ -85,12 +85,12 @@ def test_state_dict_equals_official_listing() -> None:
     assert describe(net.state_dict()) == ref  # keys, shapes, dtypes and order
     assert count_parameters(net) == 21_320_608
     enc = sum(p.numel() for n, p in net.named_parameters() if n.startswith("pretrained."))
-    assert enc == 6_422_016  # sml.md §2.2
+    assert enc == 6_422_016  # docs/sml.md §2.2
 
 
 @pytest.mark.parametrize("layout", ["optimizer_model", "lightning", "plain"])
 def test_checkpoint_layouts_load_strictly(layout: str, tmp_path: Path) -> None:
-    """The three layouts of sml.md §9, each with exactly the listed keys, weights_only=True."""
+    """The three layouts of docs/sml.md §9, each with exactly the listed keys, weights_only=True."""
     names = [k for k, _, _ in reference_rows()]
     src = ScaleMapLearnerNet()
     sd = randomised(src, seed=3)
@@ -274,7 +274,7 @@ def test_pretrained_encoder_from_local_file(tmp_path: Path) -> None:
         ScaleMapLearnerNet(pretrained_encoder=str(tmp_path / "nope.pth"))
 
 
-# timm tf_efficientnet_lite3 stage -> (SML layer, slot), sml.md §2.1.
+# timm tf_efficientnet_lite3 stage -> (SML layer, slot), docs/sml.md §2.1.
 STAGE_SLOTS = {
     0: ("layer1", 3),
     1: ("layer1", 4),

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from vimd.models.losses import DepthLoss, pixel_loss
 from vimd.uncertainty import (
     UncertaintyEvaluator,
     aurg,
     ause,
     coverage,
     interval_half_width,
-    laplace_scale,
     plot_calibration,
     plot_sparsification,
     sparsification_curve,
@@ -124,9 +124,18 @@ def test_evaluator_accumulates_batches_and_plots(tmp_path: Path) -> None:
         assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
 
 
-def test_laplace_scale_matches_the_loss_definition() -> None:
+def test_error_scale_matches_the_loss_definition() -> None:
     lv = torch.tensor([0.0, float(np.log(2.0))])
-    torch.testing.assert_close(laplace_scale(lv, eps=1e-3), torch.tensor([1.001, 2.001]))
+    laplace = DepthLoss(kind="laplace", eps=1e-3)
+    torch.testing.assert_close(laplace.error_scale(lv), torch.tensor([1.001, 2.001]))
+    gaussian = DepthLoss(kind="gaussian", eps=1e-3)
+    torch.testing.assert_close(gaussian.error_scale(lv), torch.tensor([1.001, 2.001]).sqrt())
+    # the likelihood the loss minimises uses the same parameter: at |err| = b its gradient in
+    # log_var vanishes (d/dlv (err / b + log b) = 0 at b = err)
+    lv = torch.tensor([float(np.log(0.5))], requires_grad=True)
+    loss = pixel_loss(torch.tensor([1.5]), torch.tensor([1.0]), lv, "laplace", 0.0)
+    loss.backward()
+    assert abs(float(lv.grad)) < 1e-6
 
 
 def test_evaluator_without_data_raises() -> None:

@@ -1,13 +1,15 @@
 # @package _global_
 # The accuracy benchmark's training recipe (benchmarks/bench_accuracy.py), sized for a 2-core
 # CPU: the large randomised synthetic world (0.10 m keyframes) at a 128x160 working size.
-#   python train.py experiment=synthetic_benchmark                 # VIMD
+#   python train.py experiment=synthetic_benchmark                 # VIMD (model=vimd_cpu)
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
+#   python train.py experiment=synthetic_benchmark model=vimd      # the full-size refiner
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
 # The benchmark caps each training with trainer.max_time (its --budget-min); max_epochs is
 # above what 45 min reach on 2 cores, so the time cap ends training.
 defaults:
   - override /data: synthetic_large
+  - override /model: vimd_cpu
 
 task_name: synthetic_benchmark
 tags: [benchmark]

@@ -1,37 +1,18 @@
-# The VIMD refiner (paper defaults): `python train.py model=vimd`.
+# The VIMD refiner, the residual recipe (`model=vimd_paper`: the paper's choices): `python train.py`.
 defaults:
   - backbone: precomputed
   # null | correspondence (conf/model/feature_loss/): an extra training loss on the encoder.
   - feature_loss: null
+  - shared/depth_module@_here_
   - _self_
 
-_target_: vimd.lightning.DepthModule
 method_name: vimd
-# Ablation switches live at this level so every model config has them (conf/ablation/*.yaml).
 iterations: 3
 uncertainty: true
-# Prediction clamp (m), sparse-point range for GA/scaffold (m), metric GT range (m).
-min_depth: 0.1
-max_depth: 8.0
-sparse_min_depth: 0.2
-sparse_max_depth: 5.0
-eval_min_depth: 0.2
-eval_max_depth: 5.0
-use_gt_poses: false
 
-# GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=
-# ls|huber|ransac`, `model.aligner.outlier_threshold=0.15` drops knots failing a local median
-# test on their log ratios (null: every knot, as VI-Depth).
+# The residual recipe drops knots whose log ratio is 0.25 (28 %) off their 8 neighbours' median.
 aligner:
-  _target_: vimd.alignment.SparseAligner
-  method: ls
-  sparse_min_depth: ${..sparse_min_depth}
-  sparse_max_depth: ${..sparse_max_depth}
-  min_depth: ${..min_depth}
-  max_depth: ${..max_depth}
-  # 0.25: knots whose log ratio is 0.25 (28 %) off their 8 neighbours' median are dropped.
   outlier_threshold: 0.25
-  outlier_neighbours: 8
 
 net:
   _target_: vimd.models.refiner.VIMDRefiner
@@ -78,26 +59,4 @@ net:
   feature_cost: true          # the stride-4 feature cost (false: patch cost only, no ResNet)
 
 loss:
-  _target_: vimd.models.losses.DepthLoss
-  kind: laplace           # l1 | laplace | gaussian | l1_sequence
-  gamma: 0.85
-  supervision: full       # full | low
-  min_depth: 0.1
-  max_depth: 5.0
-  eps: 1.0e-3
-  lowres_gt: min          # min | nearest
-  unmasked_mean: null     # null: true only for l1_sequence
-  missing_log_var: l1     # l1 (warn and fall back) | error
-
-optimizer:
-  _target_: torch.optim.AdamW
-  _partial_: true
-  lr: ${optim.lr}
-  betas: [0.9, 0.999]
-  weight_decay: 1.0e-3
-
-scheduler:
-  _target_: torch.optim.lr_scheduler.StepLR
-  _partial_: true
-  step_size: 8
-  gamma: 0.5
+  kind: laplace

@@ -1,4 +1,4 @@
-"""Global alignment (GA): metric scale and shift of a relative inverse-depth map (sml.md §5.3).
+"""Global alignment (GA): metric scale and shift of a relative inverse-depth map (docs/sml.md §5.3).
 
 A monocular network predicts inverse depth up to an unknown affine map. GA fits, per image,
 ``s * rel_inv + t ~ 1 / sparse_depth`` over the valid sparse points by closed-form least
@@ -130,20 +130,29 @@ def apply_alignment(
     return (s * rel_inv + t).clamp(1.0 / max_depth, 1.0 / min_depth)
 
 
+class GlobalAlignment(NamedTuple):
+    """Result of :func:`global_align` / :func:`robust_global_align`.
+
+    ``aligned (B, 1, H, W)`` the clamped aligned inverse depth; ``scale``/``shift (B,)`` in the
+    input's dtype; ``fit (B,)`` int64 (:data:`FIT_AFFINE`, :data:`FIT_SCALE`,
+    :data:`FIT_IDENTITY`).
+    """
+
+    aligned: torch.Tensor
+    scale: torch.Tensor
+    shift: torch.Tensor
+    fit: torch.Tensor
+
+
 def _finish(
     rel_inv: torch.Tensor,
     scale: torch.Tensor,
     shift: torch.Tensor,
     fit: torch.Tensor,
     clamp: tuple[float, float],
-    return_fit: bool,
-) -> tuple[torch.Tensor, ...]:
+) -> GlobalAlignment:
     aligned = apply_alignment(rel_inv, scale, shift, *clamp)
-    scale = scale.to(rel_inv.dtype)
-    shift = shift.to(rel_inv.dtype)
-    if return_fit:
-        return aligned, scale, shift, fit
-    return aligned, scale, shift
+    return GlobalAlignment(aligned, scale.to(rel_inv.dtype), shift.to(rel_inv.dtype), fit)
 
 
 def global_align(
@@ -152,10 +161,9 @@ def global_align(
     valid: torch.Tensor,
     min_depth: float = 0.1,
     max_depth: float = 8.0,
-    return_fit: bool = False,
     *,
     clamp_depth: tuple[float, float] | None = None,
-) -> tuple[torch.Tensor, ...]:
+) -> GlobalAlignment:
     """Closed-form least-squares scale and shift in inverse depth, per sample.
 
     Args:
@@ -164,13 +172,11 @@ def global_align(
         valid: ``(B, 1, H, W)`` bool validity of the sparse points.
         min_depth, max_depth: open depth interval (m) of the points used in the fit, and the
             output clamp unless ``clamp_depth`` is given.
-        return_fit: also return the per-sample fit codes.
         clamp_depth: ``(min, max)`` depth (m) of the output clamp.
 
     Returns:
-        ``aligned_inv (B, 1, H, W)`` clamped to ``[1 / max, 1 / min]``, ``scale (B,)``,
-        ``shift (B,)`` (in ``rel_inv``'s dtype) and, with ``return_fit``, ``fit (B,)`` int64
-        (:data:`FIT_AFFINE`, :data:`FIT_SCALE` or :data:`FIT_IDENTITY`). The fit is not
+        :class:`GlobalAlignment`: ``aligned (B, 1, H, W)`` clamped to ``[1 / max, 1 / min]``,
+        ``scale``, ``shift`` and ``fit``, each ``(B,)``. The fit is not
         differentiated through (the parameters are computed from detached inputs), but
         ``aligned_inv`` is differentiable with respect to ``rel_inv``.
     """
@@ -178,7 +184,7 @@ def global_align(
     x, y, mask = fit_points(rel_inv, sparse_depth, valid, min_depth, max_depth)
     scale, shift, fit = weighted_fit(x, y, mask)
     clamp = clamp_depth if clamp_depth is not None else (min_depth, max_depth)
-    return _finish(rel_inv, scale, shift, fit, clamp, return_fit)
+    return _finish(rel_inv, scale, shift, fit, clamp)
 
 
 def _masked_median(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -266,7 +272,6 @@ def robust_global_align(
     valid: torch.Tensor,
     min_depth: float = 0.1,
     max_depth: float = 8.0,
-    return_fit: bool = False,
     *,
     method: Literal["huber", "ransac"] = "huber",
     huber_delta: float = 1.345,
@@ -276,11 +281,11 @@ def robust_global_align(
     ransac_hypotheses: int = 256,
     seed: int = 0,
     clamp_depth: tuple[float, float] | None = None,
-) -> tuple[torch.Tensor, ...]:
+) -> GlobalAlignment:
     """:func:`global_align` that tolerates gross outliers among the sparse points.
 
     Args:
-        rel_inv, sparse_depth, valid, min_depth, max_depth, return_fit, clamp_depth: as in
+        rel_inv, sparse_depth, valid, min_depth, max_depth, clamp_depth: as in
             :func:`global_align`.
         method: ``"huber"`` (IRLS; weights ``min(1, delta * sigma / |r|)`` with ``sigma`` the
             MAD of the residuals, re-estimated every iteration) or ``"ransac"`` (two-point
@@ -304,7 +309,7 @@ def robust_global_align(
     else:
         raise ValueError(f"robust_global_align: method must be 'huber' or 'ransac', got {method!r}")
     clamp = clamp_depth if clamp_depth is not None else (min_depth, max_depth)
-    return _finish(rel_inv, scale, shift, fit, clamp, return_fit)
+    return _finish(rel_inv, scale, shift, fit, clamp)
 
 
 class AlignedInputs(NamedTuple):
@@ -395,16 +400,13 @@ class SparseAligner:
         rng = (self.sparse_min_depth, self.sparse_max_depth)
         clamp = (self.min_depth, self.max_depth)
         if self.method == "ls":
-            ga_inv, _, _, fit = global_align(
-                rel_inv, sparse_depth, usable, *rng, return_fit=True, clamp_depth=clamp
-            )
+            ga_inv, _, _, fit = global_align(rel_inv, sparse_depth, usable, *rng, clamp_depth=clamp)
         else:
             ga_inv, _, _, fit = robust_global_align(
                 rel_inv,
                 sparse_depth,
                 usable,
                 *rng,
-                return_fit=True,
                 method=self.method,
                 clamp_depth=clamp,
             )

@@ -9,6 +9,7 @@ as PNG files (``val_epoch003.png``) so ``logger=csv``/``none`` runs get pictures
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
-from vimd.uncertainty import laplace_scale
+from vimd.models.losses import DepthLoss
 from vimd.visualisation import (
     annotated_row,
     depth_panels,
@@ -35,7 +36,7 @@ def panels_from_output(
     depth_range: tuple[float, float] = (0.2, 5.0),
     error_range: float = 0.5,
     cmap: str = "turbo",
-    log_var_eps: float = 1e-3,
+    error_scale: Callable[[torch.Tensor], torch.Tensor] | None = None,
     indices: list[int] | None = None,
     tile_width: int = 192,
 ) -> tuple[np.ndarray, list[str]]:
@@ -46,6 +47,8 @@ def panels_from_output(
         batch: a collated batch (``image (B,3,H,W)``, ``gt_depth``/``gt_valid (B,1,H,W)``).
         out: the module's ``BatchOutput`` (``rel_inv``, ``ga_inv``, ``scaffold``,
             ``prediction`` with ``final_inv_depth`` / ``final_log_var``, all ``(B,1,H,W)``).
+        error_scale: log-variance -> error scale in m (the module's ``loss.error_scale``;
+            ``None``: the paper's Laplace loss).
 
     Returns:
         the composite image and the tile names of one row (its caption).
@@ -54,7 +57,9 @@ def panels_from_output(
     pred_depth = inverse_to_depth(pred.final_inv_depth.detach())
     ga_depth = inverse_to_depth(out.ga_inv.detach()) if out.ga_inv is not None else None
     log_var = pred.final_log_var
-    unc = laplace_scale(log_var.detach(), log_var_eps) if log_var is not None else None
+    if error_scale is None:
+        error_scale = DepthLoss().error_scale  # the paper's Laplace definition
+    unc = error_scale(log_var.detach()) if log_var is not None else None
     rows, names = [], []
     n = min(max_images, batch["image"].shape[0])
     size = batch["image"].shape[0]
@@ -139,7 +144,6 @@ class DepthImageLogger(pl.Callback):
                 out = pl_module.forward_batch(batch)
         finally:
             pl_module.train(was_training)
-        eps = float(getattr(getattr(pl_module, "loss", None), "eps", 1e-3))
         return panels_from_output(
             batch,
             out,
@@ -147,7 +151,7 @@ class DepthImageLogger(pl.Callback):
             self.depth_range,
             self.error_range,
             self.cmap,
-            log_var_eps=eps,
+            error_scale=pl_module.loss.error_scale,
             indices=indices,
             tile_width=self.tile_width,
         )

@@ -28,7 +28,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from vimd.data import VimdDataModule
-from vimd.lightning import DepthModule
+from vimd.depth_module import DepthModule
 from vimd.results import (
     BASELINES,
     UNCERTAINTY_KEYS,
@@ -84,7 +84,7 @@ def parse_pose_noise(value: Any) -> list[tuple[float, float]]:
 def parse_reductions(value: Any, default: float) -> list[float]:
     """``eval.reduction`` as percentages in ``[0, 100)``: 100 % leaves GA no point at all (the
     fit would silently fall back to the identity), so it is refused with the key named; a level
-    that leaves a frame fewer than 3 points fails on that frame (vimd.data.base)."""
+    that leaves a frame fewer than 3 points fails on that frame (vimd.data.views.reduce_sparse)."""
     out = []
     for r in _as_list(value, [default]):
         try:
@@ -145,11 +145,10 @@ def uncertainty_quality(
 ) -> UncertaintyEvaluator | None:
     """Sparsification and calibration of the model's final log-variance on a test loader.
 
-    Uses the module's loss definition: Laplace ``b = exp(log_var) + eps`` (scale of the depth
-    error), Gaussian ``s = sqrt(exp(log_var) + eps)``, and its evaluation depth range. Returns
+    Uses the module's loss definition of the error scale (``DepthLoss.error_scale``: Laplace
+    ``b``, Gaussian ``s``) and its evaluation depth range. Returns
     ``None`` for models without an uncertainty head.
     """
-    eps = float(model.loss.eps)
     distribution = "gaussian" if model.loss.kind == "gaussian" else "laplace"
     evaluator = UncertaintyEvaluator(num_steps=num_steps, distribution=distribution)
     model.eval().to(device)
@@ -162,8 +161,7 @@ def uncertainty_quality(
         log_var = out.prediction.final_log_var
         if log_var is None:
             return None
-        var = torch.exp(log_var.float()) + eps
-        scale = var.sqrt() if distribution == "gaussian" else var
+        scale = model.loss.error_scale(log_var.float())
         gt = batch["gt_depth"]
         valid = batch["gt_valid"].bool() & (gt > lo) & (gt < hi)
         pred = 1.0 / out.prediction.final_inv_depth

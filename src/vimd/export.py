@@ -395,7 +395,7 @@ class OnnxRefiner(nn.Module):
     ) -> Any:
         """The refiner's signature; returns a ``DepthPrediction`` holding the final prediction
         only (the graph returns no intermediate iterations)."""
-        from vimd.models.base import DepthPrediction
+        from vimd.models.prediction import DepthPrediction
 
         iters = int(getattr(self.net, "iterations", 0) if iters is None else iters)
         tensors = dict(

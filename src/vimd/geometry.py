@@ -142,7 +142,10 @@ def warp(
     warped = F.grid_sample(
         features_ref, grid, mode="bilinear", padding_mode="zeros", align_corners=True
     )
-    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    # A border pixel that maps onto itself must stay valid: back-projection and projection
+    # round to ~1e-13 px, which can land just outside [0, w - 1] (seen with float64 inverses).
+    tol = 1e-4
+    inside = (u >= -tol) & (u <= w - 1 + tol) & (v >= -tol) & (v <= h - 1 + tol)
     valid = (inside & (z[:, 0] > min_depth)).unsqueeze(1).to(features_ref.dtype)
     return warped, valid
 

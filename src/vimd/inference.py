@@ -182,7 +182,6 @@ def predict(
             )
         cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
         module.net = OnnxRefiner(net, cache)
-    eps = float(getattr(getattr(module, "loss", None), "eps", 1e-3))
     out = Path(out_dir)
     results: list[PredictedFrame] = []
 
@@ -196,7 +195,7 @@ def predict(
         log_var = res.prediction.final_log_var
         unc = None
         if log_var is not None:
-            unc = (torch.exp(log_var.float()) + eps).cpu().numpy()[:, 0]
+            unc = module.loss.error_scale(log_var.float()).cpu().numpy()[:, 0]
         if not np.isfinite(depth).all():
             raise FloatingPointError(
                 f"non-finite depth predicted for {batch['meta']['image_path']}"

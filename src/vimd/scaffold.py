@@ -1,4 +1,6 @@
-"""Scale-map scaffold: piecewise-linear interpolation of sparse scale ratios (VI-Depth, sml.md §5).
+"""Scale-map scaffold: piecewise-linear interpolation of sparse scale ratios.
+
+As VI-Depth builds it (docs/sml.md §5).
 
 At every valid sparse pixel the *knot* value is ``sparse_inv / aligned_inv`` (how much the
 globally aligned inverse depth must be scaled to hit the metric point there). The dense map is

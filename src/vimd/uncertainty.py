@@ -135,11 +135,6 @@ def aurg(curves: dict[str, np.ndarray]) -> float:
     return area_under(curves["random"] - curves["model"], curves["fractions"])
 
 
-def laplace_scale(log_var: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Laplace scale ``b = exp(log_var) + eps`` of the paper's loss; same shape as ``log_var``."""
-    return torch.exp(log_var) + eps
-
-
 def interval_half_width(
     scale: np.ndarray, level: float, distribution: Distribution = "laplace"
 ) -> np.ndarray:

@@ -1,9 +1,9 @@
 """Stride-4 feature encoder of the VIMD refiner: timm ResNet-18 trunk + small top-down decoder.
 
 The paper extracts ``F in R^{B x 64 x H/4 x W/4}`` with "a lightweight ResNet-18 backbone with
-stride 4". As in the research code (design point 1 of ``vimd_paper_vs_reference.md``) the trunk
-runs to ``layer3`` (stride 16) and a top-down decoder fuses ``layer2`` (/8) and ``layer1`` (/4),
-so the stride-4 features see a stride-16 receptive field. ``layer4`` and ``fc`` are never built.
+stride 4". As in the public research code the trunk runs to ``layer3`` (stride 16) and a
+top-down decoder fuses ``layer2`` (/8) and ``layer1`` (/4), so the stride-4 features see a
+stride-16 receptive field. ``layer4`` and ``fc`` are never built.
 """
 
 from __future__ import annotations

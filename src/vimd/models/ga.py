@@ -6,13 +6,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.models.base import DepthPrediction
+from vimd.models.prediction import DepthPrediction
 
 
 class GlobalAlignmentModel(nn.Module):
     """Return the globally aligned inverse depth itself, clamped to the prediction range.
 
-    Has the common model signature (``vimd.models.base``) so GA rows of every table go through
+    Has the common model signature (``vimd.models.prediction``) so GA rows of every table go through
     the same LightningModule, evaluation and export code as the learned models.
 
     Args:

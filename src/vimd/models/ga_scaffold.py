@@ -16,7 +16,7 @@ from vimd.models.ga import GlobalAlignmentModel
 
 
 class ScaffoldModel(GlobalAlignmentModel):
-    """``inv = clamp(ga_inv * scaffold_raw)``, the common model interface of ``vimd.models.base``.
+    """``inv = clamp(ga_inv * scaffold_raw)`` in the common interface (``vimd.models.prediction``).
 
     Args (as :class:`~vimd.models.ga.GlobalAlignmentModel`):
         min_depth: smallest predicted depth (m); inverse depth is clamped to ``1/min_depth``.

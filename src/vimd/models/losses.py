@@ -1,6 +1,6 @@
 """Depth losses of the paper (Sec. "Loss Function") and the research-code variant.
 
-Every prediction ``i = 1..N`` of a :class:`~vimd.models.base.DepthPrediction` (initial, then
+Every prediction ``i = 1..N`` of a :class:`~vimd.models.prediction.DepthPrediction` (initial, then
 each iteration) is converted to depth ``D = 1 / Z_inv`` and compared with the ground truth
 ``D*`` over the pixels whose GT lies in ``[min_depth, max_depth]`` (paper: 0.1-5 m):
 
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.models.base import DepthPrediction
+from vimd.models.prediction import DepthPrediction
 
 LossKind = Literal["l1", "laplace", "gaussian", "l1_sequence"]
 Supervision = Literal["full", "low"]
@@ -91,6 +91,20 @@ def downsample_gt(
     raise ValueError(f"downsample_gt: lowres_gt={mode!r}; expected 'min' or 'nearest'")
 
 
+def likelihood_parameter(log_var: torch.Tensor, eps: float) -> torch.Tensor:
+    """``exp(log_var) + eps``: the Laplace scale ``b`` or the Gaussian variance ``s2`` of the
+    losses (the one place this formula lives; ``eps`` bounds ``log b`` from below)."""
+    return torch.exp(log_var) + eps
+
+
+def error_scale(log_var: torch.Tensor, kind: LossKind, eps: float) -> torch.Tensor:
+    """The predicted scale of the depth error (m) a model trained with ``kind`` reports:
+    ``b`` for Laplace (and the L1 kinds, whose head, if any, is read as Laplace), the standard
+    deviation ``sqrt(s2)`` for Gaussian. Same shape as ``log_var``."""
+    param = likelihood_parameter(log_var, eps)
+    return param.sqrt() if kind == "gaussian" else param
+
+
 def pixel_loss(
     pred_depth: torch.Tensor,
     gt_depth: torch.Tensor,
@@ -104,7 +118,7 @@ def pixel_loss(
         return err
     if log_var is None:
         raise ValueError(f"pixel_loss: kind={kind!r} needs a log-variance")
-    var = torch.exp(log_var) + eps
+    var = likelihood_parameter(log_var, eps)
     if kind == "laplace":
         return err / var + torch.log(var)
     if kind == "gaussian":
@@ -170,6 +184,10 @@ class DepthLoss(nn.Module):
         self.unmasked_mean = kind == "l1_sequence" if unmasked_mean is None else unmasked_mean
         self.missing_log_var = missing_log_var
         self._warned = False
+
+    def error_scale(self, log_var: torch.Tensor) -> torch.Tensor:
+        """The depth-error scale (m) of this loss's log-variance (:func:`error_scale`)."""
+        return error_scale(log_var, self.kind, self.eps)
 
     @property
     def needs_log_var(self) -> bool:

@@ -58,13 +58,20 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.geometry import invert_pose, scale_intrinsics, warp
-from vimd.models.base import DepthPrediction
+from vimd.geometry import invert_pose, scale_intrinsics
 from vimd.models.context import ContextEncoder, NormKind
+from vimd.models.cost_volume import (
+    FEATURE_STRIDE,
+    CostKind,
+    feature_cost,
+    feature_cost_volume,
+    patch_cost_volume,
+    patch_descriptors,
+)
 from vimd.models.features import FeatureEncoder
+from vimd.models.prediction import DepthPrediction
 from vimd.models.update import UpdateBlock, UpsampleHead
 
-CostKind = Literal["cosine", "sqdiff"]
 ResizeMode = Literal["bicubic", "bilinear", "area"]
 ScaffoldEncoding = Literal["minmax", "log"]
 DepthEncoding = Literal["fixed", "log_mean"]
@@ -79,21 +86,6 @@ LOG_DEPTH_SCALE = 1.0
 LOG_RATIO_SCALE = 0.25
 # Bounds of scaffold ratios fed to the log (a ratio of 0 or inf is no measurement).
 RATIO_RANGE = (1e-2, 1e2)
-# Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
-FEATURE_STRIDE = 4
-PATCH_CHANNELS = 9
-
-
-def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
-    """``(N, 3, H, W)`` RGB -> ``(N, 9, H, W)`` zero-mean 3x3 grey patches (brightness-invariant).
-
-    With the cosine cost they compare local texture, not absolute intensity, so exposure changes
-    between views do not read as a mismatch.
-    """
-    grey = images.mean(dim=1, keepdim=True)
-    patches = F.unfold(F.pad(grey, (1, 1, 1, 1), mode="replicate"), 3)
-    patches = patches.unflatten(2, tuple(grey.shape[-2:]))
-    return patches - patches.mean(dim=1, keepdim=True)
 
 
 def resize(x: torch.Tensor, size: tuple[int, int], mode: ResizeMode = "bicubic") -> torch.Tensor:
@@ -157,7 +149,7 @@ class VIMDRefiner(nn.Module):
         pretrained_path: local ImageNet weights for the ResNet-18 trunk (``None``: random).
         feature_model: timm model name of the feature trunk.
         ga_mean, ga_std, scaffold_mean, scaffold_std: input normalisation of the GA inverse
-            depth and the scaffold (VI-Depth's dpt_hybrid / void_150 constants, sml.md Sec. 7).
+            depth and the scaffold (VI-Depth's dpt_hybrid / void_150 constants, docs/sml.md Sec. 7).
         context_norm: normalisation inside the context encoder.
         upsample_intermediate: at inference (``self.training`` False) also upsample the
             intermediate predictions to native resolution. ``False`` (default) upsamples only the
@@ -358,7 +350,7 @@ class VIMDRefiner(nn.Module):
         scaffold_raw: torch.Tensor | None = None,
         knots: torch.Tensor | None = None,
     ) -> DepthPrediction:
-        """Refine the globally aligned inverse depth (common signature of ``vimd.models.base``).
+        """Refine the globally aligned inverse depth (the signature of ``vimd.models.prediction``).
 
         Args:
             image: ``(B, 3, H, W)`` target RGB in [0, 1].
@@ -429,43 +421,8 @@ class VIMDRefiner(nn.Module):
         K: torch.Tensor,
         T: torch.Tensor,
     ) -> torch.Tensor:
-        """Matching cost of the current inverse depth, averaged over references.
-
-        Args:
-            f_tgt: ``(B, C, h, w)`` target features.
-            f_refs: ``(B, R, C, h, w)`` reference features.
-            inv_depth: ``(B, 1, h, w)`` inverse depth at feature resolution.
-            K: ``(B, 3, 3)`` intrinsics at feature resolution.
-            T: ``(B, R, 4, 4)`` target-to-reference poses.
-
-        Returns:
-            ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
-            ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``cost='sqdiff'``; with
-            ``cost_validity`` one more channel, the fraction of references whose warp is valid.
-        """
-        b, r = f_refs.shape[:2]
-        c, h, w = f_tgt.shape[1:]
-        out_c = 1 if self.cost == "cosine" else c
-        if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
-            return f_tgt.new_zeros(b, out_c + int(self.cost_validity), h, w)
-        warped, valid = warp(
-            f_refs.flatten(0, 1),
-            inv_depth.repeat_interleave(r, 0),
-            K.repeat_interleave(r, 0),
-            T.flatten(0, 1).to(f_tgt.dtype),
-        )
-        warped = warped.unflatten(0, (b, r))
-        valid = valid.unflatten(0, (b, r))
-        if self.cost == "cosine":
-            sim = (F.normalize(f_tgt, dim=1)[:, None] * F.normalize(warped, dim=2)).sum(
-                2, keepdim=True
-            )
-            cost = (1.0 - sim) * valid
-        else:
-            cost = (f_tgt[:, None] - warped).square() * valid
-        if self.cost_validity:
-            return torch.cat([cost.mean(dim=1), valid.to(cost.dtype).mean(dim=1)], dim=1)
-        return cost.mean(dim=1)
+        """This refiner's feature cost at one inverse depth (:func:`cost_volume.feature_cost`)."""
+        return feature_cost(f_tgt, f_refs, inv_depth, K, T, self.cost, self.cost_validity)
 
     def _multi_cost(
         self,
@@ -475,14 +432,9 @@ class VIMDRefiner(nn.Module):
         K: torch.Tensor,
         T: torch.Tensor,
     ) -> torch.Tensor:
-        """Costs at every factor of ``cost_hypotheses`` (validity once, of the current depth)."""
-        if self.cost_hypotheses == (1.0,):
-            return self.cost_volume(f_tgt, f_refs, inv_depth, K, T)
-        costs = [self.cost_volume(f_tgt, f_refs, inv_depth * f, K, T) for f in self.cost_hypotheses]
-        if not self.cost_validity:
-            return torch.cat(costs, dim=1)
-        centre = min(range(len(costs)), key=lambda i: abs(self.cost_hypotheses[i] - 1.0))
-        return torch.cat([c[:, :-1] for c in costs] + [costs[centre][:, -1:]], dim=1)
+        return feature_cost_volume(
+            f_tgt, f_refs, inv_depth, K, T, self.cost_hypotheses, self.cost, self.cost_validity
+        )
 
     def _image_cost(
         self,
@@ -492,44 +444,11 @@ class VIMDRefiner(nn.Module):
         K: torch.Tensor,
         T: torch.Tensor,
     ) -> torch.Tensor:
-        """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
-
-        Args:
-            packed_tgt: ``(B, 144, h, w)`` the target's packed descriptors.
-            packed_refs: ``(B, R, 144, h, w)``.
-            inv_depth: ``(B, 1, H_w, W_w)`` current inverse depth at the working resolution.
-            K: ``(B, 3, 3)`` intrinsics at the working resolution.
-            T: ``(B, R, 4, 4)`` target-to-reference poses.
-
-        Returns:
-            ``(B, len(cost_hypotheses), h, w)``: the mean of ``mean_r (1 - cos) * valid`` over
-            each feature cell; without the feature cost (which gives it otherwise) and with
-            ``cost_validity`` one more channel, the valid fraction at the current depth.
-        """
-        b, r = packed_refs.shape[:2]
-        h, w = packed_tgt.shape[-2:]
-        with_validity = self.cost_validity and not self.feature_cost
-        if r == 0:
-            return packed_tgt.new_zeros(b, len(self.cost_hypotheses) + int(with_validity), h, w)
-        d_tgt = F.normalize(F.pixel_shuffle(packed_tgt, FEATURE_STRIDE), dim=1)
-        d_refs = F.pixel_shuffle(packed_refs.flatten(0, 1), FEATURE_STRIDE)
-        costs, centre_valid = [], None
-        centre = min(self.cost_hypotheses, key=lambda f: abs(f - 1.0))
-        for factor in self.cost_hypotheses:
-            warped, valid = warp(
-                d_refs,
-                (inv_depth * factor).repeat_interleave(r, 0),
-                K.repeat_interleave(r, 0),
-                T.flatten(0, 1).to(d_refs.dtype),
-            )
-            sim = (d_tgt.repeat_interleave(r, 0) * F.normalize(warped, dim=1)).sum(1, keepdim=True)
-            cost = ((1.0 - sim) * valid).unflatten(0, (b, r)).mean(dim=1)
-            costs.append(F.avg_pool2d(cost, FEATURE_STRIDE))
-            if with_validity and factor == centre:
-                centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), FEATURE_STRIDE)
-        if centre_valid is not None:
-            costs.append(centre_valid)
-        return torch.cat(costs, dim=1)
+        # The validity channel comes from the feature cost when there is one.
+        validity = self.cost_validity and not self.feature_cost
+        return patch_cost_volume(
+            packed_tgt, packed_refs, inv_depth, K, T, self.cost_hypotheses, validity
+        )
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
         """Network encoding of inverse depth ``(B, 1, h, w)`` (``ref``: ``(B, 1, 1, 1)``)."""

@@ -1,15 +1,15 @@
 """VI-Depth's ScaleMapLearner (SML), state-dict compatible with its official checkpoints.
 
 :class:`ScaleMapLearnerNet` is the network (``MidasNet_small_videpth`` with the pipeline's
-defaults, sml.md §1–4): ``first`` (2 -> 3 channels), a ``tf_efficientnet_lite3`` encoder from
+defaults, docs/sml.md §1–4): ``first`` (2 -> 3 channels), a ``tf_efficientnet_lite3`` encoder from
 timm sliced into ``pretrained.layer1..4`` (TF "SAME" padding, BN eps 1e-3), and a DPT-style
 decoder with widths 64/128/256/512. Its state dict has exactly the 489 keys of
 ``sml_state_dict.txt``; ``pretrained.layer1`` keeps a parameter-free slot 2 where geffnet had
 its separate activation (timm fuses ReLU6 into ``bn1``), so no key renaming is needed.
 
-:class:`SMLModel` wraps it in the common model interface of :mod:`vimd.models.base`: resize to
+:class:`SMLModel` wraps it in the common model interface of :mod:`vimd.models.prediction`: resize to
 the 288x384 working size, normalise GA and scaffold with the constants of the depth predictor
-and density (sml.md §7), ``scales = ReLU(1 + r)``, ``pred = GA * scales``, clamp, upsample.
+and density (docs/sml.md §7), ``scales = ReLU(1 + r)``, ``pred = GA * scales``, clamp, upsample.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from torch import nn
 
 from vimd.models.backbones.dpt import DPTDecoder, Interpolate
 from vimd.models.backbones.preprocess import compute_resize, resize_bicubic
-from vimd.models.base import DepthPrediction
+from vimd.models.prediction import DepthPrediction
 from vimd.models.weights import (
     extract_state_dict,
     load_state_dict_checked,
@@ -35,7 +35,7 @@ from vimd.models.weights import (
 
 ENCODER_NAME = "tf_efficientnet_lite3"
 
-# VI-Depth normalization.py, VOID_INTERMEDIATE (sml.md §7): depth predictor -> density ->
+# VI-Depth normalization.py, VOID_INTERMEDIATE (docs/sml.md §7): depth predictor -> density ->
 # (mean GA inverse depth, std GA inverse depth, mean scaffold, std scaffold).
 SML_NORMALIZATION: dict[str, dict[int, tuple[float, float, float, float]]] = {
     "dpt_beit_large_512": {
@@ -149,7 +149,7 @@ class ScaleMapLearnerNet(nn.Module):
             nn.BatchNorm2d(3),
             nn.ReLU(inplace=False),
         )
-        # VI-Depth's init of the input block when training from scratch (sml.md §3).
+        # VI-Depth's init of the input block when training from scratch (docs/sml.md §3).
         conv = self.first[0]
         n = conv.kernel_size[0] * conv.kernel_size[1] * conv.out_channels
         nn.init.normal_(conv.weight, 0.0, math.sqrt(2.0 / n))
@@ -170,7 +170,7 @@ class ScaleMapLearnerNet(nn.Module):
             enc = timm.create_model(ENCODER_NAME, pretrained=False)
         blocks = enc.blocks
         self.pretrained = nn.Module()
-        # Slot 2 = geffnet's separate act1; timm's bn1 already applies ReLU6 (sml.md §2.4).
+        # Slot 2 = geffnet's separate act1; timm's bn1 already applies ReLU6 (docs/sml.md §2.4).
         self.pretrained.layer1 = nn.Sequential(
             enc.conv_stem, enc.bn1, nn.Identity(), blocks[0], blocks[1]
         )
@@ -206,7 +206,7 @@ def load_sml_checkpoint(
 ) -> None:
     """Load an SML checkpoint strictly into ``net``.
 
-    Accepts VI-Depth's three layouts (sml.md §9): (a) ``{"optimizer", "model"}``, (b) a
+    Accepts VI-Depth's three layouts (docs/sml.md §9): (a) ``{"optimizer", "model"}``, (b) a
     Lightning checkpoint whose ``state_dict`` keys start with ``model.`` (the prefix is removed,
     other keys dropped), (c) a plain state dict; then a leading ``module.`` or ``net.`` on every
     key is removed (DataParallel; vimd's own :class:`SMLModel` inside a DepthModule). Missing
@@ -231,7 +231,7 @@ def load_sml_checkpoint(
 
 
 class SMLModel(nn.Module):
-    """ScaleMapLearner in the common model interface (``vimd.models.base``).
+    """ScaleMapLearner in the common model interface (``vimd.models.prediction``).
 
     Args:
         depth_predictor: which depth network made the prior (selects the constants, §7).
@@ -246,6 +246,8 @@ class SMLModel(nn.Module):
         norm_stats: ``(mean_d, std_d, mean_s, std_s)`` overriding the table (other priors).
         allow_pickle: permit a full unpickle of a trusted checkpoint.
     """
+
+    method_name = "sml"
 
     def __init__(
         self,

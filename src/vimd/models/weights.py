@@ -101,7 +101,7 @@ def extract_state_dict(
 ) -> StateDict:
     """Unwrap a loaded checkpoint into a flat ``{key: tensor}`` state dict.
 
-    Layouts, tried in this order (the VI-Depth loader's rules, sml.md §9):
+    Layouts, tried in this order (the VI-Depth loader's rules, docs/sml.md §9):
 
     (a) a dict with ``"optimizer"``: the weights are its ``"model"`` entry;
     (b) a dict with ``"state_dict"`` (Lightning): keep the keys that start with

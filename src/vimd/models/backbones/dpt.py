@@ -2,7 +2,7 @@
 
 Module and attribute names (``resConfUnit1``, ``out_conv``, ``layer1_rn``, ``refinenet1``,
 ``output_conv``) are those of the MiDaS/VI-Depth state dicts, so the official checkpoints load
-without renaming (dpt_hybrid.md §4, sml.md §4).
+without renaming (docs/dpt_hybrid.md §4, docs/sml.md §4).
 """
 
 from __future__ import annotations

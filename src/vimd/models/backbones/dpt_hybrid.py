@@ -1,6 +1,6 @@
 """MiDaS DPT-Hybrid on timm: ViT-B/16 on a ResNet-50 trunk, DPT reassemble + fusion decoder.
 
-The module tree reproduces the official checkpoint's names exactly (dpt_hybrid.md §1–4):
+The module tree reproduces the official checkpoint's names exactly (docs/dpt_hybrid.md §1–4):
 ``pretrained.model.*`` is timm's ``vit_base_r50_s16_384``, ``pretrained.act_postprocess{1..4}``
 the reassemble stages (only 3 and 4 have parameters), ``scratch.*`` the decoder, so
 ``dpt_hybrid-midas-501f0c75.pt`` loads strictly without renaming.

@@ -1,8 +1,8 @@
 """Input preprocessing of the depth backbones: MiDaS resize rules, mean/std, and the way back.
 
-The resize rules are those of MiDaS' ``Resize`` transform (dpt_hybrid.md §5, sml.md §5), in
-words: with target ``(th, tw)`` the per-axis scales are ``th/h`` and ``tw/w``; with
-``keep_aspect`` one scale is used for both axes —
+The resize rules are those of MiDaS' ``Resize`` transform (docs/dpt_hybrid.md §5,
+docs/sml.md §5), in words: with target ``(th, tw)`` the per-axis scales are ``th/h`` and
+``tw/w``; with ``keep_aspect`` one scale is used for both axes —
 
 * ``minimal``: the scale closer to 1 (the smallest change), no bound on the result;
 * ``upper_bound``: the smaller scale, the result fits inside the target;

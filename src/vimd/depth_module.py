@@ -35,9 +35,9 @@ from torch import nn
 
 from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, SparseAligner
 from vimd.metrics import DepthMetrics
-from vimd.models.base import DepthPrediction
 from vimd.models.correspondence import CorrespondenceLoss
 from vimd.models.losses import DepthLoss, LossOutput
+from vimd.models.prediction import DepthModel, DepthPrediction
 
 METRIC_METHODS = ("ga", "scaffold", "model")
 # GA fallbacks counted per test pass (metrics.json keys of every method; see vimd.alignment).
@@ -64,7 +64,7 @@ class DepthModule(L.LightningModule):
 
     Args:
         backbone: a ``vimd.models.backbones.DepthBackbone`` (``predict(batch) -> (B,1,H,W)``).
-        net: a model with the common signature of ``vimd.models.base``.
+        net: a model with the common signature of ``vimd.models.prediction``.
         loss: the depth loss.
         optimizer: ``functools.partial`` of a torch optimizer (Hydra ``_partial_: true``),
             called with ``params=``; ``None`` for evaluation-only use.
@@ -88,7 +88,7 @@ class DepthModule(L.LightningModule):
     def __init__(
         self,
         backbone: nn.Module,
-        net: nn.Module,
+        net: DepthModel,
         loss: DepthLoss,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
@@ -131,6 +131,11 @@ class DepthModule(L.LightningModule):
             logger=False,
         )
         self.backbone = backbone
+        if not isinstance(net, nn.Module) or not isinstance(net, DepthModel):
+            raise TypeError(
+                f"DepthModule: net must be an nn.Module with the DepthModel interface "
+                f"(vimd.models.prediction), got {type(net).__name__}"
+            )
         self.net = net
         self.loss = loss
         self.optimizer_factory = optimizer

@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader
 
 from vimd.callbacks import panels_from_output
 from vimd.data.sample import collate_samples
-from vimd.lightning import BatchOutput, DepthModule
+from vimd.depth_module import BatchOutput, DepthModule
 from vimd.models.refiner import VIMDRefiner
 from vimd.visualisation import depth_panels, inverse_to_depth
 

@@ -26,6 +26,7 @@ with, at the native resolution ``(H, W)`` of the batch:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -56,3 +57,25 @@ class DepthPrediction:
     def final_log_var(self) -> torch.Tensor | None:
         """``(B, 1, H, W)`` the last log-variance, if the model has an uncertainty head."""
         return None if self.log_var is None else self.log_var[-1]
+
+
+@runtime_checkable
+class DepthModel(Protocol):
+    """What :class:`vimd.depth_module.DepthModule` needs of its ``net`` (an ``nn.Module``):
+    the common forward signature of this module's docstring and a ``method_name``."""
+
+    method_name: str
+
+    def __call__(
+        self,
+        image: torch.Tensor,
+        ga_inv: torch.Tensor,
+        scaffold: torch.Tensor,
+        K: torch.Tensor,
+        ref_images: torch.Tensor,
+        T_ref_tgt: torch.Tensor,
+        iters: int | None = None,
+        *,
+        scaffold_raw: torch.Tensor | None = None,
+        knots: torch.Tensor | None = None,
+    ) -> DepthPrediction: ...

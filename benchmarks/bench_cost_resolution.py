@@ -1,0 +1,162 @@
+"""What can the refiner's multi-view cost resolve? Cost curves at the ground-truth depth.
+
+For test frames of a synthetic world (exact depth and poses are known) every target pixel's
+cost is evaluated at inverse-depth factors 0.6 ... 1.4 of its *true* inverse depth, with the
+VIO poses the refiner gets (``--poses vio``) or the ground-truth ones (``--poses gt``). Printed
+per cost:
+
+* ``hit``: the fraction of valid cells whose lowest cost lies within 5 % of the truth (factor
+  0.95, 1.0 or 1.05; chance is 3/13 = 0.23): how often a single cell resolves depth;
+* the mean cost curve over all cells (a minimum at 1.0 means the cost is unbiased; its depth
+  at +-10 % tells how much signal a GRU step gets).
+
+The costs: ``patch@native`` / ``patch@work`` / ``patch@stride4`` (:func:`vimd.models.
+cost_volume.patch_descriptors` at the native size, the working size and a quarter of it) and
+``features@stride4`` (the refiner's ResNet-18 feature encoder, random weights or ``--weights``,
+a state dict of :class:`vimd.models.features.FeatureEncoder`). The reference baselines and
+the VIO relative-pose error of the frames are printed first.
+
+    python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.10
+    python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.03
+
+Measured (docs/accuracy_benchmark_2026-12-17.md): at 0.03 m keyframes the VIO pose error is
+11 % of the baseline and no cost resolves depth better than chance; at 0.10 m the patch cost at
+the 128x160 working size finds the truth within 5 % for 52 % of the pixels with exact poses
+(34 % with VIO poses), the stride-4 features 27 % (chance 23 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from hydra.utils import instantiate
+from scipy.spatial.transform import Rotation
+
+from vimd.geometry import scale_intrinsics, warp
+from vimd.models.cost_volume import patch_descriptors
+from vimd.models.features import FeatureEncoder
+from vimd.runtime import compose_config
+
+FACTORS = (0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4)
+NEAR_TRUTH = {0.95, 1.0, 1.05}
+
+
+def pose_errors(samples: list[dict]) -> str:
+    """Baselines and VIO-vs-ground-truth relative-pose errors of the samples' references."""
+    base, err_t, err_r = [], [], []
+    for s in samples:
+        for T, G in zip(s["T_ref_tgt"].double(), s["T_ref_tgt_gt"].double(), strict=True):
+            base.append(float(G[:3, 3].norm()))
+            err_t.append(float((T[:3, 3] - G[:3, 3]).norm()))
+            rot = (T[:3, :3] @ G[:3, :3].T).numpy()
+            err_r.append(float(np.degrees(Rotation.from_matrix(rot).magnitude())))
+    b, t, r = map(np.array, (base, err_t, err_r))
+    cm = np.percentile(b, [10, 50, 90]) * 100
+    return (
+        f"reference baselines: median {cm[1]:.1f} cm (p10 {cm[0]:.1f}, p90 {cm[2]:.1f}); "
+        "VIO relative-pose error: translation median "
+        f"{np.median(t) * 100:.2f} cm = {np.median(t / b):.1%} of the baseline, rotation median "
+        f"{np.median(r):.3f} deg (p90 {np.percentile(r, 90):.3f})"
+    )
+
+
+def cost_curves(
+    desc: torch.Tensor, inv: torch.Tensor, gt_valid: torch.Tensor, K: torch.Tensor, T: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-cell costs ``(F, n)`` at every factor, over the cells valid at all of them.
+
+    Args:
+        desc: ``(1 + R, C, h, w)`` target then reference descriptors.
+        inv: ``(1, 1, h, w)`` true inverse depth at that size; ``gt_valid`` its validity.
+        K: ``(1, 3, 3)`` intrinsics at that size; ``T``: ``(R, 4, 4)`` target-to-reference.
+    """
+    costs, ok = [], gt_valid.clone()
+    for factor in FACTORS:
+        per_ref = []
+        for r in range(T.shape[0]):
+            warped, valid = warp(desc[1 + r : 2 + r], inv * factor, K, T[r : r + 1])
+            sim = F.cosine_similarity(desc[:1], warped, dim=1, eps=1e-6)[:, None]
+            per_ref.append(1.0 - sim)
+            ok &= valid > 0
+        costs.append(torch.stack(per_ref).mean(0))
+    cost = torch.cat(costs, dim=1)[0]  # (F, h, w)
+    return cost[:, ok[0, 0]], ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default="synthetic_large")
+    p.add_argument("--min-translation", type=float, default=0.10)
+    p.add_argument("--frames", type=int, default=24, help="test frames, spread over the split")
+    p.add_argument("--working-hw", type=int, nargs=2, default=(128, 160))
+    p.add_argument("--poses", choices=("vio", "gt"), default="vio")
+    p.add_argument("--weights", type=Path, default=None, help="FeatureEncoder state dict")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = compose_config(
+        "train", [f"data={args.data}", f"data.min_translation={args.min_translation}"]
+    )
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("test")
+    ds = dm.test_dataloader().dataset
+    idx = np.linspace(0, len(ds) - 1, min(args.frames, len(ds))).astype(int)
+    samples = [ds[int(i)] for i in idx]
+    if "T_ref_tgt_gt" not in samples[0]:
+        raise SystemExit(f"{args.data}: the samples have no ground-truth poses (T_ref_tgt_gt)")
+    torch.manual_seed(0)
+    fnet = FeatureEncoder(64, "resnet18", None).eval()
+    if args.weights is not None:
+        fnet.load_state_dict(torch.load(args.weights, map_location="cpu", weights_only=True))
+    print(
+        f"{args.data}, min_translation {args.min_translation} m, {len(samples)} frames, "
+        f"{args.poses} poses"
+    )
+    print(pose_errors(samples))
+    work = tuple(args.working_hw)
+    sizes = {"patch@native": None, "patch@work": work, "patch@stride4": None}
+    sizes["patch@stride4"] = (work[0] // 4, work[1] // 4)
+    results: dict[str, dict[str, list]] = {}
+    for s in samples:
+        images = torch.cat([s["image"][None], s["ref_images"]], 0)
+        native = tuple(images.shape[-2:])
+        T = s["T_ref_tgt_gt"] if args.poses == "gt" else s["T_ref_tgt"]
+        inv_native = 1.0 / s["gt_depth"][None].clamp_min(1e-3)
+        valid_native = s["gt_valid"][None].float()
+        for name in [*sizes, "features@stride4"]:
+            if name == "features@stride4":
+                x = F.interpolate(images, size=work, mode="bicubic", antialias=True).clamp(0, 1)
+                with torch.no_grad():
+                    desc = fnet(x)
+            else:
+                hw = sizes[name] or native
+                x = F.interpolate(images, size=hw, mode="bilinear", antialias=True)
+                desc = patch_descriptors(x)
+            hw = tuple(desc.shape[-2:])
+            K = scale_intrinsics(s["K"][None], native, hw)
+            inv = F.interpolate(inv_native, size=hw, mode="area")
+            valid = F.interpolate(valid_native, size=hw, mode="area") > 0.99
+            cost, _ = cost_curves(desc, inv, valid, K, T)
+            if cost.shape[1] == 0:
+                continue
+            best = torch.tensor(FACTORS)[cost.argmin(dim=0)]
+            hit = torch.isin(best, torch.tensor(sorted(NEAR_TRUTH))).float().mean()
+            entry = results.setdefault(name, {"hit": [], "curve": []})
+            entry["hit"].append(float(hit))
+            entry["curve"].append(cost.mean(dim=1).numpy())
+    print(
+        f"{'cost':18s} {'hit':>6s}   mean cost at factors " + " ".join(f"{f:.2f}" for f in FACTORS)
+    )
+    for name, r in results.items():
+        curve = np.mean(r["curve"], axis=0)
+        print(f"{name:18s} {np.mean(r['hit']):6.3f}   " + " ".join(f"{v:.3f}" for v in curve))
+    print(f"(hit chance {len(NEAR_TRUTH) / len(FACTORS):.2f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

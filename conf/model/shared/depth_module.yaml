@@ -1,0 +1,57 @@
+# What every model config shares (vimd.depth_module.DepthModule around a net): the depth
+# ranges, the GA + scaffold front, the loss, optimiser and schedule. Each conf/model/<name>.yaml
+# lists this file in its defaults (`shared/depth_module@_here_`) before `_self_` and sets its
+# own `net` and what differs.
+_target_: vimd.depth_module.DepthModule
+# Ablation switches live at this level so every model config has them (conf/ablation/*.yaml);
+# models without iterations or an uncertainty head ignore them.
+iterations: 0
+uncertainty: false
+# Prediction clamp (m), sparse-point range for GA/scaffold (m), metric GT range (m).
+min_depth: 0.1
+max_depth: 8.0
+sparse_min_depth: 0.2
+sparse_max_depth: 5.0
+eval_min_depth: 0.2
+eval_max_depth: 5.0
+use_gt_poses: false
+
+# GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=
+# ls|huber|ransac`, `model.aligner.outlier_threshold=0.15` drops knots failing a local median
+# test on their log ratios (null: every knot, as VI-Depth).
+aligner:
+  _target_: vimd.alignment.SparseAligner
+  method: ls
+  sparse_min_depth: ${..sparse_min_depth}
+  sparse_max_depth: ${..sparse_max_depth}
+  min_depth: ${..min_depth}
+  max_depth: ${..max_depth}
+  outlier_threshold: null
+  outlier_neighbours: 8
+
+loss:
+  _target_: vimd.models.losses.DepthLoss
+  kind: l1                # l1 | laplace | gaussian | l1_sequence
+  gamma: 0.85
+  supervision: full       # full | low
+  min_depth: 0.1
+  max_depth: 5.0
+  eps: 1.0e-3
+  lowres_gt: min          # min | nearest
+  unmasked_mean: null     # null: true only for l1_sequence
+  missing_log_var: l1     # l1 (warn and fall back) | error
+
+# Parameter-free models (ga, scaffold) keep it for a uniform shape; configure_optimizers then
+# returns None.
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: ${optim.lr}
+  betas: [0.9, 0.999]
+  weight_decay: 1.0e-3
+
+scheduler:
+  _target_: torch.optim.lr_scheduler.StepLR
+  _partial_: true
+  step_size: 8
+  gamma: 0.5
