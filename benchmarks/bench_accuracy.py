@@ -152,7 +152,7 @@ def collect(out: Path, runs: dict[str, Path], iters: int, jobs: int) -> list[dic
             ]
         for red in REDUCTIONS:
             key = str(red)
-            base = {m: results[m][key]["imae"] for m in results}
+            base = {m: results[m][key]["imae"] for m in results if key in results[m]}
             best = min(base["ga"], base["scaffold"], base["scaffold_robust"])
             for method, per_red in results.items():
                 if key not in per_red:  # the pose-noise pass runs at 0 % only
