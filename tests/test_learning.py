@@ -44,10 +44,8 @@ OVERRIDES = [
 ]
 
 
-def _train_and_test(
-    cfg_factory, tmp_path, model: str, steps: int = 40, extra: tuple[str, ...] = ()
-) -> dict:
-    cfg = cfg_factory("train", [f"model={model}", *OVERRIDES, *extra])
+def _fit(cfg, tmp_path, steps: int) -> tuple[L.Trainer, L.LightningModule, L.LightningDataModule]:
+    """Seeded, quiet CPU training of ``cfg``'s model on its data for ``steps`` steps."""
     L.seed_everything(0, workers=True)
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
@@ -63,6 +61,14 @@ def _train_and_test(
     )
     if steps:
         trainer.fit(module, datamodule=datamodule)
+    return trainer, module, datamodule
+
+
+def _train_and_test(
+    cfg_factory, tmp_path, model: str, steps: int = 40, extra: tuple[str, ...] = ()
+) -> dict:
+    cfg = cfg_factory("train", [f"model={model}", *OVERRIDES, *extra])
+    trainer, module, datamodule = _fit(cfg, tmp_path, steps)
     trainer.test(module, datamodule=datamodule, verbose=False)
     results = module.test_results()
     assert results["vimd"]["n_images"] == results["ga"]["n_images"] > 0
@@ -103,20 +109,7 @@ def test_trained_refiner_reads_its_reference_poses(cfg_factory, tmp_path) -> Non
     held-out room is predicted with its VIO poses and with poses perturbed by 0.2 m / 3 deg."""
     base = [o for o in OVERRIDES if not o.startswith(("ablation=", "model.iterations="))]
     cfg = cfg_factory("train", [*base, "model=vimd_cpu", "model.iterations=2"])
-    L.seed_everything(0, workers=True)
-    datamodule = instantiate(cfg.data)
-    module = instantiate(cfg.model)
-    trainer = L.Trainer(
-        accelerator="cpu",
-        max_steps=30,
-        limit_val_batches=0,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=tmp_path,
-    )
-    trainer.fit(module, datamodule=datamodule)
+    _, module, datamodule = _fit(cfg, tmp_path, steps=30)
     module.eval()
     datamodule.setup("test")
 
@@ -133,6 +126,6 @@ def test_trained_refiner_reads_its_reference_poses(cfg_factory, tmp_path) -> Non
     clean, perturbed = predict((0.0, 0.0)), predict((0.2, 3.0))
     change = (1.0 / perturbed - 1.0 / clean).abs().mean().item()
     print(f"mean depth change with perturbed poses: {change * 1000:.2f} mm")
-    # Measured 0.33 mm (one thread); the dead branch moved 2e-7 m. Whether the poses make the
+    # Measured 0.33 mm (CI, two threads); the dead branch moved 2e-7 m. Whether the poses make the
     # depth *better* is the accuracy benchmark's pose-noise target, not a CPU test's.
     assert change > 1e-4, f"the prediction ignores the poses ({change:.2e} m)"
