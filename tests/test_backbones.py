@@ -330,3 +330,40 @@ def test_backbone_configs_compose_and_instantiate(cfg_factory: Callable[..., Dic
     timm_bb = instantiate(cfg.model.backbone)
     assert isinstance(timm_bb, TimmDPTBackbone) and timm_bb.trainable
     assert timm_bb.preprocess.input_hw == (64, 96) and timm_bb.reductions == [4, 8, 16, 32]
+
+
+BACKBONE_OPTIONS = sorted(
+    p.stem for p in (Path(__file__).parents[1] / "conf" / "model" / "backbone").glob("*.yaml")
+)
+# Small, weight-free settings per option so the contract runs on the CPU in seconds.
+SMALL = {
+    "dpt_hybrid": ["model.backbone.weights_path=null", "model.backbone.target_size=64"],
+    "timm_dpt": [
+        "model.backbone.encoder=resnet18",
+        "model.backbone.features=16",
+        "model.backbone.input_hw=[64,96]",
+    ],
+    "precomputed": [],
+}
+
+
+@pytest.mark.parametrize("option", BACKBONE_OPTIONS)
+def test_every_backbone_option_keeps_the_contract(
+    option: str, cfg_factory: Callable[..., DictConfig]
+) -> None:
+    """Each ``conf/model/backbone`` option builds from its config and ``predict`` returns finite,
+    positive relative inverse depth ``(B, 1, H, W)`` at the batch's size, without gradients when
+    frozen (the precomputed one reads ``rel_depth``)."""
+    assert option in SMALL, f"new backbone option {option!r}: give it small settings in SMALL"
+    cfg = cfg_factory("train", [f"model/backbone={option}", *SMALL[option]])
+    backbone = instantiate(cfg.model.backbone).eval()
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "image": torch.rand(2, 3, 48, 64, generator=g),
+        "rel_depth": torch.rand(2, 1, 48, 64, generator=g) + 0.1,
+    }
+    out = backbone.predict(batch)
+    assert out.shape == (2, 1, 48, 64) and torch.isfinite(out).all()
+    assert not out.requires_grad
+    if option == "precomputed":
+        torch.testing.assert_close(out, batch["rel_depth"])

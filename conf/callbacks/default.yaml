@@ -46,8 +46,8 @@ image_logger:
   max_images: 4
   # Width of every tile (px); panels carry column titles and colour bars with ranges and units.
   tile_width: 192
-  # Shared depth range of all depth panels (m) and of the error map (+-m).
-  depth_range: [0.2, 5.0]
+  # Shared depth range of all depth panels (m): the model's metric range; the error map's (+-m).
+  depth_range: ['${model.eval_min_depth}', '${model.eval_max_depth}']
   error_range: 0.5
   cmap: turbo
   # PNG copies of the panels (null: only the loggers get them).

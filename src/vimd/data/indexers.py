@@ -24,8 +24,8 @@ from vimd.data.io import DatasetError, read_intrinsics, read_pose
 def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
     """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (sorted by name).
 
-    Frames without ``ground_truth/`` are given their sparse map in the ground-truth slot: the
-    loader needs a depth there and inference never reads it (no metrics, no outlier filter).
+    The frames carry no ground truth (``gt_path=None``) even where ``ground_truth/`` exists:
+    inference computes no metric and runs no outlier filter, so it never reads one.
     """
     root = Path(folder)
     images = sorted((root / "image").glob("*.png"))
@@ -43,13 +43,12 @@ def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
             if not p.is_file():
                 raise DatasetError(f"{p}: missing file for image {img}")
         validity = root / "validity_map" / img.name
-        gt = root / "ground_truth" / img.name
         frames.append(
             Frame(
                 sequence=root.name,
                 timestamp=img.stem,
                 image_path=str(img),
-                gt_path=str(gt if gt.is_file() else sparse),
+                gt_path=None,
                 gt_kind="png256",
                 sparse_path=str(sparse),
                 sparse_kind="png256",
