@@ -40,7 +40,7 @@ the resampled GA input, so its small int8/bf16 changes say little about accuracy
 training; SML's (5 % for int8) is the more telling figure. Accuracy on the benchmark worlds
 needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 
-Streaming: a :class:`vimd.models.refiner.StreamingRefiner` (BatchNorm folded) over a sequence of
+Streaming: a :class:`vimd.streaming.StreamingRefiner` (BatchNorm folded) over a sequence of
 frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
 
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
@@ -155,7 +155,7 @@ def perturbed(net: nn.Module, scale: float = 0.01, seed: int = 0) -> nn.Module:
 
 def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
     """Median and minimum ms per frame of a StreamingRefiner over ``frames`` frames."""
-    from vimd.models.refiner import StreamingRefiner
+    from vimd.streaming import StreamingRefiner
 
     x = inputs()
     stream = StreamingRefiner(refiner, cache_size=4)

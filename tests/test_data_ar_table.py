@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers.data import assert_warp_consistent, make_dm
 
 from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
 from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
@@ -26,17 +27,10 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def make_dm(root: Path, cache: Path, **kw: object) -> ARTableDataModule:
-    # The synthetic bag has no camera-IMU time shift (the real calibration: 2.5 ms).
-    opts: dict[str, object] = {"time_shift": 0.0, "min_translation": 0.02, "batch_size": 4}
-    opts.update(kw)
-    return ARTableDataModule(root=str(root), cache_root=str(cache), **opts)
-
-
 def test_extracted_samples_match_ground_truth(bags: Path, tmp_path: Path) -> None:
-    from test_data_void import assert_warp_consistent
-
-    dm = make_dm(bags, tmp_path / "cache", pose_source="gt", min_translation=0.05)
+    dm = make_dm(
+        "ar_table", bags, cache_root=tmp_path / "cache", pose_source="gt", min_translation=0.05
+    )
     dm.prepare_data()
     batch = next(iter(dm.test_dataloader()))
     K = torch.from_numpy(ar_table_intrinsics(H, W)).float()
@@ -59,29 +53,34 @@ def test_extracted_samples_match_ground_truth(bags: Path, tmp_path: Path) -> Non
 
 def test_extraction_cached_by_content_and_options(bags: Path, tmp_path: Path) -> None:
     cache = tmp_path / "cache"
-    dm = make_dm(bags, cache)
+    dm = make_dm("ar_table", bags, cache_root=cache)
     dm.prepare_data()
     out = dm.cache_dir_for("table1")
     stamp = (out / "extract.json").stat().st_mtime_ns
-    make_dm(bags, cache).prepare_data()
+    make_dm("ar_table", bags, cache_root=cache).prepare_data()
     assert (out / "extract.json").stat().st_mtime_ns == stamp  # never re-extracted
-    assert make_dm(bags, cache, window_s=0.2).cache_dir_for("table1") != out
+    assert make_dm("ar_table", bags, cache_root=cache, window_s=0.2).cache_dir_for("table1") != out
     # A different bag under the same name gets a new key.
     other = tmp_path / "other"
     other.mkdir()
     write_bag(other / "table1.bag", seed=1, n_frames=12, height=H, width=W)
     assert bag_fingerprint(other / "table1.bag") != bag_fingerprint(bags / "table1.bag")
-    assert make_dm(other, cache).cache_dir_for("table1").name != out.name
+    assert make_dm("ar_table", other, cache_root=cache).cache_dir_for("table1").name != out.name
 
 
 def test_window_limits_frames(bags: Path, tmp_path: Path) -> None:
-    dm = make_dm(bags, tmp_path / "cache", window_s=0.2, eval_targets="all")
+    dm = make_dm("ar_table", bags, cache_root=tmp_path / "cache", window_s=0.2, eval_targets="all")
     dm.prepare_data()
     dm.setup("test")
     times = sorted(float(f.timestamp) for f, _ in dm.datasets["test"].items)
     assert times[-1] - times[0] <= 0.2 + 1e-6 and len(times) == 7  # 30 Hz: frames 0..6
     late = make_dm(
-        bags, tmp_path / "cache", window_start_s=0.15, window_s=0.1, min_translation=0.001
+        "ar_table",
+        bags,
+        cache_root=tmp_path / "cache",
+        window_start_s=0.15,
+        window_s=0.1,
+        min_translation=0.001,
     )
     late.prepare_data()
     late.setup("test")
@@ -92,9 +91,13 @@ def test_window_limits_frames(bags: Path, tmp_path: Path) -> None:
 
 def test_sparse_outlier_filter(bags: Path, tmp_path: Path) -> None:
     errs = {"outlier_fraction": 0.3, "outlier_range": [1.5, 2.0]}
-    noisy = make_dm(bags, tmp_path / "c", error_model=errs, sparse_outlier_m=None)
+    noisy = make_dm(
+        "ar_table", bags, cache_root=tmp_path / "c", error_model=errs, sparse_outlier_m=None
+    )
     noisy.prepare_data()
-    filt = make_dm(bags, tmp_path / "c", error_model=errs, sparse_outlier_m=0.08)
+    filt = make_dm(
+        "ar_table", bags, cache_root=tmp_path / "c", error_model=errs, sparse_outlier_m=0.08
+    )
     noisy.setup("test")
     filt.setup("test")
     a, b = noisy.datasets["test"][0], filt.datasets["test"][0]
@@ -108,7 +111,9 @@ def test_sparse_outlier_filter(bags: Path, tmp_path: Path) -> None:
 
 
 def test_missing_topic_names_bag_and_topics(bags: Path, tmp_path: Path) -> None:
-    dm = make_dm(bags, tmp_path / "cache", depth_topic="/cam/aligned_depth/image_raw")
+    dm = make_dm(
+        "ar_table", bags, cache_root=tmp_path / "cache", depth_topic="/cam/aligned_depth/image_raw"
+    )
     with pytest.raises(DatasetError, match=r"table1.bag: no depth topic '/cam/aligned.*bag has"):
         dm.prepare_data()
 
@@ -118,8 +123,8 @@ def test_missing_trajectory_and_no_train_split(bags: Path, tmp_path: Path) -> No
     root.mkdir()
     shutil.copy(bags / "table1.bag", root / "table1.bag")
     with pytest.raises(DatasetError, match="table1_groundtruth.txt: missing input"):
-        make_dm(root, tmp_path / "cache").prepare_data()
-    dm = make_dm(bags, tmp_path / "cache")
+        make_dm("ar_table", root, cache_root=tmp_path / "cache").prepare_data()
+    dm = make_dm("ar_table", bags, cache_root=tmp_path / "cache")
     dm.prepare_data()
     with pytest.raises(DatasetError, match="no 'train' sequences"):
         dm.setup("fit")
@@ -186,7 +191,7 @@ def test_openvins_sources(bags: Path, tmp_path: Path) -> None:
     """Sparse depth and poses imported from an OpenVINS run instead of simulated."""
     import cv2
 
-    ref = make_dm(bags, tmp_path / "c0", pose_source="gt")
+    ref = make_dm("ar_table", bags, cache_root=tmp_path / "c0", pose_source="gt")
     ref.prepare_data()
     times = np.load(ref.cache_dir_for("table1") / "frames.npz")["timestamps"]
     ov = tmp_path / "openvins" / "table1"
@@ -199,8 +204,9 @@ def test_openvins_sources(bags: Path, tmp_path: Path) -> None:
         mm[20, 30] = 2500
         cv2.imwrite(str(ov / "loop_depth" / f"{t:.6f}.png"), mm)
     dm = make_dm(
+        "ar_table",
         bags,
-        tmp_path / "c1",
+        cache_root=tmp_path / "c1",
         sparse_source="openvins",
         pose_source="openvins",
         openvins_dir=str(tmp_path / "openvins"),

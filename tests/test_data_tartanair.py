@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers.data import assert_warp_consistent, make_dm
 
 from vimd.data.io import DatasetError, read_trajectory, write_trajectory
 from vimd.data.tartanair import (
@@ -57,18 +58,6 @@ def prepared(tartan: Path) -> Path:
     return out
 
 
-def make_dm(root: Path, prepared: Path, **kw: object) -> TartanAirDataModule:
-    opts: dict[str, object] = {
-        "batch_size": 4,
-        "min_translation": 0.05,
-        "val_split": "none",
-        "gt_min_depth": 0.1,
-        "sparse_min_depth": 0.1,
-    }
-    opts.update(kw)
-    return TartanAirDataModule(root=str(root), prepared_root=str(prepared), **opts)
-
-
 def test_split_is_deterministic_and_stratified() -> None:
     ids = [f"env{e}/{d}/P{k:03d}" for e in range(3) for d in ("Easy", "Hard") for k in range(5)]
     train, test = split_trajectories(ids, 0.7, seed=1)
@@ -78,9 +67,7 @@ def test_split_is_deterministic_and_stratified() -> None:
 
 
 def test_datamodule_samples_match_ground_truth(tartan: Path, prepared: Path) -> None:
-    from test_data_void import assert_warp_consistent
-
-    dm = make_dm(tartan, prepared)
+    dm = make_dm("tartanair", tartan, prepared_root=prepared)
     dm.prepare_data()
     train_ids, test_ids = dm.splits()
     assert len(train_ids) == 2 and len(test_ids) == 2
@@ -354,7 +341,7 @@ def tartan_copy(tartan: Path, prepared: Path, tmp_path: Path) -> tuple[Path, Pat
 
 
 def test_not_prepared_names_the_command(tartan: Path, tmp_path: Path) -> None:
-    dm = make_dm(tartan, tmp_path / "nothing")
+    dm = make_dm("tartanair", tartan, prepared_root=tmp_path / "nothing")
     with pytest.raises(DatasetError, match="not prepared; run `vimd-prepare tartanair"):
         dm.prepare_data()
     assert (
@@ -369,7 +356,7 @@ def test_pose_count_mismatch(tartan_copy: tuple[Path, Path]) -> None:
     root, prep = tartan_copy
     poses = root / "synthroom/Easy/P000/pose_left.txt"
     poses.write_text("\n".join(poses.read_text().splitlines()[:-1]) + "\n")
-    dm = make_dm(root, prep, train_trajectories=["synthroom/Easy/P000"])
+    dm = make_dm("tartanair", root, prepared_root=prep, train_trajectories=["synthroom/Easy/P000"])
     with pytest.raises(DatasetError, match=r"pose_left.txt: 11 poses but 12 images"):
         dm.setup("fit")
 
@@ -386,7 +373,7 @@ def test_non_rigid_tartanair_pose(tartan_copy: tuple[Path, Path]) -> None:
 
 def test_sky_masked_and_negative_depth_rejected(tartan_copy: tuple[Path, Path]) -> None:
     root, prep = tartan_copy
-    dm = make_dm(root, prep, test_trajectories=["synthroom/Easy/P001"])
+    dm = make_dm("tartanair", root, prepared_root=prep, test_trajectories=["synthroom/Easy/P001"])
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
     depth = np.load(tgt.gt_path)
@@ -406,7 +393,7 @@ def test_missing_depth_file(tartan_copy: tuple[Path, Path]) -> None:
     root, prep = tartan_copy
     victim = root / "synthroom/Hard/P001/depth_left/000004_left_depth.npy"
     victim.unlink()
-    dm = make_dm(root, prep, test_trajectories=["synthroom/Hard/P001"])
+    dm = make_dm("tartanair", root, prepared_root=prep, test_trajectories=["synthroom/Hard/P001"])
     with pytest.raises(DatasetError, match="000004_left_depth.npy: missing depth file"):
         dm.setup("test")
 
@@ -433,7 +420,13 @@ def test_hydra_config(cfg_factory, tartan: Path, prepared: Path) -> None:  # noq
 
 
 def test_auto_prepare(tartan: Path, tmp_path: Path) -> None:
-    dm = make_dm(tartan, tmp_path / "auto", auto_prepare=True, prepare={"n_points": 40})
+    dm = make_dm(
+        "tartanair",
+        tartan,
+        prepared_root=tmp_path / "auto",
+        auto_prepare=True,
+        prepare={"n_points": 40},
+    )
     dm.prepare_data()
     for tid in find_trajectories(tartan):
         assert (tmp_path / "auto" / tid / "prepare.json").is_file()

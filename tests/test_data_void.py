@@ -14,12 +14,13 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers.data import assert_warp_consistent, make_dm, photometric_error
 
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.io import DatasetError
 from vimd.data.references import select_references
 from vimd.data.void import SyntheticDataModule, VoidDataModule, index_void
-from vimd.geometry import relative_pose, scale_intrinsics, warp
+from vimd.geometry import relative_pose, scale_intrinsics
 from vimd.synthetic.writers.void import void_intrinsics, write_void
 
 H, W = 48, 64
@@ -40,14 +41,8 @@ def void_copy(void_root: Path, tmp_path: Path) -> Path:
     return dst
 
 
-def make_dm(root: Path, **kw: object) -> VoidDataModule:
-    opts: dict[str, object] = {"batch_size": 2, "min_translation": 0.05, "val_fraction": 0.5}
-    opts.update(kw)
-    return VoidDataModule(root=str(root), density=150, **opts)
-
-
 def test_dataset_samples(void_root: Path) -> None:
-    dm = make_dm(void_root)
+    dm = make_dm("void", void_root)
     dm.setup("test")
     sample = dm.datasets["test"][0]
     assert sample["K"].shape == (3, 3)
@@ -79,38 +74,10 @@ def test_dataset_samples(void_root: Path) -> None:
         )
 
 
-def photometric_error(batch: dict, key: str = "T_ref_tgt_gt") -> tuple[float, float]:
-    """Mean |warped ref - target| over valid pixels, and the same without warping."""
-    gt, valid = batch["gt_depth"], batch["gt_valid"]
-    inv = torch.where(valid, 1.0 / gt.clamp_min(1e-3), torch.zeros_like(gt))
-    errs, base = [], []
-    for r in range(batch["ref_images"].shape[1]):
-        ref = batch["ref_images"][:, r]
-        warped, ok = warp(ref, inv, batch["K"], batch[key][:, r])
-        m = ok.bool() & valid
-        errs.append((warped - batch["image"]).abs().mean(1, keepdim=True)[m].mean())
-        base.append((ref - batch["image"]).abs().mean(1, keepdim=True)[m].mean())
-    return float(torch.stack(errs).mean()), float(torch.stack(base).mean())
-
-
-def assert_warp_consistent(batch: dict, key: str = "T_ref_tgt_gt") -> None:
-    """Warping with GT depth + ``key`` poses beats no warp and a pose off by 5 cm.
-
-    Relative thresholds: the synthetic textures (and so the interpolation error floor at these
-    tiny sizes) may change, the geometry must not.
-    """
-    err, base = photometric_error(batch, key)
-    wrong = dict(batch)
-    wrong[key] = batch[key].clone()
-    wrong[key][..., 0, 3] += 0.05
-    assert err < 0.85 * base, (err, base)
-    assert err < 0.8 * photometric_error(wrong, key)[0]
-
-
 @pytest.mark.parametrize("hw", [None, (24, 32)])
 def test_warp_reproduces_target(void_root: Path, hw: tuple[int, int] | None) -> None:
     kw = {} if hw is None else {"height": hw[0], "width": hw[1]}
-    dm = make_dm(void_root, batch_size=4, **kw)
+    dm = make_dm("void", void_root, batch_size=4, **kw)
     batch = next(iter(dm.test_dataloader()))
     assert_warp_consistent(batch)
     if hw is not None:
@@ -118,7 +85,7 @@ def test_warp_reproduces_target(void_root: Path, hw: tuple[int, int] | None) -> 
         torch.testing.assert_close(batch["K"][0], K)
         assert batch["gt_depth"].shape[-2:] == hw
         # Nearest resizing never invents depths: every GT value exists at full resolution.
-        full = next(iter(make_dm(void_root, batch_size=4).test_dataloader()))
+        full = next(iter(make_dm("void", void_root, batch_size=4).test_dataloader()))
         vals = set(np.round(full["gt_depth"][0].numpy().ravel() * 256).astype(int))
         small = np.round(batch["gt_depth"][0].numpy().ravel() * 256).astype(int)
         assert set(small) <= vals
@@ -130,9 +97,9 @@ def test_warp_reproduces_target(void_root: Path, hw: tuple[int, int] | None) -> 
 
 def test_hflip_keeps_geometry(void_root: Path) -> None:
     aug = {"brightness": 0, "contrast": 0, "saturation": 0, "gamma": 0, "hflip_prob": 1.0}
-    dm = make_dm(void_root, augmentation=aug, val_split="none")
+    dm = make_dm("void", void_root, augmentation=aug, val_split="none")
     dm.setup("fit")
-    plain = make_dm(void_root, augmentation={"enabled": False}, val_split="none")
+    plain = make_dm("void", void_root, augmentation={"enabled": False}, val_split="none")
     plain.setup("fit")
     a, b = dm.datasets["train"][0], plain.datasets["train"][0]
     torch.testing.assert_close(a["image"], b["image"].flip(-1))
@@ -150,7 +117,7 @@ def test_hflip_keeps_geometry(void_root: Path) -> None:
 
 def test_train_augmentation_perturbs_reference_poses(void_root: Path) -> None:
     aug = {"hflip_prob": 0.0, "pose_noise": True}
-    dm = make_dm(void_root, augmentation=aug, val_split="none")
+    dm = make_dm("void", void_root, augmentation=aug, val_split="none")
     dm.setup("fit")
     torch.manual_seed(0)
     s = dm.datasets["train"][0]
@@ -166,7 +133,7 @@ def test_train_augmentation_perturbs_reference_poses(void_root: Path) -> None:
 
 def test_train_augmentation_keeps_reference_poses_by_default(void_root: Path) -> None:
     """Pose noise is off unless asked for: the training poses are the VIO poses as read."""
-    dm = make_dm(void_root, augmentation={"hflip_prob": 0.0}, val_split="none")
+    dm = make_dm("void", void_root, augmentation={"hflip_prob": 0.0}, val_split="none")
     dm.setup("fit")
     torch.manual_seed(0)
     s = dm.datasets["train"][0]
@@ -177,7 +144,7 @@ def test_train_augmentation_keeps_reference_poses_by_default(void_root: Path) ->
 
 
 def test_reduction_and_pose_noise_are_seeded(void_root: Path) -> None:
-    dm = make_dm(void_root)
+    dm = make_dm("void", void_root)
     dm.setup("test")
     ds = dm.datasets["test"]
     n0 = int(ds[0]["sparse_valid"].sum())
@@ -216,7 +183,7 @@ def test_list_prefixes_and_3x4_poses(void_copy: Path) -> None:
 
 
 def test_relative_depth_modes(void_copy: Path, tmp_path: Path) -> None:
-    dm = make_dm(void_copy, load_relative_depth="false")
+    dm = make_dm("void", void_copy, load_relative_depth="false")
     dm.setup("test")
     assert "rel_depth" not in dm.datasets["test"][0]
     # A cache root mirroring the release's relative paths.
@@ -226,14 +193,14 @@ def test_relative_depth_modes(void_copy: Path, tmp_path: Path) -> None:
         dst.parent.mkdir(parents=True, exist_ok=True)
         np.save(dst, np.load(p) * 2.0)
     shutil.rmtree(void_copy / "void_150" / "data" / "synth_test_000" / "relative_depth")
-    dm = make_dm(void_copy, load_relative_depth="auto")
+    dm = make_dm("void", void_copy, load_relative_depth="auto")
     dm.setup("test")
     assert "rel_depth" not in dm.datasets["test"][0]
-    dm = make_dm(void_copy, load_relative_depth="true")
+    dm = make_dm("void", void_copy, load_relative_depth="true")
     dm.setup("test")
     with pytest.raises(DatasetError, match=r"relative_depth/.*\.npy: relative depth file missing"):
         dm.datasets["test"][0]
-    dm = make_dm(void_copy, load_relative_depth="true", relative_depth_root=str(cache))
+    dm = make_dm("void", void_copy, load_relative_depth="true", relative_depth_root=str(cache))
     dm.setup("test")
     s = dm.datasets["test"][0]
     expected = np.load(
@@ -246,13 +213,13 @@ def test_relative_depth_modes(void_copy: Path, tmp_path: Path) -> None:
 
 
 def test_validation_split_is_deterministic(void_root: Path) -> None:
-    a, b = make_dm(void_root), make_dm(void_root)
+    a, b = make_dm("void", void_root), make_dm("void", void_root)
     a.setup("fit")
     b.setup("fit")
     seq = {f.sequence for f, _ in a.datasets["val"].items}
     assert seq == {f.sequence for f, _ in b.datasets["val"].items} and len(seq) == 1
     assert not seq & {f.sequence for f, _ in a.datasets["train"].items}
-    c = make_dm(void_root, val_split="frames", val_fraction=0.4, train_targets="all")
+    c = make_dm("void", void_root, val_split="frames", val_fraction=0.4, train_targets="all")
     c.setup("fit")
     # The last 40 % of every train sequence (3 of 8 frames) is validation, after all its
     # training frames.
@@ -310,7 +277,7 @@ def test_misaligned_lists(void_copy: Path) -> None:
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "eight_bit"])
 def test_corrupt_depth_png(void_copy: Path, damage: str) -> None:
-    dm = make_dm(void_copy)
+    dm = make_dm("void", void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
     victim = Path(tgt.gt_path)
@@ -331,7 +298,7 @@ def test_corrupt_depth_png(void_copy: Path, damage: str) -> None:
 def test_skip_mode_counts_and_replaces(void_copy: Path) -> None:
     """Training samples are replaced; evaluation samples are dropped when the split is built
     (tests/test_faults.py), and one that breaks after that check raises."""
-    dm = make_dm(void_copy, on_invalid="skip")
+    dm = make_dm("void", void_copy, on_invalid="skip")
     dm.setup("fit")
     dm.setup("test")
     with pytest.raises(DatasetError):
@@ -371,7 +338,7 @@ def test_bad_intrinsics_shape(void_copy: Path) -> None:
 
 
 def test_image_depth_size_mismatch(void_copy: Path) -> None:
-    dm = make_dm(void_copy)
+    dm = make_dm("void", void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
     cv2.imwrite(tgt.sparse_path, np.zeros((H // 2, W), np.uint16))
@@ -380,7 +347,7 @@ def test_image_depth_size_mismatch(void_copy: Path) -> None:
 
 
 def test_zero_valid_sparse_points(void_copy: Path) -> None:
-    dm = make_dm(void_copy)
+    dm = make_dm("void", void_copy)
     dm.setup("test")
     tgt, _ = dm.datasets["test"].items[0]
     cv2.imwrite(tgt.validity_path, np.zeros((H, W), np.uint16))
@@ -467,7 +434,7 @@ def test_hydra_configs_instantiate(cfg_factory, void_root: Path) -> None:  # noq
 
 
 def test_crop_shifts_principal_point(void_root: Path) -> None:
-    dm = make_dm(void_root, crop_height=40, crop_width=48, batch_size=4)
+    dm = make_dm("void", void_root, crop_height=40, crop_width=48, batch_size=4)
     batch = next(iter(dm.test_dataloader()))
     K = void_intrinsics(H, W)
     assert batch["image"].shape[-2:] == (40, 48)
@@ -503,7 +470,7 @@ def test_workers_give_identical_eval_batches(void_root: Path) -> None:
     """Seeded reduction and pose noise do not depend on the worker process (pickling works)."""
     batches = []
     for workers in (0, 2):
-        dm = make_dm(void_root, num_workers=workers, batch_size=4, reduction=50.0)
+        dm = make_dm("void", void_root, num_workers=workers, batch_size=4, reduction=50.0)
         dm.set_pose_noise(0.05, 2.0)
         batches.append(list(dm.test_dataloader()))
     for a, b in zip(*batches, strict=True):
@@ -512,19 +479,19 @@ def test_workers_give_identical_eval_batches(void_root: Path) -> None:
 
 
 def test_no_validation_split_is_skipped_not_an_error(void_root: Path) -> None:
-    dm = make_dm(void_root, val_fraction=0.0)
+    dm = make_dm("void", void_root, val_fraction=0.0)
     assert dm.val_dataloader() == []
     assert len(dm.train_dataloader().dataset) > 0
 
 
 def test_reduction_independent_of_dataset_location(void_root: Path, void_copy: Path) -> None:
-    a, b = make_dm(void_root, reduction=50.0), make_dm(void_copy, reduction=50.0)
+    a, b = make_dm("void", void_root, reduction=50.0), make_dm("void", void_copy, reduction=50.0)
     a.setup("test")
     b.setup("test")
     torch.testing.assert_close(
         a.datasets["test"][3]["sparse_valid"], b.datasets["test"][3]["sparse_valid"]
     )
-    c = make_dm(void_root, reduction=50.0, reduction_seed=1)
+    c = make_dm("void", void_root, reduction=50.0, reduction_seed=1)
     c.setup("test")
     assert not torch.equal(
         a.datasets["test"][3]["sparse_valid"], c.datasets["test"][3]["sparse_valid"]

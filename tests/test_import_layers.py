@@ -34,7 +34,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("data", ("vimd.data", "vimd.synthetic", "vimd.vio")),  # datasets, worlds, VIO
     ("models", ("vimd.models", "vimd.depth_module", "vimd.callbacks", "vimd.loggers")),
     ("runs", ("vimd.runs", "vimd.runtime")),  # run dirs, checkpoints, Hydra/Lightning plumbing
-    ("tools", ("vimd.export", "vimd.cache_depth", "vimd.report")),
+    ("tools", ("vimd.export", "vimd.cache_depth", "vimd.report", "vimd.streaming")),
     ("jobs", ("vimd.train", "vimd.evaluate", "vimd.inference")),
     ("entry points", ("vimd.prepare_cli", "vimd")),
 ]

@@ -13,6 +13,7 @@ import torch
 import vimd
 from vimd.data.indexers import detect_input
 from vimd.inference import main, predict
+from vimd.runs import CHECKSUM_KEY, state_dict_checksum
 
 
 @pytest.fixture
@@ -190,3 +191,70 @@ def _compare_runtimes(seq: Path, trained_run: Path, tmp_path: Path) -> None:
         predict(seq, None, tmp_path / "ga", model="ga", runtime="onnxruntime", **common)
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):
         predict(seq, ckpt, tmp_path / "x", runtime="tensorrt", **common)
+
+
+def _pose_sensitive_checkpoint(trained_run: Path, path: Path) -> Path:
+    """The trained run's checkpoint with a seeded random output layer of the GRU's depth head:
+    after two training steps it is still ~0 (ds = 1), so any reference would give the same
+    depth and a comparison of reference choices could not fail."""
+    ckpt = torch.load(trained_run / "checkpoints" / "last.ckpt", weights_only=True)
+    gen = torch.Generator().manual_seed(0)
+    for key in ("net.update.head.out.weight", "net.update.head.out.bias"):
+        w = ckpt["state_dict"][key]
+        ckpt["state_dict"][key] = 0.5 * torch.randn(w.shape, generator=gen, dtype=w.dtype)
+    ckpt[CHECKSUM_KEY] = state_dict_checksum(ckpt["state_dict"])  # a deliberate edit
+    torch.save(ckpt, path)
+    return path
+
+
+def test_streaming_equals_the_batched_pipeline_with_past_references(
+    tmp_path: Path, trained_run: Path, infer_sequence: Path
+) -> None:
+    """``vimd-infer --streaming`` (every frame encoded once, references = the two most recent
+    past frames) gives, from the third frame on, the depth of the batched pipeline
+    (``DepthModule.forward_batch``) fed the same two past frames as references, within the
+    float rounding of its BatchNorm-folded copy (1e-6 relative); the batched default (one
+    past, one future reference) differs 100x more, so the comparison sees which references
+    were used."""
+    from vimd.data.dataset import MultiViewDataset
+    from vimd.data.indexers import index_void_sequence
+    from vimd.data.sample import collate_samples
+    from vimd.runtime import load_model
+
+    seq = infer_sequence
+    ckpt = _pose_sensitive_checkpoint(trained_run, tmp_path / "sensitive.ckpt")
+    argv = ["--input", str(seq), "--checkpoint", str(ckpt), "--out", str(tmp_path / "stream")]
+    argv += ["--streaming", "--min-baseline", "0", "--quiet", "--no-preview", "--device", "cpu"]
+    assert main(argv) == 0
+    batched = predict(seq, ckpt, tmp_path / "batched", progress=False, previews=False, device="cpu")
+    names = [f.name for f in batched]
+    assert sorted(p.stem for p in (tmp_path / "stream" / "depth_npy").glob("*.npy")) == sorted(
+        names
+    )
+
+    module = load_model(ckpt)
+    past = MultiViewDataset(
+        index_void_sequence(seq),
+        dataset="past",
+        references=(-1, -2),
+        min_translation=0.0,
+        targets="all",
+        reference_fallback=False,
+    )
+    assert len(past) == len(names) - 2  # the first two frames have no two past frames
+    worst, default_gap = 0.0, []
+    with torch.no_grad():
+        for i in range(len(past)):
+            batch = collate_samples([past[i]])
+            want = (1.0 / module.forward_batch(batch).prediction.final_inv_depth)[0, 0].numpy()
+            name = Path(batch["meta"]["image_path"][0]).stem
+            got = np.load(tmp_path / "stream" / "depth_npy" / f"{name}.npy")
+            worst = max(worst, float(np.abs(got / want - 1).max()))
+            default = np.load(tmp_path / "batched" / "depth_npy" / f"{name}.npy")
+            default_gap.append(float(np.abs(default / want - 1).mean()))
+    # Measured: 3e-7 (float rounding of the folded BatchNorm) against a median 3.5e-5 for
+    # the default's other references: the bar sits 10x below the gap and 3x above the noise.
+    assert worst < 1e-6
+    assert np.median(default_gap) > 1e-5
+    with pytest.raises(ValueError, match="streaming needs the vimd refiner"):
+        predict(seq, None, tmp_path / "ga", model="ga", streaming=True, progress=False)

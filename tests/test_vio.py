@@ -14,6 +14,7 @@ import cv2
 import gtsam
 import numpy as np
 import pytest
+from helpers.data import assert_warp_consistent
 from scipy.spatial.transform import Rotation
 
 from vimd.synthetic.imu import ImuNoise, fit_pose_splines, simulate_imu
@@ -146,8 +147,6 @@ def test_vio_recovers_the_trajectory_and_landmark_depths(void_seq: Path, tmp_pat
 
 
 def test_data_vio_gtsam_samples_warp_onto_the_target(void_seq: Path, tmp_path: Path) -> None:
-    from test_data_void import assert_warp_consistent
-
     from vimd.data.void import VoidDataModule
 
     dm = VoidDataModule(
@@ -298,8 +297,6 @@ def test_run_vio_on_a_bag(tmp_path: Path) -> None:
 
 def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
     """`vimd-prepare tartanair --vio gtsam` -> data.vio=gtsam samples that warp consistently."""
-    from test_data_void import assert_warp_consistent
-
     from vimd.data.io import DatasetError
     from vimd.data.tartanair import TartanAirDataModule
     from vimd.prepare_cli import main as prepare_main

@@ -33,7 +33,7 @@ import lightning as L
 import torch
 from torch import nn
 
-from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, SparseAligner
+from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, AlignedInputs, SparseAligner
 from vimd.metrics import DepthMetrics
 from vimd.models.correspondence import CorrespondenceLoss
 from vimd.models.losses import DepthLoss, LossOutput
@@ -193,7 +193,7 @@ class DepthModule(L.LightningModule):
         Returns:
             :class:`BatchOutput`; predictions clamped to ``[1/max_depth, 1/min_depth]``.
         """
-        for key in ("image", "sparse_depth", "sparse_valid", "K", "ref_images", "T_ref_tgt"):
+        for key in ("ref_images", "T_ref_tgt"):
             if key not in batch:
                 raise KeyError(
                     f"DepthModule.forward_batch: batch has no {key!r} (keys: {sorted(batch)})"
@@ -201,22 +201,40 @@ class DepthModule(L.LightningModule):
         pose_key = "T_ref_tgt_gt" if self.use_gt_poses else "T_ref_tgt"
         if pose_key not in batch:
             raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
-        rel_inv = self.backbone.predict(batch)
-        ga_inv, scaffold, scaffold_raw, fit, knots = self.aligner(
-            rel_inv, batch["sparse_depth"], batch["sparse_valid"]
-        )
-        iters = self.iterations if iters is None else iters
+        rel_inv, aligned = self.align_prior(batch)
         pred = self.net(
             batch["image"],
-            ga_inv,
-            scaffold,
+            aligned.ga_inv,
+            aligned.scaffold,
             batch["K"],
             batch["ref_images"],
             batch[pose_key],
-            iters=iters,
-            scaffold_raw=scaffold_raw,
-            knots=knots,
+            iters=self.iterations if iters is None else iters,
+            scaffold_raw=aligned.scaffold_raw,
+            knots=aligned.knots,
         )
+        return BatchOutput(
+            rel_inv,
+            aligned.ga_inv,
+            aligned.scaffold,
+            aligned.scaffold_raw,
+            self.checked_prediction(pred, batch),
+            aligned.fit,
+        )
+
+    def align_prior(self, batch: dict[str, Any]) -> tuple[torch.Tensor, AlignedInputs]:
+        """The pipeline's front for the target frames only: the backbone's relative inverse
+        depth ``(B, 1, H, W)`` and its GA + scaffold alignment to the batch's sparse points
+        (shared by :meth:`forward_batch` and the streaming path, :mod:`vimd.streaming`)."""
+        for key in ("image", "sparse_depth", "sparse_valid", "K"):
+            if key not in batch:
+                raise KeyError(f"DepthModule: batch has no {key!r} (keys: {sorted(batch)})")
+        rel_inv = self.backbone.predict(batch)
+        return rel_inv, self.aligner(rel_inv, batch["sparse_depth"], batch["sparse_valid"])
+
+    def checked_prediction(self, pred: DepthPrediction, batch: dict[str, Any]) -> DepthPrediction:
+        """``pred`` with its inverse depths clamped to ``[1/max_depth, 1/min_depth]``; raises
+        ``FloatingPointError`` naming the batch's images when the final one is not finite."""
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
         pred = DepthPrediction(
             inv_depth=[x.clamp(lo, hi) for x in pred.inv_depth],
@@ -230,7 +248,7 @@ class DepthModule(L.LightningModule):
                 f"{self.method_name} predicted NaN/inf inverse depth for images: "
                 f"{self._meta_str(batch)}"
             )
-        return BatchOutput(rel_inv, ga_inv, scaffold, scaffold_raw, pred, fit)
+        return pred
 
     def model_step(self, batch: dict[str, Any], stage: str) -> tuple[LossOutput, BatchOutput]:
         """Forward + loss, shared by train/val/test; raises on a non-finite loss."""

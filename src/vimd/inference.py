@@ -25,8 +25,9 @@ from __future__ import annotations
 import argparse
 import io
 import logging
+import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,8 +47,10 @@ from vimd.data.indexers import (
 from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
+from vimd.depth_module import BatchOutput, DepthModule
 from vimd.files import atomic_write_bytes
 from vimd.runtime import PARAMETER_FREE, load_model, to_device
+from vimd.streaming import stream_sequences
 from vimd.visualisation import (
     annotated_row,
     colorize,
@@ -126,6 +129,9 @@ def predict(
     progress: bool = True,
     runtime: str = "torch",
     onnx_cache: str | Path | None = None,
+    streaming: bool = False,
+    stream_cache: int = 4,
+    min_baseline: float = 0.10,
 ) -> list[PredictedFrame]:
     """Predict dense metric depth (and uncertainty) for every frame of a sequence.
 
@@ -143,6 +149,11 @@ def predict(
             backbone, GA and scaffold stay in torch.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
             a graph is reused while the weights, options and input size are the same.
+        streaming: run frame by frame through :func:`vimd.streaming.stream_sequences`: each
+            frame is encoded once and its references are the most recent past frames at least
+            ``min_baseline`` m away among the ``stream_cache`` cached ones (as on a robot;
+            the batched default uses the dataset's past and future references). Needs a vimd
+            refiner and ``runtime="torch"``; ``batch_size`` is then 1.
 
     Returns:
         one :class:`PredictedFrame` per target frame, in input order.
@@ -154,22 +165,24 @@ def predict(
         sequences = index_tartanair_trajectory(input_path, prepared_root)
     else:
         sequences = index_bag(input_path, Path(out_dir) / ".bag_cache")
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if streaming and runtime != "torch":
+        raise ValueError(f"streaming runs the refiner in torch; got runtime {runtime!r}")
     dataset = MultiViewDataset(
         sequences,
         dataset=f"infer:{kind}",
+        references=() if streaming else (-1, 1),
         min_translation=0.0,
         targets="all",
         reference_fallback=True,
         options=ViewOptions(height=height, width=width, load_relative_depth="auto"),
     )
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
     dev = (
         torch.device(device)
         if device
         else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     )
-    if runtime not in RUNTIMES:
-        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
     module = load_model(checkpoint, config, overrides, model).to(dev)
     if runtime == "onnxruntime":
         from vimd.export import OnnxRefiner
@@ -182,66 +195,96 @@ def predict(
             )
         cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
         module.net = OnnxRefiner(net, cache)
-    out = Path(out_dir)
-    results: list[PredictedFrame] = []
+    if streaming:
+        outputs: Iterable[tuple[dict, BatchOutput]] = stream_sequences(
+            module,
+            dataset,
+            iters=iters,
+            cache_size=stream_cache,
+            min_baseline=min_baseline,
+            device=dev,
+        )
+    else:
+        loader = DataLoader(
+            dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples
+        )
+        outputs = (
+            (batch, module.forward_batch(batch, iters=iters))
+            for batch in (to_device(b, dev) for b in loader)
+        )
 
     from rich.progress import track
 
-    batches = track(loader, description=f"vimd-infer {Path(input_path).name}", disable=not progress)
-    for batch in batches:
-        batch = to_device(batch, dev)
-        res = module.forward_batch(batch, iters=iters)
-        depth = (1.0 / res.prediction.final_inv_depth).float().cpu().numpy()[:, 0]
-        log_var = res.prediction.final_log_var
-        unc = None
-        if log_var is not None:
-            unc = module.loss.error_scale(log_var.float()).cpu().numpy()[:, 0]
-        if not np.isfinite(depth).all():
-            raise FloatingPointError(
-                f"non-finite depth predicted for {batch['meta']['image_path']}"
-            )
-        for b, img_path in enumerate(batch["meta"]["image_path"]):
-            name = Path(img_path).stem
-            png = out / "depth" / f"{name}.png"
-            npy = out / "depth_npy" / f"{name}.npy"
-            write_depth_png(png, depth[b])
-            write_npy(npy, depth[b].astype(np.float32))
-            unc_path = None
-            if unc is not None:
-                unc_path = out / "uncertainty" / f"{name}.npy"
-                write_npy(unc_path, unc[b].astype(np.float32))
-            prev = None
-            if previews:
-                tiles = {
-                    "rgb": image_to_uint8(batch["image"][b]),
-                    "depth": colorize(depth[b], depth_range[0], depth_range[1], "turbo"),
-                }
-                u_max = None
-                if unc is not None:
-                    u_max = uncertainty_range(unc[b])
-                    tiles["uncertainty"] = colorize(unc[b], 0.0, u_max, "magma")
-                legends = tile_legends(tiles, depth_range, uncertainty_max=u_max)
-                prev = out / "preview" / f"{name}.jpg"
-                row = annotated_row(tiles, legends, width=min(320, depth.shape[-1] * 2))
-                ok, jpg = cv2.imencode(".jpg", row[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-                if not ok:
-                    raise OSError(f"cannot encode the preview {prev}")
-                atomic_write_bytes(prev, jpg.tobytes())
-            results.append(
-                PredictedFrame(
-                    name,
-                    png,
-                    npy,
-                    unc_path,
-                    prev,
-                    sequence=str(batch["meta"]["sequence"][b]),
-                    timestamp=str(batch["meta"]["timestamp"][b]),
-                    image=Path(img_path),
-                    height=int(depth.shape[-2]),
-                    width=int(depth.shape[-1]),
-                )
-            )
+    results: list[PredictedFrame] = []
+    for batch, res in track(
+        outputs,
+        total=len(dataset) if streaming else math.ceil(len(dataset) / batch_size),
+        description=f"vimd-infer {Path(input_path).name}",
+        disable=not progress,
+    ):
+        results += _write_outputs(batch, res, module, Path(out_dir), previews, depth_range)
     return results
+
+
+def _write_outputs(
+    batch: dict,
+    res: BatchOutput,
+    module: DepthModule,
+    out: Path,
+    previews: bool,
+    depth_range: tuple[float, float],
+) -> list[PredictedFrame]:
+    """Write the depth, uncertainty and preview files of every frame of one batch."""
+    depth = (1.0 / res.prediction.final_inv_depth).float().cpu().numpy()[:, 0]
+    log_var = res.prediction.final_log_var
+    unc = None
+    if log_var is not None:
+        unc = module.loss.error_scale(log_var.float()).cpu().numpy()[:, 0]
+    if not np.isfinite(depth).all():
+        raise FloatingPointError(f"non-finite depth predicted for {batch['meta']['image_path']}")
+    frames: list[PredictedFrame] = []
+    for b, img_path in enumerate(batch["meta"]["image_path"]):
+        name = Path(img_path).stem
+        png = out / "depth" / f"{name}.png"
+        npy = out / "depth_npy" / f"{name}.npy"
+        write_depth_png(png, depth[b])
+        write_npy(npy, depth[b].astype(np.float32))
+        unc_path = None
+        if unc is not None:
+            unc_path = out / "uncertainty" / f"{name}.npy"
+            write_npy(unc_path, unc[b].astype(np.float32))
+        prev = None
+        if previews:
+            tiles = {
+                "rgb": image_to_uint8(batch["image"][b]),
+                "depth": colorize(depth[b], depth_range[0], depth_range[1], "turbo"),
+            }
+            u_max = None
+            if unc is not None:
+                u_max = uncertainty_range(unc[b])
+                tiles["uncertainty"] = colorize(unc[b], 0.0, u_max, "magma")
+            legends = tile_legends(tiles, depth_range, uncertainty_max=u_max)
+            prev = out / "preview" / f"{name}.jpg"
+            row = annotated_row(tiles, legends, width=min(320, depth.shape[-1] * 2))
+            ok, jpg = cv2.imencode(".jpg", row[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+            if not ok:
+                raise OSError(f"cannot encode the preview {prev}")
+            atomic_write_bytes(prev, jpg.tobytes())
+        frames.append(
+            PredictedFrame(
+                name,
+                png,
+                npy,
+                unc_path,
+                prev,
+                sequence=str(batch["meta"]["sequence"][b]),
+                timestamp=str(batch["meta"]["timestamp"][b]),
+                image=Path(img_path),
+                height=int(depth.shape[-2]),
+                width=int(depth.shape[-1]),
+            )
+        )
+    return frames
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -280,6 +323,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="folder of the exported ONNX graphs (default: OUT/.onnx_cache)",
     )
+    p.add_argument(
+        "--streaming",
+        action="store_true",
+        help="frame by frame, each frame encoded once, references from the past frames only",
+    )
+    p.add_argument("--stream-cache", type=int, default=4, help="past frames kept with --streaming")
+    p.add_argument(
+        "--min-baseline",
+        type=float,
+        default=0.10,
+        help="preferred reference distance (m) with --streaming",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.checkpoint is None and args.model not in PARAMETER_FREE:
@@ -302,6 +357,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.quiet,
             runtime=args.runtime,
             onnx_cache=args.onnx_cache,
+            streaming=args.streaming,
+            stream_cache=args.stream_cache,
+            min_baseline=args.min_baseline,
         )
     except (DatasetError, FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         print(f"vimd-infer: {e}", file=sys.stderr)

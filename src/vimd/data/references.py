@@ -90,7 +90,7 @@ def select_references(
         return pairs, skipped
     if targets != "all":
         raise ValueError(f"targets must be 'keyframes' or 'all', got {targets!r}")
-    need = max(abs(o) for o in offsets) + len(offsets)
+    need = max((abs(o) for o in offsets), default=0) + len(offsets)
     for i in range(n):
         chains = {
             -1: _directional_chain(positions, i, -1, need, min_translation),

@@ -175,10 +175,13 @@ def read_views(tgt: Frame, refs: list[Frame], opt: ViewOptions) -> Views:
                     "with `vimd-prepare cache-depth --overwrite`"
                 )
             rel = tf.resize_dense_prior(rel, hw)
-    T_rel = np.stack([relative_pose(r.pose, tgt.pose) for r in refs])
+    # (R, 4, 4), also for R = 0 (the frames of a stream carry no references).
+    T_rel = np.array([relative_pose(r.pose, tgt.pose) for r in refs]).reshape(-1, 4, 4)
     have_gt_poses = tgt.pose_gt is not None and all(r.pose_gt is not None for r in refs)
     T_rel_gt = (
-        np.stack([relative_pose(r.pose_gt, tgt.pose_gt) for r in refs]) if have_gt_poses else None
+        np.array([relative_pose(r.pose_gt, tgt.pose_gt) for r in refs]).reshape(-1, 4, 4)
+        if have_gt_poses
+        else None
     )
     return Views(
         images=np.stack(images),

@@ -1,4 +1,5 @@
-"""The VIMD refiner (paper Sec. "Iterative Refinement") and its streaming mode for sequences.
+"""The VIMD refiner (paper Sec. "Iterative Refinement"); its streaming mode over sequences is
+:class:`vimd.streaming.StreamingRefiner`.
 
 Pipeline of :meth:`VIMDRefiner.forward` (shapes for a 480x640 batch, working size 288x384)::
 
@@ -50,7 +51,6 @@ Beyond the paper (each an option; the paper's choice is the first value):
 from __future__ import annotations
 
 import copy
-from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Literal
 
@@ -58,7 +58,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.geometry import invert_pose, scale_intrinsics
+from vimd.geometry import scale_intrinsics
 from vimd.models.context import ContextEncoder, NormKind
 from vimd.models.cost_volume import (
     FEATURE_STRIDE,
@@ -612,7 +612,8 @@ class VIMDRefiner(nn.Module):
         """An eval-mode copy with every BatchNorm folded into the convolution before it.
 
         Same outputs up to float rounding, fewer memory passes per frame (inference only: the
-        copy cannot be trained). Used by the benchmark and :class:`StreamingRefiner`.
+        copy cannot be trained). Used by the benchmark and
+        :class:`vimd.streaming.StreamingRefiner`.
         """
         model = copy.deepcopy(self).eval()
         fold_batchnorm(model)
@@ -641,125 +642,3 @@ class VIMDRefiner(nn.Module):
         if tuple(x.shape[-2:]) == native_hw:
             return x
         return F.interpolate(x, size=native_hw, mode="bicubic", align_corners=False)
-
-
-class StreamingRefiner:
-    """Run a :class:`VIMDRefiner` over a frame sequence, encoding every frame once.
-
-    Each frame's feature map is computed on first use and kept in an LRU cache of
-    ``cache_size`` frames; the references of a frame are taken from the cached past frames
-    (most recent first, preferring those at least ``min_baseline`` metres away), so a
-    sliding window never re-encodes a frame.
-
-    Args:
-        refiner: the trained model (put in eval mode by this class).
-        cache_size: past frames kept.
-        num_refs: references per frame (``None``: ``refiner.num_refs``).
-        min_baseline: preferred minimum camera distance (m) between target and reference.
-        fuse: run a BatchNorm-folded copy (:meth:`VIMDRefiner.fused_for_inference`; later
-            weight changes of ``refiner`` are then not seen) instead of ``refiner`` itself.
-    """
-
-    def __init__(
-        self,
-        refiner: VIMDRefiner,
-        cache_size: int = 8,
-        num_refs: int | None = None,
-        min_baseline: float = 0.0,
-        fuse: bool = True,
-    ) -> None:
-        if refiner.update is None:
-            raise ValueError("StreamingRefiner needs a refiner with iterations > 0")
-        self.refiner = refiner.fused_for_inference() if fuse else refiner.eval()
-        self.cache_size = max(int(cache_size), 1)
-        self.num_refs = refiner.num_refs if num_refs is None else num_refs
-        self.min_baseline = min_baseline
-        self.cache: OrderedDict[object, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
-        self.num_encoded = 0  # feature-encoder calls, for tests and profiling
-        self._next_id = 0
-
-    def reset(self) -> None:
-        """Forget all cached frames (new sequence)."""
-        self.cache.clear()
-
-    def features(self, frame_id: object, image: torch.Tensor) -> torch.Tensor:
-        """Cached features ``(B, C, h, w)`` of ``image (B, 3, H, W)``; encoded only on a miss."""
-        if frame_id in self.cache:
-            self.cache.move_to_end(frame_id)
-            return self.cache[frame_id][0]
-        self.num_encoded += 1
-        return self.refiner.encode_images(self.refiner.prepare_image(image))
-
-    def _select_refs(self, T_world_cam: torch.Tensor, exclude: object) -> list[object]:
-        past = [k for k in reversed(self.cache) if k != exclude]  # most recent first
-        pos = T_world_cam[..., :3, 3]
-        far = [
-            k
-            for k in past
-            if (self.cache[k][1][..., :3, 3] - pos).norm(dim=-1).min() >= self.min_baseline
-        ]
-        near = [k for k in past if k not in far]
-        return (far + near)[: self.num_refs]
-
-    @torch.no_grad()
-    def step(
-        self,
-        image: torch.Tensor,
-        ga_inv: torch.Tensor,
-        scaffold: torch.Tensor,
-        K: torch.Tensor,
-        T_world_cam: torch.Tensor,
-        frame_id: object | None = None,
-        iters: int | None = None,
-        *,
-        scaffold_raw: torch.Tensor | None = None,
-        knots: torch.Tensor | None = None,
-    ) -> DepthPrediction:
-        """Refine one frame of the stream.
-
-        Args:
-            image: ``(B, 3, H, W)`` RGB in [0, 1] (usually B = 1).
-            ga_inv: ``(B, 1, H, W)`` GA inverse depth.
-            scaffold: ``(B, 1, H, W)`` scaffold in [0, 1].
-            K: ``(B, 3, 3)`` intrinsics at ``(H, W)``.
-            T_world_cam: ``(B, 4, 4)`` camera-to-world pose of this frame (VIO).
-            frame_id: key of this frame in the cache (default: a running counter).
-            iters: refinement iterations (``None``: the refiner's).
-            scaffold_raw: ``(B, 1, H, W)`` the un-normalised scaffold (see
-                :meth:`VIMDRefiner.forward`).
-            knots: ``(B, 1, H, W)`` knot ratios (see :meth:`VIMDRefiner.forward`).
-
-        Returns:
-            the frame's :class:`DepthPrediction`.
-        """
-        if frame_id is None:
-            frame_id = self._next_id
-        self._next_id += 1
-        f_tgt = self.features(frame_id, image)
-        refs = self._select_refs(T_world_cam, frame_id)
-        b = image.shape[0]
-        if refs:
-            f_refs = torch.stack([self.cache[k][0] for k in refs], dim=1)
-            T = torch.stack(
-                [invert_pose(self.cache[k][1]) @ T_world_cam for k in refs], dim=1
-            )  # T_ref_tgt = inv(T_world_ref) @ T_world_tgt, (B, R, 4, 4)
-        else:
-            f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
-            T = T_world_cam.new_zeros(b, 0, 4, 4)
-        pred = self.refiner.refine(
-            ga_inv,
-            scaffold,
-            K,
-            f_tgt,
-            f_refs,
-            T,
-            iters,
-            scaffold_raw=scaffold_raw,
-            knots=knots,
-            image=image if self.refiner.context_image else None,
-        )
-        self.cache[frame_id] = (f_tgt, T_world_cam)
-        self.cache.move_to_end(frame_id)
-        while len(self.cache) > self.cache_size:
-            self.cache.popitem(last=False)
-        return pred
