@@ -8,8 +8,8 @@ import os
 import hydra
 from omegaconf import DictConfig
 
-from vimd.evaluate import evaluate
-from vimd.runs import run_cli
+from vimd.workflow.evaluate import evaluate
+from vimd.workflow.runs import run_cli
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")

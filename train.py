@@ -5,8 +5,8 @@ import os
 import hydra
 from omegaconf import DictConfig
 
-from vimd.runs import run_cli
-from vimd.train import train
+from vimd.workflow.runs import run_cli
+from vimd.workflow.train import train
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

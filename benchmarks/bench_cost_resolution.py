@@ -36,10 +36,10 @@ import torch.nn.functional as F
 from hydra.utils import instantiate
 from scipy.spatial.transform import Rotation
 
-from vimd.geometry import scale_intrinsics, warp
 from vimd.models.cost_volume import patch_descriptors
 from vimd.models.features import FeatureEncoder
-from vimd.runtime import compose_config
+from vimd.ops.geometry import scale_intrinsics, warp
+from vimd.workflow.runtime import compose_config
 
 FACTORS = (0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4)
 NEAR_TRUTH = {0.95, 1.0, 1.05}

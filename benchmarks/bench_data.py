@@ -26,10 +26,10 @@ from vimd.data.datamodule import VimdDataModule
 
 def build_fixtures(root: Path, frames: int, hw: tuple[int, int]) -> None:
     """Write the VOID, TartanAir (+ preparation) and AR Table fixtures under ``root``."""
-    from vimd.prepare_cli import main as prepare_main
     from vimd.synthetic.writers.bag import write_bag
     from vimd.synthetic.writers.tartanair import write_tartanair
     from vimd.synthetic.writers.void import write_void
+    from vimd.workflow.prepare_cli import main as prepare_main
 
     h, w = hw
     t0 = time.perf_counter()

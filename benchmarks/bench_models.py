@@ -22,7 +22,7 @@ SML, both with the fixed graph the runtime needs):
 * ``cudagraph`` (CUDA only): the fixed-iteration forward captured once in a CUDA graph and
   replayed (static input buffers), which removes the per-kernel launch cost;
   ``compile-cudagraphs``: ``torch.compile(mode="reduce-overhead")`` (inductor + CUDA graphs);
-* ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes (:func:`vimd.export.
+* ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes (:func:`vimd.workflow.export.
   export_onnx`), fp32; ``onnxruntime-int8``: that graph with static int8 quantization (QDQ,
   per-channel Conv weights, activations calibrated on 4 synthetic inputs);
   ``onnxruntime-int8-dyn``: dynamic int8 quantization (weights only; ConvInteger);
@@ -40,7 +40,7 @@ the resampled GA input, so its small int8/bf16 changes say little about accuracy
 training; SML's (5 % for int8) is the more telling figure. Accuracy on the benchmark worlds
 needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 
-Streaming: a :class:`vimd.streaming.StreamingRefiner` (BatchNorm folded) over a sequence of
+Streaming: a :class:`vimd.workflow.streaming.StreamingRefiner` (BatchNorm folded) over a sequence of
 frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
 
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
@@ -155,7 +155,7 @@ def perturbed(net: nn.Module, scale: float = 0.01, seed: int = 0) -> nn.Module:
 
 def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
     """Median and minimum ms per frame of a StreamingRefiner over ``frames`` frames."""
-    from vimd.streaming import StreamingRefiner
+    from vimd.workflow.streaming import StreamingRefiner
 
     x = inputs()
     stream = StreamingRefiner(refiner, cache_size=4)
@@ -256,7 +256,7 @@ class OnnxGraphs:
 
     def fp32(self) -> Path:
         if "fp32" not in self._paths:
-            from vimd.export import export_onnx
+            from vimd.workflow.export import export_onnx
 
             path = self.folder / f"{self.name}.onnx"
             # The model's own iteration count, so the graph computes what eager torch does.
@@ -305,7 +305,7 @@ class OnnxGraphs:
 
 
 def _ort_call(path: Path, x: dict[str, torch.Tensor], threads: int) -> Callable[[], Any]:
-    from vimd.export import onnx_session
+    from vimd.workflow.export import onnx_session
 
     sess = onnx_session(path, threads)
     feed = {i.name: x[i.name].cpu().numpy() for i in sess.get_inputs()}

@@ -6,10 +6,10 @@ on a shared machine):
 
 * ``scale_scaffold``: the public call end to end (float32 torch tensors in: knot extraction,
   triangulation, rasterisation, normalisation, both maps out), and its speed-up over griddata;
-* ``interp``: :func:`vimd.scaffold.interpolate_linear` alone (float64 knots to float64 map);
+* ``interp``: :func:`vimd.ops.scaffold.interpolate_linear` alone (float64 knots to float64 map);
 * ``griddata``: ``scipy.interpolate.griddata(method="linear", fill_value=1.0)`` on the same
   knots (interpolation only: it gets the knots for free);
-* ``sweep`` / ``qhull``: the triangulation alone, by :func:`vimd.scaffold._delaunay_kernel`
+* ``sweep`` / ``qhull``: the triangulation alone, by :func:`vimd.ops.scaffold._delaunay_kernel`
   (exact sweep) and by scipy's Qhull (what griddata uses);
 * ``differ``: the fraction of pixels where the map differs from griddata's by more than 1e-5,
   the largest and the mean over ``--images`` random images (cocircular knots have two valid
@@ -39,7 +39,7 @@ import torch
 from scipy.interpolate import griddata
 from scipy.spatial import Delaunay
 
-from vimd.scaffold import (
+from vimd.ops.scaffold import (
     _delaunay_kernel,
     _triangulate,
     interpolate_linear,

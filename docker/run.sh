@@ -4,7 +4,7 @@
 #   docker/run.sh                                   # python train.py (the demo)
 #   docker/run.sh train.py experiment=paper_void150 trainer=gpu
 #   docker/run.sh eval.py ckpt_path=/logs/train/runs/<run>/checkpoints/last.ckpt data=void
-#   docker/run.sh -m vimd.report /logs/train/multiruns/<sweep>
+#   docker/run.sh -m vimd.workflow.report /logs/train/multiruns/<sweep>
 #
 # Environment: VIMD_DATA_DIR (host datasets, default ./data), VIMD_WEIGHTS_DIR (./weights),
 # VIMD_LOG_DIR (./logs), VIMD_CACHE_DIR (./.cache/vimd: the generated synthetic world, cached

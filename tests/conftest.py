@@ -47,7 +47,7 @@ def tiny_overrides(synthetic_root: Path) -> tuple[str, ...]:
 def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]) -> Path:
     """The default model trained once (1 epoch, 2 steps, offline W&B, panels every step): its
     run dir."""
-    from vimd.train import train
+    from vimd.workflow.train import train
 
     run_root = tmp_path_factory.mktemp("trained")
     overrides = [

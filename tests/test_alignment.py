@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vimd.alignment import (
+from vimd.ops.alignment import (
     FIT_AFFINE,
     FIT_IDENTITY,
     FIT_SCALE,

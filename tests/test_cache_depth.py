@@ -9,10 +9,10 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from vimd.cache_depth import compose_cache_config, main, translate_overrides
 from vimd.data.io import read_rgb
 from vimd.data.sample import collate_samples
 from vimd.models.backbones import PrecomputedBackbone
+from vimd.workflow.cache_depth import compose_cache_config, main, translate_overrides
 
 
 def overrides(tmp: Path) -> list[str]:

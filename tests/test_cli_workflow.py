@@ -73,7 +73,7 @@ def test_readme_multirun_sweep_runs_as_written(tmp_path: Path) -> None:
     assert no_gru["model"]["iterations"] == 0
     assert _read(jobs[0])["vimd"]["0"]["mae"] != _read(jobs[1])["vimd"]["0"]["mae"]
 
-    from vimd.report import main as report_main
+    from vimd.workflow.report import main as report_main
 
     assert report_main([str(sweep), "--table", "reduction"]) == 0
     md = (sweep / "report" / "table_reduction.md").read_text()
@@ -160,7 +160,7 @@ def test_resume_typed_without_overrides_keeps_the_record(tmp_path: Path) -> None
     last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
     assert last["epoch"] == 1 and last["global_step"] == 4
     # vimd-report still labels the run by its own ablation.
-    from vimd.report import find_runs
+    from vimd.workflow.report import find_runs
 
     assert [r.ablation for r in find_runs(run)] == ["no_gru"]
 

@@ -17,8 +17,8 @@ from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, Ri
 from lightning.pytorch.loggers import CSVLogger, WandbLogger
 from omegaconf import DictConfig
 
-from vimd.callbacks import DepthImageLogger, RNGStateCheckpoint
-from vimd.runtime import instantiate_group
+from vimd.workflow.callbacks import DepthImageLogger, RNGStateCheckpoint
+from vimd.workflow.runtime import instantiate_group
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -60,7 +60,7 @@ def test_option_composes(
 ) -> None:
     cfg = cfg_factory(config_name, [f"{group}={option}"])
     assert cfg.data._target_.startswith("vimd.")
-    assert cfg.model._target_ == "vimd.depth_module.DepthModule"
+    assert cfg.model._target_ == "vimd.models.depth_module.DepthModule"
     assert cfg.trainer._target_ == "lightning.pytorch.trainer.Trainer"
     assert cfg.optim.lr > 0
     choices = cfg.hydra.runtime.choices
@@ -162,7 +162,7 @@ def test_train_py_cfg_job_composes() -> None:
         env=env,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "_target_: vimd.depth_module.DepthModule" in out.stdout
+    assert "_target_: vimd.models.depth_module.DepthModule" in out.stdout
     assert "iterations: 0" in out.stdout  # the no_gru ablation reached the model
 
 

@@ -7,8 +7,8 @@ import torch
 from hydra.utils import instantiate
 
 from vimd.data.sample import collate_samples
-from vimd.geometry import warp
 from vimd.models.correspondence import CorrespondenceLoss
+from vimd.ops.geometry import warp
 
 H, W = 24, 32
 DEPTH = 2.0  # fronto-parallel plane (m)

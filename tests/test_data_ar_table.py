@@ -13,9 +13,9 @@ from helpers.data import assert_warp_consistent, make_dm
 from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
 from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
 from vimd.data.io import DatasetError, read_trajectory
-from vimd.geometry import invert_pose
-from vimd.prepare_cli import main as prepare_main
+from vimd.ops.geometry import invert_pose
 from vimd.synthetic.writers.bag import ar_table_intrinsics, write_bag
+from vimd.workflow.prepare_cli import main as prepare_main
 
 H, W = 48, 84
 

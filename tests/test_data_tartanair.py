@@ -22,11 +22,11 @@ from vimd.data.tartanair import (
     read_tartanair_poses,
     split_trajectories,
 )
-from vimd.geometry import NED_TO_OPENCV, invert_pose, pose_from_quat
-from vimd.prepare_cli import main as prepare_main
+from vimd.ops.geometry import NED_TO_OPENCV, invert_pose, pose_from_quat
 from vimd.synthetic.imu import simulate_imu
 from vimd.synthetic.writers.common import read_imu_text
 from vimd.synthetic.writers.tartanair import tartanair_intrinsics, write_tartanair
+from vimd.workflow.prepare_cli import main as prepare_main
 
 H, W = 48, 64
 FPS = 10.0
@@ -322,9 +322,9 @@ def test_cache_depth_dispatch(monkeypatch: pytest.MonkeyPatch) -> None:
     import types
 
     seen: list[list[str]] = []
-    fake = types.ModuleType("vimd.cache_depth")
+    fake = types.ModuleType("vimd.workflow.cache_depth")
     fake.main = lambda argv: seen.append(list(argv)) or 0  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "vimd.cache_depth", fake)
+    monkeypatch.setitem(sys.modules, "vimd.workflow.cache_depth", fake)
     assert prepare_main(["cache-depth", "--data", "void", "--x", "1"]) == 0
     assert seen == [["--data", "void", "--x", "1"]]
 

@@ -20,7 +20,7 @@ from vimd.data.dataset import MultiViewDataset
 from vimd.data.io import DatasetError
 from vimd.data.references import select_references
 from vimd.data.void import SyntheticDataModule, VoidDataModule, index_void
-from vimd.geometry import relative_pose, scale_intrinsics
+from vimd.ops.geometry import relative_pose, scale_intrinsics
 from vimd.synthetic.writers.void import void_intrinsics, write_void
 
 H, W = 48, 64

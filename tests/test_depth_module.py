@@ -13,11 +13,11 @@ from hydra.utils import instantiate
 from omegaconf import open_dict
 from torch.utils.data import DataLoader
 
-from vimd.callbacks import panels_from_output
 from vimd.data.sample import collate_samples
-from vimd.depth_module import BatchOutput, DepthModule
+from vimd.models.depth_module import BatchOutput, DepthModule
 from vimd.models.refiner import VIMDRefiner
-from vimd.visualisation import depth_panels, inverse_to_depth
+from vimd.workflow.callbacks import panels_from_output
+from vimd.workflow.visualisation import depth_panels, inverse_to_depth
 
 H, W = 48, 64
 ABLATIONS = [

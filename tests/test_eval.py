@@ -13,10 +13,10 @@ import torch
 from helpers.workflow import METRIC_KEYS, compose, methods, read_metrics
 from hydra.utils import instantiate
 
-from vimd.evaluate import evaluate, parse_pose_noise
 from vimd.results import print_results, reduction_key, write_metrics_files
-from vimd.runs import CheckpointError
-from vimd.runtime import load_checkpoint_weights
+from vimd.workflow.evaluate import evaluate, parse_pose_noise
+from vimd.workflow.runs import CheckpointError
+from vimd.workflow.runtime import load_checkpoint_weights
 
 
 def test_ga_eval_over_reductions_writes_documented_metrics(
@@ -201,14 +201,14 @@ def test_model_config_from_checkpoint_then_only_the_users_keys(
     model groups on the command line; every differing key is listed in one warning."""
     from omegaconf import OmegaConf
 
-    from vimd.runs import model_config_for_checkpoint
-    from vimd.runtime import ensure_hydra_config
+    from vimd.workflow.runs import model_config_for_checkpoint
+    from vimd.workflow.runtime import ensure_hydra_config
 
     stored = compose("eval", ["ablation=no_gru", "model.net.working_hw=[128,160]"], tmp_path)
     user = ["ablation=full", "model.net.working_hw=[32,48]"]
     composed = compose("eval", user, tmp_path)
     ensure_hydra_config(composed)
-    with caplog.at_level("WARNING", logger="vimd.runs"):
+    with caplog.at_level("WARNING", logger="vimd.workflow.runs"):
         model = model_config_for_checkpoint(stored, composed, user, "ckpt", "eval.py")
     # ablation=full given: its keys (iterations, uncertainty, loss) come from the composed
     # config; the working size from the command line.

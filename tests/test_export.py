@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 
-from vimd.export import (
+from vimd.workflow.export import (
     INPUT_NAMES,
     RefinerExport,
     antialias_matrix,
@@ -23,7 +23,7 @@ from vimd.export import (
     main,
     onnx_friendly_resize,
 )
-from vimd.runtime import load_model
+from vimd.workflow.runtime import load_model
 
 
 def test_inverse_3x3_matches_linalg() -> None:
@@ -192,8 +192,8 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path) -> None:
     min-max scaffold and reads scaffold_raw and knots), one cached graph per input size and
     weights, and the torch result within 1e-4 relative."""
     pytest.importorskip("onnxruntime")
-    from vimd.export import OnnxRefiner, input_names
     from vimd.models.refiner import VIMDRefiner
+    from vimd.workflow.export import OnnxRefiner, input_names
 
     torch.manual_seed(0)
     net = VIMDRefiner(working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True)

@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 
 import vimd.files
 from vimd.files import WriteError, atomic_write_bytes
-from vimd.runs import (
+from vimd.workflow.runs import (
     CHECKSUM_KEY,
     RUN_CONFIG_KEY,
     AtomicCheckpointIO,
@@ -36,7 +36,7 @@ from vimd.runs import (
     read_checkpoint,
     state_dict_checksum,
 )
-from vimd.runtime import resolve_ckpt_path
+from vimd.workflow.runtime import resolve_ckpt_path
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_HINT = "weights_only=False"
@@ -78,7 +78,7 @@ def test_failed_checkpoint_write_keeps_the_previous_one(
 _KILL_DURING_SAVE = """
 import os, signal, sys, torch
 from pathlib import Path
-from vimd.runs import AtomicCheckpointIO
+from vimd.workflow.runs import AtomicCheckpointIO
 last = Path(sys.argv[1])
 io = AtomicCheckpointIO()
 io.save_checkpoint({"state_dict": {"w": torch.ones(64, 64)}, "epoch": 0}, last)
@@ -209,7 +209,7 @@ def _payload_run(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 
 def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
-    from vimd.runtime import load_model
+    from vimd.workflow.runtime import load_model
 
     run, ckpt, marker = _payload_run(tmp_path)
     with pytest.raises(UnsafeConfigError) as err:
@@ -218,7 +218,7 @@ def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
     assert "config_resolved.yaml" in str(err.value)
     assert not marker.exists()
     # The same payload inside the checkpoint's own config, and behind a vimd.* name.
-    for target in ("torch.load", "vimd.runs.torch.load"):
+    for target in ("torch.load", "vimd.workflow.runs.torch.load"):
         cfg = {"model": {"_target_": target, "f": str(tmp_path / "evil.pkl"), "weights_only": 0}}
         inner = _tiny_ckpt(tmp_path / "inner.ckpt", **{RUN_CONFIG_KEY: {"config": cfg}})
         with pytest.raises(UnsafeConfigError, match=f"model._target_='{target}'"):
@@ -227,7 +227,7 @@ def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
 
 
 def test_payload_in_a_run_folder_is_refused_on_resume(tmp_path: Path, cfg_factory: object) -> None:
-    from vimd.runs import restore_run_config
+    from vimd.workflow.runs import restore_run_config
 
     cfg = cfg_factory("train", ["ckpt_path=last"])  # type: ignore[operator]
     run, _ckpt, marker = _payload_run(tmp_path)
@@ -262,7 +262,7 @@ def test_eval_prints_its_table_before_a_failed_write(
     capsys: pytest.CaptureFixture[str],
     tiny_overrides: tuple[str, ...],
 ) -> None:
-    from vimd.evaluate import evaluate
+    from vimd.workflow.evaluate import evaluate
 
     cfg = compose("eval", [*tiny_overrides, "model=ga"], tmp_path)
     real = vimd.files._write_all
@@ -281,7 +281,7 @@ def test_eval_prints_its_table_before_a_failed_write(
 
 
 def test_report_skips_and_lists_unreadable_runs(tmp_path: Path) -> None:
-    from vimd.report import find_runs, main
+    from vimd.workflow.report import find_runs, main
 
     entry = {"mae": 1.0, "rmse": 2.0, "absrel": 0.1, "imae": 3.0, "irmse": 4.0, "iabsrel": 0.1}
     for i in range(2):
@@ -298,7 +298,7 @@ def test_report_skips_and_lists_unreadable_runs(tmp_path: Path) -> None:
 def test_report_counts_only_averaged_runs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from vimd.report import main
+    from vimd.workflow.report import main
 
     entry = {"mae": 1.0, "rmse": 2.0, "absrel": 0.1, "imae": 3.0, "irmse": 4.0, "iabsrel": 0.1}
     for i, rmse in enumerate((2.0, float("nan"))):
@@ -320,7 +320,7 @@ def test_infer_on_a_full_disk_names_the_file_and_fails(
     capsys: pytest.CaptureFixture[str],
     sequence_copy: Path,
 ) -> None:
-    from vimd.inference import main
+    from vimd.workflow.inference import main
 
     seq = sequence_copy
     real = vimd.files._write_all
@@ -378,7 +378,7 @@ def _rewrite_bag(src: Path, dst: Path, depth_topic: str, transform) -> None:  # 
 def _to_depth_camera(d_mm: np.ndarray) -> np.ndarray:
     """Colour-registered depth seen by the shifted depth camera (the inverse registration)."""
     from vimd.data.ar_table import register_depth
-    from vimd.geometry import invert_pose, pose_from_quat
+    from vimd.ops.geometry import invert_pose, pose_from_quat
     from vimd.synthetic.writers.bag import ar_table_intrinsics
 
     T_cd = pose_from_quat(np.asarray(T_COLOR_DEPTH_T), np.array([0.0, 0.0, 0.0, 1.0]))
@@ -579,7 +579,7 @@ def test_ga_fallbacks_are_logged_and_counted(
     trainer = L.Trainer(
         accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
     )
-    with caplog.at_level("WARNING", logger="vimd.depth_module"):
+    with caplog.at_level("WARNING", logger="vimd.models.depth_module"):
         trainer.test(model, datamodule=_SequenceDM.make(seq), verbose=False)
     results = model.test_results()
     for method in ("ga", "scaffold"):
@@ -591,7 +591,7 @@ def test_ga_fallbacks_are_logged_and_counted(
 
 def test_option_errors_name_the_key(tmp_path: Path) -> None:
     from vimd.data.void import VoidDataModule
-    from vimd.evaluate import parse_iters, parse_pose_noise, parse_reductions
+    from vimd.workflow.evaluate import parse_iters, parse_pose_noise, parse_reductions
 
     for kw, match in (
         ({"height": 0}, r"data\.height=0 must be >= 1; use null for the native size"),
@@ -630,8 +630,8 @@ def test_a_reduction_never_leaves_under_3_points_and_says_so(
 def test_tartanair_wrong_shape_depth_names_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from vimd.prepare_cli import main as prepare_main
     from vimd.synthetic.writers.tartanair import write_tartanair
+    from vimd.workflow.prepare_cli import main as prepare_main
 
     root = tmp_path / "tartan"
     write_tartanair(
@@ -737,7 +737,7 @@ import json, sys
 sys.path.insert(0, sys.argv[1])
 from helpers.workflow import compose_config
 from omegaconf import open_dict
-from vimd.train import train
+from vimd.workflow.train import train
 cfg = compose_config("train", json.loads(sys.argv[3]), __import__("pathlib").Path(sys.argv[2]))
 with open_dict(cfg):
     cfg.callbacks.kill = {"_target_": "test_faults.KillAtEpoch", "epoch": 1}
@@ -750,7 +750,7 @@ def test_sigkill_during_training_then_resume_equals_uninterrupted(
     tmp_path_factory: pytest.TempPathFactory,
     tiny_overrides: tuple[str, ...],
 ) -> None:
-    from vimd.train import train
+    from vimd.workflow.train import train
 
     overrides = _tiny_train_overrides(tiny_overrides)
     ref_tmp = tmp_path_factory.mktemp("uninterrupted")

@@ -1,4 +1,4 @@
-"""vimd.geometry against analytic answers: projection round trips, warping a rendered plane,
+"""vimd.ops.geometry against analytic answers: projection round trips, warping a rendered plane,
 intrinsics scaling, and the pose helpers."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from vimd.geometry import (
+from vimd.ops.geometry import (
     NED_TO_OPENCV,
     backproject,
     invert_pose,

@@ -18,25 +18,24 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # Lowest first: (layer name, module prefixes). A module belongs to the layer of its longest
 # matching prefix; ``vimd`` itself is the package API (``vimd.predict``), at the top.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
+    # formulas without a dataset or a network (vimd.ops: geometry, alignment, scaffold, metrics,
+    # uncertainty), the metric vocabulary, atomic files and pictures
+    ("core", ("vimd.files", "vimd.results", "vimd.ops", "vimd.workflow.visualisation")),
+    ("data", ("vimd.data", "vimd.synthetic", "vimd.vio")),  # datasets, worlds, VIO
+    ("models", ("vimd.models", "vimd.workflow.callbacks", "vimd.workflow.loggers")),
+    # run dirs, checkpoints, Hydra/Lightning plumbing
+    ("runs", ("vimd.workflow.runs", "vimd.workflow.runtime")),
     (
-        "core",  # formulas without a dataset or a network: geometry, metrics, alignment, pictures
+        "tools",
         (
-            "vimd.files",
-            "vimd.geometry",
-            "vimd.results",
-            "vimd.metrics",
-            "vimd.uncertainty",
-            "vimd.scaffold",
-            "vimd.alignment",
-            "vimd.visualisation",
+            "vimd.workflow.export",
+            "vimd.workflow.cache_depth",
+            "vimd.workflow.report",
+            "vimd.workflow.streaming",
         ),
     ),
-    ("data", ("vimd.data", "vimd.synthetic", "vimd.vio")),  # datasets, worlds, VIO
-    ("models", ("vimd.models", "vimd.depth_module", "vimd.callbacks", "vimd.loggers")),
-    ("runs", ("vimd.runs", "vimd.runtime")),  # run dirs, checkpoints, Hydra/Lightning plumbing
-    ("tools", ("vimd.export", "vimd.cache_depth", "vimd.report", "vimd.streaming")),
-    ("jobs", ("vimd.train", "vimd.evaluate", "vimd.inference")),
-    ("entry points", ("vimd.prepare_cli", "vimd")),
+    ("jobs", ("vimd.workflow.train", "vimd.workflow.evaluate", "vimd.workflow.inference")),
+    ("entry points", ("vimd.workflow.prepare_cli", "vimd")),
 ]
 WORKFLOW = {"runs", "tools", "jobs", "entry points"}
 
@@ -141,18 +140,25 @@ def test_the_check_catches_an_upward_import() -> None:
     """The same check on synthetic sources: an upward import, lazy or not, is reported; a
     downward one is not."""
     fake = {
-        "vimd.geometry": "import numpy\n",
-        "vimd.data.io": "from vimd.geometry import pose_from_quat\n",
-        "vimd.metrics": "def f():\n    from vimd.train import train\n",
-        "vimd.train": "from vimd import metrics\n",
+        "vimd.ops.geometry": "import numpy\n",
+        "vimd.data.io": "from vimd.ops.geometry import pose_from_quat\n",
+        "vimd.ops.metrics": "def f():\n    from vimd.workflow.train import train\n",
+        "vimd.workflow.train": "from vimd.ops import metrics\n",
         "vimd": "",
     }
-    assert violations(fake, {"vimd"}) == ["vimd.metrics (core) imports vimd.train (jobs)"]
+    assert violations(fake, {"vimd"}) == [
+        "vimd.ops.metrics (core) imports vimd.workflow.train (jobs)"
+    ]
     fake["vimd.data.io"] = "from ..models import prediction\n"
     fake["vimd.models.prediction"] = ""
     expected = "vimd.data.io (data) imports vimd.models.prediction (models)"
     assert violations(fake, {"vimd"})[0] == expected
-    cyc = {"vimd.runs": "import vimd.runtime\n", "vimd.runtime": "from vimd.runs import x\n"}
-    assert workflow_cycles(cyc) == ["vimd.runs -> vimd.runtime -> vimd.runs"]
+    cyc = {
+        "vimd.workflow.runs": "import vimd.workflow.runtime\n",
+        "vimd.workflow.runtime": "from vimd.workflow.runs import x\n",
+    }
+    assert workflow_cycles(cyc) == [
+        "vimd.workflow.runs -> vimd.workflow.runtime -> vimd.workflow.runs"
+    ]
     with pytest.raises(KeyError, match="in no layer"):
         layer_of("vimd_extra.thing")

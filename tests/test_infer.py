@@ -11,9 +11,10 @@ import pytest
 import torch
 
 import vimd
+from vimd.data.dataset import MultiViewDataset
 from vimd.data.indexers import detect_input
-from vimd.inference import main, predict
-from vimd.runs import CHECKSUM_KEY, state_dict_checksum
+from vimd.workflow.inference import main, predict
+from vimd.workflow.runs import CHECKSUM_KEY, state_dict_checksum
 
 
 @pytest.fixture
@@ -51,7 +52,7 @@ def test_vimd_infer_writes_readable_outputs(
 
 def test_ga_inference_needs_no_checkpoint(tmp_path: Path, infer_sequence: Path) -> None:
     seq = infer_sequence
-    # Through the package-level API users call (`vimd.predict` -> `vimd.inference.predict`).
+    # Through the package-level API users call (vimd.predict -> vimd.workflow.inference.predict).
     frames = vimd.predict(seq, None, tmp_path / "ga", model="ga", progress=False, previews=False)
     assert frames and all(f.uncertainty_npy is None and f.preview is None for f in frames)
     d = np.load(frames[0].depth_npy)
@@ -219,7 +220,7 @@ def test_streaming_equals_the_batched_pipeline_with_past_references(
     from vimd.data.dataset import MultiViewDataset
     from vimd.data.indexers import index_void_sequence
     from vimd.data.sample import collate_samples
-    from vimd.runtime import load_model
+    from vimd.workflow.runtime import load_model
 
     seq = infer_sequence
     ckpt = _pose_sensitive_checkpoint(trained_run, tmp_path / "sensitive.ckpt")
@@ -258,3 +259,46 @@ def test_streaming_equals_the_batched_pipeline_with_past_references(
     assert np.median(default_gap) > 1e-5
     with pytest.raises(ValueError, match="streaming needs the vimd refiner"):
         predict(seq, None, tmp_path / "ga", model="ga", streaming=True, progress=False)
+
+
+def test_checkpoints_naming_moved_modules_still_load(
+    tmp_path: Path, trained_run: Path, infer_sequence: Path
+) -> None:
+    """A checkpoint written before the modules moved (its stored config names
+    ``vimd.lightning.DepthModule``, ``vimd.alignment.SparseAligner``) loads, with the moved
+    classes renamed, and predicts the same depth as the checkpoint itself."""
+    from vimd.workflow.runs import RUN_CONFIG_KEY
+
+    src = trained_run / "checkpoints" / "last.ckpt"
+    ckpt = torch.load(src, weights_only=True)
+    model = ckpt[RUN_CONFIG_KEY]["config"]["model"]
+    assert model["_target_"] == "vimd.models.depth_module.DepthModule"
+    assert model["aligner"]["_target_"] == "vimd.ops.alignment.SparseAligner"
+    model["_target_"] = "vimd.lightning.DepthModule"
+    model["aligner"]["_target_"] = "vimd.alignment.SparseAligner"
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    common = dict(progress=False, previews=False, device="cpu")
+    want = predict(infer_sequence, src, tmp_path / "new", **common)
+    got = predict(infer_sequence, old, tmp_path / "old", **common)
+    for a, b in zip(want, got, strict=True):
+        np.testing.assert_array_equal(np.load(a.depth_npy), np.load(b.depth_npy))
+
+
+def test_sequence_index_reads_ground_truth_only_when_asked(infer_sequence: Path) -> None:
+    """A sequence folder's frames carry its ``ground_truth/`` (evaluation over a folder);
+    vimd-infer's index (``ground_truth=False``) carries none, nor do its samples."""
+    from vimd.data.indexers import index_void_sequence
+
+    seq = infer_sequence
+    frames = index_void_sequence(seq)[seq.name]
+    assert [Path(f.gt_path).name for f in frames] == [Path(f.image_path).name for f in frames]
+    assert all(Path(f.gt_path).parent.name == "ground_truth" for f in frames)
+    assert all(f.gt_path is None for f in index_void_sequence(seq, ground_truth=False)[seq.name])
+    sample = MultiViewDataset(
+        index_void_sequence(seq, ground_truth=False),
+        dataset="infer",
+        min_translation=0.0,
+        targets="all",
+    )[0]
+    assert "gt_depth" not in sample and "gt_valid" not in sample

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from vimd.metrics import METRIC_KEYS, DepthMetrics, compute_depth_metrics
+from vimd.ops.metrics import METRIC_KEYS, DepthMetrics, compute_depth_metrics
 
 
 def _img(rows: list[list[float]]) -> torch.Tensor:

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import torch
 
-from vimd.callbacks import DepthImageLogger
-from vimd.visualisation import (
+from vimd.workflow.callbacks import DepthImageLogger
+from vimd.workflow.visualisation import (
     annotate_tile,
     annotated_row,
     colorize,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import yaml
 
-from vimd.inference import PredictedFrame
+from vimd.workflow.inference import PredictedFrame
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()

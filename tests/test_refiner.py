@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from vimd.geometry import relative_pose, scale_intrinsics
 from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
 from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
 from vimd.models.update import SepConvGRU
-from vimd.streaming import StreamingRefiner
+from vimd.ops.geometry import relative_pose, scale_intrinsics
+from vimd.workflow.streaming import StreamingRefiner
 
 H, W = 64, 96
 WORK = (32, 48)

@@ -10,7 +10,7 @@ import cv2
 import pytest
 import yaml
 
-from vimd.report import find_runs, main, write_report
+from vimd.workflow.report import find_runs, main, write_report
 
 ABLATIONS = {
     # name: (full_res, gru, uncertainty, loss)
@@ -210,7 +210,7 @@ def test_custom_switch_paths(sweep: Path, tmp_path: Path) -> None:
 
 def test_bar_charts_never_mix_units(sweep: Path, tmp_path: Path) -> None:
     """The ablation chart had mm (MAE/RMSE) and 1/km (iMAE/iRMSE) on one axis."""
-    from vimd.report import _series_name, split_by_unit
+    from vimd.workflow.report import _series_name, split_by_unit
 
     series = {_series_name(k): [1.0] for k in ("rmse", "mae", "irmse", "imae")}
     panels = split_by_unit(series)

@@ -10,7 +10,7 @@ import torch
 from scipy.interpolate import griddata
 from scipy.spatial import ConvexHull
 
-from vimd.scaffold import (
+from vimd.ops.scaffold import (
     CONSTANT_SCAFFOLD,
     FILL_VALUE,
     MAX_SPAN,

@@ -9,8 +9,8 @@ import torch
 from scipy.interpolate import griddata
 from test_depth_module import build
 
-from vimd.alignment import SparseAligner
-from vimd.scaffold import outlier_knots
+from vimd.ops.alignment import SparseAligner
+from vimd.ops.scaffold import outlier_knots
 
 H, W = 48, 64
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from vimd.geometry import backproject, invert_pose, project, transform_points, warp
+from vimd.ops.geometry import backproject, invert_pose, project, transform_points, warp
 from vimd.synthetic.render import camera_rays, render
 from vimd.synthetic.scene import Box, Cylinder, Light, Room, Scene, Sphere, Texture, random_scene
 from vimd.synthetic.trajectory import look_at, random_trajectory

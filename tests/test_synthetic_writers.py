@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
-from vimd.geometry import NED_TO_OPENCV, is_rigid, ned_to_opencv, pose_from_quat
+from vimd.ops.geometry import NED_TO_OPENCV, is_rigid, ned_to_opencv, pose_from_quat
 from vimd.synthetic.cli import main as synth_main
 from vimd.synthetic.world import derive_seed, generate_sequence, world_options
 from vimd.synthetic.writers.bag import ar_table_intrinsics, write_bag

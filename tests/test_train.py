@@ -21,9 +21,9 @@ from helpers.workflow import (
 )
 from omegaconf import OmegaConf, open_dict
 
-from vimd.runs import CheckpointError
-from vimd.runtime import resolve_ckpt_path
-from vimd.train import train
+from vimd.workflow.runs import CheckpointError
+from vimd.workflow.runtime import resolve_ckpt_path
+from vimd.workflow.train import train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -205,7 +205,7 @@ def test_multirun_over_every_ablation(tmp_path: Path) -> None:
     assert len(runs) == n_ablations == len(set(runs))
     names = {json.dumps(sorted(methods(read_metrics(r)) - {"scaffold"})) for r in runs}
     assert names == {json.dumps(["ga", "vimd"])}
-    from vimd.report import write_report
+    from vimd.workflow.report import write_report
 
     written = write_report(sweep, tables=("ablation",))
     rows = [

@@ -1,4 +1,4 @@
-"""vimd.uncertainty on cases with known answers: perfect, reversed and random rankings, and
+"""vimd.ops.uncertainty on cases with known answers: perfect, reversed and random rankings, and
 Laplace errors with a right and a wrong predicted scale."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from vimd.models.losses import DepthLoss, pixel_loss
-from vimd.uncertainty import (
+from vimd.ops.uncertainty import (
     UncertaintyEvaluator,
     aurg,
     ause,

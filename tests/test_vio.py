@@ -299,7 +299,7 @@ def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
     """`vimd-prepare tartanair --vio gtsam` -> data.vio=gtsam samples that warp consistently."""
     from vimd.data.io import DatasetError
     from vimd.data.tartanair import TartanAirDataModule
-    from vimd.prepare_cli import main as prepare_main
+    from vimd.workflow.prepare_cli import main as prepare_main
 
     root = write_tartanair(tmp_path / "ta", seed=2, n_frames=30, height=H, width=W)
     out = tmp_path / "prep"

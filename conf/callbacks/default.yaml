@@ -30,7 +30,7 @@ last_checkpoint:
   verbose: false
 # Global RNG states in every checkpoint: `ckpt_path=last` continues the same shuffle/augmentation.
 rng_state:
-  _target_: vimd.callbacks.RNGStateCheckpoint
+  _target_: vimd.workflow.callbacks.RNGStateCheckpoint
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
@@ -38,7 +38,7 @@ rich_progress_bar:
   _target_: lightning.pytorch.callbacks.RichProgressBar
   leave: false
 image_logger:
-  _target_: vimd.callbacks.DepthImageLogger
+  _target_: vimd.workflow.callbacks.DepthImageLogger
   # Training panels every N optimizer steps (0: never): the first max_images of the batch.
   every_n_steps: 50
   # val/panels once per validation: one row from each of N batches spread over the set (0: none).

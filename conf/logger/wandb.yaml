@@ -1,7 +1,7 @@
 # Weights & Biases. Offline by default (runs land in <run dir>/wandb; `wandb sync` uploads
 # them later); online when WANDB_MODE=online is set or with `logger.wandb.mode=online`.
 wandb:
-  _target_: vimd.loggers.WandbLogger
+  _target_: vimd.workflow.loggers.WandbLogger
   project: ${oc.env:WANDB_PROJECT,vimd}
   entity: ${oc.env:WANDB_ENTITY,null}
   # e.g. "train[ablation=no_gru,seed=1]" in a sweep, "train[]" for a plain run

@@ -3,7 +3,8 @@ uncertainty files and the console tables that ``train.py``, ``eval.py`` and ``vi
 
 ``metrics.json`` maps ``method -> reduction % -> metric -> value`` plus a ``units`` entry
 (:data:`METRIC_UNITS`). The keys are :data:`METRIC_KEYS` (the six depth metrics that
-:mod:`vimd.metrics` computes) and, for models with a log-variance head, :data:`UNCERTAINTY_KEYS`.
+:mod:`vimd.ops.metrics` computes) and, for models with a log-variance head,
+:data:`UNCERTAINTY_KEYS`.
 Tables put the parameter-free baselines (:data:`BASELINES`) first and every model's change
 against each.
 
@@ -43,7 +44,7 @@ __all__ = [
     "write_uncertainty_files",
 ]
 
-# The depth metrics of the paper's protocol, in table order (definitions: vimd.metrics).
+# The depth metrics of the paper's protocol, in table order (definitions: vimd.ops.metrics).
 METRIC_KEYS: tuple[str, ...] = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
 UNCERTAINTY_KEYS: tuple[str, ...] = ("ause_mae", "ause_rmse", "aurg_mae", "aurg_rmse", "ece")
 # One unit per quantity in every file and table: depth errors (and the areas under their
@@ -242,7 +243,7 @@ def uncertainty_in_mm(summary: Mapping[str, Any]) -> dict[str, Any]:
 def write_uncertainty_files(summary: Mapping[str, Any], output_dir: str | Path) -> list[Path]:
     """``uncertainty.json`` + ``sparsification.png`` + ``calibration.png`` (``summary`` from
     :func:`uncertainty_in_mm`)."""
-    from vimd.uncertainty import plot_calibration, plot_sparsification
+    from vimd.ops.uncertainty import plot_calibration, plot_sparsification
 
     out = Path(output_dir)
     cal = summary["calibration"]

@@ -12,7 +12,7 @@ import torch
 from vimd.data.ar_table import ARTableDataModule
 from vimd.data.tartanair import TartanAirDataModule
 from vimd.data.void import VoidDataModule
-from vimd.geometry import warp
+from vimd.ops.geometry import warp
 
 # Per format: the DataModule and the small-world options every test of it starts from.
 DATAMODULES: dict[str, tuple[type[L.LightningDataModule], dict[str, Any]]] = {

@@ -13,7 +13,7 @@ from pathlib import Path
 from omegaconf import DictConfig, open_dict
 
 from vimd.results import METRIC_KEYS as _DEPTH_METRICS
-from vimd.runtime import compose_config as _compose
+from vimd.workflow.runtime import compose_config as _compose
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CONF_DIR = REPO_ROOT / "conf"
@@ -61,7 +61,7 @@ def compose_config(
     tmp_dir: Path | None = None,
 ) -> DictConfig:
     """Compose `conf/<config_name>.yaml` with overrides, as Hydra would for `python train.py`
-    (:func:`vimd.runtime.compose_config`).
+    (:func:`vimd.workflow.runtime.compose_config`).
 
     With ``tmp_dir`` every path (data, cache, logs, run dir) points below it.
     """

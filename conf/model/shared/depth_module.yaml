@@ -1,8 +1,8 @@
-# What every model config shares (vimd.depth_module.DepthModule around a net): the depth
+# What every model config shares (vimd.models.depth_module.DepthModule around a net): the depth
 # ranges, the GA + scaffold front, the loss, optimiser and schedule. Each conf/model/<name>.yaml
 # lists this file in its defaults (`shared/depth_module@_here_`) before `_self_` and sets its
 # own `net` and what differs.
-_target_: vimd.depth_module.DepthModule
+_target_: vimd.models.depth_module.DepthModule
 # Ablation switches live at this level so every model config has them (conf/ablation/*.yaml);
 # models without iterations or an uncertainty head ignore them.
 iterations: 0
@@ -16,11 +16,11 @@ eval_min_depth: 0.2
 eval_max_depth: 5.0
 use_gt_poses: false
 
-# GA + scale scaffold in front of the net (vimd.alignment.SparseAligner): `model.aligner.method=
+# GA + scale scaffold in front of the net (vimd.ops.alignment.SparseAligner): `model.aligner.method=
 # ls|huber|ransac`, `model.aligner.outlier_threshold=0.15` drops knots failing a local median
 # test on their log ratios (null: every knot, as VI-Depth).
 aligner:
-  _target_: vimd.alignment.SparseAligner
+  _target_: vimd.ops.alignment.SparseAligner
   method: ls
   sparse_min_depth: ${..sparse_min_depth}
   sparse_max_depth: ${..sparse_max_depth}

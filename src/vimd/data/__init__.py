@@ -22,7 +22,8 @@ Modules:
 * :mod:`vimd.data.ar_table`   ``ARTableDataModule`` (ROS1 bags via rosbags, cached extraction)
 * :mod:`vimd.data.openvins`   import of OpenVINS trajectories and sparse depth
 * :mod:`vimd.data.indexers`   the inputs of ``vimd-infer`` (VOID folder, TartanAir trajectory, bag)
-* :mod:`vimd.data.prepare`    the dataset commands of ``vimd-prepare`` (:mod:`vimd.prepare_cli`)
+* :mod:`vimd.data.prepare`    the dataset commands of ``vimd-prepare``
+                              (:mod:`vimd.workflow.prepare_cli`)
 
 The DataModules are exported lazily (``from vimd.data import VoidDataModule``) so importing
 :mod:`vimd.data.sample` does not pull in Lightning.

@@ -66,7 +66,7 @@ from vimd.data.io import (
     write_rgb,
 )
 from vimd.data.openvins import camera_poses_at, interpolate_poses, match_nearest
-from vimd.geometry import invert_pose, pose_from_quat, scale_intrinsics
+from vimd.ops.geometry import invert_pose, pose_from_quat, scale_intrinsics
 
 log = logging.getLogger(__name__)
 

@@ -21,11 +21,12 @@ from vimd.data import Frame
 from vimd.data.io import DatasetError, read_intrinsics, read_pose
 
 
-def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
+def index_void_sequence(folder: str | Path, ground_truth: bool = True) -> dict[str, list[Frame]]:
     """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (sorted by name).
 
-    The frames carry no ground truth (``gt_path=None``) even where ``ground_truth/`` exists:
-    inference computes no metric and runs no outlier filter, so it never reads one.
+    A frame's ground truth is ``ground_truth/<name>.png`` where it exists, else none
+    (``gt_path=None``); ``ground_truth=False`` indexes none at all (vimd-infer computes no
+    metric and runs no outlier filter, so it would only read it for nothing).
     """
     root = Path(folder)
     images = sorted((root / "image").glob("*.png"))
@@ -43,12 +44,13 @@ def index_void_sequence(folder: str | Path) -> dict[str, list[Frame]]:
             if not p.is_file():
                 raise DatasetError(f"{p}: missing file for image {img}")
         validity = root / "validity_map" / img.name
+        gt = root / "ground_truth" / img.name
         frames.append(
             Frame(
                 sequence=root.name,
                 timestamp=img.stem,
                 image_path=str(img),
-                gt_path=None,
+                gt_path=str(gt) if ground_truth and gt.is_file() else None,
                 gt_kind="png256",
                 sparse_path=str(sparse),
                 sparse_kind="png256",

@@ -5,7 +5,7 @@ problem (a truncated PNG, an 8-bit depth map, a non-rigid pose, a K of the wrong
 so bad data fails where it is read and never deep inside a collate function or as a NaN.
 The writers (:func:`encode_depth_png`, :func:`write_depth_png`, :func:`write_validity`,
 :func:`write_rgb`) are the one home of each encoding, used by the dataset preparation and the
-synthetic world alike. This module imports numpy and OpenCV only (:mod:`vimd.geometry`, which
+synthetic world alike. This module imports numpy and OpenCV only (:mod:`vimd.ops.geometry`, which
 imports torch, is imported where a pose is checked), so the synthetic generation workers stay
 light.
 
@@ -226,7 +226,7 @@ def read_pose(path: str | os.PathLike[str]) -> np.ndarray:
 
 def check_pose(T: np.ndarray, source: str) -> np.ndarray:
     """Validate a 3x4/4x4 pose and return it as 4x4; the error names ``source``."""
-    from vimd.geometry import is_rigid
+    from vimd.ops.geometry import is_rigid
 
     T = np.asarray(T, dtype=np.float64)
     if T.shape not in ((3, 4), (4, 4)):
@@ -248,7 +248,7 @@ def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarra
     Returns:
         ``timestamps (N,)`` float64 seconds and poses ``(N, 4, 4)``.
     """
-    from vimd.geometry import pose_from_quat
+    from vimd.ops.geometry import pose_from_quat
 
     path = Path(path)
     try:
@@ -278,7 +278,7 @@ def write_trajectory(
     path: str | os.PathLike[str], timestamps: np.ndarray, poses: np.ndarray, header: bool = True
 ) -> Path:
     """Write ``timestamps (N,)`` and poses ``(N, 4, 4)`` as ``timestamp tx ty tz qx qy qz qw``."""
-    from vimd.geometry import pose_to_quat
+    from vimd.ops.geometry import pose_to_quat
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

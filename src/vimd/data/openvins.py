@@ -35,7 +35,7 @@ from vimd.data.io import (
     write_depth_png,
     write_trajectory,
 )
-from vimd.geometry import invert_pose
+from vimd.ops.geometry import invert_pose
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""The dataset commands of ``vimd-prepare`` (the CLI itself is :mod:`vimd.prepare_cli`).
+"""The dataset commands of ``vimd-prepare`` (the CLI itself is :mod:`vimd.workflow.prepare_cli`).
 
 Subcommands (:func:`add_commands`)::
 
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from vimd.data.io import DatasetError
-from vimd.geometry import pose_from_quat
+from vimd.ops.geometry import pose_from_quat
 
 log = logging.getLogger("vimd.prepare")
 

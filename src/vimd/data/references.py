@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-from vimd.geometry import relative_pose, rotation_angle_deg
+from vimd.ops.geometry import relative_pose, rotation_angle_deg
 
 Targets = Literal["keyframes", "all"]
 

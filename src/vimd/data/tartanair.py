@@ -25,7 +25,7 @@ Preparation output (``prepared_root`` mirrors the trajectory ids ``<env>/<Easy|H
         prepare.json             # the options used; written last (marks completion)
 
 Frame ``i`` has timestamp ``i / fps`` (TartanAir has none). Ground-truth poses are converted
-from NED to OpenCV axes with :func:`vimd.geometry.ned_to_opencv`; non-finite and out-of-range
+from NED to OpenCV axes with :func:`vimd.ops.geometry.ned_to_opencv`; non-finite and out-of-range
 depths (sky) are masked by the GT range. The split is a deterministic 70/30 permutation of the
 trajectories within each difficulty (seeded), unless explicit lists are given.
 """
@@ -52,7 +52,7 @@ from vimd.data.io import (
     write_depth_png,
     write_trajectory,
 )
-from vimd.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat
+from vimd.ops.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat
 
 log = logging.getLogger(__name__)
 

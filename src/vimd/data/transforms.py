@@ -3,7 +3,7 @@
 All functions work on numpy arrays of one view (``(H, W, 3)`` images, ``(H, W)`` depth maps)
 and keep the intrinsics consistent with the pixels:
 
-* resizing rescales K with :func:`vimd.geometry.scale_intrinsics`; images are resampled with
+* resizing rescales K with :func:`vimd.ops.geometry.scale_intrinsics`; images are resampled with
   area/linear filtering, dense depth with nearest neighbour (blurring depth across an edge
   would invent points floating between foreground and background);
 * sparse points are moved as points (their pixel centres are rescaled and rounded), so a
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vimd.geometry import perturb_pose, scale_intrinsics
+from vimd.ops.geometry import perturb_pose, scale_intrinsics
 
 MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
 
@@ -44,7 +44,7 @@ def resize_depth_nearest(depth: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Resize a dense ``(H, W)`` depth/mask map with nearest neighbour (never blends depths).
 
     Nearest is evaluated at the resized pixel centres with the same pixel-centre convention as
-    :func:`vimd.geometry.scale_intrinsics`, so the depth stays aligned with the rescaled K.
+    :func:`vimd.ops.geometry.scale_intrinsics`, so the depth stays aligned with the rescaled K.
     """
     h, w = depth.shape
     if (h, w) == tuple(hw):
@@ -102,7 +102,7 @@ def center_crop_box(hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int,
 def resized_intrinsics(
     K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]
 ) -> np.ndarray:
-    """:func:`vimd.geometry.scale_intrinsics` for numpy (float64 in, float64 out)."""
+    """:func:`vimd.ops.geometry.scale_intrinsics` for numpy (float64 in, float64 out)."""
     return np.asarray(scale_intrinsics(np.asarray(K, dtype=np.float64), from_hw, to_hw))
 
 
@@ -207,7 +207,7 @@ def hflip_pose(T: np.ndarray) -> np.ndarray:
 def perturb_poses(
     T: np.ndarray, max_translation: float, max_rotation_deg: float, rng: np.random.Generator
 ) -> np.ndarray:
-    """Apply :func:`vimd.geometry.perturb_pose` to each of ``(R, 4, 4)`` relative poses."""
+    """Apply :func:`vimd.ops.geometry.perturb_pose` to each of ``(R, 4, 4)`` relative poses."""
     if max_translation <= 0 and max_rotation_deg <= 0:
         return T
     return np.stack([perturb_pose(t, max_translation, max_rotation_deg, rng) for t in T])

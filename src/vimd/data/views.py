@@ -29,7 +29,7 @@ from vimd.data.io import (
     read_validity,
 )
 from vimd.data.sample import Sample, SampleMeta
-from vimd.geometry import relative_pose
+from vimd.ops.geometry import relative_pose
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.geometry import scale_intrinsics
+from vimd.ops.geometry import scale_intrinsics
 
 
 @dataclass

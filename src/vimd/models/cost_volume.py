@@ -1,7 +1,7 @@
 """Multi-view matching costs of the refiner: how well the references agree with a depth.
 
 Every cost warps reference data into the target view with a candidate inverse depth and the
-relative poses (:func:`vimd.geometry.warp`) and compares it with the target's own:
+relative poses (:func:`vimd.ops.geometry.warp`) and compares it with the target's own:
 
 * :func:`feature_cost` - learned stride-4 features (the paper's cosine cost, or ``sqdiff``).
 * :func:`patch_cost_volume` - zero-mean 3x3 grey patches at the *working* resolution, pooled
@@ -22,7 +22,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from vimd.geometry import warp
+from vimd.ops.geometry import warp
 
 CostKind = Literal["cosine", "sqdiff"]
 

@@ -61,7 +61,7 @@ class DepthPrediction:
 
 @runtime_checkable
 class DepthModel(Protocol):
-    """What :class:`vimd.depth_module.DepthModule` needs of its ``net`` (an ``nn.Module``):
+    """What :class:`vimd.models.depth_module.DepthModule` needs of its ``net`` (an ``nn.Module``):
     the common forward signature of this module's docstring and a ``method_name``."""
 
     method_name: str

@@ -1,5 +1,5 @@
 """The VIMD refiner (paper Sec. "Iterative Refinement"); its streaming mode over sequences is
-:class:`vimd.streaming.StreamingRefiner`.
+:class:`vimd.workflow.streaming.StreamingRefiner`.
 
 Pipeline of :meth:`VIMDRefiner.forward` (shapes for a 480x640 batch, working size 288x384)::
 
@@ -58,7 +58,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vimd.geometry import scale_intrinsics
 from vimd.models.context import ContextEncoder, NormKind
 from vimd.models.cost_volume import (
     FEATURE_STRIDE,
@@ -71,6 +70,7 @@ from vimd.models.cost_volume import (
 from vimd.models.features import FeatureEncoder
 from vimd.models.prediction import DepthPrediction
 from vimd.models.update import UpdateBlock, UpsampleHead
+from vimd.ops.geometry import scale_intrinsics
 
 ResizeMode = Literal["bicubic", "bilinear", "area"]
 ScaffoldEncoding = Literal["minmax", "log"]
@@ -529,7 +529,7 @@ class VIMDRefiner(nn.Module):
         if self.needs_scaffold_raw and scaffold_raw is None:
             raise ValueError(
                 "VIMDRefiner: scaffold_encoding='log' / init_base='scaffold' need scaffold_raw "
-                "(the un-normalised scaffold of vimd.alignment.SparseAligner)"
+                "(the un-normalised scaffold of vimd.ops.alignment.SparseAligner)"
             )
         native_hw = (int(ga_inv.shape[-2]), int(ga_inv.shape[-1]))
         work_hw = self._work_hw(native_hw)
@@ -613,7 +613,7 @@ class VIMDRefiner(nn.Module):
 
         Same outputs up to float rounding, fewer memory passes per frame (inference only: the
         copy cannot be trained). Used by the benchmark and
-        :class:`vimd.streaming.StreamingRefiner`.
+        :class:`vimd.workflow.streaming.StreamingRefiner`.
         """
         model = copy.deepcopy(self).eval()
         fold_batchnorm(model)

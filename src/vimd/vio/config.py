@@ -248,7 +248,7 @@ class Calibration:
     def for_image(self, hw: tuple[int, int]) -> Calibration:
         """The calibration at image size ``hw``, rows and columns scaled separately.
 
-        Per-axis scaling is the project's convention (:func:`vimd.geometry.scale_intrinsics`;
+        Per-axis scaling is the project's convention (:func:`vimd.ops.geometry.scale_intrinsics`;
         the synthetic bag writer renders AR Table's 848x480 camera at other sizes that way). A
         changed aspect ratio is logged; one changed by more than 50 % is refused.
 

@@ -23,7 +23,7 @@ from vimd.synthetic.writers.common import (
 
 def ar_table_intrinsics(height: int, width: int) -> np.ndarray:
     """The AR Table colour intrinsics (848x480 Kalibr) scaled to ``(height, width)``."""
-    from vimd.geometry import scale_intrinsics
+    from vimd.ops.geometry import scale_intrinsics
 
     return np.asarray(scale_intrinsics(AR_TABLE_K, AR_TABLE_HW, (height, width)), dtype=np.float64)
 

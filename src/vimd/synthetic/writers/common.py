@@ -1,7 +1,7 @@
 """What the format writers share: IMU side files, ``calibration.json``, claiming outputs,
 progress bars and argument checks.
 
-numpy only at import time: :mod:`vimd.geometry` (torch) is imported inside the functions that
+numpy only at import time: :mod:`vimd.ops.geometry` (torch) is imported inside the functions that
 need it, so that the generation workers (:mod:`vimd.synthetic.parallel`), which import the VOID
 writer, start without torch.
 """
@@ -128,7 +128,7 @@ def checked_extrinsic(
     if T is None:
         return default.copy()
     T = np.asarray(T, dtype=np.float64)
-    from vimd.geometry import is_rigid
+    from vimd.ops.geometry import is_rigid
 
     if T.shape != (4, 4) or not is_rigid(T):
         raise ValueError(f"T_cam_imu must be a 4x4 rigid transform, got {T.tolist()}")

@@ -41,12 +41,12 @@ def tartanair_intrinsics(height: int, width: int) -> np.ndarray:
 def zup_to_tartanair_pose(T_world_cam: np.ndarray) -> np.ndarray:
     """z-up world / OpenCV-camera poses ``(..., 4, 4)`` -> TartanAir NED world / NED-camera poses.
 
-    ``P = ZUP_TO_NED @ T @ M`` with ``M`` = :data:`vimd.geometry.NED_TO_OPENCV` (NED camera
+    ``P = ZUP_TO_NED @ T @ M`` with ``M`` = :data:`vimd.ops.geometry.NED_TO_OPENCV` (NED camera
     coordinates -> OpenCV camera coordinates). Reading back with
-    :func:`vimd.geometry.ned_to_opencv` gives ``M @ ZUP_TO_NED @ T``: the same camera in the
+    :func:`vimd.ops.geometry.ned_to_opencv` gives ``M @ ZUP_TO_NED @ T``: the same camera in the
     axis-permuted NED world, in which gravity points along +y.
     """
-    from vimd.geometry import NED_TO_OPENCV
+    from vimd.ops.geometry import NED_TO_OPENCV
 
     return ZUP_TO_NED @ np.asarray(T_world_cam, dtype=np.float64) @ NED_TO_OPENCV
 
@@ -89,7 +89,7 @@ def write_tartanair(
             raise ValueError(f"TartanAir difficulty must be 'Easy' or 'Hard', got {diff!r}")
     if not envs:
         raise ValueError("write_tartanair needs at least one environment name")
-    from vimd.geometry import NED_TO_OPENCV, pose_to_quat
+    from vimd.ops.geometry import NED_TO_OPENCV, pose_to_quat
 
     opt = world_options(**world_kwargs)
     refuse_randomize(opt, "write_tartanair")

@@ -79,7 +79,7 @@ def demo_dataset_options() -> dict[str, Any]:
 
 def void_intrinsics(height: int, width: int) -> np.ndarray:
     """The VOID calibration ``(3, 3)`` scaled from 480x640 to ``(height, width)``."""
-    from vimd.geometry import scale_intrinsics
+    from vimd.ops.geometry import scale_intrinsics
 
     return np.asarray(scale_intrinsics(VOID_K, VOID_HW, (height, width)), dtype=np.float64)
 

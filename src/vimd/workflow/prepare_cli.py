@@ -7,8 +7,8 @@ Subcommands::
     vimd-prepare ar_table --root BAGS --cache-root CACHE [--sequences table1 ...]
         The dataset commands, implemented in :mod:`vimd.data.prepare` (options there).
     vimd-prepare cache-depth ...
-        Precompute monocular priors (implemented in :mod:`vimd.cache_depth`: it composes the
-        whole config and runs a backbone, so it sits above ``vimd.data``).
+        Precompute monocular priors (implemented in :mod:`vimd.workflow.cache_depth`: it
+        composes the whole config and runs a backbone, so it sits above ``vimd.data``).
 
 Exit status: 0 on success, 2 on a dataset error (the message names the file and problem).
 """
@@ -26,7 +26,7 @@ from vimd.data.prepare import add_commands
 
 def cmd_cache_depth(argv: list[str]) -> int:
     # Imported lazily: the backbone stack (timm, weights) is only needed for this subcommand.
-    from vimd.cache_depth import main as cache_depth_main
+    from vimd.workflow.cache_depth import main as cache_depth_main
 
     result = cache_depth_main(argv)
     return int(result or 0)
@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vimd-prepare", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     add_commands(sub)
-    sub.add_parser("cache-depth", help="precompute monocular priors (vimd.cache_depth)")
+    sub.add_parser("cache-depth", help="precompute monocular priors (vimd.workflow.cache_depth)")
     return parser
 
 

@@ -28,7 +28,8 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from vimd.data import VimdDataModule
-from vimd.depth_module import DepthModule
+from vimd.models.depth_module import DepthModule
+from vimd.ops.uncertainty import UncertaintyEvaluator
 from vimd.results import (
     BASELINES,
     UNCERTAINTY_KEYS,
@@ -40,8 +41,14 @@ from vimd.results import (
     write_metrics_files,
     write_uncertainty_files,
 )
-from vimd.runs import is_fresh, load_model, remove_failed_run, task_overrides, write_records
-from vimd.runtime import (
+from vimd.workflow.runs import (
+    is_fresh,
+    load_model,
+    remove_failed_run,
+    task_overrides,
+    write_records,
+)
+from vimd.workflow.runtime import (
     ensure_hydra_config,
     finish_wandb,
     instantiate_group,
@@ -49,7 +56,6 @@ from vimd.runtime import (
     resolve_ckpt_path,
     to_device,
 )
-from vimd.uncertainty import UncertaintyEvaluator
 
 log = logging.getLogger(__name__)
 
@@ -227,8 +233,8 @@ def evaluate(cfg: DictConfig) -> Results:
     """Evaluate ``cfg.ckpt_path`` (or the parameter-free ``ga``) on the test split.
 
     A checkpoint's model is rebuilt from the checkpoint's own config plus only the model keys
-    given on the command line (:func:`vimd.runs.load_model`); the composed ``model`` node is
-    used for ``model=ga`` without a checkpoint.
+    given on the command line (:func:`vimd.workflow.runs.load_model`); the composed ``model``
+    node is used for ``model=ga`` without a checkpoint.
     """
     ensure_hydra_config(cfg)
     quiet_third_party()

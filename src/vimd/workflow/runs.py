@@ -145,7 +145,7 @@ def _group_option_file(group: str, option: str) -> Path | None:
         for src in HydraConfig.get().runtime.config_sources:
             if src.schema == "file":
                 roots.append(Path(src.path))
-    roots.append(Path(__file__).resolve().parents[2] / "conf")
+    roots.append(Path(__file__).resolve().parents[3] / "conf")
     for root in roots:
         p = root / group / f"{option}.yaml"
         if p.is_file():
@@ -351,6 +351,23 @@ TORCH_NN_BLOCKS: frozenset[str] = frozenset(
         "Linear",
     )
 )
+# The modules that moved into vimd.ops and vimd.workflow (see MOVED_MODULES).
+OPS_MODULES = ("geometry", "alignment", "scaffold", "metrics", "uncertainty")
+WORKFLOW_MODULES = (
+    "visualisation",
+    "callbacks",
+    "loggers",
+    "runs",
+    "runtime",
+    "streaming",
+    "export",
+    "cache_depth",
+    "report",
+    "train",
+    "evaluate",
+    "inference",
+    "prepare_cli",
+)
 # Modules whose classes a model config may name.
 MODEL_MODULES: tuple[str, ...] = ("vimd", "torch.optim")
 # A resumed training run also rebuilds its trainer, callbacks and loggers.
@@ -380,6 +397,43 @@ def config_targets(node: Any, prefix: str = "") -> list[tuple[str, str]]:
     return out
 
 
+# Modules that moved (old name -> new): the configs stored in earlier runs' folders and
+# checkpoints name their classes by the old path, which no longer imports.
+MOVED_MODULES: dict[str, str] = {
+    "vimd.lightning": "vimd.models.depth_module",
+    "vimd.depth_module": "vimd.models.depth_module",
+    **{f"vimd.{m}": f"vimd.ops.{m}" for m in OPS_MODULES},
+    **{f"vimd.{m}": f"vimd.workflow.{m}" for m in WORKFLOW_MODULES},
+}
+
+
+def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
+    """``cfg`` with every ``_target_`` in a moved module (:data:`MOVED_MODULES`) renamed to
+    its new module (logged once, naming ``where``); the same object when none moved."""
+
+    moved: list[str] = []
+
+    def rewrite(node: Any) -> Any:
+        if isinstance(node, Mapping):
+            out = {k: rewrite(v) for k, v in node.items()}
+            target = out.get("_target_")
+            if isinstance(target, str):
+                module, _, name = target.rpartition(".")
+                if module in MOVED_MODULES:
+                    out["_target_"] = f"{MOVED_MODULES[module]}.{name}"
+                    moved.append(f"{target} -> {out['_target_']}")
+            return out
+        if isinstance(node, list):
+            return [rewrite(v) for v in node]
+        return node
+
+    upgraded = rewrite(OmegaConf.to_container(cfg, resolve=False))
+    if not moved:
+        return cfg
+    log.info("%s: classes of moved modules renamed: %s", where, ", ".join(sorted(set(moved))))
+    return OmegaConf.create(upgraded)
+
+
 def _module_of(target: str) -> str:
     return target.rsplit(".", 1)[0] if "." in target else ""
 
@@ -390,9 +444,9 @@ def _in_modules(name: str, modules: Sequence[str]) -> bool:
 
 def target_allowed(target: str, modules: Sequence[str] = MODEL_MODULES) -> bool:
     """Whether ``target`` names a class *defined* in one of ``modules`` (or a named
-    ``torch.nn`` block). The name alone is not trusted: ``vimd.runs.torch.load`` starts with
-    ``vimd.`` but is ``torch.load``, so the object is located and its own module checked.
-    Functions are refused (``vimd.files.atomic_write_text`` would write any file)."""
+    ``torch.nn`` block). The name alone is not trusted: ``vimd.workflow.runs.torch.load``
+    starts with ``vimd.`` but is ``torch.load``, so the object is located and its own module
+    checked. Functions are refused (``vimd.files.atomic_write_text`` would write any file)."""
     if target in TORCH_NN_BLOCKS:
         return True
     if not _in_modules(_module_of(target), modules):
@@ -434,8 +488,8 @@ def check_targets(
         raise UnsafeConfigError(
             f"{where}: refusing to instantiate {key}={target!r}: configs read from a run "
             f"folder or checkpoint may only name classes of {', '.join(modules)} or the torch.nn "
-            "blocks of vimd.runs.TORCH_NN_BLOCKS. If you trust this file, rebuild the model "
-            "from the package's conf/ with explicit options instead"
+            "blocks of vimd.workflow.runs.TORCH_NN_BLOCKS. If you trust this file, rebuild the "
+            "model from the package's conf/ with explicit options instead"
         )
 
 
@@ -480,9 +534,10 @@ def checkpoint_config(checkpoint: str | Path) -> tuple[DictConfig, str]:
     data = read_checkpoint(p, verify=False, mmap=True)
     stored = data.get(RUN_CONFIG_KEY)
     if isinstance(stored, dict) and isinstance(stored.get("config"), dict):
-        return OmegaConf.create(stored["config"]), f"{p} ({RUN_CONFIG_KEY})"
+        where = f"{p} ({RUN_CONFIG_KEY})"
+        return upgrade_moved_targets(OmegaConf.create(stored["config"]), where), where
     path = find_run_config(p)
-    return OmegaConf.load(path), str(path)
+    return upgrade_moved_targets(OmegaConf.load(path), str(path)), str(path)
 
 
 def _resolved_model(cfg: DictConfig, where: str) -> DictConfig:
@@ -626,7 +681,7 @@ def load_model(
     if isinstance(config, DictConfig):
         stored, where = config, "the given config"
     elif config is not None:
-        stored, where = OmegaConf.load(config), str(config)
+        stored, where = upgrade_moved_targets(OmegaConf.load(config), str(config)), str(config)
         try:
             own, own_where = checkpoint_config(checkpoint)
         except FileNotFoundError:
@@ -692,7 +747,7 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
             f"resume: {output_dir} holds no config_resolved.yaml or .hydra/config.yaml; "
             "it is not a run dir of train.py"
         )
-    restored = OmegaConf.load(path)
+    restored = upgrade_moved_targets(OmegaConf.load(path), str(path))
     # The run folder's config is rebuilt wholesale (data, model, trainer, callbacks): only
     # allowed classes, plus whatever this job's own composed config names.
     own = [t for _, t in config_targets(cfg)]

@@ -31,7 +31,7 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from vimd.scaffold import scale_scaffold
+from vimd.ops.scaffold import scale_scaffold
 
 FIT_AFFINE = 0
 FIT_SCALE = 1
@@ -339,7 +339,7 @@ class SparseAligner:
     in the LightningModule, so the robust variants are a config switch:
     ``model.aligner.method=huber|ransac`` for the global fit and
     ``model.aligner.outlier_threshold=0.15`` for the scaffold's local median test
-    (:func:`vimd.scaffold.outlier_knots`). The defaults are VI-Depth's: least squares and every
+    (:func:`vimd.ops.scaffold.outlier_knots`). The defaults are VI-Depth's: least squares and every
     knot kept.
 
     Args:

@@ -22,11 +22,11 @@ import torch
 
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.sample import collate_samples
-from vimd.depth_module import BatchOutput, DepthModule
-from vimd.geometry import invert_pose
+from vimd.models.depth_module import BatchOutput, DepthModule
 from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
-from vimd.runtime import to_device
+from vimd.ops.geometry import invert_pose
+from vimd.workflow.runtime import to_device
 
 
 class StreamingRefiner:

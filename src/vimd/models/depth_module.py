@@ -33,14 +33,14 @@ import lightning as L
 import torch
 from torch import nn
 
-from vimd.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, AlignedInputs, SparseAligner
-from vimd.metrics import DepthMetrics
 from vimd.models.correspondence import CorrespondenceLoss
 from vimd.models.losses import DepthLoss, LossOutput
 from vimd.models.prediction import DepthModel, DepthPrediction
+from vimd.ops.alignment import FIT_AFFINE, FIT_IDENTITY, FIT_SCALE, AlignedInputs, SparseAligner
+from vimd.ops.metrics import DepthMetrics
 
 METRIC_METHODS = ("ga", "scaffold", "model")
-# GA fallbacks counted per test pass (metrics.json keys of every method; see vimd.alignment).
+# GA fallbacks counted per test pass (metrics.json keys of every method; see vimd.ops.alignment).
 FALLBACK_KEYS = {FIT_SCALE: "n_ga_scale_only", FIT_IDENTITY: "n_ga_identity"}
 
 log = logging.getLogger(__name__)
@@ -55,7 +55,7 @@ class BatchOutput:
     scaffold: torch.Tensor
     scaffold_raw: torch.Tensor
     prediction: DepthPrediction
-    # (B,) GA fit codes (vimd.alignment.FIT_*): which frames fell back to scale-only/identity.
+    # (B,) GA fit codes (vimd.ops.alignment.FIT_*): which frames fell back to scale-only/identity.
     fit: torch.Tensor | None = None
 
 
@@ -80,7 +80,7 @@ class DepthModule(L.LightningModule):
         sparse_min_depth, sparse_max_depth: open range of sparse points used by GA/scaffold.
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
         use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
-        aligner: the GA + scaffold front (:class:`vimd.alignment.SparseAligner`; ``None``:
+        aligner: the GA + scaffold front (:class:`vimd.ops.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
             ranges must equal ``sparse_*_depth`` / ``min_depth``, ``max_depth``.
     """
@@ -225,7 +225,7 @@ class DepthModule(L.LightningModule):
     def align_prior(self, batch: dict[str, Any]) -> tuple[torch.Tensor, AlignedInputs]:
         """The pipeline's front for the target frames only: the backbone's relative inverse
         depth ``(B, 1, H, W)`` and its GA + scaffold alignment to the batch's sparse points
-        (shared by :meth:`forward_batch` and the streaming path, :mod:`vimd.streaming`)."""
+        (shared by :meth:`forward_batch` and the streaming path, :mod:`vimd.workflow.streaming`)."""
         for key in ("image", "sparse_depth", "sparse_valid", "K"):
             if key not in batch:
                 raise KeyError(f"DepthModule: batch has no {key!r} (keys: {sorted(batch)})")

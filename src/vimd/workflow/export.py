@@ -65,7 +65,7 @@ def inverse_3x3(A: torch.Tensor) -> torch.Tensor:
 @contextlib.contextmanager
 def onnx_friendly_inverse() -> Iterator[None]:
     """Route ``torch.linalg.inv`` of 3x3 matrices (the intrinsics in
-    ``vimd.geometry.backproject``) through :func:`inverse_3x3` while exporting."""
+    ``vimd.ops.geometry.backproject``) through :func:`inverse_3x3` while exporting."""
     original = torch.linalg.inv
 
     def inv(A: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
@@ -431,7 +431,7 @@ class OnnxRefiner(nn.Module):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point of ``vimd-export``."""
-    from vimd.runtime import load_model
+    from vimd.workflow.runtime import load_model
 
     p = argparse.ArgumentParser(
         prog="vimd-export",

@@ -8,7 +8,7 @@ devices, W&B runs and console noise.
 * :func:`instantiate_group`, :func:`resolve_ckpt_path`, :func:`finish_wandb`.
 * :func:`load_model` (a checkpoint, or ``ga`` / ``scaffold`` from ``conf/``) and
   :func:`load_checkpoint_weights`: the loaders of ``eval.py``, ``vimd-infer``,
-  :func:`vimd.predict` and ``vimd-export`` (:mod:`vimd.runs` checks the files).
+  :func:`vimd.predict` and ``vimd-export`` (:mod:`vimd.workflow.runs` checks the files).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from hydra.utils import instantiate
 from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from vimd.runs import (
+from vimd.workflow.runs import (
     MODEL_MODULES,
     CheckpointError,
     check_targets,
@@ -34,7 +34,7 @@ from vimd.runs import (
     load_weights,
     newest_good_checkpoint,
 )
-from vimd.runs import load_model as load_checkpoint_model
+from vimd.workflow.runs import load_model as load_checkpoint_model
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def find_conf_dir() -> Path:
     """The repository's ``conf/`` (``$VIMD_CONF_DIR`` overrides, for an installed package)."""
     env = os.environ.get("VIMD_CONF_DIR")
     candidates = [Path(env)] if env else []
-    candidates += [Path(__file__).resolve().parents[2] / "conf", Path.cwd() / "conf"]
+    candidates += [Path(__file__).resolve().parents[3] / "conf", Path.cwd() / "conf"]
     for c in candidates:
         if (c / "train.yaml").is_file():
             return c
@@ -133,7 +133,7 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
 
     A file that is empty or not a complete ``torch.save`` archive (an interrupted save, a full
     disk) is refused here, before anything of the run is touched, with a
-    :class:`vimd.runs.CheckpointError` naming it and the newest good checkpoint beside it.
+    :class:`vimd.workflow.runs.CheckpointError` naming it and the newest good checkpoint beside it.
     """
     if ckpt_path is None or str(ckpt_path) == "":
         return None
@@ -172,7 +172,7 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
 
 def load_checkpoint_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
     """Load a Lightning checkpoint's ``state_dict`` into ``model`` (``weights_only=True``):
-    see :func:`vimd.runs.load_weights`."""
+    see :func:`vimd.workflow.runs.load_weights`."""
     return load_weights(model, path)
 
 
@@ -198,8 +198,8 @@ def load_model(
     model: str | None = None,
 ) -> torch.nn.Module:
     """Instantiate ``DepthModule`` for a checkpoint and load its weights: the one loader of
-    ``vimd-infer``, :func:`vimd.predict` and ``vimd-export`` (:func:`vimd.runs.load_model`, which
-    ``eval.py`` calls with its composed config).
+    ``vimd-infer``, :func:`vimd.predict` and ``vimd-export``
+    (:func:`vimd.workflow.runs.load_model`, which ``eval.py`` calls with its composed config).
 
     Args:
         checkpoint: Lightning ``.ckpt`` (``None`` only with a parameter-free ``model``).

@@ -47,11 +47,11 @@ from vimd.data.indexers import (
 from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
-from vimd.depth_module import BatchOutput, DepthModule
 from vimd.files import atomic_write_bytes
-from vimd.runtime import PARAMETER_FREE, load_model, to_device
-from vimd.streaming import stream_sequences
-from vimd.visualisation import (
+from vimd.models.depth_module import BatchOutput, DepthModule
+from vimd.workflow.runtime import PARAMETER_FREE, load_model, to_device
+from vimd.workflow.streaming import stream_sequences
+from vimd.workflow.visualisation import (
     annotated_row,
     colorize,
     image_to_uint8,
@@ -139,17 +139,17 @@ def predict(
         input_path: VOID-like sequence folder, TartanAir trajectory or ``.bag``.
         checkpoint: Lightning checkpoint of a vimd/sml run (``None`` with ``model="ga"``).
         out_dir: output folder (``depth/``, ``depth_npy/``, ``uncertainty/``, ``preview/``).
-        config, overrides, model: see :func:`vimd.runtime.load_model`.
+        config, overrides, model: see :func:`vimd.workflow.runtime.load_model`.
         prepared_root: TartanAir preparation output (sparse depth, VIO poses).
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
         depth_range: colour range of the previews (m).
         runtime: ``torch`` or ``onnxruntime``: the refiner (``model.net``) exported to ONNX on
-            the fly (:class:`vimd.export.OnnxRefiner`) and run by onnxruntime on the CPU; the
-            backbone, GA and scaffold stay in torch.
+            the fly (:class:`vimd.workflow.export.OnnxRefiner`) and run by onnxruntime on the
+            CPU; the backbone, GA and scaffold stay in torch.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
             a graph is reused while the weights, options and input size are the same.
-        streaming: run frame by frame through :func:`vimd.streaming.stream_sequences`: each
+        streaming: run frame by frame through :func:`vimd.workflow.streaming.stream_sequences`: each
             frame is encoded once and its references are the most recent past frames at least
             ``min_baseline`` m away among the ``stream_cache`` cached ones (as on a robot;
             the batched default uses the dataset's past and future references). Needs a vimd
@@ -160,7 +160,7 @@ def predict(
     """
     kind = detect_input(input_path)
     if kind == "void":
-        sequences = index_void_sequence(input_path)
+        sequences = index_void_sequence(input_path, ground_truth=False)
     elif kind == "tartanair":
         sequences = index_tartanair_trajectory(input_path, prepared_root)
     else:
@@ -185,7 +185,7 @@ def predict(
     )
     module = load_model(checkpoint, config, overrides, model).to(dev)
     if runtime == "onnxruntime":
-        from vimd.export import OnnxRefiner
+        from vimd.workflow.export import OnnxRefiner
 
         net = getattr(module, "net", None)
         if not isinstance(net, torch.nn.Module) or not any(True for _ in net.parameters()):

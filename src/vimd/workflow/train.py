@@ -29,9 +29,9 @@ from lightning.pytorch.loggers import Logger
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
-from vimd.callbacks import LogHyperparams
 from vimd.results import clean_metrics, print_results, reduction_key, write_metrics_files
-from vimd.runs import (
+from vimd.workflow.callbacks import LogHyperparams
+from vimd.workflow.runs import (
     ConfigInCheckpoint,
     RunConfigError,
     has_record,
@@ -42,7 +42,7 @@ from vimd.runs import (
     restore_run_config,
     write_records,
 )
-from vimd.runtime import (
+from vimd.workflow.runtime import (
     ensure_hydra_config,
     finish_wandb,
     instantiate_group,
@@ -85,9 +85,9 @@ def train(cfg: DictConfig) -> float | None:
     training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists.
 
     ``ckpt_path=last`` (or any checkpoint) into a run dir that already holds a run resumes that
-    run with its own recorded config (:func:`vimd.runs.restore_run_config`); its records are
-    rewritten only after the checkpoint was shown to fit the model. A job that fails before it
-    wrote a checkpoint leaves no run dir behind.
+    run with its own recorded config (:func:`vimd.workflow.runs.restore_run_config`); its
+    records are rewritten only after the checkpoint was shown to fit the model. A job that fails
+    before it wrote a checkpoint leaves no run dir behind.
     """
     ensure_hydra_config(cfg)
     quiet_third_party()

@@ -715,7 +715,7 @@ def scale_scaffold(
     """Scale-map scaffold of a batch (VI-Depth's griddata scaffold, fast).
 
     Knots are the valid sparse pixels with ``min_depth < depth < max_depth`` (the same rule and
-    defaults as :func:`vimd.alignment.global_align`); their values are
+    defaults as :func:`vimd.ops.alignment.global_align`); their values are
     ``(1 / sparse_depth) / aligned_inv``.
 
     Args:

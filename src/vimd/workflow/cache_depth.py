@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vimd.runtime import compose_config, ensure_hydra_config
+from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
 log = logging.getLogger(__name__)
 

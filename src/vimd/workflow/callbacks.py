@@ -1,7 +1,7 @@
 """Lightning callbacks of the dashboard: depth image panels every N steps and at validation.
 
 The panels of one sample, left to right: RGB, monocular prior, GA depth, scaffold, predicted
-depth, ground truth, error map and uncertainty, coloured as :mod:`vimd.visualisation` fixes
+depth, ground truth, error map and uncertainty, coloured as :mod:`vimd.workflow.visualisation` fixes
 (one colormap and one depth range for all depth tiles). They are logged to every logger that
 can take images (W&B ``log_image``; TensorBoard ``add_image``) and, with ``save_dir``, written
 as PNG files (``val_epoch003.png``) so ``logger=csv``/``none`` runs get pictures too.
@@ -19,7 +19,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_only
 
 from vimd.models.losses import DepthLoss
-from vimd.visualisation import (
+from vimd.workflow.visualisation import (
     annotated_row,
     depth_panels,
     inverse_to_depth,
