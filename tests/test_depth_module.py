@@ -259,3 +259,33 @@ def test_dashboard_tiles_of_a_forward_pass(cfg_factory) -> None:
     ga = inverse_to_depth(out.ga_inv[0])
     tiles = depth_panels({"ga_depth": ga, "pred_depth": ga.clone()}, depth_range)
     assert np.array_equal(tiles["pred"], tiles["ga"])
+
+
+def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -> None:
+    """``model.training_poses=gt`` feeds the net ``T_ref_tgt_gt`` in training steps and the VIO
+    ``T_ref_tgt`` in validation; a dataset without ground-truth poses gets an error naming the
+    key; a typo is refused."""
+    module = build(cfg_factory, ["model=vimd", "model.training_poses=gt"])
+    batch = make_batch()
+    batch["T_ref_tgt_gt"] = batch["T_ref_tgt"].clone()
+    batch["T_ref_tgt_gt"][..., 1, 3] += 0.05  # distinguishable from the VIO poses
+    seen: list[torch.Tensor] = []
+    forward = module.net.forward
+
+    def recording(*args: object, **kwargs: object) -> object:
+        seen.append(args[5])  # T_ref_tgt (B, R, 4, 4)
+        return forward(*args, **kwargs)
+
+    monkeypatch.setattr(module.net, "forward", recording)
+    module.model_step(batch, "train")
+    module.model_step(batch, "val")
+    torch.testing.assert_close(seen[0], batch["T_ref_tgt_gt"])
+    torch.testing.assert_close(seen[1], batch["T_ref_tgt"])
+    del batch["T_ref_tgt_gt"]
+    with pytest.raises(KeyError, match="T_ref_tgt_gt"):
+        module.model_step(batch, "train")
+    module.model_step(batch, "val")  # validation never needs them
+    from hydra.errors import InstantiationException
+
+    with pytest.raises(InstantiationException, match="training_poses='GT'; use vio or gt"):
+        build(cfg_factory, ["model=vimd", "model.training_poses=GT"])

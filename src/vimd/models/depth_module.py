@@ -79,7 +79,12 @@ class DepthModule(L.LightningModule):
             ``[1/max_depth, 1/min_depth]``.
         sparse_min_depth, sparse_max_depth: open range of sparse points used by GA/scaffold.
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
-        use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt``.
+        use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt`` (everywhere:
+            an oracle for evaluation).
+        training_poses: ``vio`` or ``gt``: the reference poses of *training* steps only
+            (validation, test and inference keep ``use_gt_poses``'s). ``gt`` trains the update
+            on exact geometry, where the multi-view cost is informative, as the research code
+            did; the benchmark measures it against VIO-pose training.
         aligner: the GA + scaffold front (:class:`vimd.ops.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
             ranges must equal ``sparse_*_depth`` / ``min_depth``, ``max_depth``.
@@ -102,6 +107,7 @@ class DepthModule(L.LightningModule):
         eval_min_depth: float = 0.2,
         eval_max_depth: float = 5.0,
         use_gt_poses: bool = False,
+        training_poses: str = "vio",
         aligner: SparseAligner | None = None,
         feature_loss: CorrespondenceLoss | None = None,
     ) -> None:
@@ -115,6 +121,8 @@ class DepthModule(L.LightningModule):
                 raise ValueError(f"DepthModule: {name} = {lo}/{hi}; need 0 <= min < max")
         if min_depth <= 0:
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
+        if training_poses not in ("vio", "gt"):
+            raise ValueError(f"DepthModule: training_poses={training_poses!r}; use vio or gt")
         if aligner is None:
             aligner = SparseAligner("ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth)
         ranges = (aligner.sparse_min_depth, aligner.sparse_max_depth)
@@ -150,6 +158,7 @@ class DepthModule(L.LightningModule):
         self.eval_min_depth = eval_min_depth
         self.eval_max_depth = eval_max_depth
         self.use_gt_poses = use_gt_poses
+        self.training_poses = training_poses
         self.metrics = nn.ModuleDict(
             {
                 f"{stage}_{method}": DepthMetrics(
@@ -181,7 +190,9 @@ class DepthModule(L.LightningModule):
             return repr(meta)[:300]
         return ", ".join(map(str, list(paths)[:8]))
 
-    def forward_batch(self, batch: dict[str, Any], iters: int | None = None) -> BatchOutput:
+    def forward_batch(
+        self, batch: dict[str, Any], iters: int | None = None, *, gt_poses: bool | None = None
+    ) -> BatchOutput:
         """Run the whole pipeline on a collated batch (``vimd.data.sample`` keys).
 
         Args:
@@ -189,6 +200,7 @@ class DepthModule(L.LightningModule):
                 ``K (B,3,3)``, ``ref_images (B,R,3,H,W)``, ``T_ref_tgt (B,R,4,4)`` (and
                 ``rel_depth`` for the precomputed backbone, ``T_ref_tgt_gt`` with use_gt_poses).
             iters: refinement iterations (``None``: ``self.iterations``, else the net's).
+            gt_poses: refine with ``T_ref_tgt_gt`` (``None``: ``use_gt_poses``).
 
         Returns:
             :class:`BatchOutput`; predictions clamped to ``[1/max_depth, 1/min_depth]``.
@@ -198,9 +210,13 @@ class DepthModule(L.LightningModule):
                 raise KeyError(
                     f"DepthModule.forward_batch: batch has no {key!r} (keys: {sorted(batch)})"
                 )
-        pose_key = "T_ref_tgt_gt" if self.use_gt_poses else "T_ref_tgt"
+        gt_poses = self.use_gt_poses if gt_poses is None else gt_poses
+        pose_key = "T_ref_tgt_gt" if gt_poses else "T_ref_tgt"
         if pose_key not in batch:
-            raise KeyError(f"DepthModule(use_gt_poses=True): batch has no {pose_key!r}")
+            raise KeyError(
+                f"DepthModule: refining with ground-truth poses (use_gt_poses / training_poses="
+                f"gt) but the batch has no {pose_key!r}: this dataset has no ground-truth poses"
+            )
         rel_inv, aligned = self.align_prior(batch)
         pred = self.net(
             batch["image"],
@@ -252,7 +268,8 @@ class DepthModule(L.LightningModule):
 
     def model_step(self, batch: dict[str, Any], stage: str) -> tuple[LossOutput, BatchOutput]:
         """Forward + loss, shared by train/val/test; raises on a non-finite loss."""
-        out = self.forward_batch(batch)
+        gt_poses = True if stage == "train" and self.training_poses == "gt" else None
+        out = self.forward_batch(batch, gt_poses=gt_poses)
         loss = self.loss(out.prediction, batch["gt_depth"], batch["gt_valid"])
         features = out.prediction.features
         if self.feature_loss is not None and stage == "train" and features is not None:
