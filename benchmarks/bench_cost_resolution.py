@@ -19,6 +19,13 @@ the VIO relative-pose error of the frames are printed first.
     python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.10
     python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.03
 
+``--sweep`` adds the upper bound of what the cost can do for the refiner without learning: a
+windowed plane sweep around GA x robust scaffold (the refiner's start). The patch cost at the
+working size is evaluated at inverse-depth factors 0.8 ... 1.25 of the scaffold, averaged over
+a ``w x w`` window, and each cell takes the factor of lowest cost (smoothed, upsampled); the
+printed iMAE ratio to the scaffold says how much a perfect use of the cost would gain with
+VIO poses and with exact ones.
+
 Measured (docs/accuracy_benchmark_2026-12-17.md): at 0.03 m keyframes the VIO pose error is
 11 % of the baseline and no cost resolves depth better than chance; at 0.10 m the patch cost at
 the 128x160 working size finds the truth within 5 % for 52 % of the pixels with exact poses
@@ -87,6 +94,73 @@ def cost_curves(
     return cost[:, ok[0, 0]], ok
 
 
+SWEEP_FACTORS = (0.8, 0.85, 0.9, 0.93, 0.96, 1.0, 1.04, 1.08, 1.12, 1.18, 1.25)
+
+
+def sweep_factor_field(
+    desc: torch.Tensor, inv: torch.Tensor, K: torch.Tensor, T: torch.Tensor, window: int
+) -> torch.Tensor:
+    """Per-cell inverse-depth factor ``(1, 1, h, w)`` of lowest window-averaged patch cost.
+
+    Args:
+        desc: ``(1 + R, C, h, w)`` target then reference descriptors; ``inv (1, 1, h, w)`` the
+            inverse depth swept around; ``K (1, 3, 3)``; ``T (R, 4, 4)`` target-to-reference.
+    """
+    costs, counts = [], []
+    for factor in SWEEP_FACTORS:
+        cost_sum, valid_sum = torch.zeros_like(inv), torch.zeros_like(inv)
+        for r in range(T.shape[0]):
+            warped, valid = warp(desc[1 + r : 2 + r], inv * factor, K, T[r : r + 1])
+            sim = F.cosine_similarity(desc[:1], warped, dim=1, eps=1e-6)[:, None]
+            cost_sum += (1.0 - sim) * valid
+            valid_sum += valid
+        costs.append(cost_sum)
+        counts.append(valid_sum)
+    pad = window // 2
+    num = F.avg_pool2d(torch.cat(costs, 1), window, 1, pad, count_include_pad=False)
+    den = F.avg_pool2d(torch.cat(counts, 1), window, 1, pad, count_include_pad=False)
+    # A cell takes a factor only where every hypothesis was seen by a reference.
+    seen = (den > 0.5).all(dim=1, keepdim=True)
+    best = torch.tensor(SWEEP_FACTORS)[(num / den.clamp_min(1e-6)).argmin(dim=1, keepdim=True)]
+    log_factor = torch.where(seen, best, torch.ones_like(best)).log()
+    return F.avg_pool2d(log_factor, 9, 1, 4, count_include_pad=False).exp()
+
+
+def sweep_report(samples: list[dict], work: tuple[int, int], windows: list[int]) -> None:
+    """iMAE of GA x robust scaffold and of its windowed sweep (VIO and exact poses)."""
+    from vimd.ops.alignment import SparseAligner
+    from vimd.ops.metrics import compute_depth_metrics
+
+    aligner = SparseAligner("ls", 0.2, 5.0, 0.1, 8.0, outlier_threshold=0.25)
+    imae: dict[str, list[float]] = {}
+    for s in samples:
+        b = {k: v[None] for k, v in s.items() if torch.is_tensor(v)}
+        aligned = aligner(b["rel_depth"], b["sparse_depth"], b["sparse_valid"])
+        base = aligned.ga_inv * aligned.scaffold_raw
+        native = tuple(base.shape[-2:])
+
+        def score(name: str, inv_depth: torch.Tensor, b: dict = b) -> None:
+            m = compute_depth_metrics(1.0 / inv_depth, b["gt_depth"], valid=b["gt_valid"])
+            imae.setdefault(name, []).append(float(m["imae"][0]))
+
+        score("GA x robust scaffold", base)
+        images = torch.cat([b["image"], b["ref_images"][0]], 0)
+        desc = patch_descriptors(F.interpolate(images, size=work, mode="bilinear", antialias=True))
+        K = scale_intrinsics(b["K"], native, work)
+        inv = F.interpolate(base, size=work, mode="area")
+        for poses, key in (("vio", "T_ref_tgt"), ("gt", "T_ref_tgt_gt")):
+            for w in windows:
+                field = sweep_factor_field(desc, inv, K, s[key], w)
+                up = F.interpolate(field, size=native, mode="bilinear", align_corners=False)
+                score(f"sweep {w}x{w}, {poses} poses", base * up)
+    ref = np.nanmean(imae["GA x robust scaffold"])
+    print(
+        f"\nwindowed sweep around GA x robust scaffold ({len(samples)} frames, {work[0]}x{work[1]})"
+    )
+    for name, values in imae.items():
+        print(f"{name:28s} iMAE {np.nanmean(values):7.2f}   x{np.nanmean(values) / ref:.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="synthetic_large")
@@ -95,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--working-hw", type=int, nargs=2, default=(128, 160))
     p.add_argument("--poses", choices=("vio", "gt"), default="vio")
     p.add_argument("--weights", type=Path, default=None, help="FeatureEncoder state dict")
+    p.add_argument(
+        "--sweep", type=int, nargs="*", default=None, metavar="W", help="sweep windows (e.g. 9 17)"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     cfg = compose_config(
@@ -155,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         curve = np.mean(r["curve"], axis=0)
         print(f"{name:18s} {np.mean(r['hit']):6.3f}   " + " ".join(f"{v:.3f}" for v in curve))
     print(f"(hit chance {len(NEAR_TRUTH) / len(FACTORS):.2f})")
+    if args.sweep is not None:
+        sweep_report(samples, work, args.sweep or [9])
     return 0
 
 
