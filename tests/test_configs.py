@@ -203,6 +203,10 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
     assert net.hidden_dim == 64 and list(net.working_hw) == [128, 160]
     assert bench.data.min_translation == 0.10 and bench.optim.lr == 3.0e-4
+    # the measured recipe: every frame a target of the 200-sequence world, L1, no variance head
+    assert bench.data.train_targets == "all" and bench.data.generation.n_train_sequences == 200
+    assert bench.model.loss.kind == "l1" and not bench.model.uncertainty
+    assert not bench.model.net.uncertainty and bench.trainer.val_check_interval == 0.25
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
     assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10

@@ -17,7 +17,10 @@ data:
   density: 500
   generation:
     seed: 1000
-    n_train_sequences: 48
+    # 200 training sequences (4,800 frames, ~4 min to generate on 2 cores): with 48 the refiner
+    # drifted from its start on held-out sequences within the first epoch (val iMAE 38.6 ->
+    # 42-47 after 45-90 steps); the test split is the same 8 sequences for any count.
+    n_train_sequences: 200
     n_test_sequences: 8
     n_frames: 24
     height: 240
@@ -35,8 +38,10 @@ data:
   # References at least 0.10 m away, as VOID's keyframes: VIO's relative-pose error between
   # frames is ~0.5 cm / 0.15 deg here (realistic), which at 3 cm baselines is 11 % of the
   # parallax the multi-view cost measures, at 0.10 m 5 % (docs/accuracy_benchmark_2026-12-17.md).
-  # Slow sequences then lose their first and last frames as targets (182 of 538 remain).
   min_translation: 0.10
+  # Every frame is a training target with references >= 0.10 m along its own keyframe chain
+  # (3,681 training samples from the 200 sequences; keyframes only: ~760), as evaluation does.
+  train_targets: all
   # Halls are up to ~12 m deep and VIO points reach 5-10 m (VOID itself is evaluated at 5 m).
   sparse_max_depth: 10.0
   gt_max_depth: 10.0

@@ -21,7 +21,17 @@ trainer:
   max_epochs: 40
   num_sanity_val_steps: 0
   log_every_n_steps: 10
+  # An epoch of the large world (920 batches) is longer than the CPU budget reaches: validate
+  # four times per epoch, so the best checkpoint is chosen on held-out sequences.
+  val_check_interval: 0.25
 model:
+  # L1 on depth instead of the Laplace NLL (no log-variance head): with the NLL the loss fell
+  # through the variance head while the depth drifted (docs/accuracy_benchmark_2026-12-17.md,
+  # section 4: held-out iMAE 46.28 with the NLL, 44.39 with L1, at the same 744 steps).
+  # `model.uncertainty=true model.loss.kind=laplace` restores the paper's loss.
+  uncertainty: false
+  loss:
+    kind: l1
   scheduler:
     step_size: 10
     gamma: 0.5
