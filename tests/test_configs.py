@@ -207,6 +207,8 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert bench.data.train_targets == "all" and bench.data.generation.n_train_sequences == 200
     assert bench.model.loss.kind == "l1" and not bench.model.uncertainty
     assert not bench.model.net.uncertainty and bench.trainer.val_check_interval == 0.25
+    assert bench.model.training_poses == "auto" and not bench.model.use_gt_poses
+    assert cfg_factory("train", ["model=vimd"]).model.training_poses == "vio"
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
     assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10

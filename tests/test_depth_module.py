@@ -261,14 +261,8 @@ def test_dashboard_tiles_of_a_forward_pass(cfg_factory) -> None:
     assert np.array_equal(tiles["pred"], tiles["ga"])
 
 
-def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -> None:
-    """``model.training_poses=gt`` feeds the net ``T_ref_tgt_gt`` in training steps and the VIO
-    ``T_ref_tgt`` in validation; a dataset without ground-truth poses gets an error naming the
-    key; a typo is refused."""
-    module = build(cfg_factory, ["model=vimd", "model.training_poses=gt"])
-    batch = make_batch()
-    batch["T_ref_tgt_gt"] = batch["T_ref_tgt"].clone()
-    batch["T_ref_tgt_gt"][..., 1, 3] += 0.05  # distinguishable from the VIO poses
+def _record_poses(module: DepthModule, monkeypatch: pytest.MonkeyPatch) -> list[torch.Tensor]:
+    """The ``T_ref_tgt`` argument of every later call of ``module.net``."""
     seen: list[torch.Tensor] = []
     forward = module.net.forward
 
@@ -277,15 +271,34 @@ def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -
         return forward(*args, **kwargs)
 
     monkeypatch.setattr(module.net, "forward", recording)
-    module.model_step(batch, "train")
-    module.model_step(batch, "val")
-    torch.testing.assert_close(seen[0], batch["T_ref_tgt_gt"])
-    torch.testing.assert_close(seen[1], batch["T_ref_tgt"])
-    del batch["T_ref_tgt_gt"]
-    with pytest.raises(KeyError, match="T_ref_tgt_gt"):
-        module.model_step(batch, "train")
-    module.model_step(batch, "val")  # validation never needs them
+    return seen
+
+
+def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -> None:
+    """``model.training_poses=gt`` feeds the net ``T_ref_tgt_gt`` in training steps and the VIO
+    ``T_ref_tgt`` in validation; a dataset without ground-truth poses gets an error naming the
+    key; ``auto`` takes them where a batch has them and VIO poses otherwise; a typo is
+    refused."""
     from hydra.errors import InstantiationException
 
-    with pytest.raises(InstantiationException, match="training_poses='GT'; use vio or gt"):
+    with_gt = make_batch()
+    with_gt["T_ref_tgt_gt"] = with_gt["T_ref_tgt"].clone()
+    with_gt["T_ref_tgt_gt"][..., 1, 3] += 0.05  # distinguishable from the VIO poses
+    vio_only = make_batch()
+    module = build(cfg_factory, ["model=vimd", "model.training_poses=gt"])
+    seen = _record_poses(module, monkeypatch)
+    module.model_step(with_gt, "train")
+    module.model_step(with_gt, "val")
+    torch.testing.assert_close(seen[0], with_gt["T_ref_tgt_gt"])
+    torch.testing.assert_close(seen[1], with_gt["T_ref_tgt"])
+    with pytest.raises(KeyError, match="T_ref_tgt_gt"):
+        module.model_step(vio_only, "train")
+    module.model_step(vio_only, "val")  # validation never needs them
+    auto = build(cfg_factory, ["model=vimd", "model.training_poses=auto"])
+    seen = _record_poses(auto, monkeypatch)
+    auto.model_step(with_gt, "train")
+    auto.model_step(vio_only, "train")
+    torch.testing.assert_close(seen[0], with_gt["T_ref_tgt_gt"])
+    torch.testing.assert_close(seen[1], vio_only["T_ref_tgt"])
+    with pytest.raises(InstantiationException, match="training_poses='GT'; use vio, gt or auto"):
         build(cfg_factory, ["model=vimd", "model.training_poses=GT"])

@@ -32,6 +32,10 @@ model:
   uncertainty: false
   loss:
     kind: l1
+  # Exact reference poses in training steps where the data has them (the synthetic worlds;
+  # VIO poses otherwise), VIO poses at validation and test: the update learns on geometry
+  # where the cost is informative (held-out iMAE 44.39 -> 40.84 at 744 steps, section 4).
+  training_poses: auto
   scheduler:
     step_size: 10
     gamma: 0.5

@@ -15,7 +15,8 @@ sparse_max_depth: 5.0
 eval_min_depth: 0.2
 eval_max_depth: 5.0
 use_gt_poses: false
-# Reference poses of training steps only (vio | gt); evaluation keeps use_gt_poses's.
+# Reference poses of training steps only (vio | gt | auto: gt where the data has it);
+# evaluation keeps use_gt_poses's.
 training_poses: vio
 
 # GA + scale scaffold in front of the net (vimd.ops.alignment.SparseAligner): `model.aligner.method=

@@ -81,10 +81,11 @@ class DepthModule(L.LightningModule):
         eval_min_depth, eval_max_depth: GT range of the metrics (VOID protocol 0.2-5 m).
         use_gt_poses: refine with ``T_ref_tgt_gt`` instead of the VIO ``T_ref_tgt`` (everywhere:
             an oracle for evaluation).
-        training_poses: ``vio`` or ``gt``: the reference poses of *training* steps only
-            (validation, test and inference keep ``use_gt_poses``'s). ``gt`` trains the update
-            on exact geometry, where the multi-view cost is informative, as the research code
-            did; the benchmark measures it against VIO-pose training.
+        training_poses: ``vio``, ``gt`` or ``auto``: the reference poses of *training* steps
+            only (validation, test and inference keep ``use_gt_poses``'s). ``gt`` trains the
+            update on exact geometry, where the multi-view cost is informative, as the research
+            code did; ``auto`` takes ground truth where a batch carries it (synthetic worlds,
+            TartanAir) and the VIO poses otherwise (VOID), logged once.
         aligner: the GA + scaffold front (:class:`vimd.ops.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
             ranges must equal ``sparse_*_depth`` / ``min_depth``, ``max_depth``.
@@ -121,8 +122,8 @@ class DepthModule(L.LightningModule):
                 raise ValueError(f"DepthModule: {name} = {lo}/{hi}; need 0 <= min < max")
         if min_depth <= 0:
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
-        if training_poses not in ("vio", "gt"):
-            raise ValueError(f"DepthModule: training_poses={training_poses!r}; use vio or gt")
+        if training_poses not in ("vio", "gt", "auto"):
+            raise ValueError(f"DepthModule: training_poses={training_poses!r}; use vio, gt or auto")
         if aligner is None:
             aligner = SparseAligner("ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth)
         ranges = (aligner.sparse_min_depth, aligner.sparse_max_depth)
@@ -268,7 +269,7 @@ class DepthModule(L.LightningModule):
 
     def model_step(self, batch: dict[str, Any], stage: str) -> tuple[LossOutput, BatchOutput]:
         """Forward + loss, shared by train/val/test; raises on a non-finite loss."""
-        gt_poses = True if stage == "train" and self.training_poses == "gt" else None
+        gt_poses = self._training_gt_poses(batch) if stage == "train" else None
         out = self.forward_batch(batch, gt_poses=gt_poses)
         loss = self.loss(out.prediction, batch["gt_depth"], batch["gt_valid"])
         features = out.prediction.features
@@ -297,6 +298,21 @@ class DepthModule(L.LightningModule):
                 f"{self._meta_str(batch)}"
             )
         return loss, out
+
+    def _training_gt_poses(self, batch: dict[str, Any]) -> bool | None:
+        """Whether a training step refines with ``T_ref_tgt_gt`` (``None``: as evaluation)."""
+        if self.training_poses == "gt":
+            return True
+        if self.training_poses == "vio":
+            return None
+        have = "T_ref_tgt_gt" in batch
+        if getattr(self, "_auto_poses_logged", None) != have:
+            self._auto_poses_logged = have
+            log.info(
+                "training_poses=auto: training with %s reference poses",
+                "ground-truth" if have else "VIO (the batches carry no ground truth)",
+            )
+        return True if have else None
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor | None:
         """Log ``train/loss`` and ``train/loss_iter{i}``; ``None`` when nothing is trainable."""
