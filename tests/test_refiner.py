@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
+from vimd.models.cost_volume import cosine_similarity, unpack_descriptors
 from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
 from vimd.models.prediction import DepthPrediction
@@ -440,6 +442,27 @@ def _rendered_views(hw: tuple[int, int] = (96, 128)) -> dict[str, torch.Tensor]:
     }
 
 
+def test_cosine_similarity_equals_normalised_dot_and_is_finite_on_flat_patches() -> None:
+    # The cost's cosine (sums of squares instead of F.normalize, which is slow over NCHW
+    # channels) must equal the normalised dot product, and a zero vector (a textureless
+    # zero-mean patch) must give similarity 0 with finite gradients, as F.normalize does.
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(2, 9, 8, 12, generator=g)
+    b = torch.randn(2, 9, 8, 12, generator=g)
+    ref = (F.normalize(a, dim=1) * F.normalize(b, dim=1)).sum(1, keepdim=True)
+    torch.testing.assert_close(cosine_similarity(a, b), ref, atol=1e-6, rtol=0)
+    torch.testing.assert_close(cosine_similarity(a, a), torch.ones_like(ref), atol=1e-6, rtol=0)
+    flat = torch.zeros(1, 9, 4, 4, requires_grad=True)
+    other = torch.randn(1, 9, 4, 4, generator=g, requires_grad=True)
+    sim = cosine_similarity(flat, other)
+    assert torch.equal(sim, torch.zeros_like(sim))
+    sim.sum().backward()
+    assert torch.isfinite(flat.grad).all() and torch.isfinite(other.grad).all()
+    packed = F.pixel_unshuffle(a, 4)  # (2, 144, 2, 3) -> back to (2, 9, 8, 12)
+    assert torch.equal(unpack_descriptors(packed), a)
+    assert torch.equal(unpack_descriptors(packed[:, None].expand(2, 3, -1, -1, -1))[:, 1], a)
+
+
 def test_image_cost_resolves_ten_percent_of_depth() -> None:
     # The patch cost at the working resolution must tell a 10 % depth error from the truth:
     # its channel at the true inverse depth is the lowest of the 0.9 / 1.0 / 1.1 hypotheses
@@ -454,8 +477,11 @@ def test_image_cost_resolves_ten_percent_of_depth() -> None:
         assert packed.shape == (3, 9 * 16, h // 4, w // 4)
         inv = 1.0 / v["depth"]
 
+        desc = unpack_descriptors(packed)
+        assert desc.shape == (3, 9, h, w)
+
         def lowest(inv_depth: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
-            cost = model._image_cost(packed[:1], packed[1:][None], inv_depth, v["K"], T)
+            cost = model._image_cost(desc[:1], desc[1:][None], inv_depth, v["K"], T)
             return cost.argmin(dim=1)[cost.amax(dim=1) > 0]
 
         at_truth = lowest(inv, v["T"])

@@ -13,6 +13,9 @@ num_nodes: 1
 precision: 32-true
 min_epochs: 1
 max_epochs: 25
+# Optimizer steps cap (-1: none); with max_epochs/max_time whichever comes first ends training
+# (equal-step comparisons of the accuracy benchmark use it).
+max_steps: -1
 # Wall-clock cap "DD:HH:MM:SS" (null: none); training stops there and keeps its checkpoints.
 max_time: null
 # null: all batches; an int or fraction limits each epoch (tests use 1-2 batches).

@@ -29,6 +29,25 @@ CostKind = Literal["cosine", "sqdiff"]
 # Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
 FEATURE_STRIDE = 4
 PATCH_CHANNELS = 9
+# F.normalize's floor on a vector norm.
+_NORM_EPS = 1e-12
+
+
+def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.Tensor:
+    """``<a, b> / (max(|a|, eps) max(|b|, eps))`` along ``dim``, kept as a size-1 dim.
+
+    Equals ``(F.normalize(a, dim=dim) * F.normalize(b, dim=dim)).sum(dim, keepdim=True)`` to
+    float rounding, but reduces with sums of squares: a norm over the channel dimension of an
+    NCHW tensor takes a slow strided path on the CPU (9-channel patches at 288x384: 30 ms per
+    ``F.normalize`` against 3 ms for this whole function), which made the patch cost 40 % of
+    the refiner's forward.
+    """
+    dot = (a * b).sum(dim, keepdim=True)
+    # Two rsqrt, not rsqrt(sq_a * sq_b): the product of two floored squares (1e-48) underflows
+    # float32 to 0, and a textureless patch then gives 0 * inf = NaN.
+    inv_a = torch.rsqrt((a * a).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
+    inv_b = torch.rsqrt((b * b).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
+    return dot * inv_a * inv_b
 
 
 def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
@@ -41,6 +60,12 @@ def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
     patches = F.unfold(F.pad(grey, (1, 1, 1, 1), mode="replicate"), 3)
     patches = patches.unflatten(2, tuple(grey.shape[-2:]))
     return patches - patches.mean(dim=1, keepdim=True)
+
+
+def unpack_descriptors(packed: torch.Tensor, stride: int = FEATURE_STRIDE) -> torch.Tensor:
+    """``(..., 9 * stride^2, h, w)`` space-to-depth packed descriptors -> ``(..., 9, H, W)``."""
+    lead = packed.shape[:-3]
+    return F.pixel_shuffle(packed.flatten(0, -4), stride).unflatten(0, lead)
 
 
 def _centre(hypotheses: Sequence[float]) -> int:
@@ -87,7 +112,7 @@ def feature_cost(
     warped = warped.unflatten(0, (b, r))
     valid = valid.unflatten(0, (b, r))
     if kind == "cosine":
-        sim = (F.normalize(f_tgt, dim=1)[:, None] * F.normalize(warped, dim=2)).sum(2, keepdim=True)
+        sim = cosine_similarity(f_tgt[:, None], warped, dim=2)
         cost = (1.0 - sim) * valid
     else:
         cost = (f_tgt[:, None] - warped).square() * valid
@@ -118,8 +143,8 @@ def feature_cost_volume(
 
 
 def patch_cost_volume(
-    packed_tgt: torch.Tensor,
-    packed_refs: torch.Tensor,
+    d_tgt: torch.Tensor,
+    d_refs: torch.Tensor,
     inv_depth: torch.Tensor,
     K: torch.Tensor,
     T: torch.Tensor,
@@ -130,25 +155,26 @@ def patch_cost_volume(
     """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
 
     Args:
-        packed_tgt: ``(B, 9 * stride^2, h, w)`` the target's descriptors
-            (:func:`patch_descriptors`), space-to-depth packed per feature cell.
-        packed_refs: ``(B, R, 9 * stride^2, h, w)``.
-        inv_depth: ``(B, 1, h * stride, w * stride)`` inverse depth at the working resolution.
+        d_tgt: ``(B, 9, H, W)`` the target's descriptors (:func:`patch_descriptors`) at the
+            working resolution (the refiner keeps them space-to-depth packed behind its
+            features and unpacks them once per forward: :func:`unpack_descriptors`).
+        d_refs: ``(B, R, 9, H, W)``.
+        inv_depth: ``(B, 1, H, W)`` inverse depth at the working resolution.
         K: ``(B, 3, 3)`` intrinsics at the working resolution.
         T: ``(B, R, 4, 4)`` target-to-reference poses.
         hypotheses: inverse-depth factors.
         validity: append the valid fraction at the hypothesis closest to 1, per cell.
+        stride: the feature cell (``H`` and ``W`` are multiples of it).
 
     Returns:
-        ``(B, len(hypotheses) [+ 1], h, w)``: the mean of ``mean_r (1 - cos) * valid`` over
-        each feature cell.
+        ``(B, len(hypotheses) [+ 1], H / stride, W / stride)``: the mean of
+        ``mean_r (1 - cos) * valid`` over each feature cell.
     """
-    b, r = packed_refs.shape[:2]
-    h, w = packed_tgt.shape[-2:]
+    b, r = d_refs.shape[:2]
+    h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
-        return packed_tgt.new_zeros(b, len(hypotheses) + int(validity), h, w)
-    d_tgt = F.normalize(F.pixel_shuffle(packed_tgt, stride), dim=1)
-    d_refs = F.pixel_shuffle(packed_refs.flatten(0, 1), stride)
+        return d_tgt.new_zeros(b, len(hypotheses) + int(validity), h, w)
+    d_refs = d_refs.flatten(0, 1)
     centre = _centre(hypotheses)
     costs, centre_valid = [], None
     for i, factor in enumerate(hypotheses):
@@ -158,8 +184,8 @@ def patch_cost_volume(
             K.repeat_interleave(r, 0),
             T.flatten(0, 1).to(d_refs.dtype),
         )
-        sim = (d_tgt.repeat_interleave(r, 0) * F.normalize(warped, dim=1)).sum(1, keepdim=True)
-        cost = ((1.0 - sim) * valid).unflatten(0, (b, r)).mean(dim=1)
+        sim = cosine_similarity(d_tgt[:, None], warped.unflatten(0, (b, r)), dim=2)
+        cost = ((1.0 - sim) * valid.unflatten(0, (b, r))).mean(dim=1)
         costs.append(F.avg_pool2d(cost, stride))
         if validity and i == centre:
             centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), stride)

@@ -66,6 +66,7 @@ from vimd.models.cost_volume import (
     feature_cost_volume,
     patch_cost_volume,
     patch_descriptors,
+    unpack_descriptors,
 )
 from vimd.models.features import FeatureEncoder
 from vimd.models.prediction import DepthPrediction
@@ -438,17 +439,15 @@ class VIMDRefiner(nn.Module):
 
     def _image_cost(
         self,
-        packed_tgt: torch.Tensor,
-        packed_refs: torch.Tensor,
+        d_tgt: torch.Tensor,
+        d_refs: torch.Tensor,
         inv_depth: torch.Tensor,
         K: torch.Tensor,
         T: torch.Tensor,
     ) -> torch.Tensor:
         # The validity channel comes from the feature cost when there is one.
         validity = self.cost_validity and not self.feature_cost
-        return patch_cost_volume(
-            packed_tgt, packed_refs, inv_depth, K, T, self.cost_hypotheses, validity
-        )
+        return patch_cost_volume(d_tgt, d_refs, inv_depth, K, T, self.cost_hypotheses, validity)
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
         """Network encoding of inverse depth ``(B, 1, h, w)`` (``ref``: ``(B, 1, 1, 1)``)."""
@@ -569,10 +568,12 @@ class VIMDRefiner(nn.Module):
             feat_hw = (int(f_tgt.shape[-2]), int(f_tgt.shape[-1]))
             K_feat = self.feature_intrinsics(K, native_hw, work_hw, feat_hw)
             K_work = scale_intrinsics(K, native_hw, work_hw)
-            packed_tgt = packed_refs = None
+            d_tgt = d_refs = None
             if self.image_cost:
+                # Unpacked once here, not in every iteration's cost (4.5 ms a call at 288x384).
                 c = self.feature_dim
-                packed_tgt, packed_refs = f_tgt[:, c:], f_refs[:, :, c:]
+                d_tgt = unpack_descriptors(f_tgt[:, c:])
+                d_refs = unpack_descriptors(f_refs[:, :, c:])
                 f_tgt, f_refs = f_tgt[:, :c], f_refs[:, :, :c]
             for _ in range(iters):
                 z_in = z.detach() if self.detach else z
@@ -581,8 +582,8 @@ class VIMDRefiner(nn.Module):
                 costs = []
                 if self.feature_cost:
                     costs.append(self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt))
-                if packed_tgt is not None and packed_refs is not None:
-                    costs.append(self._image_cost(packed_tgt, packed_refs, z_in, K_work, T_ref_tgt))
+                if d_tgt is not None and d_refs is not None:
+                    costs.append(self._image_cost(d_tgt, d_refs, z_in, K_work, T_ref_tgt))
                 cost = costs[0] if len(costs) == 1 else torch.cat(costs, dim=1)
                 z_feat_n = self._encode_depth(z_feat, ref)
                 hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
