@@ -7,15 +7,18 @@ Usage::
 
 All models run on one 480x640 frame (batch 1) with 2 reference frames; the refiner and SML at
 the 288x384 working size with native 480x640 output, DPT-Hybrid at its own input size
-(MiDaS "minimal": 384x512). Times are the median and minimum of ``--runs`` forwards after
-``--warmup`` (``torch.inference_mode``, ``torch.set_num_threads(--threads)``; onnxruntime and
-OpenVINO get the same thread count). FLOPs are counted with
-``torch.utils.flop_counter.FlopCounterMode`` (2 FLOP per multiply-add; convolutions, matmuls
-and their kin only - grid_sample, interpolation and elementwise ops are not counted); every
-runtime row of a model shows the eager model's count.
+(MiDaS "minimal": 384x512). The refiners are built from their model configs as
+``python train.py model=<name>`` builds them (:data:`REFINERS`: ``vimd_paper``, the default
+``vimd``, the accuracy benchmark's ``vimd_cpu`` and the fast ``vimd_fast`` at 3 / 2 / 0
+iterations), with the working size set to 288x384. Times are the median and minimum of
+``--runs`` forwards after ``--warmup`` (``torch.inference_mode``,
+``torch.set_num_threads(--threads)``; onnxruntime and OpenVINO get the same thread count).
+FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` (2 FLOP per multiply-add;
+convolutions, matmuls and their kin only - grid_sample, interpolation and elementwise ops are
+not counted); every runtime row of a model shows the eager model's count.
 
-**Runtimes** (``--runtimes``; each row is the refiner with BatchNorm folded, 3 iterations, and
-SML, both with the fixed graph the runtime needs):
+**Runtimes** (``--runtimes``; each row is one of :data:`DEPLOYED` with BatchNorm folded, and
+SML, with the fixed graph the runtime needs):
 
 * ``torch``: eager PyTorch fp32; ``torch-bf16``: eager under ``torch.autocast`` bfloat16;
 * ``compile``: ``torch.compile`` (inductor; its compile time is printed, not timed);
@@ -40,8 +43,10 @@ the resampled GA input, so its small int8/bf16 changes say little about accuracy
 training; SML's (5 % for int8) is the more telling figure. Accuracy on the benchmark worlds
 needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 
-Streaming: a :class:`vimd.workflow.streaming.StreamingRefiner` (BatchNorm folded) over a sequence of
-frames, so each frame's feature map is computed once and reused as a reference (ms per frame).
+Streaming: a :class:`vimd.workflow.streaming.StreamingRefiner` (BatchNorm folded) over a
+sequence of frames, so each frame's feature map is computed once and reused as a reference (ms
+per frame), for each of :data:`DEPLOYED`. Issue-14 targets: ``vimd_fast`` <= 1.3x SML per
+single frame and <= 1.0x streaming.
 
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
 and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.6 x 716 ms,
@@ -68,6 +73,20 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 NATIVE_HW = (480, 640)
+WORKING_HW = (288, 384)
+# The refiners of the table: (row name, conf/model config, overrides). vimd_paper is the
+# paper's refiner, vimd the default residual recipe, vimd_cpu the accuracy benchmark's
+# CPU-sized refiner (patch cost only, 64-channel GRU), vimd_fast the issue-14 variant.
+REFINERS = (
+    ("vimd_paper (3 it)", "vimd_paper", []),
+    ("vimd (3 it)", "vimd", []),
+    ("vimd_cpu (3 it)", "vimd_cpu", []),
+    ("vimd_fast (3 it)", "vimd_fast", []),
+    ("vimd_fast (2 it)", "vimd_fast", ["model.iterations=2"]),
+    ("vimd_fast (0 it)", "vimd_fast", ["model.iterations=0"]),
+)
+# The refiners of the runtime table and of the streaming rows.
+DEPLOYED = ("vimd (3 it)", "vimd_fast (3 it)", "vimd_fast (2 it)")
 REFERENCE_MS = 716.0
 ITERS = 3
 CPU_RUNTIMES = (
@@ -103,6 +122,11 @@ def inputs(
         "ref_images": torch.rand(batch, refs, 3, h, w, generator=g),
         "T_ref_tgt": T,
     }
+    # The residual recipe's inputs: scaffold ratios around 1, knot ratios at 1 of 400 pixels.
+    x["scaffold_raw"] = 0.8 + 0.4 * x["scaffold"]
+    knots = torch.zeros(batch, 1, h, w)
+    knots[..., 10::20, 10::20] = x["scaffold_raw"][..., 10::20, 10::20]
+    x["knots"] = knots
     return {k: v.to(device) for k, v in x.items()}
 
 
@@ -153,8 +177,24 @@ def perturbed(net: nn.Module, scale: float = 0.01, seed: int = 0) -> nn.Module:
     return net
 
 
+def config_net(model: str, overrides: list[str] = ()) -> nn.Module:
+    """The refiner of ``conf/model/<model>.yaml`` as ``python train.py model=<model>`` builds
+    it, at the VOID working size (288x384), in eval mode with random weights."""
+    from hydra.utils import instantiate
+
+    from vimd.workflow.runtime import compose_config
+
+    cfg = compose_config(
+        "train",
+        [f"model={model}", f"model.net.working_hw=[{WORKING_HW[0]},{WORKING_HW[1]}]"]
+        + list(overrides),
+    )
+    return instantiate(cfg.model.net).eval()
+
+
 def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
-    """Median and minimum ms per frame of a StreamingRefiner over ``frames`` frames."""
+    """Median and minimum ms per frame of a StreamingRefiner (BatchNorm folded) over
+    ``frames`` frames, each frame's features computed once and reused as a reference."""
     from vimd.workflow.streaming import StreamingRefiner
 
     x = inputs()
@@ -167,7 +207,15 @@ def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float
             pose = torch.eye(4)[None].clone()
             pose[0, 0, 3] = 0.05 * i
             t0 = time.perf_counter()
-            stream.step(images[i % 4], x["ga_inv"], x["scaffold"], x["K"], pose)
+            stream.step(
+                images[i % 4],
+                x["ga_inv"],
+                x["scaffold"],
+                x["K"],
+                pose,
+                scaffold_raw=x["scaffold_raw"],
+                knots=x["knots"],
+            )
             if i >= warmup:
                 times.append((time.perf_counter() - t0) * 1000.0)
     return statistics.median(times), min(times)
@@ -502,7 +550,6 @@ def main(argv: list[str] | None = None) -> None:
         # A CPU compile takes about a minute per model; on CUDA it is the point of the check.
         runtimes = [r for r in runtimes if r not in ("compile", "onnxruntime-int8-dyn")]
 
-    from vimd.models.refiner import VIMDRefiner
     from vimd.models.sml import SMLModel
 
     x = inputs(device=device)
@@ -518,17 +565,19 @@ def main(argv: list[str] | None = None) -> None:
         return ms
 
     load0 = os.getloadavg()[0]
-    vimd = VIMDRefiner().to(device)
-    ms_vimd = run("vimd (paper, 3 it, 2 refs)", vimd, lambda: vimd(**x))
-    vimd0 = VIMDRefiner(iterations=0).to(device)
-    run("vimd 0 iterations", vimd0, lambda: vimd0(**x))
+    nets = {name: config_net(model, ov) for name, model, ov in REFINERS}
+    for name, net in nets.items():
+        net.to(device)
+        run(name, net, lambda net=net: net(**x))
+    ms_vimd = next(r.ms for r in rows if r.model == "vimd (3 it)")
     if not args.quick:
-        vimd_nchw = VIMDRefiner(channels_last=False).to(device)
-        vimd_nchw.load_state_dict(vimd.state_dict())
-        run("vimd (paper, NCHW)", vimd_nchw, lambda: vimd_nchw(**x))
-        vimd_all = VIMDRefiner(upsample_intermediate=True).to(device)
-        vimd_all.load_state_dict(vimd.state_dict())
-        run("vimd (upsample every it)", vimd_all, lambda: vimd_all(**x))
+        paper = nets["vimd_paper (3 it)"]
+        nchw = config_net("vimd_paper", ["model.net.channels_last=false"]).to(device)
+        nchw.load_state_dict(paper.state_dict())
+        run("vimd_paper (NCHW)", nchw, lambda: nchw(**x))
+        every = config_net("vimd_paper", ["model.net.upsample_intermediate=true"]).to(device)
+        every.load_state_dict(paper.state_dict())
+        run("vimd_paper (upsample every it)", every, lambda: every(**x))
     sml = SMLModel().to(device)
     ms_sml = run("sml", sml, lambda: sml(**x))
     if not args.quick:
@@ -537,16 +586,17 @@ def main(argv: list[str] | None = None) -> None:
         dpt = DPTHybridBackbone().to(device)
         image = x["image"]
         run("dpt_hybrid (384x512 input)", dpt, lambda: dpt(image))
-    stream = None
+    streams: dict[str, tuple[float, float]] = {}
     if device.type == "cpu":
-        stream = bench_streaming(vimd, frames=args.runs, warmup=args.warmup)
+        for name in DEPLOYED:
+            streams[name] = bench_streaming(
+                nets[name].fused_for_inference(), frames=args.runs, warmup=args.warmup
+            )
 
-    # Runtimes: the deployable forms (BN folded refiner, SML) with perturbed weights.
+    # Runtimes: the deployable forms (BN folded refiners, SML) with perturbed weights.
     print("runtimes:", " ".join(runtimes), flush=True)
-    deploy = {
-        "vimd (paper, BN folded)": perturbed(VIMDRefiner()).fused_for_inference().to(device),
-        "sml": perturbed(SMLModel()).to(device),
-    }
+    deploy = {f"{n}, BN folded": perturbed(nets[n]).fused_for_inference() for n in DEPLOYED}
+    deploy["sml"] = perturbed(SMLModel()).to(device)
     runtime_rows = bench_runtimes(deploy, runtimes, args, device)
     load1 = os.getloadavg()[0]
 
@@ -561,18 +611,25 @@ def main(argv: list[str] | None = None) -> None:
     )
     print()
     print_table(rows, ms_sml, f"Models, eager torch fp32 ({common})")
-    if stream is not None:
+    for name, (ms, ms_min) in streams.items():
         print(
-            f"| vimd streaming, per frame | torch | | | {stream[0]:.1f} | {stream[1]:.1f} | "
-            f"{stream[0] / ms_sml:.2f} | | | |"
+            f"| {name} streaming, per frame (BN folded) | torch | | | {ms:.1f} | {ms_min:.1f} | "
+            f"{ms / ms_sml:.2f} | | | |"
         )
     print()
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
     print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
+    fast = next(r.ms for r in rows if r.model == "vimd_fast (3 it)")
+    line = f"vimd_fast / sml (eager fp32): {fast / ms_sml:.2f} per frame (target <= 1.3)"
+    if "vimd_fast (3 it)" in streams:
+        line += f", {streams['vimd_fast (3 it)'][0] / ms_sml:.2f} streaming (target <= 1.0)"
+    print(line)
     if device.type == "cpu":
+        ms_paper = next(r.ms for r in rows if r.model == "vimd_paper (3 it)")
         print(
-            f"vimd vs the 716 ms straightforward implementation: {ms_vimd / REFERENCE_MS:.2f}x "
+            f"vimd_paper vs the 716 ms straightforward implementation: "
+            f"{ms_paper / REFERENCE_MS:.2f}x "
             f"(target <= 0.60x = {0.6 * REFERENCE_MS:.0f} ms); streaming target <= 320 ms/frame"
         )
 

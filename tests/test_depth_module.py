@@ -302,3 +302,29 @@ def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -
     torch.testing.assert_close(seen[1], vio_only["T_ref_tgt"])
     with pytest.raises(InstantiationException, match="training_poses='GT'; use vio, gt or auto"):
         build(cfg_factory, ["model=vimd", "model.training_poses=GT"])
+
+
+def test_training_gt_fraction_mixes_exact_and_vio_poses(cfg_factory, monkeypatch) -> None:
+    """``model.training_gt_fraction=0.5`` trains about half of the steps on ``T_ref_tgt_gt`` and
+    the rest on the VIO poses (seeded), validation keeps VIO poses, and a share outside [0, 1]
+    is refused naming the key."""
+    from hydra.errors import InstantiationException
+
+    batch = make_batch()
+    batch["T_ref_tgt_gt"] = batch["T_ref_tgt"].clone()
+    batch["T_ref_tgt_gt"][..., 1, 3] += 0.05
+    overrides = ["model=vimd", "model.training_poses=auto", "model.training_gt_fraction=0.5"]
+    module = build(cfg_factory, overrides)
+    seen = _record_poses(module, monkeypatch)
+    torch.manual_seed(0)
+    for _ in range(40):
+        module.model_step(batch, "train")
+    exact = sum(torch.equal(T, batch["T_ref_tgt_gt"]) for T in seen)
+    vio = sum(torch.equal(T, batch["T_ref_tgt"]) for T in seen)
+    assert exact + vio == 40
+    assert 10 <= exact <= 30, exact  # Binomial(40, 0.5): outside this range with p < 0.2 %
+    seen.clear()
+    module.model_step(batch, "val")
+    torch.testing.assert_close(seen[0], batch["T_ref_tgt"])
+    with pytest.raises(InstantiationException, match="training_gt_fraction=1.5"):
+        build(cfg_factory, [*overrides[:2], "model.training_gt_fraction=1.5"])

@@ -18,6 +18,8 @@ use_gt_poses: false
 # Reference poses of training steps only (vio | gt | auto: gt where the data has it);
 # evaluation keeps use_gt_poses's.
 training_poses: vio
+# With gt/auto: the share of training steps on exact poses, the rest on VIO poses.
+training_gt_fraction: 1.0
 
 # GA + scale scaffold in front of the net (vimd.ops.alignment.SparseAligner): `model.aligner.method=
 # ls|huber|ransac`, `model.aligner.outlier_threshold=0.15` drops knots failing a local median

@@ -86,6 +86,9 @@ class DepthModule(L.LightningModule):
             update on exact geometry, where the multi-view cost is informative, as the research
             code did; ``auto`` takes ground truth where a batch carries it (synthetic worlds,
             TartanAir) and the VIO poses otherwise (VOID), logged once.
+        training_gt_fraction: with ``gt`` / ``auto``, the share of training steps that use the
+            exact poses (drawn per step from torch's seeded generator); the others use the VIO
+            poses, so the update also sees the cost as it looks at test time (1.0: every step).
         aligner: the GA + scaffold front (:class:`vimd.ops.alignment.SparseAligner`; ``None``:
             least squares, every knot, with this module's depth ranges). Its sparse and clamp
             ranges must equal ``sparse_*_depth`` / ``min_depth``, ``max_depth``.
@@ -109,6 +112,7 @@ class DepthModule(L.LightningModule):
         eval_max_depth: float = 5.0,
         use_gt_poses: bool = False,
         training_poses: str = "vio",
+        training_gt_fraction: float = 1.0,
         aligner: SparseAligner | None = None,
         feature_loss: CorrespondenceLoss | None = None,
     ) -> None:
@@ -124,6 +128,10 @@ class DepthModule(L.LightningModule):
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
         if training_poses not in ("vio", "gt", "auto"):
             raise ValueError(f"DepthModule: training_poses={training_poses!r}; use vio, gt or auto")
+        if not 0.0 <= training_gt_fraction <= 1.0:
+            raise ValueError(
+                f"DepthModule: training_gt_fraction={training_gt_fraction} must be in [0, 1]"
+            )
         if aligner is None:
             aligner = SparseAligner("ls", sparse_min_depth, sparse_max_depth, min_depth, max_depth)
         ranges = (aligner.sparse_min_depth, aligner.sparse_max_depth)
@@ -160,6 +168,7 @@ class DepthModule(L.LightningModule):
         self.eval_max_depth = eval_max_depth
         self.use_gt_poses = use_gt_poses
         self.training_poses = training_poses
+        self.training_gt_fraction = training_gt_fraction
         self.metrics = nn.ModuleDict(
             {
                 f"{stage}_{method}": DepthMetrics(
@@ -301,18 +310,22 @@ class DepthModule(L.LightningModule):
 
     def _training_gt_poses(self, batch: dict[str, Any]) -> bool | None:
         """Whether a training step refines with ``T_ref_tgt_gt`` (``None``: as evaluation)."""
-        if self.training_poses == "gt":
-            return True
         if self.training_poses == "vio":
             return None
-        have = "T_ref_tgt_gt" in batch
-        if getattr(self, "_auto_poses_logged", None) != have:
-            self._auto_poses_logged = have
-            log.info(
-                "training_poses=auto: training with %s reference poses",
-                "ground-truth" if have else "VIO (the batches carry no ground truth)",
-            )
-        return True if have else None
+        if self.training_poses == "auto":
+            have = "T_ref_tgt_gt" in batch
+            if getattr(self, "_auto_poses_logged", None) != have:
+                self._auto_poses_logged = have
+                log.info(
+                    "training_poses=auto: training with %s reference poses",
+                    "ground-truth" if have else "VIO (the batches carry no ground truth)",
+                )
+            if not have:
+                return None
+        # No draw at 1.0, so the generator's sequence is that of a run without the option.
+        if self.training_gt_fraction < 1.0 and float(torch.rand(())) >= self.training_gt_fraction:
+            return None
+        return True
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor | None:
         """Log ``train/loss`` and ``train/loss_iter{i}``; ``None`` when nothing is trainable."""
