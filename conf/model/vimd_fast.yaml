@@ -1,8 +1,10 @@
-# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU, the hidden size being what
-# dominates the refiner's time at the VOID working size (the update block's separable
-# convolutions are ~4x cheaper at 32 channels than at 64). Measured in
-# benchmarks/bench_models.py against SML; its accuracy on the accuracy benchmark's worlds is in
-# docs/accuracy_benchmark_2026-12-17.md, section 5.
+# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU. After the cost fix
+# (vimd.models.cost_volume.cosine_similarity) the update block is the largest part of the
+# refiner that a config can shrink without touching the paper's structure: its separable
+# convolutions are ~4x cheaper at 32 channels than at 64; the context encoder and the
+# full-resolution head (convolutions at the working and native size) keep their widths.
+# Measured in benchmarks/bench_models.py against SML (README, "Speed"); its accuracy on the
+# accuracy benchmark's worlds is in docs/accuracy_benchmark_2026-12-20.md.
 defaults:
   - vimd_cpu
   - _self_
