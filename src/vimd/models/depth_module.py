@@ -318,7 +318,10 @@ class DepthModule(L.LightningModule):
                 self._auto_poses_logged = have
                 log.info(
                     "training_poses=auto: training with %s reference poses",
-                    "ground-truth" if have else "VIO (the batches carry no ground truth)",
+                    f"ground-truth (in {self.training_gt_fraction:.0%} of the steps, VIO in the "
+                    "rest)"
+                    if have
+                    else "VIO (the batches carry no ground truth)",
                 )
             if not have:
                 return None
