@@ -363,26 +363,11 @@ def _ort_call(path: Path, x: dict[str, torch.Tensor], threads: int) -> Callable[
 def _ov_call(
     path: Path, x: dict[str, torch.Tensor], threads: int, precision: str
 ) -> Callable[[], Any]:
-    import openvino as ov
+    from vimd.workflow.export import OpenVinoSession
 
-    core = ov.Core()
-    compiled = core.compile_model(
-        core.read_model(str(path)),
-        "CPU",
-        {
-            "INFERENCE_PRECISION_HINT": precision,
-            "INFERENCE_NUM_THREADS": threads,
-            "PERFORMANCE_HINT": "LATENCY",
-        },
-    )
-    request = compiled.create_infer_request()
-    # A port may carry several tensor names (OpenVINO's own first): match on all of them.
-    names = set().union(*(p.get_names() for p in compiled.inputs))
-    feed = {k: v.cpu().numpy() for k, v in x.items() if k in names}
-    if len(feed) != len(compiled.inputs):
-        raise ValueError(f"OpenVINO inputs {sorted(names)} do not match {sorted(x)}")
-    out = compiled.output("inv_depth")
-    return lambda: request.infer(feed)[out]
+    sess = OpenVinoSession(path, threads, precision)
+    feed = {i.name: x[i.name].cpu().numpy() for i in sess.get_inputs()}
+    return lambda: sess.run(["inv_depth"], feed)[0]
 
 
 def _cudagraph_call(model: nn.Module, x: dict[str, torch.Tensor]) -> Callable[[], Any]:

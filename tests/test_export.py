@@ -186,12 +186,14 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
 
 
-def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path) -> None:
-    """OnnxRefiner (vimd-infer --runtime onnxruntime): the refiner's call signature, a batch
-    of 3 through the batch-1 graph, only the inputs the graph lists fed (this one drops the
-    min-max scaffold and reads scaffold_raw and knots), one cached graph per input size and
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path, runtime: str) -> None:
+    """OnnxRefiner (vimd-infer --runtime onnxruntime|openvino): the refiner's call signature,
+    a batch of 3 through the batch-1 graph, only the inputs the graph lists fed (this one drops
+    the min-max scaffold and reads scaffold_raw and knots), one cached graph per input size and
     weights, and the torch result within 1e-4 relative."""
     pytest.importorskip("onnxruntime")
+    pytest.importorskip(runtime)
     from vimd.models.refiner import VIMDRefiner
     from vimd.workflow.export import OnnxRefiner, input_names
 
@@ -201,7 +203,7 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path) -> None:
     names = input_names(net)
     x = dict(zip(names, example_inputs(3, 48, 64, 2, seed=2, names=names), strict=True))
     extra = {k: x.pop(k) for k in ("scaffold_raw", "knots")}
-    runner = OnnxRefiner(net, tmp_path / "cache", threads=1)
+    runner = OnnxRefiner(net, tmp_path / "cache", threads=1, runtime=runtime)
     with torch.no_grad():
         ref = net(**x, iters=2, **extra)
         got = runner(**x, iters=2, **extra)
@@ -219,3 +221,5 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path) -> None:
     assert OnnxRefiner(other, tmp_path / "cache").digest != runner.digest
     with pytest.raises(ValueError, match="knots"):
         runner(**x, iters=2, scaffold_raw=extra["scaffold_raw"])
+    with pytest.raises(ValueError, match="runtime 'tensorrt'"):
+        OnnxRefiner(net, tmp_path / "cache", runtime="tensorrt")

@@ -3,6 +3,7 @@ uncertainty and previews; GA without a checkpoint; clear errors for bad input.""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import cv2
@@ -174,8 +175,8 @@ def _compare_runtimes(seq: Path, trained_run: Path, tmp_path: Path) -> None:
     ref = predict(seq, ckpt, tmp_path / "torch", **common)
     cache = tmp_path / "graphs"
     argv = ["--input", str(seq), "--checkpoint", str(ckpt), "--quiet", "--no-preview"]
-    argv += ["--device", "cpu", "--runtime", "onnxruntime", "--onnx-cache", str(cache)]
-    assert main([*argv, "--out", str(tmp_path / "ort")]) == 0
+    argv += ["--device", "cpu", "--onnx-cache", str(cache)]
+    assert main([*argv, "--runtime", "onnxruntime", "--out", str(tmp_path / "ort")]) == 0
     graphs = sorted(cache.glob("refiner-*.onnx"))
     assert len(graphs) == 1 and "-48x64-" in graphs[0].name
     for f in ref:
@@ -188,6 +189,13 @@ def _compare_runtimes(seq: Path, trained_run: Path, tmp_path: Path) -> None:
         seq, ckpt, tmp_path / "ort2", runtime="onnxruntime", onnx_cache=cache, **common
     )
     assert len(frames) == len(ref) and graphs[0].stat().st_mtime_ns == stamp
+    if importlib.util.find_spec("openvino") is not None:
+        # OpenVINO runs the same cached graph (one file per weights and size, any engine).
+        assert main([*argv, "--runtime", "openvino", "--out", str(tmp_path / "ov")]) == 0
+        assert sorted(cache.glob("refiner-*.onnx")) == graphs
+        for f in ref:
+            got = np.load(tmp_path / "ov" / "depth_npy" / f"{f.name}.npy")
+            np.testing.assert_allclose(got, np.load(f.depth_npy), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="none to export"):
         predict(seq, None, tmp_path / "ga", model="ga", runtime="onnxruntime", **common)
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):

@@ -25,6 +25,7 @@ import logging
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -318,6 +319,68 @@ def onnx_session(path: str | Path, threads: int | None = None) -> Any:
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
+@dataclass(frozen=True)
+class _Port:
+    name: str
+
+
+class OpenVinoSession:
+    """An OpenVINO CPU model with onnxruntime's session interface (``get_inputs()``,
+    ``run(output_names, feed)``), so :class:`OnnxRefiner` and the benchmark drive both engines
+    the same way.
+
+    Args:
+        path: the ONNX graph (:func:`export_onnx`).
+        threads: inference threads (``None``: torch's count, as :func:`onnx_session`).
+        precision: OpenVINO's inference precision hint: ``f32``, or ``bf16`` (AMX/AVX512-BF16
+            where the CPU has them; OpenVINO falls back to f32 where it has not).
+    """
+
+    def __init__(
+        self, path: str | Path, threads: int | None = None, precision: str = "f32"
+    ) -> None:
+        import openvino as ov
+
+        if precision not in ("f32", "bf16"):
+            raise ValueError(f"OpenVinoSession: precision={precision!r}; expected f32 or bf16")
+        core = ov.Core()
+        self.compiled = core.compile_model(
+            core.read_model(str(path)),
+            "CPU",
+            {
+                "INFERENCE_PRECISION_HINT": precision,
+                "INFERENCE_NUM_THREADS": int(threads or torch.get_num_threads()),
+                "PERFORMANCE_HINT": "LATENCY",
+            },
+        )
+        self.request = self.compiled.create_infer_request()
+        # A port may carry several tensor names (OpenVINO's own first): the graph's input
+        # names are those that export_onnx gave.
+        self._inputs = []
+        for port in self.compiled.inputs:
+            names = port.get_names()
+            ours = [n for n in names if n in INPUT_NAMES + OPTIONAL_INPUTS]
+            self._inputs.append(_Port(ours[0] if ours else port.get_any_name()))
+
+    def get_inputs(self) -> list[_Port]:
+        return list(self._inputs)
+
+    def run(self, output_names: Sequence[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        missing = [p.name for p in self._inputs if p.name not in feed]
+        if missing:
+            raise ValueError(f"OpenVinoSession: inputs {missing} not fed")
+        result = self.request.infer({p.name: feed[p.name] for p in self._inputs})
+        return [np.asarray(result[self.compiled.output(n)]) for n in output_names]
+
+
+# vimd-infer's exported-graph runtimes: the session of each.
+GRAPH_RUNTIMES: dict[str, Any] = {
+    "onnxruntime": lambda path, threads: onnx_session(path, threads),
+    "openvino": lambda path, threads: OpenVinoSession(path, threads, "f32"),
+    "openvino-bf16": lambda path, threads: OpenVinoSession(path, threads, "bf16"),
+}
+
+
 def weights_digest(net: nn.Module) -> str:
     """A short SHA-256 of the net's class, graph inputs and state dict: the cache key that
     keeps an exported graph from being reused for other weights or options."""
@@ -332,8 +395,8 @@ def weights_digest(net: nn.Module) -> str:
 
 
 class OnnxRefiner(nn.Module):
-    """A refiner run by onnxruntime, called like the refiner (``vimd-infer --runtime
-    onnxruntime``).
+    """A refiner run from its exported graph by onnxruntime or OpenVINO, called like the
+    refiner (``vimd-infer --runtime onnxruntime|openvino|openvino-bf16``).
 
     The graph is exported on first use for each input signature (height, width, references,
     iterations), at batch 1, into ``cache_dir`` as ``refiner-<weights digest>-<H>x<W>-r<R>-
@@ -344,11 +407,24 @@ class OnnxRefiner(nn.Module):
     Args:
         net: the PyTorch refiner (``DepthModule.net``), kept for the export.
         cache_dir: folder of the exported graphs.
-        threads: onnxruntime intra-op threads (``None``: torch's count).
+        threads: the runtime's intra-op threads (``None``: torch's count).
+        runtime: a key of :data:`GRAPH_RUNTIMES` (``onnxruntime``, ``openvino``,
+            ``openvino-bf16``).
     """
 
-    def __init__(self, net: nn.Module, cache_dir: str | Path, threads: int | None = None) -> None:
+    def __init__(
+        self,
+        net: nn.Module,
+        cache_dir: str | Path,
+        threads: int | None = None,
+        runtime: str = "onnxruntime",
+    ) -> None:
         super().__init__()
+        if runtime not in GRAPH_RUNTIMES:
+            raise ValueError(
+                f"OnnxRefiner: runtime {runtime!r}; expected one of {', '.join(GRAPH_RUNTIMES)}"
+            )
+        self.runtime = runtime
         self.net = net.eval()
         self.cache_dir = Path(cache_dir)
         self.threads = threads
@@ -377,7 +453,7 @@ class OnnxRefiner(nn.Module):
                     os.replace(tmp, path)  # a concurrent run sees the whole file or none
                 finally:
                     tmp.unlink(missing_ok=True)
-            self._sessions[key] = onnx_session(path, self.threads)
+            self._sessions[key] = GRAPH_RUNTIMES[self.runtime](path, self.threads)
         return self._sessions[key]
 
     def forward(

@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 
 PNG_SCALE = 256.0
 # Runtimes of the refiner in vimd-infer (see predict's ``runtime``).
-RUNTIMES = ("torch", "onnxruntime")
+RUNTIMES = ("torch", "onnxruntime", "openvino", "openvino-bf16")
 
 
 @dataclass
@@ -144,9 +144,10 @@ def predict(
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
         depth_range: colour range of the previews (m).
-        runtime: ``torch`` or ``onnxruntime``: the refiner (``model.net``) exported to ONNX on
-            the fly (:class:`vimd.workflow.export.OnnxRefiner`) and run by onnxruntime on the
-            CPU; the backbone, GA and scaffold stay in torch.
+        runtime: ``torch``, or ``onnxruntime`` / ``openvino`` / ``openvino-bf16``: the refiner
+            (``model.net``) exported to ONNX on the fly (:class:`vimd.workflow.export.
+            OnnxRefiner`) and run by that runtime on the CPU (OpenVINO was the fastest CPU
+            runtime in benchmarks/bench_models.py); the backbone, GA and scaffold stay in torch.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
             a graph is reused while the weights, options and input size are the same.
         streaming: run frame by frame through :func:`vimd.workflow.streaming.stream_sequences`: each
@@ -184,17 +185,17 @@ def predict(
         else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     )
     module = load_model(checkpoint, config, overrides, model).to(dev)
-    if runtime == "onnxruntime":
+    if runtime != "torch":
         from vimd.workflow.export import OnnxRefiner
 
         net = getattr(module, "net", None)
         if not isinstance(net, torch.nn.Module) or not any(True for _ in net.parameters()):
             raise ValueError(
-                f"--runtime onnxruntime runs the model's network; {module.method_name!r} has "
+                f"--runtime {runtime} runs the model's network; {module.method_name!r} has "
                 "none to export (use --runtime torch)"
             )
         cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
-        module.net = OnnxRefiner(net, cache)
+        module.net = OnnxRefiner(net, cache, runtime=runtime)
     if streaming:
         outputs: Iterable[tuple[dict, BatchOutput]] = stream_sequences(
             module,
@@ -315,7 +316,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--runtime",
         choices=list(RUNTIMES),
         default="torch",
-        help="run the refiner in torch or, exported to ONNX on the fly, in onnxruntime (CPU)",
+        help="run the refiner in torch or, exported to ONNX on the fly, in onnxruntime or "
+        "OpenVINO (fp32 / bf16; CPU)",
     )
     p.add_argument(
         "--onnx-cache",
