@@ -605,11 +605,13 @@ def main(argv: list[str] | None = None) -> None:
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
     print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
-    fast = next(r.ms for r in rows if r.model == "vimd_fast (3 it)")
-    line = f"vimd_fast / sml (eager fp32): {fast / ms_sml:.2f} per frame (target <= 1.3)"
-    if "vimd_fast (3 it)" in streams:
-        line += f", {streams['vimd_fast (3 it)'][0] / ms_sml:.2f} streaming (target <= 1.0)"
-    print(line)
+    for it in (3, 2):
+        name = f"vimd_fast ({it} it)"
+        fast = next(r.ms for r in rows if r.model == name)
+        line = f"{name} / sml (eager fp32): {fast / ms_sml:.2f} per frame (target <= 1.3)"
+        if name in streams:
+            line += f", {streams[name][0] / ms_sml:.2f} streaming (target <= 1.0)"
+        print(line)
     if device.type == "cpu":
         ms_paper = next(r.ms for r in rows if r.model == "vimd_paper (3 it)")
         print(
