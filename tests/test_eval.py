@@ -4,6 +4,7 @@ levels, weights_only checkpoint loading, uncertainty metrics and plots."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 from pathlib import Path
 
@@ -226,3 +227,46 @@ def test_model_config_from_checkpoint_then_only_the_users_keys(
     assert dot.iterations == 0
     with pytest.raises(ValueError, match="not a model key"):
         model_config_for_checkpoint(stored, None, ["trainer.max_epochs=1"], "ckpt", "vimd-infer")
+
+
+def test_eval_runtime_runs_the_exported_graph_with_the_torch_metrics(
+    tmp_path_factory: pytest.TempPathFactory,
+    trained_run: Path,
+    tiny_overrides: tuple[str, ...],
+) -> None:
+    """``eval.runtime=onnxruntime`` (and ``openvino`` where installed) evaluates the refiner's
+    exported graph under its own metrics.json name and gives the torch metrics within 1e-4
+    relative (the runtimes' float32 kernels differ in summation order); GA stays in torch and
+    is identical. A runtime that does not exist, or a model without a network, is refused
+    naming ``eval.runtime``. One thread: on a loaded 2-core machine 2-thread torch ran 10x
+    slower, and the comparison does not depend on it."""
+    ckpt = sorted((trained_run / "checkpoints").glob("epoch_*.ckpt"))[0]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        base = [*tiny_overrides, f"ckpt_path={ckpt}"]
+        ref = evaluate(compose("eval", base, tmp_path_factory.mktemp("rt_torch")))
+        runtimes = ["onnxruntime"]
+        if importlib.util.find_spec("openvino") is not None:
+            runtimes.append("openvino")
+        for runtime in runtimes:
+            tmp = tmp_path_factory.mktemp(f"rt_{runtime}")
+            cfg = compose("eval", [*base, f"eval.runtime={runtime}"], tmp)
+            got = evaluate(cfg)
+            assert set(got) - {"scaffold"} == {"ga", f"vimd[runtime={runtime}]"}
+            assert list((Path(cfg.paths.output_dir) / ".onnx_cache").glob("refiner-*.onnx"))
+            assert got["ga"] == ref["ga"]
+            for k in METRIC_KEYS - {"n_images"}:
+                want = ref["vimd"]["0"][k]
+                assert got[f"vimd[runtime={runtime}]"]["0"][k] == pytest.approx(want, rel=1e-4)
+        # The model is not GA in disguise, so equal metrics mean the graph computed the same.
+        assert abs(ref["vimd"]["0"]["mae"] - ref["ga"]["0"]["mae"]) > 1e-3 * ref["ga"]["0"]["mae"]
+        tmp = tmp_path_factory.mktemp("rt_bad")
+        with pytest.raises(ValueError, match="eval.runtime: runtime 'tensorrt'"):
+            evaluate(compose("eval", [*base, "eval.runtime=tensorrt"], tmp))
+        with pytest.raises(ValueError, match="eval.runtime=onnxruntime .*none to export"):
+            evaluate(
+                compose("eval", [*tiny_overrides, "model=ga", "eval.runtime=onnxruntime"], tmp)
+            )
+    finally:
+        torch.set_num_threads(threads)

@@ -6,14 +6,17 @@ checkpoint) tests the test split at every requested setting and writes, in the r
 * ``metrics.json`` -- ``{method: {reduction %: {mae, rmse, absrel, imae, irmse, iabsrel,
   n_images[, ause_mae, ause_rmse, aurg_mae, aurg_rmse, ece]}}}``; method ``ga`` and the model's
   name, with a suffix for non-default test settings: ``vimd[iters=0]``,
-  ``vimd[pose_noise=0.05m/2.5deg]``;
+  ``vimd[pose_noise=0.05m/2.5deg]``, ``vimd[runtime=openvino-bf16]``;
 * ``metrics.md`` / ``metrics.csv`` -- the same as tables;
 * ``uncertainty.json``, ``sparsification.png``, ``calibration.png`` -- uncertainty quality of
   models with a log-variance head (at the first reduction level, no pose noise).
 
 Options (the ``eval`` node; each a list to sweep inside one job):
 ``eval.reduction=[0,10,50,80]`` (Tab. II), ``eval.pose_noise=[[0,0],[0.05,2.5]]``
-(translation m, rotation deg), ``eval.iters=[0,3]`` (Tab. III), ``eval.uncertainty=true``.
+(translation m, rotation deg), ``eval.iters=[0,3]`` (Tab. III), ``eval.uncertainty=true``;
+``eval.runtime=onnxruntime|openvino|openvino-bf16`` runs the refiner from its exported graph
+(as ``vimd-infer --runtime`` does), so the accuracy of a deployed runtime is measured with the
+same protocol.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from vimd.results import (
     write_metrics_files,
     write_uncertainty_files,
 )
+from vimd.workflow.export import use_runtime
 from vimd.workflow.runs import (
     is_fresh,
     load_model,
@@ -124,9 +128,11 @@ def parse_iters(value: Any) -> list[int | None]:
     return out
 
 
-def method_key(method: str, iters: int | None, noise: tuple[float, float]) -> str:
+def method_key(
+    method: str, iters: int | None, noise: tuple[float, float], runtime: str = "torch"
+) -> str:
     """The metrics.json name of a method at a test setting (suffixes for non-defaults)."""
-    tags = []
+    tags = [] if runtime == "torch" else [f"runtime={runtime}"]
     if iters is not None:
         tags.append(f"iters={iters}")
     if noise != (0.0, 0.0):
@@ -188,6 +194,7 @@ def run_evaluation(
     reductions = parse_reductions(ev.get("reduction"), base_red)
     noises = parse_pose_noise(ev.get("pose_noise"))
     iters_list = parse_iters(ev.get("iters"))
+    runtime = str(ev.get("runtime") or "torch")
     default_iters = model.iterations
     method = model.method_name
     results: Results = {}
@@ -205,7 +212,7 @@ def run_evaluation(
                 for m, vals in model.test_results().items():
                     # The baselines (GA, scaffold) use neither iterations nor poses: one entry
                     # per reduction.
-                    key = m if m in BASELINES else method_key(m, it, noise)
+                    key = m if m in BASELINES else method_key(m, it, noise, runtime)
                     results.setdefault(key, {})[reduction_key(red)] = clean_metrics(vals)
     unc_summary = None
     if ev.get("uncertainty", True) and method != "ga" and model.uncertainty:
@@ -221,7 +228,8 @@ def run_evaluation(
         )
         if evaluator is not None:
             unc_summary = uncertainty_in_mm(evaluator.compute())
-            entry = results[method_key(method, it0, noises[0])][reduction_key(reductions[0])]
+            key = method_key(method, it0, noises[0], runtime)
+            entry = results[key][reduction_key(reductions[0])]
             entry.update({k: unc_summary[k] for k in UNCERTAINTY_KEYS})
     model.iterations = default_iters
     datamodule.set_pose_noise(0.0, 0.0)
@@ -262,12 +270,18 @@ def evaluate(cfg: DictConfig) -> Results:
         if not isinstance(model, DepthModule):
             raise TypeError(f"eval.py: model must be a vimd DepthModule, got {type(model)}")
         method = model.method_name
+        ev_cfg = cfg.get("eval") or {}
         trainable = any(p.requires_grad for p in model.parameters())
         if ckpt is None and trainable and method != "ga":
             raise ValueError(
                 f"eval.py with model={method} needs ckpt_path=<file.ckpt | run dir>; only "
                 "model=ga evaluates without a checkpoint"
             )
+        # The refiner in another runtime (its exported graph), to measure what deployment
+        # changes; GA and the scaffold stay in torch.
+        use_runtime(
+            model, str(ev_cfg.get("runtime") or "torch"), output_dir / ".onnx_cache", "eval.runtime"
+        )
         write_records(cfg, output_dir, extra={"ckpt_path": ckpt})
         callbacks = instantiate_group(cfg.get("callbacks"), "callback")
         loggers = instantiate_group(cfg.get("logger"), "logger")

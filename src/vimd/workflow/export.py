@@ -379,6 +379,35 @@ GRAPH_RUNTIMES: dict[str, Any] = {
     "openvino": lambda path, threads: OpenVinoSession(path, threads, "f32"),
     "openvino-bf16": lambda path, threads: OpenVinoSession(path, threads, "bf16"),
 }
+# Where a trained refiner can run: eager torch or one of the graph runtimes.
+RUNTIMES = ("torch", *GRAPH_RUNTIMES)
+
+
+def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str) -> None:
+    """Run ``module.net`` (a ``DepthModule``'s refiner) in ``runtime`` from now on.
+
+    ``torch`` leaves the module as it is; a graph runtime replaces the net by an
+    :class:`OnnxRefiner` around it (exported into ``cache_dir`` on first use), so every caller
+    of the module (``vimd-infer``, ``eval.py``) runs the same graph the same way.
+
+    Args:
+        module: the ``DepthModule``.
+        runtime: a key of :data:`RUNTIMES`.
+        cache_dir: folder of the exported graphs.
+        who: the option that asked, named in the errors (``--runtime``, ``eval.runtime``).
+    """
+    if runtime not in RUNTIMES:
+        raise ValueError(f"{who}: runtime {runtime!r}; expected one of {', '.join(RUNTIMES)}")
+    if runtime == "torch":
+        return
+    net = getattr(module, "net", None)
+    if not isinstance(net, nn.Module) or not any(True for _ in net.parameters()):
+        name = getattr(module, "method_name", type(module).__name__)
+        raise ValueError(
+            f"{who}={runtime} runs the model's network; {name!r} has none to export "
+            f"(use {who}=torch)"
+        )
+    module.net = OnnxRefiner(net, cache_dir, runtime=runtime)
 
 
 def weights_digest(net: nn.Module) -> str:

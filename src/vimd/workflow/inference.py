@@ -49,6 +49,7 @@ from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
+from vimd.workflow.export import RUNTIMES, use_runtime
 from vimd.workflow.runtime import PARAMETER_FREE, load_model, to_device
 from vimd.workflow.streaming import stream_sequences
 from vimd.workflow.visualisation import (
@@ -62,8 +63,6 @@ from vimd.workflow.visualisation import (
 log = logging.getLogger(__name__)
 
 PNG_SCALE = 256.0
-# Runtimes of the refiner in vimd-infer (see predict's ``runtime``).
-RUNTIMES = ("torch", "onnxruntime", "openvino", "openvino-bf16")
 
 
 @dataclass
@@ -185,17 +184,8 @@ def predict(
         else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     )
     module = load_model(checkpoint, config, overrides, model).to(dev)
-    if runtime != "torch":
-        from vimd.workflow.export import OnnxRefiner
-
-        net = getattr(module, "net", None)
-        if not isinstance(net, torch.nn.Module) or not any(True for _ in net.parameters()):
-            raise ValueError(
-                f"--runtime {runtime} runs the model's network; {module.method_name!r} has "
-                "none to export (use --runtime torch)"
-            )
-        cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
-        module.net = OnnxRefiner(net, cache, runtime=runtime)
+    cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
+    use_runtime(module, runtime, cache, "--runtime")
     if streaming:
         outputs: Iterable[tuple[dict, BatchOutput]] = stream_sequences(
             module,
