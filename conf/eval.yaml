@@ -27,8 +27,9 @@ eval:
   pose_noise: [[0.0, 0.0]]
   # Refinement iterations at test time (paper Tab. V: [0, 3]); null = the model's.
   iters: null
-  # Where the refiner runs: torch, or its exported ONNX graph in onnxruntime | openvino |
-  # openvino-bf16 (what deployment changes; GA and the scaffold stay in torch).
+  # Where the refiner runs: torch, torch-bf16 (autocast), or its exported ONNX graph in
+  # onnxruntime | openvino | openvino-bf16 (what deployment changes; GA and the scaffold stay
+  # in torch fp32).
   runtime: torch
   # Sparsification / AUSE and calibration of the log-variance head (models that have one).
   uncertainty: true

@@ -237,9 +237,9 @@ def test_eval_runtime_runs_the_exported_graph_with_the_torch_metrics(
     """``eval.runtime=onnxruntime`` (and ``openvino`` where installed) evaluates the refiner's
     exported graph under its own metrics.json name and gives the torch metrics within 1e-4
     relative (the runtimes' float32 kernels differ in summation order); GA stays in torch and
-    is identical. A runtime that does not exist, or a model without a network, is refused
-    naming ``eval.runtime``. One thread: on a loaded 2-core machine 2-thread torch ran 10x
-    slower, and the comparison does not depend on it."""
+    is identical; ``torch-bf16`` is within 2 % and not equal. A runtime that does not exist,
+    or a model without a network, is refused naming ``eval.runtime``. One thread: on a loaded
+    2-core machine 2-thread torch ran 10x slower, and the comparison does not depend on it."""
     ckpt = sorted((trained_run / "checkpoints").glob("epoch_*.ckpt"))[0]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -259,6 +259,12 @@ def test_eval_runtime_runs_the_exported_graph_with_the_torch_metrics(
             for k in METRIC_KEYS - {"n_images"}:
                 want = ref["vimd"]["0"][k]
                 assert got[f"vimd[runtime={runtime}]"]["0"][k] == pytest.approx(want, rel=1e-4)
+        # bf16 autocast: close to fp32 but not equal (it did run in bf16).
+        got = evaluate(
+            compose("eval", [*base, "eval.runtime=torch-bf16"], tmp_path_factory.mktemp("bf16"))
+        )
+        bf16, fp32 = got["vimd[runtime=torch-bf16]"]["0"]["imae"], ref["vimd"]["0"]["imae"]
+        assert bf16 == pytest.approx(fp32, rel=0.02) and bf16 != fp32
         # The model is not GA in disguise, so equal metrics mean the graph computed the same.
         assert abs(ref["vimd"]["0"]["mae"] - ref["ga"]["0"]["mae"]) > 1e-3 * ref["ga"]["0"]["mae"]
         tmp = tmp_path_factory.mktemp("rt_bad")

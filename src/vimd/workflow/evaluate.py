@@ -14,8 +14,9 @@ checkpoint) tests the test split at every requested setting and writes, in the r
 Options (the ``eval`` node; each a list to sweep inside one job):
 ``eval.reduction=[0,10,50,80]`` (Tab. II), ``eval.pose_noise=[[0,0],[0.05,2.5]]``
 (translation m, rotation deg), ``eval.iters=[0,3]`` (Tab. III), ``eval.uncertainty=true``;
-``eval.runtime=onnxruntime|openvino|openvino-bf16`` runs the refiner from its exported graph
-(as ``vimd-infer --runtime`` does), so the accuracy of a deployed runtime is measured with the
+``eval.runtime=torch-bf16`` runs the refiner under bf16 autocast and
+``eval.runtime=onnxruntime|openvino|openvino-bf16`` from its exported graph (as ``vimd-infer
+--runtime`` does), so the accuracy of a deployed runtime is measured with the
 same protocol.
 """
 

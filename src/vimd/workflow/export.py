@@ -344,6 +344,15 @@ class OpenVinoSession:
         if precision not in ("f32", "bf16"):
             raise ValueError(f"OpenVinoSession: precision={precision!r}; expected f32 or bf16")
         core = ov.Core()
+        if precision == "bf16" and "BF16" not in core.get_property(
+            "CPU", "OPTIMIZATION_CAPABILITIES"
+        ):
+            # Silently f32: a bf16 accuracy or speed figure from this machine would be f32's.
+            log.warning(
+                "OpenVINO: this CPU has no bf16 support (capabilities %s): openvino-bf16 runs "
+                "in f32 here; torch-bf16 emulates bf16 on any CPU",
+                core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"),
+            )
         self.compiled = core.compile_model(
             core.read_model(str(path)),
             "CPU",
@@ -379,8 +388,41 @@ GRAPH_RUNTIMES: dict[str, Any] = {
     "openvino": lambda path, threads: OpenVinoSession(path, threads, "f32"),
     "openvino-bf16": lambda path, threads: OpenVinoSession(path, threads, "bf16"),
 }
-# Where a trained refiner can run: eager torch or one of the graph runtimes.
-RUNTIMES = ("torch", *GRAPH_RUNTIMES)
+# Where a trained refiner can run: eager torch (fp32 or under bf16 autocast) or one of the
+# graph runtimes.
+RUNTIMES = ("torch", "torch-bf16", *GRAPH_RUNTIMES)
+
+
+class AutocastRefiner(nn.Module):
+    """A refiner run eagerly under ``torch.autocast`` bfloat16, its outputs returned in
+    float32 (``vimd-infer --runtime torch-bf16``, ``eval.runtime=torch-bf16``): what bf16
+    inference costs in accuracy, on any CPU (emulated where the CPU lacks bf16 kernels) and on
+    GPUs.
+
+    Args:
+        net: the PyTorch refiner (``DepthModule.net``).
+    """
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net.eval()
+        self.method_name = getattr(net, "method_name", "vimd")
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        """The refiner's signature (``vimd.models.prediction``); every output tensor of the
+        returned ``DepthPrediction`` is float32."""
+        from dataclasses import fields
+
+        device = next(self.net.parameters()).device.type
+        with torch.autocast(device, dtype=torch.bfloat16):
+            pred = self.net(*args, **kwargs)
+        for f in fields(pred):
+            value = getattr(pred, f.name)
+            if isinstance(value, list):
+                setattr(pred, f.name, [t.float() for t in value])
+            elif isinstance(value, tuple):
+                setattr(pred, f.name, tuple(t.float() for t in value))
+        return pred
 
 
 def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str) -> None:
@@ -407,7 +449,10 @@ def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str
             f"{who}={runtime} runs the model's network; {name!r} has none to export "
             f"(use {who}=torch)"
         )
-    module.net = OnnxRefiner(net, cache_dir, runtime=runtime)
+    if runtime == "torch-bf16":
+        module.net = AutocastRefiner(net)
+    else:
+        module.net = OnnxRefiner(net, cache_dir, runtime=runtime)
 
 
 def weights_digest(net: nn.Module) -> str:

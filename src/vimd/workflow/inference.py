@@ -143,10 +143,11 @@ def predict(
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
         depth_range: colour range of the previews (m).
-        runtime: ``torch``, or ``onnxruntime`` / ``openvino`` / ``openvino-bf16``: the refiner
-            (``model.net``) exported to ONNX on the fly (:class:`vimd.workflow.export.
-            OnnxRefiner`) and run by that runtime on the CPU (OpenVINO was the fastest CPU
-            runtime in benchmarks/bench_models.py); the backbone, GA and scaffold stay in torch.
+        runtime: ``torch``; ``torch-bf16`` (the refiner under bf16 autocast); or
+            ``onnxruntime`` / ``openvino`` / ``openvino-bf16``: the refiner (``model.net``)
+            exported to ONNX on the fly (:class:`vimd.workflow.export.OnnxRefiner`) and run by
+            that runtime on the CPU (OpenVINO was the fastest CPU runtime in
+            benchmarks/bench_models.py). The backbone, GA and scaffold stay in torch fp32.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
             a graph is reused while the weights, options and input size are the same.
         streaming: run frame by frame through :func:`vimd.workflow.streaming.stream_sequences`: each
@@ -306,8 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--runtime",
         choices=list(RUNTIMES),
         default="torch",
-        help="run the refiner in torch or, exported to ONNX on the fly, in onnxruntime or "
-        "OpenVINO (fp32 / bf16; CPU)",
+        help="run the refiner in torch (fp32 / bf16 autocast) or, exported to ONNX on the "
+        "fly, in onnxruntime or OpenVINO (fp32 / bf16; CPU)",
     )
     p.add_argument(
         "--onnx-cache",
