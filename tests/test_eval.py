@@ -128,7 +128,8 @@ def test_eval_yaml_defines_the_test_protocol(tmp_path: Path) -> None:
     """conf/eval.yaml carries the `eval` node, so every test protocol option is a plain
     `eval.KEY=...` override (never `+eval.KEY=...`)."""
     cfg = compose("eval", [], tmp_path)
-    assert set(cfg.eval) == {"reduction", "pose_noise", "iters", "uncertainty"}
+    assert set(cfg.eval) == {"reduction", "pose_noise", "iters", "uncertainty", "runtime"}
+    assert cfg.eval.runtime == "torch"  # the refiner as trained unless asked otherwise
 
 
 def test_option_parsing() -> None:
