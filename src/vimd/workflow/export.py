@@ -344,14 +344,13 @@ class OpenVinoSession:
         if precision not in ("f32", "bf16"):
             raise ValueError(f"OpenVinoSession: precision={precision!r}; expected f32 or bf16")
         core = ov.Core()
-        if precision == "bf16" and "BF16" not in core.get_property(
-            "CPU", "OPTIMIZATION_CAPABILITIES"
-        ):
+        capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        if precision == "bf16" and "BF16" not in capabilities:
             # Silently f32: a bf16 accuracy or speed figure from this machine would be f32's.
             log.warning(
                 "OpenVINO: this CPU has no bf16 support (capabilities %s): openvino-bf16 runs "
                 "in f32 here; torch-bf16 emulates bf16 on any CPU",
-                core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"),
+                capabilities,
             )
         self.compiled = core.compile_model(
             core.read_model(str(path)),
