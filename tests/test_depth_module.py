@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
 
 import lightning as L
 import numpy as np
 import pytest
 import torch
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import open_dict
 from torch.utils.data import DataLoader
@@ -16,6 +19,7 @@ from torch.utils.data import DataLoader
 from vimd.data.sample import collate_samples
 from vimd.models.depth_module import BatchOutput, DepthModule
 from vimd.models.refiner import VIMDRefiner
+from vimd.models.schedules import WarmupCosineLR
 from vimd.workflow.callbacks import panels_from_output
 from vimd.workflow.visualisation import depth_panels, inverse_to_depth
 
@@ -75,6 +79,19 @@ def build(cfg_factory, overrides: list[str]) -> DepthModule:
             cfg.model.net.working_hw = [32, 64] if cfg.model.method_name == "sml" else [24, 32]
     torch.manual_seed(0)
     return instantiate(cfg.model)
+
+
+def quiet_trainer(root: Path, **kwargs: Any) -> L.Trainer:
+    """A CPU Trainer without logger, checkpoints, progress bar or summary."""
+    return L.Trainer(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=root,
+        **kwargs,
+    )
 
 
 def randomise_zero_inits(module: DepthModule) -> None:
@@ -170,6 +187,36 @@ def test_configure_optimizers_from_config(cfg_factory) -> None:
     n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
     assert n_opt == sum(p.numel() for p in module.parameters() if p.requires_grad)
     assert build(cfg_factory, ["model=ga"]).configure_optimizers() is None
+    stepped = build(cfg_factory, ["model.scheduler_interval=step"]).configure_optimizers()
+    assert stepped["lr_scheduler"]["interval"] == "step"
+    with pytest.raises(InstantiationException, match="scheduler_interval='batch'"):
+        build(cfg_factory, ["model.scheduler_interval=batch"])
+
+
+def test_cosine_schedule_decays_over_the_trainers_steps(cfg_factory, tmp_path) -> None:
+    """`model/scheduler=cosine trainer.max_steps=N`: Lightning steps it per optimiser step, so
+    the N-th step runs at final_lr_ratio x the base rate (StepLR per epoch would still be at
+    the base rate after these two epochs)."""
+    overrides = ["model/scheduler=cosine", "trainer.max_steps=4", "model.iterations=1"]
+    overrides += ["model.scheduler.final_lr_ratio=0.1"]
+    module = build(cfg_factory, overrides)
+    conf = module.configure_optimizers()
+    assert conf["lr_scheduler"]["interval"] == "step"
+    assert isinstance(conf["lr_scheduler"]["scheduler"], WarmupCosineLR)
+    assert conf["lr_scheduler"]["scheduler"].total_steps == 4
+    used: list[float] = []
+
+    class RecordLr(L.Callback):
+        def on_train_batch_start(self, trainer, *_args) -> None:
+            used.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    trainer = quiet_trainer(tmp_path, max_steps=4, limit_val_batches=0, callbacks=[RecordLr()])
+    trainer.fit(module, DataLoader(make_samples(4), batch_size=2, collate_fn=collate_samples))
+    base = 1e-4  # optim.lr of the default config
+    want = [base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t / 4))) for t in range(4)]
+    assert used == pytest.approx(want, rel=1e-9)
+    with pytest.raises(ValueError, match=r"total_steps=-1.*trainer\.max_steps"):
+        build(cfg_factory, ["model/scheduler=cosine"]).configure_optimizers()
 
 
 def test_nan_prediction_raises_with_image_paths(cfg_factory) -> None:
@@ -195,16 +242,7 @@ def test_nan_loss_raises_with_meta(cfg_factory, monkeypatch) -> None:
 def test_fit_validate_test_and_results(cfg_factory, tmp_path) -> None:
     module = build(cfg_factory, ["model.iterations=1"])
     loader = DataLoader(make_samples(4), batch_size=2, collate_fn=collate_samples)
-    trainer = L.Trainer(
-        accelerator="cpu",
-        max_steps=2,
-        limit_val_batches=1,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=tmp_path,
-    )
+    trainer = quiet_trainer(tmp_path, max_steps=2, limit_val_batches=1)
     before = {n: p.detach().clone() for n, p in module.net.named_parameters()}
     trainer.fit(module, loader, loader)
     changed = any(not torch.equal(before[n], p) for n, p in module.net.named_parameters())
@@ -224,15 +262,7 @@ def test_fit_validate_test_and_results(cfg_factory, tmp_path) -> None:
 def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
     module = build(cfg_factory, ["model=ga", "ablation=fullres_l1"])
     loader = DataLoader(make_samples(2), batch_size=2, collate_fn=collate_samples)
-    trainer = L.Trainer(
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=tmp_path,
-        max_steps=1,
-    )
+    trainer = quiet_trainer(tmp_path, max_steps=1)
     trainer.fit(module, loader)  # nothing to train: must not crash
     trainer.validate(module, loader, verbose=False)
     assert (
@@ -279,8 +309,6 @@ def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -
     ``T_ref_tgt`` in validation; a dataset without ground-truth poses gets an error naming the
     key; ``auto`` takes them where a batch has them and VIO poses otherwise; a typo is
     refused."""
-    from hydra.errors import InstantiationException
-
     with_gt = make_batch()
     with_gt["T_ref_tgt_gt"] = with_gt["T_ref_tgt"].clone()
     with_gt["T_ref_tgt_gt"][..., 1, 3] += 0.05  # distinguishable from the VIO poses
@@ -308,8 +336,6 @@ def test_training_gt_fraction_mixes_exact_and_vio_poses(cfg_factory, monkeypatch
     """``model.training_gt_fraction=0.5`` trains about half of the steps on ``T_ref_tgt_gt`` and
     the rest on the VIO poses (seeded), validation keeps VIO poses, and a share outside [0, 1]
     is refused naming the key."""
-    from hydra.errors import InstantiationException
-
     batch = make_batch()
     batch["T_ref_tgt_gt"] = batch["T_ref_tgt"].clone()
     batch["T_ref_tgt_gt"][..., 1, 3] += 0.05

@@ -36,9 +36,6 @@ model:
   # VIO poses otherwise), VIO poses at validation and test: the update learns on geometry
   # where the cost is informative (held-out iMAE 44.39 -> 40.84 at 744 steps, section 4).
   training_poses: auto
-  scheduler:
-    step_size: 10
-    gamma: 0.5
   net:
     # 240x320 frames: half resolution for the networks (multiples of 32 for the SML encoder).
     working_hw: [128, 160]

@@ -2,6 +2,12 @@
 # ranges, the GA + scaffold front, the loss, optimiser and schedule. Each conf/model/<name>.yaml
 # lists this file in its defaults (`shared/depth_module@_here_`) before `_self_` and sets its
 # own `net` and what differs.
+defaults:
+  # The learning-rate schedule (conf/model/scheduler/): step (StepLR per epoch, the paper's) |
+  # cosine (per optimiser step over trainer.max_steps): `model/scheduler=cosine`.
+  - /model/scheduler@scheduler: step
+  - _self_
+
 _target_: vimd.models.depth_module.DepthModule
 # Ablation switches live at this level so every model config has them (conf/ablation/*.yaml);
 # models without iterations or an uncertainty head ignore them.
@@ -54,9 +60,6 @@ optimizer:
   lr: ${optim.lr}
   betas: [0.9, 0.999]
   weight_decay: 1.0e-3
-
-scheduler:
-  _target_: torch.optim.lr_scheduler.StepLR
-  _partial_: true
-  step_size: 8
-  gamma: 0.5
+# When Lightning steps the schedule: epoch | step | null (the schedule's own: cosine per step,
+# step per epoch).
+scheduler_interval: null

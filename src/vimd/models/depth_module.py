@@ -68,7 +68,10 @@ class DepthModule(L.LightningModule):
         loss: the depth loss.
         optimizer: ``functools.partial`` of a torch optimizer (Hydra ``_partial_: true``),
             called with ``params=``; ``None`` for evaluation-only use.
-        scheduler: partial of an LR scheduler, called with ``optimizer=``; stepped per epoch.
+        scheduler: partial of an LR scheduler, called with ``optimizer=``.
+        scheduler_interval: ``epoch`` | ``step``: when Lightning steps the scheduler;
+            ``None``: the scheduler class's own ``interval`` attribute
+            (:class:`~vimd.models.schedules.WarmupCosineLR`: ``step``), else ``epoch``.
         method_name: name in result tables (``vimd``/``sml``/``ga``); default ``net.method_name``.
         iterations: refinement iterations passed to the net (``None``: the net's own). The
             ablation configs set it for every model; models without iterations ignore it.
@@ -101,6 +104,7 @@ class DepthModule(L.LightningModule):
         loss: DepthLoss,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
+        scheduler_interval: str | None = None,
         method_name: str | None = None,
         iterations: int | None = None,
         uncertainty: bool = True,
@@ -128,6 +132,10 @@ class DepthModule(L.LightningModule):
             raise ValueError(f"DepthModule: min_depth={min_depth} must be > 0")
         if training_poses not in ("vio", "gt", "auto"):
             raise ValueError(f"DepthModule: training_poses={training_poses!r}; use vio, gt or auto")
+        if scheduler_interval not in (None, "epoch", "step"):
+            raise ValueError(
+                f"DepthModule: scheduler_interval={scheduler_interval!r}; use epoch, step or null"
+            )
         if not 0.0 <= training_gt_fraction <= 1.0:
             raise ValueError(
                 f"DepthModule: training_gt_fraction={training_gt_fraction} must be in [0, 1]"
@@ -157,6 +165,7 @@ class DepthModule(L.LightningModule):
         self.loss = loss
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
+        self.scheduler_interval = scheduler_interval
         self._method_name = method_name
         self.iterations = iterations
         self.uncertainty = uncertainty
@@ -420,7 +429,7 @@ class DepthModule(L.LightningModule):
         return self._test_results
 
     def configure_optimizers(self) -> Any:
-        """Optimizer over the trainable parameters + per-epoch scheduler; ``None`` for ``ga``."""
+        """Optimizer over the trainable parameters + its scheduler; ``None`` for ``ga``."""
         params = [p for p in self.parameters() if p.requires_grad]
         if not params or self.optimizer_factory is None:
             return None
@@ -428,7 +437,8 @@ class DepthModule(L.LightningModule):
         if self.scheduler_factory is None:
             return optimizer
         scheduler = self.scheduler_factory(optimizer=optimizer)
+        interval = self.scheduler_interval or getattr(scheduler, "interval", "epoch")
         return {
             "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch", "frequency": 1},
+            "lr_scheduler": {"scheduler": scheduler, "interval": interval, "frequency": 1},
         }
