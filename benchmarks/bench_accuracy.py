@@ -4,7 +4,8 @@ Runs the user's own commands, nothing else:
 
 1. ``python train.py experiment=synthetic_benchmark`` (VIMD) and the same with ``model=sml``,
    each in ``<out>/runs/<model>`` and capped at ``--budget-min`` minutes of training
-   (``trainer.max_time``); ``--skip-train`` reuses the run directories.
+   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``, 30-45 min on
+   one core); ``--skip-train`` reuses the run directories.
 2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
    eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py
    model=ga|scaffold data=<world> ...`` (the scaffold also with the knot outlier test VIMD's
@@ -70,7 +71,7 @@ def train(
 ) -> tuple[Path, float]:
     run_dir = out / "runs" / model
     minutes = int(budget_min)
-    # VIMD is the experiment's own model (model=vimd_cpu); any other is named.
+    # VIMD is the experiment's own model (model=vimd_fast); any other is named.
     cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark"]
     cmd += [] if model == "vimd" else [f"model={model}"]
     cmd += [f"hydra.run.dir={run_dir}", "logger=csv", f"trainer.max_time=00:00:{minutes:02d}:00"]

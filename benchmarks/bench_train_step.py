@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_train_step.py [--data synthetic] [--model vimd_cpu]
+    .venv/bin/python benchmarks/bench_train_step.py [--data synthetic] [--model vimd_fast]
         [--steps 20] [--warmup 3] [--workers 0 2] [--threads 1] [--device cpu] [override ...]
 
 The step is the accuracy benchmark's (``experiment=synthetic_benchmark``: cached prior, 128x160
@@ -97,7 +97,7 @@ def bench(
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="synthetic")
-    parser.add_argument("--model", default="vimd_cpu")
+    parser.add_argument("--model", default="vimd_fast")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])

@@ -196,12 +196,20 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
 
 
 def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
-    """`experiment=synthetic_benchmark` trains the CPU-sized refiner, `model=sml` under it gets
-    only the shared sizing, and the paper's refiner keeps the paper's single cost."""
+    """`experiment=synthetic_benchmark` trains the fast refiner for 1,000 steps under a cosine
+    learning rate, `model=sml` under it gets only the shared sizing, and the paper's refiner
+    keeps the paper's single cost."""
     bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
     net = bench.model.net
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
-    assert net.hidden_dim == 64 and list(net.working_hw) == [128, 160]
+    assert net.hidden_dim == 32 and list(net.working_hw) == [128, 160]
+    assert bench.hydra.runtime.choices["model"] == "vimd_fast"
+    assert bench.model.scheduler._target_ == "vimd.models.schedules.WarmupCosineLR"
+    assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1000
+    assert bench.model.training_gt_fraction == 0.5
+    # the paper's per-epoch StepLR stays one option away
+    step = cfg_factory("train", ["experiment=synthetic_benchmark", "model/scheduler=step"])
+    assert step.model.scheduler._target_ == "torch.optim.lr_scheduler.StepLR"
     assert bench.data.min_translation == 0.10 and bench.optim.lr == 3.0e-4
     # the measured recipe: every frame a target of the 200-sequence world, L1, no variance head
     assert bench.data.train_targets == "all" and bench.data.generation.n_train_sequences == 200
@@ -211,6 +219,7 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert cfg_factory("train", ["model=vimd"]).model.training_poses == "vio"
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
     assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
+    assert sml.model.scheduler.total_steps == 1000
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
     full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
     assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost

@@ -1,15 +1,24 @@
 # @package _global_
 # The accuracy benchmark's training recipe (benchmarks/bench_accuracy.py), sized for a 2-core
-# CPU: the large randomised synthetic world (0.10 m keyframes) at a 128x160 working size.
-#   python train.py experiment=synthetic_benchmark                 # VIMD (model=vimd_cpu)
+# CPU: the large randomised synthetic world (0.10 m keyframes) at a 128x160 working size,
+# 1,000 steps with a cosine learning rate (docs/accuracy_benchmark_2026-12-20.md, section 7).
+#   python train.py experiment=synthetic_benchmark                 # VIMD (model=vimd_fast)
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
 #   python train.py experiment=synthetic_benchmark model=vimd      # the full-size refiner
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
-# The benchmark caps each training with trainer.max_time (its --budget-min); max_epochs is
-# above what 45 min reach on 2 cores, so the time cap ends training.
+# The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min): 1,000
+# steps take 30-45 min on one core of the 2-core machine, so max_steps ends training first and
+# the cosine reaches its floor.
 defaults:
   - override /data: synthetic_large
-  - override /model: vimd_cpu
+  # The 32-channel update: with it the iterations read the cost on every seed tried (section
+  # 3); model=vimd_cpu (64 channels) was the recipe up to 2026-12-21.
+  - override /model: vimd_fast
+  # Per-step cosine from optim.lr to 5 % of it over trainer.max_steps: at 1,000 steps it beats
+  # 2,000 constant-lr steps in distribution and on ood_noise, the seeds agree within 2.3 %, and
+  # the initial head no longer drifts above its parameter-free start (section 7).
+  # `model/scheduler=step` restores the per-epoch StepLR.
+  - override /model/scheduler: cosine
 
 task_name: synthetic_benchmark
 tags: [benchmark]
@@ -18,6 +27,7 @@ optim:
   # the start but learned nothing in a CPU budget; 3e-4 with the patch cost is this recipe.
   lr: 3.0e-4
 trainer:
+  max_steps: 1000
   max_epochs: 40
   num_sanity_val_steps: 0
   log_every_n_steps: 10
@@ -36,6 +46,9 @@ model:
   # VIO poses otherwise), VIO poses at validation and test: the update learns on geometry
   # where the cost is informative (held-out iMAE 44.39 -> 40.84 at 744 steps, section 4).
   training_poses: auto
+  # ...in half of the training steps, VIO poses in the other half: the update learns that the
+  # poses at test time are not exact, and the iterations hurt least on ood_noise (section 3).
+  training_gt_fraction: 0.5
   net:
     # 240x320 frames: half resolution for the networks (multiples of 32 for the SML encoder).
     working_hw: [128, 160]
