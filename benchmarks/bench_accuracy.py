@@ -4,8 +4,8 @@ Runs the user's own commands, nothing else:
 
 1. ``python train.py experiment=synthetic_benchmark`` (VIMD) and the same with ``model=sml``,
    each in ``<out>/runs/<model>`` and capped at ``--budget-min`` minutes of training
-   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``, 30-45 min on
-   one core); ``--skip-train`` reuses the run directories.
+   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``, ~55 min on one
+   core beside the other training); ``--skip-train`` reuses the run directories.
 2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
    eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py
    model=ga|scaffold data=<world> ...`` (the scaffold also with the knot outlier test VIMD's

@@ -6,9 +6,10 @@
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
 #   python train.py experiment=synthetic_benchmark model=vimd      # the full-size refiner
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
-# The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min): 1,000
-# steps take 30-45 min on one core of the 2-core machine, so max_steps ends training first and
-# the cosine reaches its floor.
+# The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min). 1,000
+# steps took ~55 min on one core with another training on the second (2.4-3.2 s per step with
+# the validations, 2026-12-22): under that cap such a run stops early, above the cosine's floor;
+# give the benchmark --budget-min 60 or run its trainings one after the other.
 defaults:
   - override /data: synthetic_large
   # The 32-channel update: with it the iterations read the cost on every seed tried (section
