@@ -195,8 +195,8 @@ def test_configure_optimizers_from_config(cfg_factory) -> None:
 
 def test_cosine_schedule_decays_over_the_trainers_steps(cfg_factory, tmp_path) -> None:
     """`model/scheduler=cosine trainer.max_steps=N`: Lightning steps it per optimiser step, so
-    the N-th step runs at final_lr_ratio x the base rate (StepLR per epoch would still be at
-    the base rate after these two epochs)."""
+    step t of N runs at the cosine's rate for t (StepLR per epoch would keep the base rate
+    through these two epochs)."""
     overrides = ["model/scheduler=cosine", "trainer.max_steps=4", "model.iterations=1"]
     overrides += ["model.scheduler.final_lr_ratio=0.1"]
     module = build(cfg_factory, overrides)
