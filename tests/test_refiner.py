@@ -7,7 +7,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vimd.models.cost_volume import cosine_similarity, unpack_descriptors
+from vimd.models.cost_volume import (
+    NEUTRAL_COST,
+    PARALLAX_MAX_PX,
+    cosine_similarity,
+    hypothesis_parallax,
+    mean_over_references,
+    patch_cost_volume,
+    patch_descriptors,
+    unpack_descriptors,
+)
 from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
 from vimd.models.prediction import DepthPrediction
@@ -491,6 +500,91 @@ def test_image_cost_resolves_ten_percent_of_depth() -> None:
     assert (at_truth == 1).float().mean() > 0.7
     assert (too_far == 2).float().mean() > 0.6
     assert (inverted == 1).float().mean() < 0.5  # the poses matter
+
+
+def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> None:
+    # A reference moved 100 m sideways sees none of the target. With invalid="zero" it halves
+    # the cost of every hypothesis (0 reads as a match); with "neutral" the cost is the other
+    # reference's alone, and where no reference sees the pixel every hypothesis costs the same
+    # (the cost of unrelated views), so no hypothesis is preferred without evidence.
+    v = _rendered_views()
+    desc = patch_descriptors(v["images"])
+    d_tgt, d_ref = desc[:1], desc[1:2][None]
+    inv = 1.0 / v["depth"]
+    away = torch.eye(4)[None, None].clone()
+    away[..., 0, 3] = 100.0
+    T_one = v["T"][:, :1]
+    T_two = torch.cat([T_one, away], dim=1)
+    d_two = torch.cat([d_ref, d_ref], dim=1)
+    hyp = (0.9, 1.0, 1.1)
+    one = patch_cost_volume(d_tgt, d_ref, inv, v["K"], T_one, hyp, invalid="neutral")
+    zero_one = patch_cost_volume(d_tgt, d_ref, inv, v["K"], T_one, hyp)
+    neutral_two = patch_cost_volume(d_tgt, d_two, inv, v["K"], T_two, hyp, invalid="neutral")
+    zero_two = patch_cost_volume(d_tgt, d_two, inv, v["K"], T_two, hyp)
+    seen = zero_one.amax(dim=1) > 0  # cells whose every pixel the reference sees
+    seen &= (one == zero_one).all(dim=1)
+    assert seen.float().mean() > 0.5
+    torch.testing.assert_close(neutral_two[:, :, seen[0]], one[:, :, seen[0]])
+    torch.testing.assert_close(zero_two, 0.5 * zero_one)
+    blind = patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp, invalid="neutral")
+    assert torch.equal(blind, torch.full_like(blind, NEUTRAL_COST))
+    assert float(patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp).abs().amax()) == 0.0
+    # the reduction itself, on known numbers: costs 0.2 / 0.6 with validity (1, 1), (1, 0), (0, 0)
+    cost = torch.tensor([0.2, 0.6]).view(1, 2, 1, 1, 1).expand(1, 2, 1, 1, 3)
+    valid = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]]).view(1, 2, 1, 1, 3)
+    assert mean_over_references(cost, valid, "neutral").flatten().tolist() == pytest.approx(
+        [0.4, 0.2, 1.0]
+    )
+    assert mean_over_references(cost, valid).flatten().tolist() == pytest.approx([0.4, 0.1, 0.0])
+    with pytest.raises(ValueError, match="invalid='nan'"):
+        mean_over_references(cost, valid, "nan")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="cost_invalid"):
+        VIMDRefiner(working_hw=WORK, cost_invalid="none")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="cost_invalid='neutral' needs cost='cosine'"):
+        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_invalid="neutral")
+
+
+def test_hypothesis_parallax_is_the_analytic_disparity_change() -> None:
+    # A camera moved sideways by b in front of a fronto-parallel plane at depth Z: disparity is
+    # f b / Z, so +-10 % of inverse depth moves the match by 0.2 f b / Z pixels everywhere; a
+    # pure rotation moves nothing with depth; no reference gives 0.
+    f, b, z = 100.0, 0.1, 2.0
+    K = torch.tensor([[f, 0.0, 32.0], [0.0, f, 24.0], [0.0, 0.0, 1.0]])[None]
+    inv = torch.full((1, 1, 48, 64), 1.0 / z)
+    T = torch.eye(4).repeat(1, 2, 1, 1)
+    T[0, 0, 0, 3] = b
+    T[0, 1, 1, 3] = -2 * b
+    expected = (0.2 * f * b / z + 0.2 * f * 2 * b / z) / 2  # mean of the two references
+    out = hypothesis_parallax(inv, K, T)
+    assert out.shape == (1, 1, 48, 64)
+    torch.testing.assert_close(out, torch.full_like(out, np.log1p(expected)), rtol=1e-4, atol=0)
+    scaled = hypothesis_parallax(inv, K, T, pixel_scale=4.0)
+    torch.testing.assert_close(
+        scaled, torch.full_like(out, np.log1p(4 * expected)), rtol=1e-4, atol=0
+    )
+    near = hypothesis_parallax(inv * 100, K, T)  # 2 cm away: saturates
+    torch.testing.assert_close(near, torch.full_like(out, np.log1p(PARALLAX_MAX_PX)))
+    rot = torch.eye(4).repeat(1, 1, 1, 1)
+    rot[0, 0, :3, :3] = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    assert float(hypothesis_parallax(inv, K, rot).abs().amax()) < 1e-5
+    assert torch.equal(hypothesis_parallax(inv, K, T[:, :0]), torch.zeros_like(out))
+    # as a refiner input: one more update channel, the untrained refiner still returns its base
+    torch.manual_seed(0)
+    plain = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True, feature_cost=False)
+    torch.manual_seed(0)
+    model = VIMDRefiner(
+        working_hw=WORK, iterations=2, image_cost=True, feature_cost=False, cost_parallax=True
+    ).eval()
+    first = {n: p.shape for n, p in plain.named_parameters()}
+    grown = [n for n, p in model.named_parameters() if first[n] != p.shape]
+    assert grown and all(n.startswith("update.") for n in grown)
+    x = make_inputs(b=1)
+    with torch.no_grad():
+        pred = model(**x)
+    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    perturb_heads(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(**x).final_inv_depth).all()
 
 
 def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size() -> None:

@@ -51,6 +51,8 @@ net:
   output_upsample: scale      # depth | scale
   cost_hypotheses: [0.9, 1.0, 1.1]  # inverse-depth factors of the cost ([1.0]: the paper's one)
   cost_validity: true         # append the fraction of valid warps to the cost
+  cost_invalid: zero          # zero | neutral: the cost of an invalid warp (refiner docstring)
+  cost_parallax: false        # + the pixels a 10 % inverse-depth change moves each match
   knot_inputs: true           # knot density + mean knot log ratio as context inputs
   context_image: false        # the target image (grey) as a context input
   # + a 3x3 patch cost at the working resolution per hypothesis (working size a multiple of

@@ -9,9 +9,18 @@ relative poses (:func:`vimd.ops.geometry.warp`) and compares it with the target'
   stride-4 feature pixel, which the patches still resolve.
 
 ``*_volume`` evaluate a cost at several inverse-depth factors ("hypotheses"), so the update
-block sees in which direction the match improves. An invalid warp (outside the reference or
-behind it) costs 0; ``validity`` appends the fraction of valid references so that 0 is not read
-as a perfect match.
+block sees in which direction the match improves. What an invalid warp (outside the reference
+or behind it) costs is ``invalid``:
+
+* ``zero`` (the paper's code): ``mean_r cost * valid``, an invalid reference costs 0;
+  ``validity`` appends the fraction of valid references so that 0 is not read as a perfect
+  match. But that fraction is the current depth's only, and a hypothesis whose warp leaves the
+  reference is still *cheaper* than one that stays inside: near the image border, and for near
+  surfaces under a wide field of view or a large baseline, the update is pulled towards the
+  hypothesis that looks least.
+* ``neutral``: the mean over the valid references only, and where none is valid the cost of
+  two unrelated views (``1 - cos`` of uncorrelated descriptors is 1 in expectation), so a
+  hypothesis without evidence is neither better nor worse than any other (cosine cost only).
 """
 
 from __future__ import annotations
@@ -22,15 +31,41 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from vimd.ops.geometry import warp
+from vimd.ops.geometry import backproject, project, transform_points, warp
 
 CostKind = Literal["cosine", "sqdiff"]
+InvalidCost = Literal["zero", "neutral"]
+INVALID_COSTS = ("zero", "neutral")
 
 # Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
 FEATURE_STRIDE = 4
 PATCH_CHANNELS = 9
 # F.normalize's floor on a vector norm.
 _NORM_EPS = 1e-12
+# Inverse-depth factors whose projections :func:`hypothesis_parallax` compares (+-10 %), and the
+# displacement (px) it saturates at: past it a cost is as decisive as it gets.
+PARALLAX_FACTORS = (0.9, 1.1)
+PARALLAX_MAX_PX = 64.0
+# E[1 - cos] of two uncorrelated descriptors: the ``neutral`` cost of a view without evidence.
+NEUTRAL_COST = 1.0
+
+
+def mean_over_references(
+    cost: torch.Tensor, valid: torch.Tensor, invalid: InvalidCost = "zero"
+) -> torch.Tensor:
+    """``(B, R, C, h, w)`` per-reference costs, ``(B, R, 1, h, w)`` validity -> ``(B, C, h, w)``.
+
+    ``zero``: ``mean_r cost * valid``; ``neutral``: the mean over valid references,
+    :data:`NEUTRAL_COST` where none is valid (module docstring).
+    """
+    valid = valid.to(cost.dtype)
+    if invalid == "zero":
+        return (cost * valid).mean(dim=1)
+    if invalid != "neutral":
+        raise ValueError(f"invalid={invalid!r}; expected one of {INVALID_COSTS}")
+    n_valid = valid.sum(dim=1)
+    mean = (cost * valid).sum(dim=1) / n_valid.clamp_min(1.0)
+    return torch.where(n_valid > 0, mean, torch.full_like(mean, NEUTRAL_COST))
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.Tensor:
@@ -81,6 +116,7 @@ def feature_cost(
     T: torch.Tensor,
     kind: CostKind = "cosine",
     validity: bool = False,
+    invalid: InvalidCost = "zero",
 ) -> torch.Tensor:
     """Matching cost of one inverse depth, averaged over references.
 
@@ -92,17 +128,25 @@ def feature_cost(
         T: ``(B, R, 4, 4)`` target-to-reference poses.
         kind: ``cosine`` (one channel) or ``sqdiff`` (one per feature channel).
         validity: append the fraction of references whose warp is valid.
+        invalid: what an invalid warp costs (module docstring); ``neutral`` needs ``cosine``.
 
     Returns:
         ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
         ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``sqdiff``; with ``validity`` one
         more channel.
     """
+    if invalid == "neutral" and kind != "cosine":
+        raise ValueError(
+            f"feature_cost(invalid='neutral') is defined for the cosine cost, not {kind!r}"
+        )
     b, r = f_refs.shape[:2]
     c, h, w = f_tgt.shape[1:]
     out_c = 1 if kind == "cosine" else c
     if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
-        return f_tgt.new_zeros(b, out_c + int(validity), h, w)
+        empty = f_tgt.new_zeros(b, out_c + int(validity), h, w)
+        if invalid == "neutral":
+            empty[:, :out_c] = NEUTRAL_COST
+        return empty
     warped, valid = warp(
         f_refs.flatten(0, 1),
         inv_depth.repeat_interleave(r, 0),
@@ -112,13 +156,13 @@ def feature_cost(
     warped = warped.unflatten(0, (b, r))
     valid = valid.unflatten(0, (b, r))
     if kind == "cosine":
-        sim = cosine_similarity(f_tgt[:, None], warped, dim=2)
-        cost = (1.0 - sim) * valid
+        cost = 1.0 - cosine_similarity(f_tgt[:, None], warped, dim=2)
     else:
-        cost = (f_tgt[:, None] - warped).square() * valid
+        cost = (f_tgt[:, None] - warped).square()
+    mean = mean_over_references(cost, valid, invalid)
     if validity:
-        return torch.cat([cost.mean(dim=1), valid.to(cost.dtype).mean(dim=1)], dim=1)
-    return cost.mean(dim=1)
+        return torch.cat([mean, valid.to(cost.dtype).mean(dim=1)], dim=1)
+    return mean
 
 
 def feature_cost_volume(
@@ -130,12 +174,16 @@ def feature_cost_volume(
     hypotheses: Sequence[float] = (1.0,),
     kind: CostKind = "cosine",
     validity: bool = False,
+    invalid: InvalidCost = "zero",
 ) -> torch.Tensor:
     """:func:`feature_cost` at every inverse-depth factor of ``hypotheses`` (shapes as there),
     the costs concatenated; with ``validity`` one channel, that of the current depth."""
     if tuple(hypotheses) == (1.0,):
-        return feature_cost(f_tgt, f_refs, inv_depth, K, T, kind, validity)
-    costs = [feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity) for f in hypotheses]
+        return feature_cost(f_tgt, f_refs, inv_depth, K, T, kind, validity, invalid)
+    costs = [
+        feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity, invalid)
+        for f in hypotheses
+    ]
     if not validity:
         return torch.cat(costs, dim=1)
     centre = _centre(hypotheses)
@@ -151,6 +199,7 @@ def patch_cost_volume(
     hypotheses: Sequence[float] = (1.0,),
     validity: bool = False,
     stride: int = FEATURE_STRIDE,
+    invalid: InvalidCost = "zero",
 ) -> torch.Tensor:
     """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
 
@@ -165,15 +214,19 @@ def patch_cost_volume(
         hypotheses: inverse-depth factors.
         validity: append the valid fraction at the hypothesis closest to 1, per cell.
         stride: the feature cell (``H`` and ``W`` are multiples of it).
+        invalid: what an invalid warp costs (module docstring).
 
     Returns:
         ``(B, len(hypotheses) [+ 1], H / stride, W / stride)``: the mean of
-        ``mean_r (1 - cos) * valid`` over each feature cell.
+        ``mean_r (1 - cos) * valid`` (``zero``) over each feature cell.
     """
     b, r = d_refs.shape[:2]
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
-        return d_tgt.new_zeros(b, len(hypotheses) + int(validity), h, w)
+        empty = d_tgt.new_zeros(b, len(hypotheses) + int(validity), h, w)
+        if invalid == "neutral":
+            empty[:, : len(hypotheses)] = NEUTRAL_COST
+        return empty
     d_refs = d_refs.flatten(0, 1)
     centre = _centre(hypotheses)
     costs, centre_valid = [], None
@@ -185,10 +238,47 @@ def patch_cost_volume(
             T.flatten(0, 1).to(d_refs.dtype),
         )
         sim = cosine_similarity(d_tgt[:, None], warped.unflatten(0, (b, r)), dim=2)
-        cost = ((1.0 - sim) * valid.unflatten(0, (b, r))).mean(dim=1)
+        cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
         costs.append(F.avg_pool2d(cost, stride))
         if validity and i == centre:
             centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), stride)
     if centre_valid is not None:
         costs.append(centre_valid)
     return torch.cat(costs, dim=1)
+
+
+def hypothesis_parallax(
+    inv_depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor, pixel_scale: float = 1.0
+) -> torch.Tensor:
+    """How far a +-10 % change of inverse depth moves each pixel's match, as a network input.
+
+    A cost can only tell depths apart by the displacement they cause in the references: far
+    surfaces, short baselines, a narrow field of view or a small working size leave a flat,
+    uninformative cost, large displacements an aliased one. The cost alone cannot tell a flat
+    cost of a distant wall from that of a textureless one; this channel can.
+
+    Args:
+        inv_depth: ``(B, 1, h, w)`` current inverse depth.
+        K: ``(B, 3, 3)`` intrinsics at ``(h, w)``.
+        T: ``(B, R, 4, 4)`` target-to-reference poses.
+        pixel_scale: pixels of the cost's resolution per pixel of ``(h, w)`` (e.g. 4 for a cost
+            at the working size read at the stride-4 feature size).
+
+    Returns:
+        ``(B, 1, h, w)`` ``log(1 + d)``, ``d`` the mean over references of the distance (in
+        pixels of the cost's resolution, at most :data:`PARALLAX_MAX_PX`) between the
+        projections at 0.9x and 1.1x the inverse depth; 0 without references.
+    """
+    b, r = T.shape[:2]
+    if r == 0:
+        return inv_depth.new_zeros(b, 1, *inv_depth.shape[-2:])
+    inv = inv_depth.repeat_interleave(r, 0).clamp_min(1e-6)
+    Kr = K.repeat_interleave(r, 0)
+    Tr = T.flatten(0, 1).to(inv_depth.dtype)
+    lo, hi = (
+        project(transform_points(Tr, backproject(1.0 / (inv * f), Kr)), Kr)[0]
+        for f in PARALLAX_FACTORS
+    )
+    dist = (hi - lo).square().sum(dim=1, keepdim=True).sqrt() * pixel_scale
+    dist = dist.clamp(max=PARALLAX_MAX_PX).unflatten(0, (b, r)).mean(dim=1)
+    return torch.log1p(dist)

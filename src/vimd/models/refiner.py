@@ -38,6 +38,14 @@ Beyond the paper (each an option; the paper's choice is the first value):
   cost at the current depth; e.g. ``[0.9, 1.0, 1.1]`` shows the GRU in which direction the
   match improves) and ``cost_validity``: append the fraction of references whose warp lands
   inside the image (an invalid warp has cost 0, which otherwise reads as a perfect match).
+* ``cost_invalid``: ``zero`` (an invalid warp costs 0) or ``neutral`` (the cost averages the
+  valid references only, and is the cost of unrelated views where none is valid): with
+  ``zero`` a hypothesis whose warp leaves the reference looks better than one that stays in,
+  which pulls near surfaces nearer under wide fields of view (:mod:`vimd.models.cost_volume`).
+* ``cost_parallax``: one more update input, how many pixels a +-10 % inverse-depth change
+  moves each match (:func:`vimd.models.cost_volume.hypothesis_parallax`), so the update can
+  tell a cost that is flat because the geometry cannot resolve depth (far surfaces, short
+  baselines, other fields of view or working sizes) from one that is flat because it is right.
 * ``image_cost``: one more cost per hypothesis from zero-mean 3x3 grey patches at the *working*
   resolution, averaged over each feature cell. At a 128x160 working size a 10 % depth error
   moves a pixel by a fraction of a stride-4 feature pixel for a 0.10 m baseline, below what the
@@ -61,9 +69,12 @@ from torch import nn
 from vimd.models.context import ContextEncoder, NormKind
 from vimd.models.cost_volume import (
     FEATURE_STRIDE,
+    INVALID_COSTS,
     CostKind,
+    InvalidCost,
     feature_cost,
     feature_cost_volume,
+    hypothesis_parallax,
     patch_cost_volume,
     patch_descriptors,
     unpack_descriptors,
@@ -201,6 +212,8 @@ class VIMDRefiner(nn.Module):
         output_upsample: OutputUpsample = "depth",
         cost_hypotheses: Sequence[float] = (1.0,),
         cost_validity: bool = False,
+        cost_invalid: InvalidCost = "zero",
+        cost_parallax: bool = False,
         knot_inputs: bool = False,
         context_image: bool = False,
         image_cost: bool = False,
@@ -213,6 +226,7 @@ class VIMDRefiner(nn.Module):
             ("init_base", init_base, ("ga", "scaffold")),
             ("init_scale", init_scale, ("relu", "exp")),
             ("output_upsample", output_upsample, ("depth", "scale")),
+            ("cost_invalid", cost_invalid, INVALID_COSTS),
         ):
             if value not in allowed:
                 raise ValueError(f"VIMDRefiner: {name}={value!r}; expected one of {allowed}")
@@ -225,6 +239,11 @@ class VIMDRefiner(nn.Module):
             raise ValueError(f"VIMDRefiner: iterations={iterations} must be >= 0")
         if cost not in ("cosine", "sqdiff"):
             raise ValueError(f"VIMDRefiner: cost={cost!r}; expected 'cosine' or 'sqdiff'")
+        if cost_invalid == "neutral" and cost != "cosine" and feature_cost:
+            raise ValueError(
+                f"VIMDRefiner: cost_invalid='neutral' needs cost='cosine' (got {cost!r}): the "
+                "neutral value is the cosine cost of unrelated views"
+            )
         if not 0 < min_depth < max_depth:
             raise ValueError(
                 f"VIMDRefiner: need 0 < min_depth ({min_depth}) < max_depth ({max_depth})"
@@ -264,6 +283,8 @@ class VIMDRefiner(nn.Module):
         self.output_upsample = output_upsample
         self.cost_hypotheses = hypotheses
         self.cost_validity = cost_validity
+        self.cost_invalid = cost_invalid
+        self.cost_parallax = cost_parallax
         self.knot_inputs = knot_inputs
         self.context_image = context_image
         self.image_cost = image_cost
@@ -286,6 +307,7 @@ class VIMDRefiner(nn.Module):
                 self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
                 cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
             cost_dim += 1 if cost_validity else 0
+            cost_dim += 1 if cost_parallax else 0
             cost_dim += len(hypotheses) if image_cost else 0
             self.update = UpdateBlock(
                 cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim
@@ -423,7 +445,9 @@ class VIMDRefiner(nn.Module):
         T: torch.Tensor,
     ) -> torch.Tensor:
         """This refiner's feature cost at one inverse depth (:func:`cost_volume.feature_cost`)."""
-        return feature_cost(f_tgt, f_refs, inv_depth, K, T, self.cost, self.cost_validity)
+        return feature_cost(
+            f_tgt, f_refs, inv_depth, K, T, self.cost, self.cost_validity, self.cost_invalid
+        )
 
     def _multi_cost(
         self,
@@ -434,7 +458,15 @@ class VIMDRefiner(nn.Module):
         T: torch.Tensor,
     ) -> torch.Tensor:
         return feature_cost_volume(
-            f_tgt, f_refs, inv_depth, K, T, self.cost_hypotheses, self.cost, self.cost_validity
+            f_tgt,
+            f_refs,
+            inv_depth,
+            K,
+            T,
+            self.cost_hypotheses,
+            self.cost,
+            self.cost_validity,
+            self.cost_invalid,
         )
 
     def _image_cost(
@@ -447,7 +479,16 @@ class VIMDRefiner(nn.Module):
     ) -> torch.Tensor:
         # The validity channel comes from the feature cost when there is one.
         validity = self.cost_validity and not self.feature_cost
-        return patch_cost_volume(d_tgt, d_refs, inv_depth, K, T, self.cost_hypotheses, validity)
+        return patch_cost_volume(
+            d_tgt,
+            d_refs,
+            inv_depth,
+            K,
+            T,
+            self.cost_hypotheses,
+            validity,
+            invalid=self.cost_invalid,
+        )
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
         """Network encoding of inverse depth ``(B, 1, h, w)`` (``ref``: ``(B, 1, 1, 1)``)."""
@@ -584,6 +625,10 @@ class VIMDRefiner(nn.Module):
                     costs.append(self._multi_cost(f_tgt, f_refs, z_feat, K_feat, T_ref_tgt))
                 if d_tgt is not None and d_refs is not None:
                     costs.append(self._image_cost(d_tgt, d_refs, z_in, K_work, T_ref_tgt))
+                if self.cost_parallax:
+                    # In working pixels: the patch cost's (and the image's) resolution.
+                    scale = work_hw[1] / feat_hw[1]
+                    costs.append(hypothesis_parallax(z_feat, K_feat, T_ref_tgt, scale))
                 cost = costs[0] if len(costs) == 1 else torch.cat(costs, dim=1)
                 z_feat_n = self._encode_depth(z_feat, ref)
                 hidden, delta, log_var = self.update(hidden, context, z_feat_n, cost, work_hw)
