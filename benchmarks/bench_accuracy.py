@@ -4,8 +4,11 @@ Runs the user's own commands, nothing else:
 
 1. ``python train.py experiment=synthetic_benchmark`` (VIMD) and the same with ``model=sml``,
    each in ``<out>/runs/<model>`` and capped at ``--budget-min`` minutes of training
-   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``, ~55 min on one
-   core beside the other training); ``--skip-train`` reuses the run directories.
+   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``). The trainings
+   run one after the other with all cores (``--train-jobs 1``): a VIMD step takes 1.87 s with
+   two threads against 2.4-3.2 s on one thread beside a second training, so 1,000 steps fit
+   the 45 minutes one at a time (~31 min of steps) but not two at once (~55 min each).
+   ``--skip-train`` reuses the run directories.
 2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
    eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py
    model=ga|scaffold data=<world> ...`` (the scaffold also with the knot outlier test VIMD's
@@ -284,7 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         "--reuse-evals", action="store_true", help="keep evaluations that already finished"
     )
     parser.add_argument(
-        "--jobs", type=int, default=2, help="trainings/evaluations at once (1 thread each if > 1)"
+        "--jobs", type=int, default=2, help="evaluations at once (1 thread each if > 1)"
+    )
+    parser.add_argument(
+        "--train-jobs", type=int, default=1, help="trainings at once (1 thread each if > 1)"
     )
     args = parser.parse_args(argv)
     global REUSE_EVALS
@@ -295,11 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, Path] = {}
     timings: list[str] = []
     models = [m for m in args.models.split(",") if m]
-    threads = 1 if args.jobs > 1 else None
+    threads = 1 if args.train_jobs > 1 else None
     if args.skip_train:
         runs = {m: out / "runs" / m / "checkpoints" / "last.ckpt" for m in models}
     else:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=args.train_jobs) as pool:
             futures = {
                 m: pool.submit(train, m, out, args.budget_min, args.train_arg, threads)
                 for m in models

@@ -1,5 +1,6 @@
-"""The benchmark tooling of issue 14: gpu_check.sh fails clearly without CUDA, and
-bench_models' runtime rows (eager, onnxruntime fp32/int8, OpenVINO) work on a tiny refiner."""
+"""The benchmark tooling: gpu_check.sh fails clearly without CUDA, bench_models' runtime rows
+(eager, onnxruntime fp32/int8, OpenVINO) work on a tiny refiner, and bench_error_breakdown's
+rows add up."""
 
 from __future__ import annotations
 
@@ -56,3 +57,20 @@ def test_bench_runtimes_on_a_tiny_refiner(capsys: pytest.CaptureFixture[str]) ->
     bench_models.print_table(rows, by["torch"].ms, "tiny")
     out = capsys.readouterr().out
     assert "| tiny (BN folded) | onnxruntime-int8 |" in out and "vs sml" in out
+
+
+def test_error_breakdown_rows_sum_to_the_total_change() -> None:
+    # Two bins with known errors: 3 pixels 10 -> 4 and 1 pixel 20 -> 30. Pixel-mean iMAE
+    # 12.5 -> 10.5; the bins' deltas (-18/4 and +10/4) sum to the total change (-2).
+    import bench_error_breakdown as breakdown
+
+    b = breakdown.Breakdown()
+    b.add("near", torch.full((3,), 10.0), torch.full((3,), 4.0))
+    b.add("far", torch.tensor([20.0]), torch.tensor([30.0]))
+    rows = b.rows(3)
+    assert rows[2] == "| near | 0.750 | 10.00 | 4.00 | -4.50 |"
+    assert rows[3] == "| far | 0.250 | 20.00 | 30.00 | +2.50 |"
+    assert rows[-1] == "| all | 1.000 | 12.50 | 10.50 | -2.00 |"
+    assert breakdown._sequence("/x/void_500/data/synth_test_007/image/000012.png") == (
+        "synth_test_007"
+    )

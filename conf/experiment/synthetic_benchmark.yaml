@@ -6,10 +6,11 @@
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
 #   python train.py experiment=synthetic_benchmark model=vimd      # the full-size refiner
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
-# The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min). 1,000
-# steps took ~55 min on one core with another training on the second (2.4-3.2 s per step with
-# the validations, 2026-12-22): under that cap such a run stops early, above the cosine's floor;
-# give the benchmark --budget-min 60 or run its trainings one after the other.
+# The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min) and
+# trains one model at a time with both cores (bench_train_step.py: 1.87 s per step with two
+# threads, 2.11 s with one, 2026-12-22), so 1,000 steps take ~31 min of steps plus the
+# validations. Two trainings side by side on one core each took ~55 min each (2.4-3.2 s per
+# step): under the 45-min cap such runs stop early, above the cosine's floor.
 defaults:
   - override /data: synthetic_large
   # The 32-channel update: with it the iterations read the cost on every seed tried (section

@@ -1,0 +1,129 @@
+"""Where do a checkpoint's iterations help or hurt? iMAE at 0 and K iterations, broken down.
+
+For one checkpoint and one world's test split, every valid ground-truth pixel's inverse-depth
+error (1/km) at 0 and at K refinement iterations, grouped three ways:
+
+* per sequence (the sequence folder of each test frame);
+* per ground-truth depth bin (m): near surfaces dominate iMAE, far ones are where a 0.10 m
+  baseline leaves the multi-view cost no parallax;
+* per 3x3 patch norm of the target image (the texture the patch cost matches on).
+
+Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iterations and
+``delta``: the bin's share of the change of the overall pixel-mean iMAE (the deltas of one
+grouping sum to the total change), so the rows that make the iterations hurt stand out. The
+model is rebuilt from the checkpoint's own config (:func:`vimd.workflow.runs.load_model`).
+
+    python benchmarks/bench_error_breakdown.py \\
+        --ckpt logs/bench_accuracy/runs/vimd/checkpoints/last.ckpt --data synthetic_ood_noise
+
+Measured in docs/accuracy_benchmark_2026-12-22.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from hydra.utils import instantiate
+
+from vimd.models.cost_volume import patch_descriptors
+from vimd.workflow.runs import load_model
+from vimd.workflow.runtime import compose_config, ensure_hydra_config
+
+DEPTH_BINS_M = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, float("inf"))
+PATCH_NORM_BINS = (0.0, 0.01, 0.02, 0.04, 0.08, 0.16, float("inf"))
+
+
+def _bin_label(edges: tuple[float, ...], i: int) -> str:
+    return f"[{edges[i]:g}, {edges[i + 1]:g})"
+
+
+def _sequence(path: str) -> str:
+    """``.../data/<sequence>/image/<frame>.png`` -> ``<sequence>``."""
+    parts = Path(path).parts
+    return parts[-3] if len(parts) >= 3 else path
+
+
+class Breakdown:
+    """Sums of the 0- and K-iteration errors and pixel counts per group label."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0, 0.0])
+
+    def add(self, label: str, e0: torch.Tensor, ek: torch.Tensor) -> None:
+        s = self.sums[label]
+        s[0] += float(e0.sum())
+        s[1] += float(ek.sum())
+        s[2] += float(e0.numel())
+
+    def rows(self, iters: int) -> list[str]:
+        total = sum(s[2] for s in self.sums.values())
+        out = [
+            f"| group | pixels | iMAE 0 it | iMAE {iters} it | delta |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for label, (s0, sk, n) in self.sums.items():
+            if n:
+                out.append(
+                    f"| {label} | {n / total:.3f} | {s0 / n:.2f} | {sk / n:.2f} | "
+                    f"{(sk - s0) / total:+.2f} |"
+                )
+        s0 = sum(s[0] for s in self.sums.values())
+        sk = sum(s[1] for s in self.sums.values())
+        out.append(
+            f"| all | 1.000 | {s0 / total:.2f} | {sk / total:.2f} | {(sk - s0) / total:+.2f} |"
+        )
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--ckpt", type=Path, required=True, help="a training run's .ckpt")
+    p.add_argument("--data", default="synthetic_ood_noise", help="data config (a test split)")
+    p.add_argument("--iters", type=int, default=3, help="iterations compared with 0")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("overrides", nargs="*", help="more eval.py overrides (data.* keys)")
+    args = p.parse_args(argv)
+    if not args.ckpt.is_file():
+        raise SystemExit(f"bench_error_breakdown.py: --ckpt {args.ckpt}: no such file")
+    torch.set_num_threads(args.threads)
+    cfg = compose_config("eval", [f"data={args.data}", "logger=none", *args.overrides])
+    ensure_hydra_config(cfg)
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("test")
+    model, _ = load_model(args.ckpt, composed=cfg, who="bench_error_breakdown.py")
+    model.eval()
+    groups = {"sequence": Breakdown(), "depth (m)": Breakdown(), "patch norm": Breakdown()}
+    with torch.no_grad():
+        for batch in dm.test_dataloader():
+            pred0 = model.forward_batch(batch, iters=0).prediction.final_inv_depth
+            predk = model.forward_batch(batch, iters=args.iters).prediction.final_inv_depth
+            gt, valid = batch["gt_depth"], batch["gt_valid"].bool()
+            inv_gt = 1.0 / gt.clamp_min(1e-6)
+            e0 = (pred0 - inv_gt).abs() * 1000.0
+            ek = (predk - inv_gt).abs() * 1000.0
+            norm = patch_descriptors(batch["image"]).norm(dim=1, keepdim=True)
+            paths = list((batch.get("meta") or {}).get("image_path") or [])
+            for i in range(gt.shape[0]):
+                v = valid[i]
+                label = _sequence(str(paths[i])) if i < len(paths) else "?"
+                groups["sequence"].add(label, e0[i][v], ek[i][v])
+            for key, values, edges in (
+                ("depth (m)", gt, DEPTH_BINS_M),
+                ("patch norm", norm, PATCH_NORM_BINS),
+            ):
+                for b in range(len(edges) - 1):
+                    m = valid & (values >= edges[b]) & (values < edges[b + 1])
+                    groups[key].add(_bin_label(edges, b), e0[m], ek[m])
+    print(f"{args.ckpt} on {args.data} (test split), 0 vs {args.iters} iterations, iMAE 1/km")
+    for name, breakdown in groups.items():
+        print(f"\n{name}\n")
+        print("\n".join(breakdown.rows(args.iters)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
