@@ -1,13 +1,20 @@
-# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU. After the cost fix
-# (vimd.models.cost_volume.cosine_similarity) the update block is the largest part of the
-# refiner that a config can shrink without touching the paper's structure: its separable
-# convolutions are ~4x cheaper at 32 channels than at 64; the context encoder and the
-# full-resolution head (convolutions at the working and native size) keep their widths.
+# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU and the parallax input.
+# After the cost fix (vimd.models.cost_volume.cosine_similarity) the update block is the
+# largest part of the refiner that a config can shrink without touching the paper's structure:
+# its separable convolutions are ~4x cheaper at 32 channels than at 64; the context encoder and
+# the full-resolution head (convolutions at the working and native size) keep their widths.
 # Measured in benchmarks/bench_models.py against SML (README, "Speed"); its accuracy on the
-# accuracy benchmark's worlds is in docs/accuracy_benchmark_2026-12-20.md.
+# accuracy benchmark's worlds is in docs/accuracy_benchmark_2026-12-20.md and -22.md.
 defaults:
   - vimd_cpu
   - _self_
 
 net:
   hidden_dim: 32
+  # The update also reads how many pixels a 10 % inverse-depth change moves each match, so a
+  # cost that is flat because the geometry cannot resolve depth (far surfaces, other fields of
+  # view) is not read like a right one: 3 it iMAE 36.52 / 78.42 / 36.83 against 37.20 / 78.01
+  # / 38.07 without (seed 42; seed 7 without: 38.05 / 79.50 / 38.09) on the accuracy
+  # benchmark's large / ood_prior / ood_noise worlds (docs/accuracy_benchmark_2026-12-22.md).
+  # Checkpoints trained without it keep their own config.
+  cost_parallax: true
