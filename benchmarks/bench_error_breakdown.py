@@ -13,8 +13,10 @@ Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iteration
 grouping sum to the total change), so the rows that make the iterations hurt stand out. The
 model is rebuilt from the checkpoint's own config (:func:`vimd.workflow.runs.load_model`).
 
-    python benchmarks/bench_error_breakdown.py \\
-        --ckpt logs/bench_accuracy/runs/vimd/checkpoints/last.ckpt --data synthetic_ood_noise
+    python benchmarks/bench_error_breakdown.py --data synthetic_ood_noise
+
+``--ckpt`` defaults to the VIMD run of ``benchmarks/bench_accuracy.py``'s default ``--out``
+(which ``make bench`` runs first).
 
 Measured in docs/accuracy_benchmark_2026-12-22.md.
 """
@@ -32,6 +34,8 @@ from vimd.models.cost_volume import patch_descriptors
 from vimd.workflow.runs import load_model
 from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CKPT = REPO / "logs" / "bench_accuracy" / "runs" / "vimd" / "checkpoints" / "last.ckpt"
 DEPTH_BINS_M = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, float("inf"))
 PATCH_NORM_BINS = (0.0, 0.01, 0.02, 0.04, 0.08, 0.16, float("inf"))
 
@@ -80,14 +84,19 @@ class Breakdown:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--ckpt", type=Path, required=True, help="a training run's .ckpt")
+    p.add_argument(
+        "--ckpt", type=Path, default=DEFAULT_CKPT, help=f"a training run's .ckpt ({DEFAULT_CKPT})"
+    )
     p.add_argument("--data", default="synthetic_ood_noise", help="data config (a test split)")
     p.add_argument("--iters", type=int, default=3, help="iterations compared with 0")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("overrides", nargs="*", help="more eval.py overrides (data.* keys)")
     args = p.parse_args(argv)
     if not args.ckpt.is_file():
-        raise SystemExit(f"bench_error_breakdown.py: --ckpt {args.ckpt}: no such file")
+        raise SystemExit(
+            f"bench_error_breakdown.py: --ckpt {args.ckpt}: no such file (train one with "
+            "benchmarks/bench_accuracy.py or python train.py experiment=synthetic_benchmark)"
+        )
     torch.set_num_threads(args.threads)
     cfg = compose_config("eval", [f"data={args.data}", "logger=none", *args.overrides])
     ensure_hydra_config(cfg)
