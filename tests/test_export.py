@@ -154,7 +154,8 @@ def test_export_cli_errors(tmp_path: Path, capsys, trained_run: Path) -> None:  
 
 
 def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
-    """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match."""
+    """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match,
+    with the patch cost and the parallax input of model=vimd_fast in the graph."""
     pytest.importorskip("onnxruntime")
     from vimd.models.refiner import VIMDRefiner
 
@@ -171,6 +172,8 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
         cost_validity=True,
         knot_inputs=True,
         context_image=True,
+        image_cost=True,
+        cost_parallax=True,
     )
     net = _perturbed(net.eval())
     assert input_names(net) == (*INPUT_NAMES, "scaffold_raw", "knots")
