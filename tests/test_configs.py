@@ -203,9 +203,8 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     net = bench.model.net
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
     assert net.hidden_dim == 32 and list(net.working_hw) == [128, 160]
-    # the parallax input is the fast refiner's; the paper's zero cost of invalid warps stays
-    assert net.cost_parallax and net.cost_invalid == "zero"
-    assert not cfg_factory("train", ["model=vimd_cpu"]).model.net.cost_parallax
+    # the parallax input and the neutral invalid cost were measured and stay options (off)
+    assert not net.cost_parallax and net.cost_invalid == "zero"
     assert bench.hydra.runtime.choices["model"] == "vimd_fast"
     assert bench.model.scheduler._target_ == "vimd.models.schedules.WarmupCosineLR"
     assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1000

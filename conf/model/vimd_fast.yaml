@@ -1,4 +1,4 @@
-# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU and the parallax input.
+# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU.
 # After the cost fix (vimd.models.cost_volume.cosine_similarity) the update block is the
 # largest part of the refiner that a config can shrink without touching the paper's structure:
 # its separable convolutions are ~4x cheaper at 32 channels than at 64; the context encoder and
@@ -11,10 +11,7 @@ defaults:
 
 net:
   hidden_dim: 32
-  # The update also reads how many pixels a 10 % inverse-depth change moves each match, so a
-  # cost that is flat because the geometry cannot resolve depth (far surfaces, other fields of
-  # view) is not read like a right one: 3 it iMAE 36.52 / 78.42 / 36.83 against 37.20 / 78.01
-  # / 38.07 without (seed 42; seed 7 without: 38.05 / 79.50 / 38.09) on the accuracy
-  # benchmark's large / ood_prior / ood_noise worlds (docs/accuracy_benchmark_2026-12-22.md).
-  # Checkpoints trained without it keep their own config.
-  cost_parallax: true
+  # model.net.cost_parallax=true (the pixels a 10 % inverse-depth change moves each match, as
+  # an update input) was measured on two seeds and is not on: 3 it iMAE 36.52 / 78.42 / 36.83
+  # (seed 42) and 41.42 / 80.01 / 42.21 (seed 7) against 37.20 / 78.01 / 38.07 and 38.05 /
+  # 79.50 / 38.09 without (docs/accuracy_benchmark_2026-12-22.md, section 3).
