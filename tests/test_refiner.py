@@ -529,6 +529,12 @@ def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> 
     blind = patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp, invalid="neutral")
     assert torch.equal(blind, torch.full_like(blind, NEUTRAL_COST))
     assert float(patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp).abs().amax()) == 0.0
+    # a stream's first frame (no reference): the same neutral cost, validity 0
+    first = patch_cost_volume(
+        d_tgt, d_ref[:, :0], inv, v["K"], away[:, :0], hyp, True, 4, "neutral"
+    )
+    assert first.shape[1] == 4 and torch.equal(first[:, :3], torch.ones_like(first[:, :3]))
+    assert float(first[:, 3].abs().amax()) == 0.0
     # the reduction itself, on known numbers: costs 0.2 / 0.6 with validity (1, 1), (1, 0), (0, 0)
     cost = torch.tensor([0.2, 0.6]).view(1, 2, 1, 1, 1).expand(1, 2, 1, 1, 3)
     valid = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]]).view(1, 2, 1, 1, 3)

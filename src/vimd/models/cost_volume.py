@@ -26,7 +26,7 @@ or behind it) costs is ``invalid``:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -35,7 +35,7 @@ from vimd.ops.geometry import backproject, project, transform_points, warp
 
 CostKind = Literal["cosine", "sqdiff"]
 InvalidCost = Literal["zero", "neutral"]
-INVALID_COSTS = ("zero", "neutral")
+INVALID_COSTS: tuple[str, ...] = get_args(InvalidCost)
 
 # Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
 FEATURE_STRIDE = 4
@@ -66,6 +66,17 @@ def mean_over_references(
     n_valid = valid.sum(dim=1)
     mean = (cost * valid).sum(dim=1) / n_valid.clamp_min(1.0)
     return torch.where(n_valid > 0, mean, torch.full_like(mean, NEUTRAL_COST))
+
+
+def no_reference_cost(
+    like: torch.Tensor, n_cost: int, validity: bool, invalid: InvalidCost, hw: tuple[int, int]
+) -> torch.Tensor:
+    """``(B, n_cost [+ 1], h, w)`` cost of a target without references (a stream's first
+    frame): what an invalid warp costs, and validity 0."""
+    empty = like.new_zeros(like.shape[0], n_cost + int(validity), *hw)
+    if invalid == "neutral":
+        empty[:, :n_cost] = NEUTRAL_COST
+    return empty
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.Tensor:
@@ -143,10 +154,7 @@ def feature_cost(
     c, h, w = f_tgt.shape[1:]
     out_c = 1 if kind == "cosine" else c
     if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
-        empty = f_tgt.new_zeros(b, out_c + int(validity), h, w)
-        if invalid == "neutral":
-            empty[:, :out_c] = NEUTRAL_COST
-        return empty
+        return no_reference_cost(f_tgt, out_c, validity, invalid, (h, w))
     warped, valid = warp(
         f_refs.flatten(0, 1),
         inv_depth.repeat_interleave(r, 0),
@@ -223,10 +231,7 @@ def patch_cost_volume(
     b, r = d_refs.shape[:2]
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
-        empty = d_tgt.new_zeros(b, len(hypotheses) + int(validity), h, w)
-        if invalid == "neutral":
-            empty[:, : len(hypotheses)] = NEUTRAL_COST
-        return empty
+        return no_reference_cost(d_tgt, len(hypotheses), validity, invalid, (h, w))
     d_refs = d_refs.flatten(0, 1)
     centre = _centre(hypotheses)
     costs, centre_valid = [], None
