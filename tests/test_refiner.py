@@ -15,6 +15,7 @@ from vimd.models.cost_volume import (
     mean_over_references,
     patch_cost_volume,
     patch_descriptors,
+    patch_validity,
     unpack_descriptors,
 )
 from vimd.models.features import FeatureEncoder
@@ -23,6 +24,7 @@ from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
 from vimd.models.update import SepConvGRU
 from vimd.ops.geometry import relative_pose, scale_intrinsics
+from vimd.ops.pose_refinement import image_gradients, refine_relative_poses, twist_to_pose
 from vimd.workflow.streaming import StreamingRefiner
 
 H, W = 64, 96
@@ -472,25 +474,33 @@ def test_cosine_similarity_equals_normalised_dot_and_is_finite_on_flat_patches()
     assert torch.equal(unpack_descriptors(packed[:, None].expand(2, 3, -1, -1, -1))[:, 1], a)
 
 
-def test_image_cost_resolves_ten_percent_of_depth() -> None:
+@pytest.mark.parametrize("grid", ["reference", "target"])
+def test_image_cost_resolves_ten_percent_of_depth(grid: str) -> None:
     # The patch cost at the working resolution must tell a 10 % depth error from the truth:
     # its channel at the true inverse depth is the lowest of the 0.9 / 1.0 / 1.1 hypotheses
     # over most feature cells, and a depth that is 10 % too far moves the minimum to 1.1.
+    # Either patch grid: a frame packs nine descriptor channels, or its grey image.
     v = _rendered_views()
     h, w = v["images"].shape[-2:]
     model = VIMDRefiner(
-        working_hw=(h, w), iterations=1, image_cost=True, cost_hypotheses=(0.9, 1.0, 1.1)
+        working_hw=(h, w),
+        iterations=1,
+        image_cost=True,
+        cost_hypotheses=(0.9, 1.0, 1.1),
+        patch_grid=grid,
     ).eval()
+    channels = 9 if grid == "reference" else 1
     with torch.no_grad():
         packed = model.encode_images(model.prepare_image(v["images"]))[:, model.feature_dim :]
-        assert packed.shape == (3, 9 * 16, h // 4, w // 4)
+        assert packed.shape == (3, channels * 16, h // 4, w // 4)
         inv = 1.0 / v["depth"]
 
         desc = unpack_descriptors(packed)
-        assert desc.shape == (3, 9, h, w)
+        assert desc.shape == (3, channels, h, w)
+        d_tgt = desc[:1] if grid == "reference" else patch_descriptors(desc[:1])
 
         def lowest(inv_depth: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
-            cost = model._image_cost(desc[:1], desc[1:][None], inv_depth, v["K"], T)
+            cost = model._image_cost(d_tgt, desc[1:][None], inv_depth, v["K"], T)
             return cost.argmin(dim=1)[cost.amax(dim=1) > 0]
 
         at_truth = lowest(inv, v["T"])
@@ -500,6 +510,181 @@ def test_image_cost_resolves_ten_percent_of_depth() -> None:
     assert (at_truth == 1).float().mean() > 0.7
     assert (too_far == 2).float().mean() > 0.6
     assert (inverted == 1).float().mean() < 0.5  # the poses matter
+
+
+def test_patch_descriptors_are_zero_mean_3x3_neighbourhoods() -> None:
+    # Channel k of a descriptor is the k-th pixel of the 3x3 neighbourhood (row-major, the
+    # border replicated) minus the neighbourhood's mean, for RGB (its grey mean) and grey input.
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.rand(2, 3, 7, 9, generator=g)
+    grey = rgb.mean(dim=1, keepdim=True)
+    padded = F.pad(grey, (1, 1, 1, 1), mode="replicate")
+    neighbours = torch.stack(
+        [padded[0, 0, 1 + dy : 8 + dy, 1 + dx : 10 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    )
+    expected = neighbours - neighbours.mean(dim=0, keepdim=True)
+    torch.testing.assert_close(patch_descriptors(rgb)[0], expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(patch_descriptors(grey), patch_descriptors(rgb), atol=0, rtol=0)
+    assert patch_descriptors(torch.full((1, 1, 5, 5), 0.7)).abs().max() < 1e-6  # flat: zero
+
+
+def test_patch_validity_needs_all_nine_pixels_and_outside_counts_valid() -> None:
+    valid = torch.ones(1, 1, 6, 8)
+    valid[0, 0, 2, 5] = 0
+    out = patch_validity(valid)
+    expected = torch.ones_like(valid)
+    expected[0, 0, 1:4, 4:7] = 0  # every patch that contains the invalid pixel
+    assert torch.equal(out, expected)
+    assert torch.equal(patch_validity(torch.ones(2, 1, 3, 3)), torch.ones(2, 1, 3, 3))
+
+
+def _rot_y(deg: float) -> torch.Tensor:
+    a = np.radians(deg)
+    c, s = float(np.cos(a)), float(np.sin(a))
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+
+
+def _textured_plane_views(tilt_deg: float, hw: tuple[int, int] = (64, 96)) -> dict:
+    """A plane 1 m ahead, turned by ``tilt_deg`` about the vertical, seen by the target and by
+    two references 0.1 m to either side that turn 8 deg towards it; rendered analytically (ray
+    - plane intersection) with a texture of plane waves 10-33 cm long (7-25 px at 1 m), smooth
+    at the pixel scale, so that a bilinear warp at the true depth is exact to float rounding
+    and what is left of the cost at the truth is the patch grid's own error."""
+    h, w = hw
+    f = 0.8 * w
+    K = torch.tensor([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1]], dtype=torch.float64)
+    tilt = np.radians(tilt_deg)
+    normal = torch.tensor([np.sin(tilt), 0.0, -np.cos(tilt)], dtype=torch.float64)
+    axis_a = torch.tensor([np.cos(tilt), 0.0, np.sin(tilt)], dtype=torch.float64)
+    axis_b = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    centre = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    freq, angle, phase = rng.uniform(3, 10, 12), rng.uniform(0, np.pi, 12), rng.uniform(0, 6, 12)
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
+    )
+    rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(K).T
+
+    def view(R_wc: torch.Tensor, C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d = rays @ R_wc.T
+        X = C + (((centre - C) @ normal) / (d @ normal))[:, None] * d
+        a, b = (X - centre) @ axis_a, (X - centre) @ axis_b
+        waves = sum(
+            torch.sin(2 * np.pi * fr * (np.cos(an) * a + np.sin(an) * b) + ph)
+            for fr, an, ph in zip(freq, angle, phase, strict=True)
+        )
+        return (0.5 + 0.05 * waves).view(1, 1, h, w).float(), X[:, 2].view(1, 1, h, w).float()
+
+    target, depth = view(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    refs, poses = [], []
+    for side in (1.0, -1.0):
+        R_wc, C = _rot_y(-8 * side), torch.tensor([0.1 * side, 0, 0], dtype=torch.float64)
+        refs.append(view(R_wc, C)[0])
+        T = torch.eye(4, dtype=torch.float64)
+        T[:3, :3], T[:3, 3] = R_wc.T, -R_wc.T @ C
+        poses.append(T.float())
+    return {
+        "target": target,
+        "refs": torch.cat(refs)[None],
+        "depth": depth,
+        "K": K.float()[None],
+        "T": torch.stack(poses)[None],
+    }
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
+def test_target_patch_grid_matches_at_the_true_depth_of_a_turned_plane(tilt_deg: float) -> None:
+    # In the target's grid each of a patch's nine pixels is warped with its own depth, so at
+    # the true depth the warped patches equal the target's up to the bilinear warp (a cost of
+    # ~1e-3); warping the references' own patches keeps their foreshortening, which differs
+    # from the target's wherever the views turn against each other or the surface: several
+    # times the cost at the truth, on a fronto-parallel plane too (the references turn 8 deg).
+    v = _textured_plane_views(tilt_deg)
+    inv = 1.0 / v["depth"]
+    d_tgt = patch_descriptors(v["target"])
+    d_ref_patches = patch_descriptors(v["refs"].flatten(0, 1)).unflatten(0, (1, 2))
+    hyp = (0.9, 1.0, 1.1)
+    at_truth, lowest = {}, {}
+    for grid, d_refs in (("reference", d_ref_patches), ("target", v["refs"])):
+        cost = patch_cost_volume(d_tgt, d_refs, inv, v["K"], v["T"], hyp, grid=grid)
+        seen = cost.amax(dim=1) > 0
+        assert seen.float().mean() > 0.9
+        at_truth[grid] = float(cost[:, 1][seen].mean())
+        lowest[grid] = float((cost.argmin(dim=1)[seen] == 1).float().mean())
+    assert at_truth["target"] < 0.005
+    assert at_truth["target"] < 0.4 * at_truth["reference"]
+    assert lowest["target"] >= 0.98 and lowest["reference"] >= 0.95
+    with pytest.raises(ValueError, match="grid='pixels'"):
+        patch_cost_volume(d_tgt, d_ref_patches, inv, v["K"], v["T"], hyp, grid="pixels")  # type: ignore[arg-type]
+
+
+def _pose_errors(T: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """``(R, 4, 4)`` poses against the truth -> ``(R, 2)`` translation (cm) and rotation (deg)."""
+    dt = (T[:, :3, 3] - truth[:, :3, 3]).norm(dim=1) * 100
+    cos = ((T[:, :3, :3] @ truth[:, :3, :3].transpose(1, 2)).diagonal(0, 1, 2).sum(1) - 1) / 2
+    return torch.stack([dt, torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))], dim=1)
+
+
+# A VIO-like error of each reference's pose (translation m, rotation rad): ~1.3 cm and 0.5 deg.
+POSE_ERROR = torch.tensor(
+    [[0.01, -0.008, 0.005, 0.006, -0.005, 0.004], [-0.01, 0.006, -0.004, -0.005, 0.006, 0.003]]
+)
+
+
+def test_twist_to_pose_is_the_exponential_map() -> None:
+    xi = torch.tensor([[0.1, -0.2, 0.3, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.3]])
+    T = twist_to_pose(xi)
+    torch.testing.assert_close(T[0, :3, :3], torch.eye(3))
+    torch.testing.assert_close(T[0, :3, 3], xi[0, :3])
+    c, s = float(np.cos(0.3)), float(np.sin(0.3))
+    torch.testing.assert_close(T[1, :3, :3], torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]))
+    torch.testing.assert_close(T[:, 3], torch.tensor([[0, 0, 0, 1.0]] * 2))
+    ramp = torch.arange(20.0).view(1, 1, 4, 5)  # 1 per column, 5 per row
+    grads = image_gradients(ramp)[..., 1:-1, 1:-1]
+    assert torch.equal(grads[:, 0], torch.ones(1, 2, 3))
+    assert torch.equal(grads[:, 1], torch.full((1, 2, 3), 5.0))
+
+
+def test_photometric_pose_refinement_recovers_a_perturbed_pose() -> None:
+    # Rendered views with their true depth: a reference pose off by ~1.3 cm and 0.5 deg (the
+    # VIO error of the worlds is ~0.5 cm / 0.2 deg) comes back to within a few millimetres and
+    # a tenth of a degree; where the images have no texture, nothing can be observed and the
+    # poses stay exactly where VIO put them.
+    v = _rendered_views((192, 256))
+    grey, inv = v["images"].mean(dim=1, keepdim=True), 1.0 / v["depth"]
+    noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
+    before = _pose_errors(noisy[0], v["T"][0])
+    assert (before[:, 0] > 1.1).all() and (before[:, 1] > 0.45).all()
+    refined = refine_relative_poses(grey[:1], grey[1:][None], inv, v["K"], noisy, iterations=5)
+    after = _pose_errors(refined[0], v["T"][0])
+    assert (after[:, 0] < 0.4).all() and (after[:, 1] < 0.12).all(), after
+    flat = torch.full_like(grey, 0.5)
+    kept = refine_relative_poses(flat[:1], flat[1:][None], inv, v["K"], noisy, iterations=5)
+    assert torch.equal(kept, noisy)
+    assert refine_relative_poses(grey[:1], grey[1:][None], inv, v["K"], noisy, 0) is noisy
+    with pytest.raises(ValueError, match="prior_translation_m=0"):
+        refine_relative_poses(grey[:1], grey[1:][None], inv, v["K"], noisy, prior_translation_m=0)
+
+
+@pytest.mark.parametrize("grid", ["reference", "target"])
+def test_refiner_pose_refinement_aligns_the_packed_images(grid: str) -> None:
+    # model.net.pose_refinement aligns the references with what a frame packs (the grey image,
+    # or the descriptors' band-pass centre channel) before the iterations' costs use the poses.
+    v = _rendered_views((192, 256))
+    h, w = v["images"].shape[-2:]
+    kwargs = dict(working_hw=(h, w), iterations=1, image_cost=True, patch_grid=grid)
+    model = VIMDRefiner(**kwargs, pose_refinement=5).eval()
+    with torch.no_grad():
+        packed = model.encode_images(model.prepare_image(v["images"]))[:, model.feature_dim :]
+        desc = unpack_descriptors(packed)
+        noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
+        refined = model._refine_poses(desc[:1], desc[1:][None], 1.0 / v["depth"], v["K"], noisy)
+    after = _pose_errors(refined[0], v["T"][0])
+    assert (after[:, 0] < 0.5).all() and (after[:, 1] < 0.15).all(), after
+    with pytest.raises(ValueError, match="pose_refinement needs image_cost"):
+        VIMDRefiner(working_hw=(h, w), iterations=1, pose_refinement=3)
+    with pytest.raises(ValueError, match="pose_refinement=-1"):
+        VIMDRefiner(**kwargs, pose_refinement=-1)
 
 
 def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> None:

@@ -59,6 +59,13 @@ net:
   # 4): at 128x160 and a 0.10 m baseline the stride-4 features cannot resolve a 10 % error.
   image_cost: true
   feature_cost: true          # the stride-4 feature cost (false: patch cost only, no ResNet)
+  patch_grid: reference       # reference | target: the grid the cost's 3x3 patches are taken in
+  # Gauss-Newton steps aligning each reference to the target photometrically with the initial
+  # depth before the iterations (0: VIO poses as given; needs image_cost). The prior is the
+  # VIO error per axis (vimd.ops.pose_refinement).
+  pose_refinement: 0
+  pose_prior_rotation_deg: 0.5
+  pose_prior_translation_m: 0.02
 
 loss:
   kind: laplace

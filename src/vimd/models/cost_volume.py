@@ -6,7 +6,12 @@ relative poses (:func:`vimd.ops.geometry.warp`) and compares it with the target'
 * :func:`feature_cost` - learned stride-4 features (the paper's cosine cost, or ``sqdiff``).
 * :func:`patch_cost_volume` - zero-mean 3x3 grey patches at the *working* resolution, pooled
   to the feature cells: at small working sizes a 10 % depth error moves a pixel by less than a
-  stride-4 feature pixel, which the patches still resolve.
+  stride-4 feature pixel, which the patches still resolve. A patch is taken in one of two grids
+  (``grid``): ``reference`` warps each reference's own 3x3 patches (its pixel grid: a slanted
+  or near surface is foreshortened differently in each view, so the true depth's patches do not
+  match), ``target`` warps the reference's grey image with the whole depth map and takes the
+  3x3 patches of the warped image in the target's grid (each neighbour moves with its own
+  depth, so the true depth matches on any surface shape; and one channel is sampled, not nine).
 
 ``*_volume`` evaluate a cost at several inverse-depth factors ("hypotheses"), so the update
 block sees in which direction the match improves. What an invalid warp (outside the reference
@@ -36,6 +41,8 @@ from vimd.ops.geometry import backproject, project, transform_points, warp
 CostKind = Literal["cosine", "sqdiff"]
 InvalidCost = Literal["zero", "neutral"]
 INVALID_COSTS: tuple[str, ...] = get_args(InvalidCost)
+PatchGrid = Literal["reference", "target"]
+PATCH_GRIDS: tuple[str, ...] = get_args(PatchGrid)
 
 # Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
 FEATURE_STRIDE = 4
@@ -97,15 +104,28 @@ def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.T
 
 
 def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
-    """``(N, 3, H, W)`` RGB -> ``(N, 9, H, W)`` zero-mean 3x3 grey patches (brightness-invariant).
+    """``(N, C, H, W)`` RGB (or grey, ``C = 1``) -> ``(N, 9, H, W)`` zero-mean 3x3 grey patches.
 
     With the cosine cost they compare local texture, not absolute intensity, so exposure changes
     between views do not read as a mismatch.
     """
     grey = images.mean(dim=1, keepdim=True)
-    patches = F.unfold(F.pad(grey, (1, 1, 1, 1), mode="replicate"), 3)
-    patches = patches.unflatten(2, tuple(grey.shape[-2:]))
-    return patches - patches.mean(dim=1, keepdim=True)
+    # One convolution whose nine filters pick a neighbour and subtract the patch mean: the
+    # same values as unfold + mean to float rounding, in half the time (and a plain Conv in an
+    # exported graph).
+    kernel = torch.eye(PATCH_CHANNELS, dtype=grey.dtype, device=grey.device) - 1.0 / 9.0
+    return F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), kernel.view(-1, 1, 3, 3))
+
+
+def patch_validity(valid: torch.Tensor) -> torch.Tensor:
+    """``(N, 1, H, W)`` 0/1 validity of pixels -> that of their 3x3 patches (all nine valid).
+
+    Outside the image counts as valid, as the replicate padding of :func:`patch_descriptors`
+    does. Separable minima: a sixth of the time of a 3x3 ``max_pool2d`` on the CPU.
+    """
+    p = F.pad(valid, (1, 1, 1, 1), value=1.0)
+    rows = torch.minimum(torch.minimum(p[..., :-2, :], p[..., 1:-1, :]), p[..., 2:, :])
+    return torch.minimum(torch.minimum(rows[..., :-2], rows[..., 1:-1]), rows[..., 2:])
 
 
 def unpack_descriptors(packed: torch.Tensor, stride: int = FEATURE_STRIDE) -> torch.Tensor:
@@ -208,6 +228,7 @@ def patch_cost_volume(
     validity: bool = False,
     stride: int = FEATURE_STRIDE,
     invalid: InvalidCost = "zero",
+    grid: PatchGrid = "reference",
 ) -> torch.Tensor:
     """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
 
@@ -215,7 +236,8 @@ def patch_cost_volume(
         d_tgt: ``(B, 9, H, W)`` the target's descriptors (:func:`patch_descriptors`) at the
             working resolution (the refiner keeps them space-to-depth packed behind its
             features and unpacks them once per forward: :func:`unpack_descriptors`).
-        d_refs: ``(B, R, 9, H, W)``.
+        d_refs: ``(B, R, 9, H, W)`` the references' descriptors (``grid="reference"``), or
+            ``(B, R, 1, H, W)`` their grey images (``grid="target"``).
         inv_depth: ``(B, 1, H, W)`` inverse depth at the working resolution.
         K: ``(B, 3, 3)`` intrinsics at the working resolution.
         T: ``(B, R, 4, 4)`` target-to-reference poses.
@@ -223,11 +245,15 @@ def patch_cost_volume(
         validity: append the valid fraction at the hypothesis closest to 1, per cell.
         stride: the feature cell (``H`` and ``W`` are multiples of it).
         invalid: what an invalid warp costs (module docstring).
+        grid: the pixel grid the patches are taken in (module docstring); with ``target`` a
+            patch is valid where all its nine pixels are.
 
     Returns:
         ``(B, len(hypotheses) [+ 1], H / stride, W / stride)``: the mean of
         ``mean_r (1 - cos) * valid`` (``zero``) over each feature cell.
     """
+    if grid not in PATCH_GRIDS:
+        raise ValueError(f"patch_cost_volume: grid={grid!r}; expected one of {PATCH_GRIDS}")
     b, r = d_refs.shape[:2]
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
@@ -242,6 +268,9 @@ def patch_cost_volume(
             K.repeat_interleave(r, 0),
             T.flatten(0, 1).to(d_refs.dtype),
         )
+        if grid == "target":
+            warped = patch_descriptors(warped)
+            valid = patch_validity(valid)
         sim = cosine_similarity(d_tgt[:, None], warped.unflatten(0, (b, r)), dim=2)
         cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
         costs.append(F.avg_pool2d(cost, stride))

@@ -54,6 +54,16 @@ Beyond the paper (each an option; the paper's choice is the first value):
   features (``encode_images``), so a frame is still one cached / exported tensor.
   ``feature_cost=False`` then drops the stride-4 feature cost and its encoder (the ResNet-18
   trunk is most of a training step's time): the GRU sees only the patch cost and its validity.
+* ``patch_grid``: ``reference`` (each reference's own 3x3 patches are warped) or ``target``
+  (the reference's grey image is warped with the whole depth map and the patches are taken in
+  the target's grid, so they match at the true depth on slanted and near surfaces too; a frame
+  then packs its grey image, not its nine descriptor channels: :mod:`vimd.models.cost_volume`).
+* ``pose_refinement``: Gauss-Newton steps of direct photometric alignment of each reference to
+  the target with the initial depth, before the iterations (:mod:`vimd.ops.pose_refinement`;
+  ``0``: the VIO poses as given). The cost's optimum follows the VIO pose error, not the true
+  depth; the prior (``pose_prior_rotation_deg``, ``pose_prior_translation_m``: the VIO error per
+  axis) keeps what the image cannot determine. Needs ``image_cost`` (the grey images travel
+  packed with the features).
 """
 
 from __future__ import annotations
@@ -70,8 +80,11 @@ from vimd.models.context import ContextEncoder, NormKind
 from vimd.models.cost_volume import (
     FEATURE_STRIDE,
     INVALID_COSTS,
+    PATCH_CHANNELS,
+    PATCH_GRIDS,
     CostKind,
     InvalidCost,
+    PatchGrid,
     feature_cost,
     feature_cost_volume,
     hypothesis_parallax,
@@ -83,6 +96,7 @@ from vimd.models.features import FeatureEncoder
 from vimd.models.prediction import DepthPrediction
 from vimd.models.update import UpdateBlock, UpsampleHead
 from vimd.ops.geometry import scale_intrinsics
+from vimd.ops.pose_refinement import refine_relative_poses
 
 ResizeMode = Literal["bicubic", "bilinear", "area"]
 ScaffoldEncoding = Literal["minmax", "log"]
@@ -218,6 +232,10 @@ class VIMDRefiner(nn.Module):
         context_image: bool = False,
         image_cost: bool = False,
         feature_cost: bool = True,
+        patch_grid: PatchGrid = "reference",
+        pose_refinement: int = 0,
+        pose_prior_rotation_deg: float = 0.5,
+        pose_prior_translation_m: float = 0.02,
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -227,6 +245,7 @@ class VIMDRefiner(nn.Module):
             ("init_scale", init_scale, ("relu", "exp")),
             ("output_upsample", output_upsample, ("depth", "scale")),
             ("cost_invalid", cost_invalid, INVALID_COSTS),
+            ("patch_grid", patch_grid, PATCH_GRIDS),
         ):
             if value not in allowed:
                 raise ValueError(f"VIMDRefiner: {name}={value!r}; expected one of {allowed}")
@@ -250,6 +269,18 @@ class VIMDRefiner(nn.Module):
             )
         if num_refs < 0:
             raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
+        if pose_refinement < 0:
+            raise ValueError(f"VIMDRefiner: pose_refinement={pose_refinement} must be >= 0")
+        if pose_refinement and not image_cost:
+            raise ValueError(
+                "VIMDRefiner: pose_refinement needs image_cost=True (it aligns the grey images "
+                "that the patch cost packs with the features)"
+            )
+        if not (pose_prior_rotation_deg > 0 and pose_prior_translation_m > 0):
+            raise ValueError(
+                f"VIMDRefiner: pose_prior_rotation_deg={pose_prior_rotation_deg} and "
+                f"pose_prior_translation_m={pose_prior_translation_m} must be > 0"
+            )
         if not feature_cost and not image_cost:
             raise ValueError(
                 "VIMDRefiner: feature_cost=False needs image_cost=True (the GRU needs a cost)"
@@ -289,6 +320,9 @@ class VIMDRefiner(nn.Module):
         self.context_image = context_image
         self.image_cost = image_cost
         self.feature_cost = feature_cost
+        self.patch_grid = patch_grid
+        self.pose_refinement = pose_refinement
+        self.pose_prior = (pose_prior_rotation_deg, pose_prior_translation_m)
         # Channels of the encoder's part of a frame's features (0 without the feature cost).
         self.feature_dim = feature_dim if feature_cost else 0
 
@@ -342,7 +376,9 @@ class VIMDRefiner(nn.Module):
 
         Returns:
             ``(N, feature_dim, ceil(H_w/4), ceil(W_w/4))``; with ``image_cost`` followed by the
-            ``9 * 16`` channels of the working-resolution patch descriptors, space-to-depth.
+            ``9 * 16`` channels of the working-resolution patch descriptors, space-to-depth
+            (``patch_grid="target"``: the ``16`` of the grey image, whose patches the cost
+            takes after warping).
         """
         if self.update is None:
             raise RuntimeError("VIMDRefiner was built with iterations=0: it has no feature encoder")
@@ -353,7 +389,9 @@ class VIMDRefiner(nn.Module):
                     f"VIMDRefiner(image_cost=True): images of {tuple(images.shape[-2:])} at the "
                     f"working size; it must be a multiple of {FEATURE_STRIDE} (set working_hw)"
                 )
-            parts.append(F.pixel_unshuffle(patch_descriptors(images), FEATURE_STRIDE))
+            grey = images.mean(dim=1, keepdim=True)
+            patches = grey if self.patch_grid == "target" else patch_descriptors(grey)
+            parts.append(F.pixel_unshuffle(patches, FEATURE_STRIDE))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     def prepare_image(self, image: torch.Tensor) -> torch.Tensor:
@@ -488,6 +526,36 @@ class VIMDRefiner(nn.Module):
             self.cost_hypotheses,
             validity,
             invalid=self.cost_invalid,
+            grid=self.patch_grid,
+        )
+
+    def _refine_poses(
+        self,
+        d_tgt: torch.Tensor,
+        d_refs: torch.Tensor,
+        inv: torch.Tensor,
+        K: torch.Tensor,
+        T: torch.Tensor,
+    ) -> torch.Tensor:
+        """VIO poses ``T (B, R, 4, 4)`` aligned photometrically with the initial depth.
+
+        ``d_tgt (B, C, H, W)`` / ``d_refs (B, R, C, H, W)``: the unpacked patch channels at the
+        working size, the grey image (``patch_grid="target"``) or the descriptors, whose centre
+        channel (grey minus its 3x3 mean) is a band-pass image that ignores exposure.
+        """
+        if self.patch_grid == "reference":
+            centre = PATCH_CHANNELS // 2
+            d_tgt, d_refs = d_tgt[:, centre : centre + 1], d_refs[:, :, centre : centre + 1]
+        rotation_deg, translation_m = self.pose_prior
+        return refine_relative_poses(
+            d_tgt,
+            d_refs,
+            inv.detach(),
+            K,
+            T,
+            iterations=self.pose_refinement,
+            prior_rotation_deg=rotation_deg,
+            prior_translation_m=translation_m,
         )
 
     def _encode_depth(self, inv: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
@@ -615,6 +683,10 @@ class VIMDRefiner(nn.Module):
                 c = self.feature_dim
                 d_tgt = unpack_descriptors(f_tgt[:, c:])
                 d_refs = unpack_descriptors(f_refs[:, :, c:])
+                if self.pose_refinement:
+                    T_ref_tgt = self._refine_poses(d_tgt, d_refs, z, K_work, T_ref_tgt)
+                if self.patch_grid == "target":  # packed grey: the target's own patches
+                    d_tgt = patch_descriptors(d_tgt)
                 f_tgt, f_refs = f_tgt[:, :c], f_refs[:, :, :c]
             for _ in range(iters):
                 z_in = z.detach() if self.detach else z
