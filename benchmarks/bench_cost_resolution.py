@@ -26,10 +26,17 @@ a ``w x w`` window, and each cell takes the factor of lowest cost (smoothed, ups
 printed iMAE ratio to the scaffold says how much a perfect use of the cost would gain with
 VIO poses and with exact ones.
 
-Measured (docs/accuracy_benchmark_2026-12-17.md): at 0.03 m keyframes the VIO pose error is
-11 % of the baseline and no cost resolves depth better than chance; at 0.10 m the patch cost at
-the 128x160 working size finds the truth within 5 % for 52 % of the pixels with exact poses
-(34 % with VIO poses), the stride-4 features 27 % (chance 23 %).
+``--pose-prior DEG M`` (repeatable) adds sweeps with the VIO poses aligned photometrically to
+the start depth (the refiner's ``pose_refinement``) and prints their pose errors:
+
+    python benchmarks/bench_cost_resolution.py --frames 32 --sweep 9 --pose-prior 0.5 0.02 \
+        --pose-prior 0.25 0.005
+
+Measured (docs/accuracy_benchmark_2026-12-17.md; pose refinement in -12-22.md, section 4): at
+0.03 m keyframes the VIO pose error is 11 % of the baseline and no cost resolves depth better
+than chance; at 0.10 m the patch cost at the 128x160 working size finds the truth within 5 %
+for 52 % of the pixels with exact poses (34 % with VIO poses), the stride-4 features 27 %
+(chance 23 %).
 """
 
 from __future__ import annotations
@@ -43,17 +50,18 @@ import torch.nn.functional as F
 from hydra.utils import instantiate
 from scipy.spatial.transform import Rotation
 
-from vimd.models.cost_volume import patch_descriptors
+from vimd.models.cost_volume import PATCH_CHANNELS, patch_descriptors
 from vimd.models.features import FeatureEncoder
 from vimd.ops.geometry import scale_intrinsics, warp
+from vimd.ops.pose_refinement import refine_relative_poses
 from vimd.workflow.runtime import compose_config
 
 FACTORS = (0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4)
 NEAR_TRUTH = {0.95, 1.0, 1.05}
 
 
-def pose_errors(samples: list[dict]) -> str:
-    """Baselines and VIO-vs-ground-truth relative-pose errors of the samples' references."""
+def pose_errors(samples: list[dict], what: str = "VIO") -> str:
+    """Baselines and ``T_ref_tgt``-vs-ground-truth relative-pose errors of the references."""
     base, err_t, err_r = [], [], []
     for s in samples:
         for T, G in zip(s["T_ref_tgt"].double(), s["T_ref_tgt_gt"].double(), strict=True):
@@ -65,7 +73,7 @@ def pose_errors(samples: list[dict]) -> str:
     cm = np.percentile(b, [10, 50, 90]) * 100
     return (
         f"reference baselines: median {cm[1]:.1f} cm (p10 {cm[0]:.1f}, p90 {cm[2]:.1f}); "
-        "VIO relative-pose error: translation median "
+        f"{what} relative-pose error: translation median "
         f"{np.median(t) * 100:.2f} cm = {np.median(t / b):.1%} of the baseline, rotation median "
         f"{np.median(r):.3f} deg (p90 {np.percentile(r, 90):.3f})"
     )
@@ -126,13 +134,26 @@ def sweep_factor_field(
     return F.avg_pool2d(log_factor, 9, 1, 4, count_include_pad=False).exp()
 
 
-def sweep_report(samples: list[dict], work: tuple[int, int], windows: list[int]) -> None:
-    """iMAE of GA x robust scaffold and of its windowed sweep (VIO and exact poses)."""
+def sweep_report(
+    samples: list[dict],
+    work: tuple[int, int],
+    windows: list[int],
+    pose_priors: list[tuple[float, float]],
+) -> None:
+    """iMAE of GA x robust scaffold and of its windowed sweep (VIO, exact and refined poses).
+
+    ``pose_priors``: ``(rotation deg, translation m)`` priors of
+    :func:`vimd.ops.pose_refinement.refine_relative_poses`, each a row with the VIO poses
+    aligned to the start depth as the refiner's ``pose_refinement`` does (5 steps on the
+    descriptors' centre channel); their pose errors are printed too.
+    """
     from vimd.ops.alignment import SparseAligner
     from vimd.ops.metrics import compute_depth_metrics
 
     aligner = SparseAligner("ls", 0.2, 5.0, 0.1, 8.0, outlier_threshold=0.25)
     imae: dict[str, list[float]] = {}
+    refined: dict[str, list[dict]] = {}
+    centre = PATCH_CHANNELS // 2
     for s in samples:
         b = {k: v[None] for k, v in s.items() if torch.is_tensor(v)}
         aligned = aligner(b["rel_depth"], b["sparse_depth"], b["sparse_valid"])
@@ -148,17 +169,36 @@ def sweep_report(samples: list[dict], work: tuple[int, int], windows: list[int])
         desc = patch_descriptors(F.interpolate(images, size=work, mode="bilinear", antialias=True))
         K = scale_intrinsics(b["K"], native, work)
         inv = F.interpolate(base, size=work, mode="area")
-        for poses, key in (("vio", "T_ref_tgt"), ("gt", "T_ref_tgt_gt")):
+        poses = {"vio": s["T_ref_tgt"], "gt": s["T_ref_tgt_gt"]}
+        grey = desc[:, centre : centre + 1]
+        for rotation_deg, translation_m in pose_priors:
+            name = f"refined {rotation_deg:g} deg/{translation_m:g} m"
+            poses[name] = refine_relative_poses(
+                grey[:1],
+                grey[None, 1:],
+                inv,
+                K,
+                s["T_ref_tgt"][None],
+                iterations=5,
+                prior_rotation_deg=rotation_deg,
+                prior_translation_m=translation_m,
+            )[0]
+            refined.setdefault(name, []).append(
+                {"T_ref_tgt": poses[name], "T_ref_tgt_gt": s["T_ref_tgt_gt"]}
+            )
+        for pose_name, T in poses.items():
             for w in windows:
-                field = sweep_factor_field(desc, inv, K, s[key], w)
+                field = sweep_factor_field(desc, inv, K, T, w)
                 up = F.interpolate(field, size=native, mode="bilinear", align_corners=False)
-                score(f"sweep {w}x{w}, {poses} poses", base * up)
+                score(f"sweep {w}x{w}, {pose_name} poses", base * up)
     ref = np.nanmean(imae["GA x robust scaffold"])
     print(
         f"\nwindowed sweep around GA x robust scaffold ({len(samples)} frames, {work[0]}x{work[1]})"
     )
     for name, values in imae.items():
-        print(f"{name:28s} iMAE {np.nanmean(values):7.2f}   x{np.nanmean(values) / ref:.3f}")
+        print(f"{name:42s} iMAE {np.nanmean(values):7.2f}   x{np.nanmean(values) / ref:.3f}")
+    for name, pairs in refined.items():
+        print(pose_errors(pairs, what=name))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,6 +211,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", type=Path, default=None, help="FeatureEncoder state dict")
     p.add_argument(
         "--sweep", type=int, nargs="*", default=None, metavar="W", help="sweep windows (e.g. 9 17)"
+    )
+    p.add_argument(
+        "--pose-prior",
+        type=float,
+        nargs=2,
+        action="append",
+        default=None,
+        metavar=("DEG", "M"),
+        help="with --sweep: also sweep with VIO poses refined under this prior (repeatable)",
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -233,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:18s} {np.mean(r['hit']):6.3f}   " + " ".join(f"{v:.3f}" for v in curve))
     print(f"(hit chance {len(NEAR_TRUTH) / len(FACTORS):.2f})")
     if args.sweep is not None:
-        sweep_report(samples, work, args.sweep or [9])
+        sweep_report(samples, work, args.sweep or [9], [tuple(p) for p in args.pose_prior or []])
     return 0
 
 

@@ -197,14 +197,17 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
 
 def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
     """`experiment=synthetic_benchmark` trains the fast refiner for 1,000 steps under a cosine
-    learning rate, `model=sml` under it gets only the shared sizing, and the paper's refiner
-    keeps the paper's single cost."""
+    learning rate with the VIO poses refined photometrically, `model=sml` under it gets only the
+    shared sizing, and the paper's refiner keeps the paper's single cost and the VIO poses."""
     bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
     net = bench.model.net
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
     assert net.hidden_dim == 32 and list(net.working_hw) == [128, 160]
     # the parallax input and the neutral invalid cost were measured and stay options (off)
-    assert not net.cost_parallax and net.cost_invalid == "zero"
+    assert not net.cost_parallax and net.cost_invalid == "zero" and net.patch_grid == "reference"
+    # the VIO poses aligned photometrically before the iterations, under the VIO error's prior
+    assert net.pose_refinement == 5
+    assert (net.pose_prior_rotation_deg, net.pose_prior_translation_m) == (0.25, 0.005)
     assert bench.hydra.runtime.choices["model"] == "vimd_fast"
     assert bench.model.scheduler._target_ == "vimd.models.schedules.WarmupCosineLR"
     assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1000
@@ -225,8 +228,10 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
     full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
     assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost
+    assert full.model.net.pose_refinement == 0  # measured on the fast refiner only
     paper = cfg_factory("train", ["model=vimd_paper"]).model.net
     assert not paper.image_cost and list(paper.cost_hypotheses) == [1.0]
+    assert paper.pose_refinement == 0
     # the out-of-distribution test worlds use the training world's keyframe spacing
     for world in ("synthetic_ood_prior", "synthetic_ood_noise"):
         assert cfg_factory("eval", [f"data={world}"]).data.min_translation == 0.10

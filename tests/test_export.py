@@ -10,7 +10,9 @@ from pathlib import Path
 import onnx
 import pytest
 import torch
+from helpers.views import rendered_views
 
+from vimd.ops.pose_refinement import refine_relative_poses, twist_to_pose
 from vimd.workflow.export import (
     INPUT_NAMES,
     RefinerExport,
@@ -21,6 +23,7 @@ from vimd.workflow.export import (
     input_names,
     inverse_3x3,
     main,
+    onnx_friendly_inverse,
     onnx_friendly_resize,
 )
 from vimd.workflow.runtime import load_model
@@ -87,6 +90,54 @@ def _perturbed(net: torch.nn.Module) -> torch.nn.Module:
         for p in net.parameters():
             p.add_(0.01 * torch.randn(p.shape, generator=g))
     return net
+
+
+class _PoseRefinement(torch.nn.Module):
+    def forward(
+        self,
+        tgt: torch.Tensor,
+        refs: torch.Tensor,
+        inv: torch.Tensor,
+        K: torch.Tensor,
+        T: torch.Tensor,
+    ) -> torch.Tensor:
+        return refine_relative_poses(tgt, refs, inv, K, T, iterations=3)
+
+
+def test_export_with_pose_refinement_matches_pytorch(tmp_path: Path) -> None:
+    """model.net.pose_refinement (Gauss-Newton alignment of the poses inside the refiner) is
+    part of the graph: its exp map, 6x6 solve and median export as plain operators, and
+    onnxruntime gives PyTorch's refined poses and the refiner's output."""
+    ort = pytest.importorskip("onnxruntime")
+    from vimd.models.refiner import VIMDRefiner
+
+    # A rendered room (consistent views, smooth depth) whose reference poses are off by
+    # ~0.5 deg: on random images the alignment has no answer and float rounding decides it.
+    v = rendered_views((48, 64))
+    grey = v["images"].mean(dim=1, keepdim=True)
+    noise = torch.tensor([[0.005, -0.004, 0.003, 0.006, -0.005, 0.004]] * 2)
+    T = (twist_to_pose(noise) @ v["T"][0])[None]
+    inputs = (grey[:1], grey[1:][None], 1.0 / v["depth"], v["K"], T)
+    with torch.no_grad():
+        refined = _PoseRefinement()(*inputs)
+    assert (refined - T).abs().max() > 1e-3, "the poses must move"
+    path = tmp_path / "poses.onnx"
+    with torch.no_grad(), onnx_friendly_inverse():
+        torch.onnx.export(_PoseRefinement(), inputs, str(path), opset_version=17, dynamo=False)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {i.name: x.numpy() for i, x in zip(session.get_inputs(), inputs, strict=True)}
+    onnx_poses = torch.from_numpy(session.run(None, feed)[0])
+    torch.testing.assert_close(onnx_poses, refined, atol=1e-5, rtol=0)
+
+    torch.manual_seed(0)
+    kwargs = dict(working_hw=(48, 64), iterations=2, image_cost=True, pose_refinement=3)
+    net = _perturbed(VIMDRefiner(**kwargs).eval())
+    x = example_inputs(1, 48, 64, 2, seed=3, names=input_names(net))
+    with torch.no_grad():
+        inv, _ = RefinerExport(net, 2)(*x)
+    path = export_onnx(net, tmp_path / "refiner.onnx", iters=2, height=48, width=64)
+    errors = check_onnx(net, path, iters=2, height=48, width=64)
+    assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
 
 
 def test_readme_export_command(tmp_path: Path, trained_run: Path) -> None:

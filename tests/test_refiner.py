@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers.views import render_pair, rendered_views
 
 from vimd.models.cost_volume import (
     NEUTRAL_COST,
@@ -24,7 +25,13 @@ from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
 from vimd.models.update import SepConvGRU
 from vimd.ops.geometry import relative_pose, scale_intrinsics
-from vimd.ops.pose_refinement import image_gradients, refine_relative_poses, twist_to_pose
+from vimd.ops.pose_refinement import (
+    image_gradients,
+    masked_median,
+    refine_relative_poses,
+    solve_spd,
+    twist_to_pose,
+)
 from vimd.workflow.streaming import StreamingRefiner
 
 H, W = 64, 96
@@ -305,29 +312,6 @@ def test_parameter_budget_paper_config() -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def render_pair(hw: tuple[int, int] = (192, 256)) -> dict[str, np.ndarray]:
-    from vimd.synthetic.render import render
-    from vimd.synthetic.scene import random_scene
-    from vimd.synthetic.trajectory import look_at
-
-    h, w = hw
-    K = np.array([[0.8 * w, 0, w / 2 - 0.5], [0, 0.8 * w, h / 2 - 0.5], [0, 0, 1.0]])
-    scene = random_scene(3)
-    target = np.array([2.0, 0.3, 1.0])
-    poses = []
-    for pos in (
-        np.array([0.0, 0.0, 1.2]),
-        np.array([0.05, 0.25, 1.15]),
-        np.array([-0.1, -0.25, 1.3]),
-    ):
-        T = np.eye(4)
-        T[:3, :3] = look_at(pos, target)
-        T[:3, 3] = pos
-        poses.append(T)
-    rgbs, depths = zip(*(render(scene, K, T, h, w) for T in poses), strict=True)
-    return {"K": K, "poses": np.stack(poses), "rgb": np.stack(rgbs), "depth": np.stack(depths)}
-
-
 def test_cost_is_lowest_at_true_depth() -> None:
     data = render_pair()
     h, w = data["rgb"].shape[1:3]
@@ -435,24 +419,6 @@ def test_knot_inputs_give_density_and_mean_log_ratio() -> None:
     assert torch.isfinite(model(**x, knots=knots).final_inv_depth).all()
 
 
-def _rendered_views(hw: tuple[int, int] = (96, 128)) -> dict[str, torch.Tensor]:
-    """Target + 2 references of the synthetic world as refiner tensors (ground-truth poses)."""
-    data = render_pair(hw)
-    imgs = torch.from_numpy(data["rgb"]).permute(0, 3, 1, 2).float() / 255.0
-    T = torch.stack(
-        [
-            torch.from_numpy(relative_pose(data["poses"][i], data["poses"][0])).float()
-            for i in (1, 2)
-        ]
-    )[None]
-    return {
-        "images": imgs,
-        "K": torch.from_numpy(data["K"]).float()[None],
-        "T": T,
-        "depth": torch.from_numpy(data["depth"][0]).float()[None, None],
-    }
-
-
 def test_cosine_similarity_equals_normalised_dot_and_is_finite_on_flat_patches() -> None:
     # The cost's cosine (sums of squares instead of F.normalize, which is slow over NCHW
     # channels) must equal the normalised dot product, and a zero vector (a textureless
@@ -480,7 +446,7 @@ def test_image_cost_resolves_ten_percent_of_depth(grid: str) -> None:
     # its channel at the true inverse depth is the lowest of the 0.9 / 1.0 / 1.1 hypotheses
     # over most feature cells, and a depth that is 10 % too far moves the minimum to 1.1.
     # Either patch grid: a frame packs nine descriptor channels, or its grey image.
-    v = _rendered_views()
+    v = rendered_views()
     h, w = v["images"].shape[-2:]
     model = VIMDRefiner(
         working_hw=(h, w),
@@ -645,12 +611,37 @@ def test_twist_to_pose_is_the_exponential_map() -> None:
     assert torch.equal(grads[:, 1], torch.full((1, 2, 3), 5.0))
 
 
+def test_exportable_pose_ops_equal_torch_linalg() -> None:
+    # The closed forms that keep the refinement exportable equal torch's general routines:
+    # the exp map (large, small and zero rotations), an SPD solve, a masked median.
+    g = torch.Generator().manual_seed(0)
+    xi = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    xi[1, 3:] *= 1e-4  # below the Taylor branch's 1e-3 rad
+    xi[2, 3:] = 0.0
+    hat = torch.zeros(6, 4, 4, dtype=torch.float64)
+    w = xi[:, 3:]
+    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    hat[:, 1, 0], hat[:, 2, 0], hat[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    hat[:, :3, 3] = xi[:, :3]
+    torch.testing.assert_close(twist_to_pose(xi), torch.linalg.matrix_exp(hat))
+    A = torch.randn(3, 6, 6, generator=g, dtype=torch.float64)
+    H = A @ A.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(3, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(solve_spd(H, b), torch.linalg.solve(H, b))
+    values = torch.randn(3, 101, generator=g)
+    mask = torch.rand(3, 101, generator=g) < 0.5
+    mask[2] = False
+    expected = torch.where(mask, values, float("nan")).nanmedian(dim=1).values
+    torch.testing.assert_close(masked_median(values, mask)[:2], expected[:2])
+    assert masked_median(values, mask)[2] == 0
+
+
 def test_photometric_pose_refinement_recovers_a_perturbed_pose() -> None:
     # Rendered views with their true depth: a reference pose off by ~1.3 cm and 0.5 deg (the
     # VIO error of the worlds is ~0.5 cm / 0.2 deg) comes back to within a few millimetres and
     # a tenth of a degree; where the images have no texture, nothing can be observed and the
     # poses stay exactly where VIO put them.
-    v = _rendered_views((192, 256))
+    v = rendered_views((192, 256))
     grey, inv = v["images"].mean(dim=1, keepdim=True), 1.0 / v["depth"]
     noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
     before = _pose_errors(noisy[0], v["T"][0])
@@ -670,7 +661,7 @@ def test_photometric_pose_refinement_recovers_a_perturbed_pose() -> None:
 def test_refiner_pose_refinement_aligns_the_packed_images(grid: str) -> None:
     # model.net.pose_refinement aligns the references with what a frame packs (the grey image,
     # or the descriptors' band-pass centre channel) before the iterations' costs use the poses.
-    v = _rendered_views((192, 256))
+    v = rendered_views((192, 256))
     h, w = v["images"].shape[-2:]
     kwargs = dict(working_hw=(h, w), iterations=1, image_cost=True, patch_grid=grid)
     model = VIMDRefiner(**kwargs, pose_refinement=5).eval()
@@ -692,7 +683,7 @@ def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> 
     # the cost of every hypothesis (0 reads as a match); with "neutral" the cost is the other
     # reference's alone, and where no reference sees the pixel every hypothesis costs the same
     # (the cost of unrelated views), so no hypothesis is preferred without evidence.
-    v = _rendered_views()
+    v = rendered_views()
     desc = patch_descriptors(v["images"])
     d_tgt, d_ref = desc[:1], desc[1:2][None]
     inv = 1.0 / v["depth"]

@@ -62,10 +62,11 @@ net:
   patch_grid: reference       # reference | target: the grid the cost's 3x3 patches are taken in
   # Gauss-Newton steps aligning each reference to the target photometrically with the initial
   # depth before the iterations (0: VIO poses as given; needs image_cost). The prior is the
-  # VIO error per axis (vimd.ops.pose_refinement).
+  # VIO error per axis (vimd.ops.pose_refinement). On in model=vimd_fast, where it was
+  # measured (docs/accuracy_benchmark_2026-12-22.md, section 4).
   pose_refinement: 0
-  pose_prior_rotation_deg: 0.5
-  pose_prior_translation_m: 0.02
+  pose_prior_rotation_deg: 0.25
+  pose_prior_translation_m: 0.005
 
 loss:
   kind: laplace

@@ -15,3 +15,9 @@ net:
   # an update input) was measured on two seeds and is not on: 3 it iMAE 36.52 / 78.42 / 36.83
   # (seed 42) and 41.42 / 80.01 / 42.21 (seed 7) against 37.20 / 78.01 / 38.07 and 38.05 /
   # 79.50 / 38.09 without (docs/accuracy_benchmark_2026-12-22.md, section 3).
+  # The VIO poses aligned photometrically to the target with the initial depth (5 Gauss-Newton
+  # steps, priors 0.25 deg / 5 mm per axis) before the iterations use them: 3 it iMAE 37.15 /
+  # 75.24 / 33.32 (seed 42) and 37.30 / 77.88 / 34.70 (seed 7) against 37.11 / 78.61 / 38.15
+  # and 38.05 / 79.50 / 38.09 without (docs/accuracy_benchmark_2026-12-22.md, section 4).
+  # model.net.pose_refinement=0 gives the VIO poses as they are.
+  pose_refinement: 5

@@ -234,8 +234,8 @@ class VIMDRefiner(nn.Module):
         feature_cost: bool = True,
         patch_grid: PatchGrid = "reference",
         pose_refinement: int = 0,
-        pose_prior_rotation_deg: float = 0.5,
-        pose_prior_translation_m: float = 0.02,
+        pose_prior_rotation_deg: float = 0.25,
+        pose_prior_translation_m: float = 0.005,
     ) -> None:
         super().__init__()
         for name, value, allowed in (

@@ -1,10 +1,10 @@
 """Photometric refinement of VIO relative poses against a dense depth (direct image alignment).
 
 The multi-view cost of the refiner is only as right as the relative poses it warps with. VIO
-hands relative poses between keyframes ~0.1 m apart with errors of ~0.2 deg in rotation and
-~2 deg in the direction of the baseline (the synthetic world's VIO model; docs/
+hands relative poses between keyframes ~0.12 m apart with errors of ~0.15-0.2 deg in rotation
+and ~5 % of the baseline in translation (the synthetic worlds' VIO model; docs/
 accuracy_benchmark_2026-12-22.md, section 4): at a 160-pixel-wide working size a 0.2 deg
-rotation error moves every match by ~0.3 px, the parallax that a 3 % inverse-depth change
+rotation error moves every match by ~0.4 px, the parallax that a 3.5 % inverse-depth change
 causes at 1 m, and the iterations follow the cost to a depth that is wrong by as much.
 
 Given the target's depth, the pose that makes a reference image agree best with the target is
@@ -19,7 +19,10 @@ own uncertainty (``prior_rotation_deg``, ``prior_translation_m``). ``s`` (``pixe
 discounts the pixels for their correlation: depth errors are smooth, so neighbouring residuals
 are not independent evidence. Gauss-Newton on the 6 parameters per reference, with the
 Jacobian of the warped reference image (its bilinearly sampled gradients) and each step
-bounded, is a few dozen milliseconds at the working size.
+bounded. Six parameters need a few thousand residuals: the target pixels used are a strided
+grid of at most ``max_pixels`` (8192: every 2nd row and column at 128x160, every 4th at
+288x384), each weighted for the pixels it stands for, so the cost does not grow with the
+working size.
 
 Rotation is observed by every textured pixel whatever its depth; translation only through
 parallax, so a wrong depth can trade against it: the prior keeps a translation that the depth
@@ -41,14 +44,86 @@ _MAD_TO_SIGMA = 1.4826
 _HUBER_K = 1.345
 
 
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product along dim 1 of ``(N, 3, ...)`` tensors (plain arithmetic: exportable)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=1)
+
+
 def twist_to_pose(xi: torch.Tensor) -> torch.Tensor:
-    """``(N, 6)`` twists ``(translation, rotation)`` -> ``(N, 4, 4)`` rigid transforms (exp map)."""
-    hat = xi.new_zeros(xi.shape[0], 4, 4)
-    w = xi[:, 3:]
-    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    hat[:, 1, 0], hat[:, 2, 0], hat[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    hat[:, :3, 3] = xi[:, :3]
-    return torch.linalg.matrix_exp(hat)
+    """``(N, 6)`` twists ``(translation, rotation)`` -> ``(N, 4, 4)`` rigid transforms (exp map).
+
+    Closed form (Rodrigues for the rotation, its left Jacobian for the translation) instead of
+    ``matrix_exp``, which ONNX has no operator for; below 1e-3 rad the Taylor series of the
+    coefficients (exact to float precision there) avoids their 0/0.
+    """
+    v, w = xi[:, :3], xi[:, 3:]
+    theta2 = (w * w).sum(dim=1, keepdim=True)
+    theta = theta2.clamp_min(1e-12).sqrt()
+    small = theta < 1e-3
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(safe)) / safe**2)
+    c = torch.where(small, 1 / 6 - theta2 / 120, (safe - torch.sin(safe)) / safe**3)
+    zero = torch.zeros_like(w[:, 0])
+    hat = torch.stack(
+        [
+            torch.stack([zero, -w[:, 2], w[:, 1]], dim=1),
+            torch.stack([w[:, 2], zero, -w[:, 0]], dim=1),
+            torch.stack([-w[:, 1], w[:, 0], zero], dim=1),
+        ],
+        dim=1,
+    )  # (N, 3, 3)
+    hat2 = hat @ hat
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    R = eye + a[..., None] * hat + b[..., None] * hat2
+    V = eye + b[..., None] * hat + c[..., None] * hat2
+    t = (V @ v[..., None])[..., 0]
+    top = torch.cat([R, t[..., None]], dim=2)  # (N, 3, 4)
+    bottom = torch.tensor([[[0.0, 0.0, 0.0, 1.0]]], dtype=xi.dtype, device=xi.device)
+    return torch.cat([top, bottom.expand(xi.shape[0], 1, 4)], dim=1)
+
+
+def solve_spd(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """``H x = g`` for ``(N, n, n)`` symmetric positive-definite ``H`` and ``(N, n)`` ``g``.
+
+    Cholesky unrolled over the (small, fixed) size: plain arithmetic that ONNX exports, where
+    ``torch.linalg.solve`` has no operator.
+    """
+    n = H.shape[-1]
+    L: list[list[torch.Tensor | None]] = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = H[:, i, j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]  # type: ignore[operator]
+            L[i][j] = acc.clamp_min(1e-20).sqrt() if i == j else acc / L[j][j]  # type: ignore[operator]
+    y: list[torch.Tensor] = []
+    for i in range(n):
+        acc = g[:, i]
+        for k in range(i):
+            acc = acc - L[i][k] * y[k]  # type: ignore[operator]
+        y.append(acc / L[i][i])  # type: ignore[operator]
+    x: list[torch.Tensor | None] = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - L[k][i] * x[k]  # type: ignore[operator]
+        x[i] = acc / L[i][i]  # type: ignore[operator]
+    return torch.stack(x, dim=1)  # type: ignore[arg-type]
+
+
+def masked_median(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``(N, M)`` values -> ``(N,)`` lower median of those where ``mask`` (0 where none).
+
+    A sort and a gather (``nanmedian`` has no ONNX operator).
+    """
+    count = mask.sum(dim=1, keepdim=True)
+    ordered = torch.sort(torch.where(mask, values, torch.full_like(values, float("inf"))), 1)[0]
+    index = ((count - 1).clamp_min(0) // 2).long()
+    median = ordered.gather(1, index)[:, 0]
+    return torch.where(count[:, 0] > 0, median, torch.zeros_like(median))
 
 
 def image_gradients(image: torch.Tensor) -> torch.Tensor:
@@ -67,13 +142,13 @@ def refine_relative_poses(
     K: torch.Tensor,
     T_ref_tgt: torch.Tensor,
     iterations: int = 5,
-    prior_rotation_deg: float = 0.5,
-    prior_translation_m: float = 0.02,
+    prior_rotation_deg: float = 0.25,
+    prior_translation_m: float = 0.005,
     pixel_weight: float = 1.0 / 16.0,
     max_step_rotation_deg: float = 1.0,
     max_step_translation_m: float = 0.02,
     valid: torch.Tensor | None = None,
-    keep_baseline: bool = False,
+    max_pixels: int = 8192,
 ) -> torch.Tensor:
     """Refine target-to-reference poses so the warped references match the target image.
 
@@ -89,8 +164,8 @@ def refine_relative_poses(
         pixel_weight: weight of one pixel's residual in the posterior (module docstring).
         max_step_rotation_deg, max_step_translation_m: bound on one step's correction.
         valid: optional ``(B, 1, H, W)`` mask of target pixels to use (e.g. a valid depth).
-        keep_baseline: keep the length of each reference's translation (VIO's metric scale)
-            after every step, so a global depth error cannot trade against it.
+        max_pixels: the target pixels used are every ``s``-th row and column, ``s`` the
+            smallest stride that leaves at most this many (module docstring).
 
     Returns:
         ``(B, R, 4, 4)`` refined poses (no gradient).
@@ -103,6 +178,7 @@ def refine_relative_poses(
         ("pixel_weight", pixel_weight),
         ("max_step_rotation_deg", max_step_rotation_deg),
         ("max_step_translation_m", max_step_translation_m),
+        ("max_pixels", max_pixels),
     ):
         if not value > 0:
             raise ValueError(f"refine_relative_poses: {name}={value} must be > 0")
@@ -113,20 +189,34 @@ def refine_relative_poses(
     dtype = target.dtype
     n = b * r
     T = T_ref_tgt.flatten(0, 1).to(dtype)
-    baseline = T[:, :3, 3].norm(dim=1, keepdim=True)
     refs = references.flatten(0, 1)
     # Sampled together: the reference image and its gradients at the warped positions.
     stack = torch.cat([refs, image_gradients(refs)], dim=1)
-    Kn = K.to(dtype).repeat_interleave(r, 0)
-    points = backproject(1.0 / inv_depth.clamp_min(1e-6), K.to(dtype))
-    points = points.repeat_interleave(r, 0).flatten(2)  # (n, 3, HW)
-    tgt = target.repeat_interleave(r, 0).flatten(1)  # (n, HW)
-    use = torch.isfinite(tgt) & (inv_depth > 0).flatten(1).repeat_interleave(r, 0)
+
+    def per_reference(x: torch.Tensor) -> torch.Tensor:
+        """``(B, ...)`` -> ``(B * R, ...)``, each batch item once per reference."""
+        return x[:, None].expand(b, r, *x.shape[1:]).flatten(0, 1)
+
+    # Six parameters need a few thousand residuals, not every pixel of the working size: a
+    # fixed stride keeps the cost flat in the resolution (each used pixel stands for s^2, so
+    # the posterior's balance with the prior stays that of all pixels).
+    s = max(1, math.ceil(math.sqrt(h * w / max_pixels)))
+    pixel_weight = pixel_weight * s * s
+    inv_used = inv_depth[..., ::s, ::s]
+    # Pixel (i, j) of the strided grid is pixel (s i, s j) of the image: K with f / s, c / s.
+    K_used = K.to(dtype) * torch.tensor([[1.0 / s], [1.0 / s], [1.0]], dtype=dtype, device=K.device)
+    Kn = per_reference(K.to(dtype))
+    points = per_reference(backproject(1.0 / inv_used.clamp_min(1e-6), K_used))
+    tgt = per_reference(target[..., ::s, ::s].flatten(1))  # (n, HW used)
+    use = torch.isfinite(tgt) & per_reference((inv_used > 0).flatten(1))
     if valid is not None:
-        use &= valid.flatten(1).bool().repeat_interleave(r, 0)
+        use &= per_reference(valid[..., ::s, ::s].flatten(1).bool())
     fx, fy = Kn[:, 0, 0, None], Kn[:, 1, 1, None]
-    prior = torch.tensor(
-        [prior_translation_m**-2] * 3 + [math.radians(prior_rotation_deg) ** -2] * 3,
+    precision = [prior_translation_m**-2] * 3 + [math.radians(prior_rotation_deg) ** -2] * 3
+    prior = torch.tensor(precision, dtype=dtype, device=target.device)
+    # Built from Python numbers (a graph constant, where torch.diag would be an op to export).
+    prior_matrix = torch.tensor(
+        [[p if i == j else 0.0 for j in range(6)] for i, p in enumerate(precision)],
         dtype=dtype,
         device=target.device,
     )
@@ -137,8 +227,9 @@ def refine_relative_poses(
     )
     xi_total = target.new_zeros(n, 6)
     for _ in range(iterations):
-        moved = transform_points(T, points.view(n, 3, h, w)).flatten(2)  # (n, 3, HW)
-        pixels, z = project(moved.view(n, 3, h, w), Kn)
+        moved = transform_points(T, points)
+        pixels, z = project(moved, Kn)
+        moved = moved.flatten(2)  # (n, 3, HW used)
         u, v = pixels[:, 0].flatten(1), pixels[:, 1].flatten(1)
         grid = torch.stack([2 * u / max(w - 1, 1) - 1, 2 * v / max(h - 1, 1) - 1], dim=-1)
         sampled = F.grid_sample(
@@ -152,24 +243,19 @@ def refine_relative_poses(
         gu, gv = sampled[:, 1], sampled[:, 2]
         # d(intensity)/d(point in the reference camera) = grad I . d(pixel)/d(point)
         g = torch.stack([gu * fx / zz, gv * fy / zz, -(gu * fx * x + gv * fy * y) / zz**2], 1)
-        J = torch.cat([g, torch.linalg.cross(moved, g, dim=1)], dim=1)  # (n, 6, HW)
-        n_ok = ok.sum(dim=1).clamp_min(1)
-        abs_res = torch.where(ok, res.abs(), torch.full_like(res, float("nan")))
-        sigma = (_MAD_TO_SIGMA * abs_res.nanmedian(dim=1).values).nan_to_num(1.0).clamp_min(1e-4)
+        J = torch.cat([g, _cross(moved, g)], dim=1)  # (n, 6, HW)
+        n_ok = ok.sum(dim=1)
+        sigma = (_MAD_TO_SIGMA * masked_median(res.abs(), ok)).clamp_min(1e-4)
         k = _HUBER_K * sigma[:, None]
         weight = torch.where(ok, (k / res.abs().clamp_min(1e-12)).clamp(max=1.0), 0.0)
         weight = weight * (pixel_weight / sigma[:, None] ** 2)
         Jw = J * weight[:, None]
-        H = Jw @ J.transpose(1, 2) + torch.diag_embed(prior.expand(n, 6))
+        H = Jw @ J.transpose(1, 2) + prior_matrix
         grad = (Jw * res[:, None]).sum(dim=2) + prior * xi_total
-        step = -torch.linalg.solve(H, grad[..., None])[..., 0]
+        step = -solve_spd(H, grad)
         # Too few pixels to say anything (a textureless or out-of-view reference): no step.
         step = torch.where((n_ok > 64)[:, None], step, torch.zeros_like(step))
         step = torch.maximum(torch.minimum(step, step_cap), -step_cap)
         T = twist_to_pose(step) @ T
-        if keep_baseline:
-            t = T[:, :3, 3]
-            T = T.clone()
-            T[:, :3, 3] = t * (baseline / t.norm(dim=1, keepdim=True).clamp_min(1e-12))
         xi_total = xi_total + step
     return T.view(b, r, 4, 4).to(T_ref_tgt.dtype)
