@@ -769,14 +769,20 @@ def test_hypothesis_parallax_is_the_analytic_disparity_change() -> None:
         assert torch.isfinite(model(**x).final_inv_depth).all()
 
 
-def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size() -> None:
+@pytest.mark.parametrize("pose_refinement", [0, 3])
+def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size(
+    pose_refinement: int,
+) -> None:
+    # With pose_refinement the cached frames' packed grey images are aligned the same way.
     with pytest.raises(ValueError, match="multiple of 4"):
         VIMDRefiner(working_hw=(30, 48), image_cost=True)
     native = VIMDRefiner(working_hw=None, iterations=1, image_cost=True)
     with pytest.raises(ValueError, match=r"\(30, 48\) at the working size"):
         native.encode_images(torch.rand(1, 3, 30, 48))
     torch.manual_seed(0)
-    model = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True).eval()
+    model = VIMDRefiner(
+        working_hw=WORK, iterations=2, image_cost=True, pose_refinement=pose_refinement
+    ).eval()
     x = make_inputs(b=1)
     with torch.no_grad():
         pred = model(**x)
