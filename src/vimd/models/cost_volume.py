@@ -110,11 +110,13 @@ def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
     between views do not read as a mismatch.
     """
     grey = images.mean(dim=1, keepdim=True)
-    # One convolution whose nine filters pick a neighbour and subtract the patch mean: the
-    # same values as unfold + mean to float rounding, in half the time (and a plain Conv in an
-    # exported graph).
-    kernel = torch.eye(PATCH_CHANNELS, dtype=grey.dtype, device=grey.device) - 1.0 / 9.0
-    return F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), kernel.view(-1, 1, 3, 3))
+    # Nine shifted views of the padded image: elementwise, so the values do not depend on a
+    # convolution backend's kernel choice (a oneDNN conv gave a resumed training other weights
+    # than an uninterrupted one in the same process; tests/test_faults.py).
+    h, w = grey.shape[-2:]
+    padded = F.pad(grey, (1, 1, 1, 1), mode="replicate")
+    patches = torch.cat([padded[..., i : i + h, j : j + w] for i in range(3) for j in range(3)], 1)
+    return patches - patches.mean(dim=1, keepdim=True)
 
 
 def patch_validity(valid: torch.Tensor) -> torch.Tensor:
