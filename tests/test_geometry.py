@@ -20,6 +20,7 @@ from vimd.ops.geometry import (
     pose_to_quat,
     project,
     relative_pose,
+    reprojection,
     rotation_angle_deg,
     scale_intrinsics,
     transform_points,
@@ -156,6 +157,23 @@ def test_warp_identity_and_validity() -> None:
     behind[0, 2, 3] = -5.0  # target points at z = 2 end up at z = -3 in the reference
     _, valid_behind = warp(img, inv, _K(), behind)
     assert not valid_behind.any()
+
+
+def test_reprojection_is_linear_in_inverse_depth() -> None:
+    """``rays + q * offset`` is the reprojection of every pixel at inverse depth ``q`` (in
+    grid_sample units, times ``z q``), against project(transform(backproject)) at three depths."""
+    K = _K()
+    T = torch.from_numpy(_pose([0.04, -0.02, 0.03], [0.2, -0.05, 0.1]))[None]
+    rays, offset = reprojection(K, T, (H, W))
+    for depth in (0.5, 2.0, 7.0):
+        d = torch.full((1, 1, H, W), depth, dtype=torch.float64)
+        pixels, z = project(transform_points(T, backproject(d, K)), K)
+        cam = rays + offset / depth  # (1, HW, 3)
+        zq = cam[..., 2]
+        gx, gy = cam[..., 0] / zq, cam[..., 1] / zq
+        assert torch.allclose(gx, 2 * pixels[:, 0].flatten(1) / (W - 1) - 1, atol=1e-10)
+        assert torch.allclose(gy, 2 * pixels[:, 1].flatten(1) / (H - 1) - 1, atol=1e-10)
+        assert torch.allclose(zq * depth, z.flatten(1), atol=1e-10)
 
 
 # ------------------------------------------------------------------------------------------

@@ -32,6 +32,30 @@ def test_l1_masked_mean_on_depth() -> None:
     assert out.total.item() == pytest.approx(1.5 / 3, rel=1e-6)
 
 
+def test_l1_in_inverse_and_log_space() -> None:
+    """``space``: the same predictions measured as iMAE's pixel error and as log error."""
+    gt, valid = gt_2x2()
+    pred_depth = torch.tensor([[2.0, 2.0], [2.0, 1.0]]).view(1, 1, 2, 2)
+    pred = DepthPrediction([1.0 / pred_depth])
+    inverse = DepthLoss(kind="l1", space="inverse")(pred, gt, valid)
+    # valid pixels 1, 2, 4 m against 2 m: |1 - 1/2|, 0, |1/4 - 1/2|
+    assert inverse.total.item() == pytest.approx((0.5 + 0.25) / 3, rel=1e-6)
+    log = DepthLoss(kind="l1", space="log")(pred, gt, valid)
+    assert log.total.item() == pytest.approx(2 * math.log(2.0) / 3, rel=1e-6)
+    # An exact prediction costs nothing in every space.
+    exact = DepthPrediction([1.0 / gt])
+    for space in ("depth", "inverse", "log"):
+        out = DepthLoss(kind="l1", space=space)(exact, gt, valid)
+        assert out.total.item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_loss_space_needs_an_l1_kind() -> None:
+    with pytest.raises(ValueError, match="space='log' needs an L1 kind"):
+        DepthLoss(kind="laplace", space="log")
+    with pytest.raises(ValueError, match="space='disparity'"):
+        DepthLoss(kind="l1", space="disparity")  # type: ignore[arg-type]
+
+
 def test_l1_sequence_unmasked_mean_and_gamma() -> None:
     gt, valid = gt_2x2()
     p1 = torch.full_like(gt, 1.0 / 2.0)  # depth 2 everywhere

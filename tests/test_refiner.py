@@ -611,9 +611,14 @@ def test_twist_to_pose_is_the_exponential_map() -> None:
     assert torch.equal(grads[:, 1], torch.full((1, 2, 3), 5.0))
 
 
-def test_exportable_pose_ops_equal_torch_linalg() -> None:
-    # The closed forms that keep the refinement exportable equal torch's general routines:
-    # the exp map (large, small and zero rotations), an SPD solve, a masked median.
+@pytest.mark.parametrize("exporting", [False, True])
+def test_exportable_pose_ops_equal_torch_linalg(
+    exporting: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The closed forms that keep the refinement exportable (the paths taken while exporting to
+    # ONNX) and the eager ones equal torch's general routines: the exp map (large, small and
+    # zero rotations), an SPD solve, a masked median.
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: exporting)
     g = torch.Generator().manual_seed(0)
     xi = torch.randn(6, 6, generator=g, dtype=torch.float64)
     xi[1, 3:] *= 1e-4  # below the Taylor branch's 1e-3 rad

@@ -41,6 +41,7 @@ net:
   channels_last: true
   input_resize: bicubic   # bicubic | bilinear | area
   head_dim: 16            # 32 = research code
+  context_width: 48       # channels of the context encoder's stride-2 stage (x2 at stride 4)
   # How the refiner reads its inputs and starts (vimd.models.refiner docstring). Defaults: the
   # residual recipe that starts from GA x scaffold; the paper's choice is the first of each
   # list (`model=vimd_paper` sets them all). The accuracy benchmark measured each.

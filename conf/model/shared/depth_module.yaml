@@ -51,6 +51,7 @@ loss:
   lowres_gt: min          # min | nearest
   unmasked_mean: null     # null: true only for l1_sequence
   missing_log_var: l1     # l1 (warn and fall back) | error
+  space: depth            # depth (paper) | inverse | log: what the L1 kinds compare
 
 # Parameter-free models (ga, scaffold) keep it for a uniform shape; configure_optimizers then
 # returns None.

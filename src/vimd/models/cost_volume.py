@@ -36,7 +36,14 @@ from typing import Literal, get_args
 import torch
 import torch.nn.functional as F
 
-from vimd.ops.geometry import backproject, project, transform_points, warp
+from vimd.ops.geometry import (
+    backproject,
+    project,
+    reprojection,
+    sample_reprojected,
+    transform_points,
+    warp,
+)
 
 CostKind = Literal["cosine", "sqdiff"]
 InvalidCost = Literal["zero", "neutral"]
@@ -98,9 +105,19 @@ def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.T
     dot = (a * b).sum(dim, keepdim=True)
     # Two rsqrt, not rsqrt(sq_a * sq_b): the product of two floored squares (1e-48) underflows
     # float32 to 0, and a textureless patch then gives 0 * inf = NaN.
-    inv_a = torch.rsqrt((a * a).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
-    inv_b = torch.rsqrt((b * b).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
-    return dot * inv_a * inv_b
+    return dot * inverse_norm(a, dim) * inverse_norm(b, dim)
+
+
+def inverse_norm(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
+    """``1 / max(|x|, eps)`` along ``dim``, kept as a size-1 dim (sums of squares, see
+    :func:`cosine_similarity`)."""
+    return torch.rsqrt((x * x).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
+
+
+def unit_vectors(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
+    """``x / max(|x|, eps)`` along ``dim``: ``cosine_similarity(a, b)`` is
+    ``(unit_vectors(a) * b).sum(dim) * inverse_norm(b)``."""
+    return x * inverse_norm(x, dim)
 
 
 def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
@@ -262,18 +279,24 @@ def patch_cost_volume(
         return no_reference_cost(d_tgt, len(hypotheses), validity, invalid, (h, w))
     d_refs = d_refs.flatten(0, 1)
     centre = _centre(hypotheses)
+    # Shared by every hypothesis: the reprojection's depth-independent part and the target's
+    # unit descriptors (normalising them once halves the per-hypothesis passes over 9 channels).
+    rays, offset = reprojection(
+        K.repeat_interleave(r, 0).to(d_refs.dtype), T.flatten(0, 1), d_refs.shape[-2:]
+    )
+    unit_tgt = None if grid == "target" else unit_vectors(d_tgt)[:, None]
     costs, centre_valid = [], None
     for i, factor in enumerate(hypotheses):
-        warped, valid = warp(
-            d_refs,
-            (inv_depth * factor).repeat_interleave(r, 0),
-            K.repeat_interleave(r, 0),
-            T.flatten(0, 1).to(d_refs.dtype),
+        warped, valid = sample_reprojected(
+            d_refs, rays, offset, (inv_depth * factor).repeat_interleave(r, 0)
         )
+        warped = warped.unflatten(0, (b, r))
         if grid == "target":
-            warped = patch_descriptors(warped)
+            warped = patch_descriptors(warped.flatten(0, 1)).unflatten(0, (b, r))
             valid = patch_validity(valid)
-        sim = cosine_similarity(d_tgt[:, None], warped.unflatten(0, (b, r)), dim=2)
+            sim = cosine_similarity(d_tgt[:, None], warped, dim=2)
+        else:
+            sim = (unit_tgt * warped).sum(2, keepdim=True) * inverse_norm(warped, dim=2)
         cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
         costs.append(F.avg_pool2d(cost, stride))
         if validity and i == centre:

@@ -10,6 +10,11 @@ each iteration) is converted to depth ``D = 1 / Z_inv`` and compared with the gr
 * ``l1_sequence`` the research code's loss (L-GRU): L1 averaged over ALL pixels, masked-out
   ones counting as zero (``unmasked_mean`` defaults to True for this kind).
 
+``space`` picks what the L1 kinds compare: ``depth`` (the paper's ``|D - D*|``, m), ``inverse``
+(``|1/D - 1/D*|``, 1/m: the pixel error of iMAE, so near surfaces weigh ~1/D^2 more than in
+depth) or ``log`` (``|log D - log D*|``: relative error, between the two). The likelihood
+kinds stay in depth, where their log-variance is read as a depth-error scale.
+
 Per prediction the pixel losses are averaged over the valid pixels of the whole batch (a
 masked mean; a batch without a valid pixel gives 0, not NaN). The total is the sequence
 average ``sum_i gamma^(N-i) L_i / sum_i gamma^(N-i)`` (gamma = 0.85): the paper's "scales" are
@@ -32,7 +37,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -42,6 +47,8 @@ from vimd.models.prediction import DepthPrediction
 
 LossKind = Literal["l1", "laplace", "gaussian", "l1_sequence"]
 Supervision = Literal["full", "low"]
+ErrorSpace = Literal["depth", "inverse", "log"]
+ERROR_SPACES: tuple[str, ...] = get_args(ErrorSpace)
 LowresGT = Literal["min", "nearest"]
 
 
@@ -111,8 +118,24 @@ def pixel_loss(
     log_var: torch.Tensor | None,
     kind: LossKind,
     eps: float,
+    space: ErrorSpace = "depth",
 ) -> torch.Tensor:
-    """Per-pixel loss ``(B, 1, H, W)`` of depth predictions (see the module docstring)."""
+    """Per-pixel loss ``(B, 1, H, W)`` of depth predictions (see the module docstring).
+
+    ``gt_depth`` must be positive where the loss is used (invalid pixels may hold anything:
+    the caller masks them out with ``where``)."""
+    if kind in ("l1", "l1_sequence"):
+        if space == "inverse":
+            return (1.0 / pred_depth - 1.0 / gt_depth.clamp_min(1e-6)).abs()
+        if space == "log":
+            return (torch.log(pred_depth) - torch.log(gt_depth.clamp_min(1e-6))).abs()
+        if space != "depth":
+            raise ValueError(f"pixel_loss: space={space!r}; expected one of {ERROR_SPACES}")
+    elif space != "depth":
+        raise ValueError(
+            f"pixel_loss: space={space!r} is defined for the L1 kinds, not {kind!r} (its "
+            "log-variance is a depth-error scale)"
+        )
     err = (pred_depth - gt_depth).abs()
     if kind in ("l1", "l1_sequence"):
         return err
@@ -141,6 +164,8 @@ class DepthLoss(nn.Module):
             ``l1_sequence``).
         missing_log_var: ``l1`` (fall back with a warning) or ``error`` when a likelihood loss
             gets a prediction without log-variance.
+        space: what the L1 kinds compare: ``depth`` (paper), ``inverse`` or ``log`` (module
+            docstring).
     """
 
     def __init__(
@@ -154,8 +179,16 @@ class DepthLoss(nn.Module):
         lowres_gt: LowresGT = "min",
         unmasked_mean: bool | None = None,
         missing_log_var: Literal["l1", "error"] = "l1",
+        space: ErrorSpace = "depth",
     ) -> None:
         super().__init__()
+        if space not in ERROR_SPACES:
+            raise ValueError(f"DepthLoss: space={space!r}; expected one of {ERROR_SPACES}")
+        if space != "depth" and kind in ("laplace", "gaussian"):
+            raise ValueError(
+                f"DepthLoss: space={space!r} needs an L1 kind (l1, l1_sequence), not "
+                f"kind={kind!r}: the likelihood's log-variance is a depth-error scale"
+            )
         if kind not in ("l1", "laplace", "gaussian", "l1_sequence"):
             raise ValueError(
                 f"DepthLoss: kind={kind!r}; expected l1, laplace, gaussian or l1_sequence"
@@ -183,6 +216,7 @@ class DepthLoss(nn.Module):
         self.lowres_gt = lowres_gt
         self.unmasked_mean = kind == "l1_sequence" if unmasked_mean is None else unmasked_mean
         self.missing_log_var = missing_log_var
+        self.space = space
         self._warned = False
 
     def error_scale(self, log_var: torch.Tensor) -> torch.Tensor:
@@ -248,7 +282,7 @@ class DepthLoss(nn.Module):
             gt, valid = cache[size]
             pred_depth = 1.0 / inv.clamp_min(1e-6)
             log_var = None if log_vars is None else log_vars[i]
-            per_pixel = pixel_loss(pred_depth, gt, log_var, kind, self.eps)
+            per_pixel = pixel_loss(pred_depth, gt, log_var, kind, self.eps, self.space)
             mask = valid.to(per_pixel.dtype)
             denom = mask.numel() if self.unmasked_mean else mask.sum().clamp_min(1.0)
             # where() rather than multiply: a non-finite loss at an invalid pixel stays out.

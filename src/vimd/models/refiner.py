@@ -186,6 +186,8 @@ class VIMDRefiner(nn.Module):
         head_dim: channels of the output heads at stride 2 and at the working resolution (the
             research code used 32; 16 halves the heads' cost - 2 instead of 4 GFLOP each at
             288x384 - where they run at full working resolution).
+        context_width: channels of the context encoder's stride-2 stage (its stride-4 stage
+            has twice as many): its convolutions are half the refiner's FLOPs at 48.
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
         cost_hypotheses, cost_validity, knot_inputs, context_image: see the module docstring
             (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
@@ -219,6 +221,7 @@ class VIMDRefiner(nn.Module):
         channels_last: bool = True,
         input_resize: ResizeMode = "bicubic",
         head_dim: int = 16,
+        context_width: int = 48,
         scaffold_encoding: ScaffoldEncoding = "minmax",
         depth_encoding: DepthEncoding = "fixed",
         init_base: InitBase = "ga",
@@ -330,6 +333,7 @@ class VIMDRefiner(nn.Module):
             2 + 2 * int(knot_inputs) + int(context_image),
             hidden_dim,
             context_dim,
+            width=context_width,
             norm=context_norm,
         )
         self.init_head = UpsampleHead(hidden_dim + context_dim, 2 if uncertainty else 1, head_dim)

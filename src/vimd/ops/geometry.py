@@ -105,6 +105,86 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return out.reshape(b, 3, h, w)
 
 
+def reprojection(
+    K: torch.Tensor, T_ref_tgt: torch.Tensor, hw: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the target's pixels land in a reference view, as a linear function of inverse depth.
+
+    A target pixel ``p`` at inverse depth ``q`` maps to ``K (R K^-1 p / q + t)``; multiplied by
+    ``q`` that is ``rays + q * offset`` with ``rays = K R K^-1 p`` (the homography of the plane
+    at infinity) and ``offset = K t``. Both are in :func:`torch.nn.functional.grid_sample`'s
+    normalised coordinates (``align_corners=True``: -1 / +1 at the border pixels' centres), so
+    that every depth hypothesis of a cost costs one multiply-add and one division per pixel.
+
+    Args:
+        K: ``(B, 3, 3)`` intrinsics at ``hw`` (shared by both views).
+        T_ref_tgt: ``(B, 4, 4)`` target-to-reference rigid transforms.
+        hw: ``(H, W)`` of the target and reference images.
+
+    Returns:
+        ``rays (B, H * W, 3)`` and ``offset (B, 1, 3)``: ``rays + q * offset`` is
+        ``(z * gx, z * gy, z) * q`` with ``z`` the point's depth in the reference camera.
+    """
+    h, w = hw
+    dtype = K.dtype if K.is_floating_point() else torch.float32
+    K = K.to(dtype)
+    T = T_ref_tgt.to(dtype)
+    # grid_sample's coordinates: g = 2 u / (W - 1) - 1, folded into the projection.
+    to_grid = torch.tensor(
+        [[2.0 / max(w - 1, 1), 0.0, -1.0], [0.0, 2.0 / max(h - 1, 1), -1.0], [0.0, 0.0, 1.0]],
+        dtype=dtype,
+        device=K.device,
+    )
+    P = to_grid @ K  # (B, 3, 3)
+    grid = pixel_grid(h, w, K.device, dtype).reshape(1, 3, h * w)
+    rays = (P @ T[:, :3, :3] @ torch.linalg.inv(K)) @ grid  # (B, 3, HW)
+    offset = P @ T[:, :3, 3:]  # (B, 3, 1)
+    return rays.transpose(1, 2).contiguous(), offset.transpose(1, 2)
+
+
+def sample_reprojected(
+    features_ref: torch.Tensor,
+    rays: torch.Tensor,
+    offset: torch.Tensor,
+    inv_depth_tgt: torch.Tensor,
+    min_depth: float = 1e-3,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resample reference features at the target pixels' projections (:func:`reprojection`).
+
+    Args:
+        features_ref: ``(B, C, H, W)`` reference features (or an image).
+        rays, offset: ``(B, H * W, 3)`` and ``(B, 1, 3)`` from :func:`reprojection`.
+        inv_depth_tgt: ``(B, 1, H, W)`` target inverse depth (1/m), clamped to >= 1e-6.
+        min_depth: reference-frame depth below which a projection counts as behind the camera.
+
+    Returns:
+        ``warped (B, C, H, W)`` (bilinear, zeros outside) and ``valid (B, 1, H, W)`` (float
+        0/1): 1 where the projection lands inside the reference image and in front of it.
+    """
+    b, _, h, w = features_ref.shape
+    q = inv_depth_tgt.clamp_min(1e-6).reshape(b, h * w, 1).to(rays.dtype)
+    cam = rays + q * offset  # (B, HW, 3) = (z gx, z gy, z) * q
+    zq = cam[..., 2:]
+    safe = torch.where(zq.abs() < 1e-12, torch.full_like(zq, 1e-12), zq)
+    g = cam[..., :2] / safe  # (B, HW, 2)
+    warped = F.grid_sample(
+        features_ref,
+        g.reshape(b, h, w, 2).to(features_ref.dtype),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    )
+    # A border pixel that maps onto itself must stay valid: back-projection and projection
+    # round to ~1e-13 px, which can land just outside the image (seen with float64 inverses);
+    # the tolerance is 1e-4 px in grid units.
+    g_abs = g.abs()
+    inside = (g_abs[..., :1] <= 1.0 + 2e-4 / max(w - 1, 1)) & (
+        g_abs[..., 1:] <= 1.0 + 2e-4 / max(h - 1, 1)
+    )
+    valid = inside & (zq > min_depth * q)
+    return warped, valid.reshape(b, 1, h, w).to(features_ref.dtype)
+
+
 def warp(
     features_ref: torch.Tensor,
     inv_depth_tgt: torch.Tensor,
@@ -116,7 +196,8 @@ def warp(
 
     Every target pixel is back-projected with its depth ``1 / inv_depth_tgt``, moved into the
     reference camera with ``T_ref_tgt`` and projected; the reference features are sampled there
-    bilinearly (zeros outside the image).
+    bilinearly (zeros outside the image). One :func:`reprojection` and one
+    :func:`sample_reprojected`: costs over several depths share the first.
 
     Args:
         features_ref: ``(B, C, H, W)`` reference features (or an image).
@@ -129,25 +210,8 @@ def warp(
         ``warped (B, C, H, W)`` and ``valid (B, 1, H, W)`` (float 0/1): 1 where the projection
         lands inside the reference image and in front of the camera.
     """
-    _, _, h, w = features_ref.shape
-    depth = 1.0 / inv_depth_tgt.clamp_min(1e-6)
-    points_ref = transform_points(T_ref_tgt, backproject(depth, K))
-    pixels, z = project(points_ref, K)
-    u, v = pixels[:, 0], pixels[:, 1]
-    # align_corners=True maps -1/+1 onto the centres of the border pixels, matching our
-    # integer-pixel-centre convention.
-    gx = 2.0 * u / max(w - 1, 1) - 1.0
-    gy = 2.0 * v / max(h - 1, 1) - 1.0
-    grid = torch.stack([gx, gy], dim=-1).to(features_ref.dtype)
-    warped = F.grid_sample(
-        features_ref, grid, mode="bilinear", padding_mode="zeros", align_corners=True
-    )
-    # A border pixel that maps onto itself must stay valid: back-projection and projection
-    # round to ~1e-13 px, which can land just outside [0, w - 1] (seen with float64 inverses).
-    tol = 1e-4
-    inside = (u >= -tol) & (u <= w - 1 + tol) & (v >= -tol) & (v <= h - 1 + tol)
-    valid = (inside & (z[:, 0] > min_depth)).unsqueeze(1).to(features_ref.dtype)
-    return warped, valid
+    rays, offset = reprojection(K.to(inv_depth_tgt.dtype), T_ref_tgt, features_ref.shape[-2:])
+    return sample_reprojected(features_ref, rays, offset, inv_depth_tgt, min_depth)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -88,9 +88,12 @@ def twist_to_pose(xi: torch.Tensor) -> torch.Tensor:
 def solve_spd(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     """``H x = g`` for ``(N, n, n)`` symmetric positive-definite ``H`` and ``(N, n)`` ``g``.
 
-    Cholesky unrolled over the (small, fixed) size: plain arithmetic that ONNX exports, where
-    ``torch.linalg.solve`` has no operator.
+    While exporting to ONNX, a Cholesky unrolled over the (small, fixed) size: plain arithmetic
+    that ONNX exports, where ``torch.linalg.solve`` has no operator; eagerly LAPACK's solve,
+    the same solution (to float rounding) in one call instead of ~100 tiny ones (0.5 ms).
     """
+    if not torch.onnx.is_in_onnx_export():
+        return torch.linalg.solve(H, g[..., None])[..., 0]
     n = H.shape[-1]
     L: list[list[torch.Tensor | None]] = [[None] * n for _ in range(n)]
     for i in range(n):
@@ -117,8 +120,13 @@ def solve_spd(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 def masked_median(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``(N, M)`` values -> ``(N,)`` lower median of those where ``mask`` (0 where none).
 
-    A sort and a gather (``nanmedian`` has no ONNX operator).
+    While exporting to ONNX a sort and a gather (``nanmedian`` has no ONNX operator); eagerly
+    ``nanmedian``, which selects in linear time (the same lower median; the sort was a quarter
+    of the alignment's time).
     """
+    if not torch.onnx.is_in_onnx_export():
+        median = torch.where(mask, values, torch.full_like(values, float("nan"))).nanmedian(1)[0]
+        return torch.nan_to_num(median, nan=0.0)
     count = mask.sum(dim=1, keepdim=True)
     ordered = torch.sort(torch.where(mask, values, torch.full_like(values, float("inf"))), 1)[0]
     index = ((count - 1).clamp_min(0) // 2).long()
