@@ -219,12 +219,15 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     # the measured recipe: every frame a target of the 200-sequence world, L1, no variance head
     assert bench.data.train_targets == "all" and bench.data.generation.n_train_sequences == 200
     assert bench.model.loss.kind == "l1" and not bench.model.uncertainty
+    # L1 on log depth, for SML too; the paper's depth L1 everywhere else
+    assert bench.model.loss.space == "log"
+    assert cfg_factory("train", ["model=vimd"]).model.loss.space == "depth"
     assert not bench.model.net.uncertainty and bench.trainer.val_check_interval == 0.25
     assert bench.model.training_poses == "auto" and not bench.model.use_gt_poses
     assert cfg_factory("train", ["model=vimd"]).model.training_poses == "vio"
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
     assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
-    assert sml.model.scheduler.total_steps == 1000
+    assert sml.model.scheduler.total_steps == 1000 and sml.model.loss.space == "log"
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
     full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
     assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost
