@@ -27,7 +27,8 @@ printed iMAE ratio to the scaffold says how much a perfect use of the cost would
 VIO poses and with exact ones.
 
 ``--pose-prior DEG M`` (repeatable) adds sweeps with the VIO poses aligned photometrically to
-the start depth (the refiner's ``pose_refinement``) and prints their pose errors:
+the start depth (the refiner's ``pose_refinement``) and prints their pose errors;
+``--alignment-depths`` also aligns them with the true depth and with the sweep's own depth:
 
     python benchmarks/bench_cost_resolution.py --frames 32 --sweep 9 --pose-prior 0.5 0.02 \
         --pose-prior 0.25 0.005
@@ -134,18 +135,44 @@ def sweep_factor_field(
     return F.avg_pool2d(log_factor, 9, 1, 4, count_include_pad=False).exp()
 
 
+def aligned_poses(
+    grey: torch.Tensor,
+    inv: torch.Tensor,
+    K: torch.Tensor,
+    T_vio: torch.Tensor,
+    rotation_deg: float,
+    translation_m: float,
+) -> torch.Tensor:
+    """``T_vio (R, 4, 4)`` aligned to the target (``grey (1 + R, 1, h, w)``: target first) with
+    the inverse depth ``inv (1, 1, h, w)``, as the refiner's ``pose_refinement=5`` does."""
+    return refine_relative_poses(
+        grey[:1],
+        grey[None, 1:],
+        inv,
+        K,
+        T_vio[None],
+        iterations=5,
+        prior_rotation_deg=rotation_deg,
+        prior_translation_m=translation_m,
+    )[0]
+
+
 def sweep_report(
     samples: list[dict],
     work: tuple[int, int],
     windows: list[int],
     pose_priors: list[tuple[float, float]],
+    alignment_depths: bool = False,
 ) -> None:
     """iMAE of GA x robust scaffold and of its windowed sweep (VIO, exact and refined poses).
 
     ``pose_priors``: ``(rotation deg, translation m)`` priors of
     :func:`vimd.ops.pose_refinement.refine_relative_poses`, each a row with the VIO poses
     aligned to the start depth as the refiner's ``pose_refinement`` does (5 steps on the
-    descriptors' centre channel); their pose errors are printed too.
+    descriptors' centre channel); their pose errors are printed too. ``alignment_depths``
+    adds, per prior, the alignment with the true depth (how much a better depth would make
+    the poses better) and with the depth of the first window's sweep (aligning again after
+    the cost has moved the start).
     """
     from vimd.ops.alignment import SparseAligner
     from vimd.ops.metrics import compute_depth_metrics
@@ -171,21 +198,22 @@ def sweep_report(
         inv = F.interpolate(base, size=work, mode="area")
         poses = {"vio": s["T_ref_tgt"], "gt": s["T_ref_tgt_gt"]}
         grey = desc[:, centre : centre + 1]
+        true_inv = torch.where(b["gt_valid"].bool(), 1.0 / b["gt_depth"].clamp_min(0.1), base)
         for rotation_deg, translation_m in pose_priors:
-            name = f"refined {rotation_deg:g} deg/{translation_m:g} m"
-            poses[name] = refine_relative_poses(
-                grey[:1],
-                grey[None, 1:],
-                inv,
-                K,
-                s["T_ref_tgt"][None],
-                iterations=5,
-                prior_rotation_deg=rotation_deg,
-                prior_translation_m=translation_m,
-            )[0]
-            refined.setdefault(name, []).append(
-                {"T_ref_tgt": poses[name], "T_ref_tgt_gt": s["T_ref_tgt_gt"]}
-            )
+            prior = f"{rotation_deg:g} deg/{translation_m:g} m"
+            args = (K, s["T_ref_tgt"], rotation_deg, translation_m)
+            first = aligned_poses(grey, inv, *args)
+            runs = {f"refined {prior}": first}
+            if alignment_depths:
+                true_work = F.interpolate(true_inv, size=work, mode="area")
+                runs[f"refined {prior}, true depth"] = aligned_poses(grey, true_work, *args)
+                swept = inv * sweep_factor_field(desc, inv, K, first, windows[0])
+                runs[f"refined {prior}, sweep depth"] = aligned_poses(grey, swept, *args)
+            for name, T in runs.items():
+                poses[name] = T
+                refined.setdefault(name, []).append(
+                    {"T_ref_tgt": T, "T_ref_tgt_gt": s["T_ref_tgt_gt"]}
+                )
         for pose_name, T in poses.items():
             for w in windows:
                 field = sweep_factor_field(desc, inv, K, T, w)
@@ -220,6 +248,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         metavar=("DEG", "M"),
         help="with --sweep: also sweep with VIO poses refined under this prior (repeatable)",
+    )
+    p.add_argument(
+        "--alignment-depths",
+        action="store_true",
+        help="with --pose-prior: also align with the true depth and with the sweep's depth",
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -282,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:18s} {np.mean(r['hit']):6.3f}   " + " ".join(f"{v:.3f}" for v in curve))
     print(f"(hit chance {len(NEAR_TRUTH) / len(FACTORS):.2f})")
     if args.sweep is not None:
-        sweep_report(samples, work, args.sweep or [9], [tuple(p) for p in args.pose_prior or []])
+        priors = [tuple(p) for p in args.pose_prior or []]
+        sweep_report(samples, work, args.sweep or [9], priors, args.alignment_depths)
     return 0
 
 
