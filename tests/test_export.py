@@ -129,15 +129,16 @@ def test_export_with_pose_refinement_matches_pytorch(tmp_path: Path) -> None:
     onnx_poses = torch.from_numpy(session.run(None, feed)[0])
     torch.testing.assert_close(onnx_poses, refined, atol=1e-5, rtol=0)
 
-    torch.manual_seed(0)
-    kwargs = dict(working_hw=(48, 64), iterations=2, image_cost=True, pose_refinement=3)
-    net = _perturbed(VIMDRefiner(**kwargs).eval())
-    x = example_inputs(1, 48, 64, 2, seed=3, names=input_names(net))
-    with torch.no_grad():
-        inv, _ = RefinerExport(net, 2)(*x)
-    path = export_onnx(net, tmp_path / "refiner.onnx", iters=2, height=48, width=64)
-    errors = check_onnx(net, path, iters=2, height=48, width=64)
-    assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
+    for realign in (False, True):  # pose_realign: aligned again before the second iteration
+        torch.manual_seed(0)
+        kwargs = dict(working_hw=(48, 64), iterations=2, image_cost=True, pose_refinement=3)
+        net = _perturbed(VIMDRefiner(**kwargs, pose_realign=realign).eval())
+        x = example_inputs(1, 48, 64, 2, seed=3, names=input_names(net))
+        with torch.no_grad():
+            inv, _ = RefinerExport(net, 2)(*x)
+        path = export_onnx(net, tmp_path / f"refiner_{realign}.onnx", iters=2, height=48, width=64)
+        errors = check_onnx(net, path, iters=2, height=48, width=64)
+        assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
 
 
 def test_readme_export_command(tmp_path: Path, trained_run: Path) -> None:

@@ -683,6 +683,60 @@ def test_refiner_pose_refinement_aligns_the_packed_images(grid: str) -> None:
         VIMDRefiner(**kwargs, pose_refinement=-1)
 
 
+def test_pose_realign_aligns_from_the_vio_poses_with_each_iterations_depth() -> None:
+    # pose_realign: before every iteration after the first the VIO poses are aligned again,
+    # with the depth that iteration starts from, and that iteration's cost uses those poses.
+    v = rendered_views((96, 128))
+    h, w = v["images"].shape[-2:]
+    model = VIMDRefiner(
+        working_hw=(h, w),
+        iterations=3,
+        image_cost=True,
+        feature_cost=False,
+        hidden_dim=16,
+        pose_refinement=2,
+        pose_realign=True,
+    ).eval()
+    with torch.no_grad():  # a non-zero update head, so each iteration moves the depth
+        model.update.head.out.bias.fill_(0.2)
+    calls: list[tuple[torch.Tensor, torch.Tensor]] = []
+    aligned: list[torch.Tensor] = []
+    costs: list[torch.Tensor] = []
+    align, image_cost = model._refine_poses, model._image_cost
+
+    def spy_align(d_tgt, d_refs, inv, K, T):  # type: ignore[no-untyped-def]
+        calls.append((inv.clone(), T.clone()))
+        aligned.append(align(d_tgt, d_refs, inv, K, T))
+        return aligned[-1]
+
+    def spy_cost(d_tgt, d_refs, inv, K, T):  # type: ignore[no-untyped-def]
+        costs.append(T.clone())
+        return image_cost(d_tgt, d_refs, inv, K, T)
+
+    model._refine_poses, model._image_cost = spy_align, spy_cost
+    noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
+    depth = 1.0 / v["depth"][:1]
+    with torch.no_grad():
+        out = model(
+            v["images"][:1],
+            depth,
+            torch.full_like(depth, 0.5),
+            v["K"][:1],
+            v["images"][None, 1:],
+            noisy,
+        )
+    assert len(calls) == 3 and len(costs) == 3
+    for i, (inv, T) in enumerate(calls):
+        torch.testing.assert_close(inv, out.inv_depth_lowres[i])  # the iteration's start
+        torch.testing.assert_close(T, noisy)  # always from the VIO poses
+    assert not torch.equal(calls[0][0], calls[2][0])  # the depth moved between alignments
+    for i in range(3):  # each iteration's cost warps with its own alignment's poses
+        assert torch.equal(costs[i], aligned[i])
+    assert not torch.equal(aligned[0], aligned[2])
+    with pytest.raises(ValueError, match="pose_realign=True needs pose_refinement"):
+        VIMDRefiner(working_hw=(h, w), iterations=1, image_cost=True, pose_realign=True)
+
+
 def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> None:
     # A reference moved 100 m sideways sees none of the target. With invalid="zero" it halves
     # the cost of every hypothesis (0 reads as a match); with "neutral" the cost is the other

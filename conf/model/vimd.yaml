@@ -66,6 +66,7 @@ net:
   # VIO error per axis (vimd.ops.pose_refinement). On in model=vimd_fast, where it was
   # measured (docs/accuracy_benchmark_2026-12-22.md, section 4).
   pose_refinement: 0
+  pose_realign: false       # align again before every later iteration, with its depth
   pose_prior_rotation_deg: 0.25
   pose_prior_translation_m: 0.005
 

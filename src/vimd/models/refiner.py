@@ -63,7 +63,9 @@ Beyond the paper (each an option; the paper's choice is the first value):
   ``0``: the VIO poses as given). The cost's optimum follows the VIO pose error, not the true
   depth; the prior (``pose_prior_rotation_deg``, ``pose_prior_translation_m``: the VIO error per
   axis) keeps what the image cannot determine. Needs ``image_cost`` (the grey images travel
-  packed with the features).
+  packed with the features). ``pose_realign`` aligns the VIO poses again before every later
+  iteration, with that iteration's depth (aligned to the true depth the poses' errors halve:
+  ``benchmarks/bench_cost_resolution.py --alignment-depths``).
 """
 
 from __future__ import annotations
@@ -188,6 +190,8 @@ class VIMDRefiner(nn.Module):
             288x384 - where they run at full working resolution).
         context_width: channels of the context encoder's stride-2 stage (its stride-4 stage
             has twice as many): its convolutions are half the refiner's FLOPs at 48.
+        pose_refinement, pose_realign, pose_prior_rotation_deg, pose_prior_translation_m: the
+            photometric alignment of the VIO poses (module docstring).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
         cost_hypotheses, cost_validity, knot_inputs, context_image: see the module docstring
             (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
@@ -237,6 +241,7 @@ class VIMDRefiner(nn.Module):
         feature_cost: bool = True,
         patch_grid: PatchGrid = "reference",
         pose_refinement: int = 0,
+        pose_realign: bool = False,
         pose_prior_rotation_deg: float = 0.25,
         pose_prior_translation_m: float = 0.005,
     ) -> None:
@@ -274,6 +279,11 @@ class VIMDRefiner(nn.Module):
             raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
         if pose_refinement < 0:
             raise ValueError(f"VIMDRefiner: pose_refinement={pose_refinement} must be >= 0")
+        if pose_realign and not pose_refinement:
+            raise ValueError(
+                "VIMDRefiner: pose_realign=True needs pose_refinement > 0 (the Gauss-Newton "
+                "steps of each alignment)"
+            )
         if pose_refinement and not image_cost:
             raise ValueError(
                 "VIMDRefiner: pose_refinement needs image_cost=True (it aligns the grey images "
@@ -325,6 +335,7 @@ class VIMDRefiner(nn.Module):
         self.feature_cost = feature_cost
         self.patch_grid = patch_grid
         self.pose_refinement = pose_refinement
+        self.pose_realign = pose_realign
         self.pose_prior = (pose_prior_rotation_deg, pose_prior_translation_m)
         # Channels of the encoder's part of a frame's features (0 without the feature cost).
         self.feature_dim = feature_dim if feature_cost else 0
@@ -682,18 +693,25 @@ class VIMDRefiner(nn.Module):
             K_feat = self.feature_intrinsics(K, native_hw, work_hw, feat_hw)
             K_work = scale_intrinsics(K, native_hw, work_hw)
             d_tgt = d_refs = None
+            T_vio, aligned_images = T_ref_tgt, None
             if self.image_cost:
                 # Unpacked once here, not in every iteration's cost (4.5 ms a call at 288x384).
                 c = self.feature_dim
                 d_tgt = unpack_descriptors(f_tgt[:, c:])
                 d_refs = unpack_descriptors(f_refs[:, :, c:])
                 if self.pose_refinement:
-                    T_ref_tgt = self._refine_poses(d_tgt, d_refs, z, K_work, T_ref_tgt)
+                    aligned_images = (d_tgt, d_refs)
+                    T_ref_tgt = self._refine_poses(d_tgt, d_refs, z, K_work, T_vio)
                 if self.patch_grid == "target":  # packed grey: the target's own patches
                     d_tgt = patch_descriptors(d_tgt)
                 f_tgt, f_refs = f_tgt[:, :c], f_refs[:, :, :c]
-            for _ in range(iters):
+            for i in range(iters):
                 z_in = z.detach() if self.detach else z
+                if self.pose_realign and i > 0 and aligned_images is not None:
+                    # Aligned again from the VIO poses with the refined depth: the alignment
+                    # trades translation against the depth it is given, and the refined depth
+                    # is nearer the truth than the initial one.
+                    T_ref_tgt = self._refine_poses(*aligned_images, z_in, K_work, T_vio)
                 # area = mean over each 4x4 block: the feature pixel's footprint.
                 z_feat = F.interpolate(z_in, size=feat_hw, mode="area")
                 costs = []
