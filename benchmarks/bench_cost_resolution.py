@@ -198,13 +198,15 @@ def sweep_report(
         inv = F.interpolate(base, size=work, mode="area")
         poses = {"vio": s["T_ref_tgt"], "gt": s["T_ref_tgt_gt"]}
         grey = desc[:, centre : centre + 1]
-        true_inv = torch.where(b["gt_valid"].bool(), 1.0 / b["gt_depth"].clamp_min(0.1), base)
         for rotation_deg, translation_m in pose_priors:
             prior = f"{rotation_deg:g} deg/{translation_m:g} m"
             args = (K, s["T_ref_tgt"], rotation_deg, translation_m)
             first = aligned_poses(grey, inv, *args)
             runs = {f"refined {prior}": first}
             if alignment_depths:
+                true_inv = torch.where(
+                    b["gt_valid"].bool(), 1.0 / b["gt_depth"].clamp_min(0.1), base
+                )
                 true_work = F.interpolate(true_inv, size=work, mode="area")
                 runs[f"refined {prior}, true depth"] = aligned_poses(grey, true_work, *args)
                 swept = inv * sweep_factor_field(desc, inv, K, first, windows[0])

@@ -42,7 +42,6 @@ from vimd.ops.geometry import (
     reprojection,
     sample_reprojected,
     transform_points,
-    warp,
 )
 
 CostKind = Literal["cosine", "sqdiff"]
@@ -153,6 +152,15 @@ def unpack_descriptors(packed: torch.Tensor, stride: int = FEATURE_STRIDE) -> to
     return F.pixel_shuffle(packed.flatten(0, -4), stride).unflatten(0, lead)
 
 
+def _reprojection(
+    K: torch.Tensor, T: torch.Tensor, refs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`vimd.ops.geometry.reprojection` of ``K (B, 3, 3)`` and ``T (B, R, 4, 4)`` for the
+    ``B * R`` flattened references ``refs (B, R, C, h, w)``."""
+    r = refs.shape[1]
+    return reprojection(K.repeat_interleave(r, 0).to(refs.dtype), T.flatten(0, 1), refs.shape[-2:])
+
+
 def _centre(hypotheses: Sequence[float]) -> int:
     """Index of the hypothesis closest to the current depth (factor 1)."""
     return min(range(len(hypotheses)), key=lambda i: abs(hypotheses[i] - 1.0))
@@ -167,6 +175,7 @@ def feature_cost(
     kind: CostKind = "cosine",
     validity: bool = False,
     invalid: InvalidCost = "zero",
+    reprojected: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Matching cost of one inverse depth, averaged over references.
 
@@ -179,6 +188,9 @@ def feature_cost(
         kind: ``cosine`` (one channel) or ``sqdiff`` (one per feature channel).
         validity: append the fraction of references whose warp is valid.
         invalid: what an invalid warp costs (module docstring); ``neutral`` needs ``cosine``.
+        reprojected: ``(rays, offset)`` of ``K`` and ``T`` for the flattened references
+            (:func:`vimd.ops.geometry.reprojection`), when the caller evaluates several depths
+            with the same poses (``None``: computed here).
 
     Returns:
         ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
@@ -194,11 +206,9 @@ def feature_cost(
     out_c = 1 if kind == "cosine" else c
     if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
         return no_reference_cost(f_tgt, out_c, validity, invalid, (h, w))
-    warped, valid = warp(
-        f_refs.flatten(0, 1),
-        inv_depth.repeat_interleave(r, 0),
-        K.repeat_interleave(r, 0),
-        T.flatten(0, 1).to(f_tgt.dtype),
+    rays, offset = _reprojection(K, T, f_refs) if reprojected is None else reprojected
+    warped, valid = sample_reprojected(
+        f_refs.flatten(0, 1), rays, offset, inv_depth.repeat_interleave(r, 0)
     )
     warped = warped.unflatten(0, (b, r))
     valid = valid.unflatten(0, (b, r))
@@ -225,12 +235,14 @@ def feature_cost_volume(
 ) -> torch.Tensor:
     """:func:`feature_cost` at every inverse-depth factor of ``hypotheses`` (shapes as there),
     the costs concatenated; with ``validity`` one channel, that of the current depth."""
-    if tuple(hypotheses) == (1.0,):
-        return feature_cost(f_tgt, f_refs, inv_depth, K, T, kind, validity, invalid)
+    # The poses are the same for every hypothesis: one reprojection serves them all.
+    shared = _reprojection(K, T, f_refs) if f_refs.shape[1] else None
     costs = [
-        feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity, invalid)
+        feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity, invalid, shared)
         for f in hypotheses
     ]
+    if len(costs) == 1:
+        return costs[0]
     if not validity:
         return torch.cat(costs, dim=1)
     centre = _centre(hypotheses)
@@ -277,26 +289,22 @@ def patch_cost_volume(
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
         return no_reference_cost(d_tgt, len(hypotheses), validity, invalid, (h, w))
-    d_refs = d_refs.flatten(0, 1)
     centre = _centre(hypotheses)
     # Shared by every hypothesis: the reprojection's depth-independent part and the target's
     # unit descriptors (normalising them once halves the per-hypothesis passes over 9 channels).
-    rays, offset = reprojection(
-        K.repeat_interleave(r, 0).to(d_refs.dtype), T.flatten(0, 1), d_refs.shape[-2:]
-    )
-    unit_tgt = None if grid == "target" else unit_vectors(d_tgt)[:, None]
+    rays, offset = _reprojection(K, T, d_refs)
+    unit_tgt = unit_vectors(d_tgt)[:, None]
+    d_refs = d_refs.flatten(0, 1)
     costs, centre_valid = [], None
     for i, factor in enumerate(hypotheses):
         warped, valid = sample_reprojected(
             d_refs, rays, offset, (inv_depth * factor).repeat_interleave(r, 0)
         )
-        warped = warped.unflatten(0, (b, r))
         if grid == "target":
-            warped = patch_descriptors(warped.flatten(0, 1)).unflatten(0, (b, r))
+            warped = patch_descriptors(warped)
             valid = patch_validity(valid)
-            sim = cosine_similarity(d_tgt[:, None], warped, dim=2)
-        else:
-            sim = (unit_tgt * warped).sum(2, keepdim=True) * inverse_norm(warped, dim=2)
+        warped = warped.unflatten(0, (b, r))
+        sim = (unit_tgt * warped).sum(2, keepdim=True) * inverse_norm(warped, dim=2)
         cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
         costs.append(F.avg_pool2d(cost, stride))
         if validity and i == centre:

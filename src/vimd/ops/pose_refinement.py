@@ -124,10 +124,10 @@ def masked_median(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     ``nanmedian``, which selects in linear time (the same lower median; the sort was a quarter
     of the alignment's time).
     """
+    count = mask.sum(dim=1, keepdim=True)
     if not torch.onnx.is_in_onnx_export():
         median = torch.where(mask, values, torch.full_like(values, float("nan"))).nanmedian(1)[0]
-        return torch.nan_to_num(median, nan=0.0)
-    count = mask.sum(dim=1, keepdim=True)
+        return torch.where(count[:, 0] > 0, median, torch.zeros_like(median))
     ordered = torch.sort(torch.where(mask, values, torch.full_like(values, float("inf"))), 1)[0]
     index = ((count - 1).clamp_min(0) // 2).long()
     median = ordered.gather(1, index)[:, 0]
