@@ -12,6 +12,7 @@ from vimd.models.cost_volume import (
     NEUTRAL_COST,
     PARALLAX_MAX_PX,
     cosine_similarity,
+    hypothesis_contrast,
     hypothesis_parallax,
     mean_over_references,
     patch_cost_volume,
@@ -895,3 +896,54 @@ def test_patch_cost_alone_needs_no_feature_encoder() -> None:
     assert model.update is not None and model.update.head.out.weight.grad is not None
     # 3 hypotheses + the validity channel feed the update block
     assert model.update.projection.cost_stream[0].in_channels == 4
+
+
+def test_hypothesis_contrast_is_the_level_and_the_differences_from_it() -> None:
+    g = torch.Generator().manual_seed(0)
+    cost = torch.rand(2, 4, 3, 5, generator=g)  # three hypotheses + validity
+    out = hypothesis_contrast(cost, (0.9, 1.0, 1.1))
+    torch.testing.assert_close(out[:, 0], cost[:, 1])
+    torch.testing.assert_close(out[:, 1], cost[:, 0] - cost[:, 1])
+    torch.testing.assert_close(out[:, 2], cost[:, 2] - cost[:, 1])
+    assert torch.equal(out[:, 3], cost[:, 3])  # the channels after the hypotheses unchanged
+    # a single hypothesis is its own level; the centre is the factor closest to 1
+    assert torch.equal(hypothesis_contrast(cost, (1.0,)), cost)
+    torch.testing.assert_close(hypothesis_contrast(cost, (1.0, 1.2))[:, 1], cost[:, 1] - cost[:, 0])
+    with pytest.raises(ValueError, match="5 hypotheses for a cost with 4 channels"):
+        hypothesis_contrast(cost, (0.8, 0.9, 1.0, 1.1, 1.2))
+
+
+def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> None:
+    with pytest.raises(ValueError, match="cost_contrast=True needs cost='cosine'"):
+        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_contrast=True)
+    kw = {"working_hw": WORK, "iterations": 2, "image_cost": True, "feature_cost": False}
+    kw |= {"cost_hypotheses": (0.9, 1.0, 1.1), "cost_validity": True}
+    torch.manual_seed(0)
+    model = VIMDRefiner(**kw, cost_contrast=True).eval()
+    first = model.update.projection.cost_stream[0]
+    assert isinstance(first, torch.nn.BatchNorm2d) and first.num_features == 4
+    plain = VIMDRefiner(**kw)
+    assert not isinstance(plain.update.projection.cost_stream[0], torch.nn.BatchNorm2d)
+    # what the update reads is the contrast of what the cost computes
+    import vimd.models.refiner as refiner_module
+
+    computed: list[torch.Tensor] = []
+
+    def recording_cost(*args, **kwargs):
+        computed.append(patch_cost_volume(*args, **kwargs))
+        return computed[-1]
+
+    monkeypatch.setattr(refiner_module, "patch_cost_volume", recording_cost)
+    seen: list[torch.Tensor] = []
+    model.update.projection.cost_stream.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
+    x = make_inputs(b=1)
+    with torch.no_grad():
+        pred = model(**x)
+    # zero-initialised update head: the untrained refiner still returns its start
+    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    assert len(computed) == len(seen) == 2
+    for cost, read in zip(computed, seen, strict=True):
+        assert cost.shape[1] == 4 and torch.equal(read, hypothesis_contrast(cost, (0.9, 1, 1.1)))
+    perturb_heads(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(**x).final_inv_depth).all()

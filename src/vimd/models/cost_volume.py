@@ -314,6 +314,37 @@ def patch_cost_volume(
     return torch.cat(costs, dim=1)
 
 
+def hypothesis_contrast(cost: torch.Tensor, hypotheses: Sequence[float]) -> torch.Tensor:
+    """Hypothesis channels re-expressed as the centre's cost and each other's difference from it.
+
+    A linear, invertible change of basis: ``[c_centre, c_i - c_centre for i != centre]``, then
+    the channels after the hypotheses (validity, ...) unchanged. Cosine costs of zero-mean
+    patches share a level set by the texture that is much larger than the differences between
+    hypotheses, which are what says in which direction the match improves.
+
+    Args:
+        cost: ``(B, C, h, w)`` whose first ``len(hypotheses)`` channels are one per hypothesis.
+        hypotheses: the inverse-depth factors; the centre is the one closest to 1.
+
+    Returns:
+        ``(B, C, h, w)``.
+    """
+    n_hypotheses, centre = len(hypotheses), _centre(hypotheses)
+    if not 0 < n_hypotheses <= cost.shape[1]:
+        raise ValueError(
+            f"hypothesis_contrast: {n_hypotheses} hypotheses for a cost with {cost.shape[1]} "
+            "channels"
+        )
+    level = cost[:, centre : centre + 1]
+    others = [i for i in range(n_hypotheses) if i != centre]
+    parts = [level]
+    if others:
+        parts.append(cost[:, others] - level)
+    if n_hypotheses < cost.shape[1]:
+        parts.append(cost[:, n_hypotheses:])
+    return torch.cat(parts, dim=1)
+
+
 def hypothesis_parallax(
     inv_depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor, pixel_scale: float = 1.0
 ) -> torch.Tensor:

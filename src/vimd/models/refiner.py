@@ -46,6 +46,12 @@ Beyond the paper (each an option; the paper's choice is the first value):
   moves each match (:func:`vimd.models.cost_volume.hypothesis_parallax`), so the update can
   tell a cost that is flat because the geometry cannot resolve depth (far surfaces, short
   baselines, other fields of view or working sizes) from one that is flat because it is right.
+* ``cost_contrast``: the update reads each cost's hypotheses as the cost at the current depth
+  and each other hypothesis's difference from it (:func:`vimd.models.cost_volume.
+  hypothesis_contrast`), batch-normalised: the raw costs share a texture-dependent level ~15x
+  larger than the differences that say which way the depth should move, and a randomly
+  initialised projection mixes the two, so the update learns late (or never) to read the
+  differences. The same information, conditioned for learning; off: the costs as computed.
 * ``image_cost``: one more cost per hypothesis from zero-mean 3x3 grey patches at the *working*
   resolution, averaged over each feature cell. At a 128x160 working size a 10 % depth error
   moves a pixel by a fraction of a stride-4 feature pixel for a 0.10 m baseline, below what the
@@ -89,6 +95,7 @@ from vimd.models.cost_volume import (
     PatchGrid,
     feature_cost,
     feature_cost_volume,
+    hypothesis_contrast,
     hypothesis_parallax,
     patch_cost_volume,
     patch_descriptors,
@@ -193,9 +200,9 @@ class VIMDRefiner(nn.Module):
         pose_refinement, pose_realign, pose_prior_rotation_deg, pose_prior_translation_m: the
             photometric alignment of the VIO poses (module docstring).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
-        cost_hypotheses, cost_validity, knot_inputs, context_image: see the module docstring
-            (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``, ``(1.0,)``, ``False``,
-            ``False``, ``False``).
+        cost_hypotheses, cost_validity, cost_contrast, knot_inputs, context_image: see the
+            module docstring (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``,
+            ``(1.0,)``, ``False``, ``False``, ``False``, ``False``).
     """
 
     method_name = "vimd"
@@ -235,6 +242,7 @@ class VIMDRefiner(nn.Module):
         cost_validity: bool = False,
         cost_invalid: InvalidCost = "zero",
         cost_parallax: bool = False,
+        cost_contrast: bool = False,
         knot_inputs: bool = False,
         context_image: bool = False,
         image_cost: bool = False,
@@ -266,6 +274,11 @@ class VIMDRefiner(nn.Module):
             raise ValueError(f"VIMDRefiner: iterations={iterations} must be >= 0")
         if cost not in ("cosine", "sqdiff"):
             raise ValueError(f"VIMDRefiner: cost={cost!r}; expected 'cosine' or 'sqdiff'")
+        if cost_contrast and cost != "cosine" and feature_cost:
+            raise ValueError(
+                f"VIMDRefiner: cost_contrast=True needs cost='cosine' (got {cost!r}): the "
+                "contrast is taken between one-channel hypotheses"
+            )
         if cost_invalid == "neutral" and cost != "cosine" and feature_cost:
             raise ValueError(
                 f"VIMDRefiner: cost_invalid='neutral' needs cost='cosine' (got {cost!r}): the "
@@ -329,6 +342,7 @@ class VIMDRefiner(nn.Module):
         self.cost_validity = cost_validity
         self.cost_invalid = cost_invalid
         self.cost_parallax = cost_parallax
+        self.cost_contrast = cost_contrast
         self.knot_inputs = knot_inputs
         self.context_image = context_image
         self.image_cost = image_cost
@@ -359,7 +373,7 @@ class VIMDRefiner(nn.Module):
             cost_dim += 1 if cost_parallax else 0
             cost_dim += len(hypotheses) if image_cost else 0
             self.update = UpdateBlock(
-                cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim
+                cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim, cost_contrast
             )
         # Zero-initialised output layers: ds_init = 1 (ReLU(1 + 0) or exp(0)) and
         # ds = 1 + 0.5 tanh(0) = 1, so the untrained refiner reproduces its base (Z_GA or
@@ -510,7 +524,7 @@ class VIMDRefiner(nn.Module):
         K: torch.Tensor,
         T: torch.Tensor,
     ) -> torch.Tensor:
-        return feature_cost_volume(
+        cost = feature_cost_volume(
             f_tgt,
             f_refs,
             inv_depth,
@@ -521,6 +535,7 @@ class VIMDRefiner(nn.Module):
             self.cost_validity,
             self.cost_invalid,
         )
+        return self._contrast(cost)
 
     def _image_cost(
         self,
@@ -532,7 +547,7 @@ class VIMDRefiner(nn.Module):
     ) -> torch.Tensor:
         # The validity channel comes from the feature cost when there is one.
         validity = self.cost_validity and not self.feature_cost
-        return patch_cost_volume(
+        cost = patch_cost_volume(
             d_tgt,
             d_refs,
             inv_depth,
@@ -543,6 +558,13 @@ class VIMDRefiner(nn.Module):
             invalid=self.cost_invalid,
             grid=self.patch_grid,
         )
+        return self._contrast(cost)
+
+    def _contrast(self, cost: torch.Tensor) -> torch.Tensor:
+        """``(B, C, h, w)`` one cost's channels, as the update reads them (``cost_contrast``)."""
+        if not self.cost_contrast:
+            return cost
+        return hypothesis_contrast(cost, self.cost_hypotheses)
 
     def _refine_poses(
         self,

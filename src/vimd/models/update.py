@@ -26,13 +26,19 @@ class Projection(nn.Module):
         cost_dim: channels of the cost (1 for the cosine cost, feature width for ``sqdiff``).
         out_dim: output channels (paper 32), the last of which is the inverse depth itself.
         stream_dim: width of each stream.
+        cost_norm: batch-normalise the cost channels before the cost stream.
     """
 
-    def __init__(self, cost_dim: int = 1, out_dim: int = 32, stream_dim: int = 32) -> None:
+    def __init__(
+        self, cost_dim: int = 1, out_dim: int = 32, stream_dim: int = 32, cost_norm: bool = False
+    ) -> None:
         super().__init__()
         if out_dim < 2:
             raise ValueError(f"Projection: out_dim={out_dim} must be >= 2")
+        # cost_norm: each cost channel standardised over the batch first, so differences between
+        # hypotheses (~0.02) reach the first convolution at the scale of the cost's level (~0.3).
         self.cost_stream = nn.Sequential(
+            *([nn.BatchNorm2d(cost_dim)] if cost_norm else []),
             nn.Conv2d(cost_dim, stream_dim, 1),
             nn.ReLU(inplace=True),
             nn.Conv2d(stream_dim, stream_dim, 3, padding=1),
@@ -125,6 +131,7 @@ class UpdateBlock(nn.Module):
         proj_dim: projection output channels.
         uncertainty: predict a log-variance plane besides the scale correction.
         head_dim: ``mid_dim`` of the upsampling head.
+        cost_norm: batch-normalise the cost channels (:class:`Projection`).
     """
 
     def __init__(
@@ -135,9 +142,10 @@ class UpdateBlock(nn.Module):
         proj_dim: int = 32,
         uncertainty: bool = True,
         head_dim: int = 32,
+        cost_norm: bool = False,
     ) -> None:
         super().__init__()
-        self.projection = Projection(cost_dim, proj_dim)
+        self.projection = Projection(cost_dim, proj_dim, cost_norm=cost_norm)
         self.gru = SepConvGRU(hidden_dim, proj_dim + context_dim)
         # phi and psi share the head's trunk and differ in the final 1x1 channel: a second full
         # trunk at the working resolution would cost ~4 GFLOP per iteration for one plane.
