@@ -947,3 +947,32 @@ def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> N
     perturb_heads(model)
     with torch.no_grad():
         assert torch.isfinite(model(**x).final_inv_depth).all()
+
+
+@pytest.mark.parametrize("invalid", ["zero", "neutral"])
+def test_patch_cost_at_every_second_pixel_is_the_mean_of_those_pixels_costs(invalid: str) -> None:
+    views = rendered_views((H, W))
+    gray = views["images"].mean(1, keepdim=True)
+    d = patch_descriptors(gray)
+    d_tgt, d_refs = d[:1], d[1:][None]
+    inv, K, T = 1.0 / views["depth"].clamp_min(0.1), views["K"], views["T"]
+    hyp = (0.9, 1.0, 1.1)
+    per_pixel = patch_cost_volume(d_tgt, d_refs, inv, K, T, hyp, True, 1, invalid)
+    sub = per_pixel[..., ::2, ::2]  # (step - 1) // 2 = 0: pixels 0 and 2 of every 4x4 cell
+    expected = F.avg_pool2d(sub, 2)
+    got = patch_cost_volume(d_tgt, d_refs, inv, K, T, hyp, True, 4, invalid, step=2)
+    assert got.shape == (1, 4, H // 4, W // 4)
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=1e-5)
+    # a pixel per cell at step 4: pixel 1 of each cell's rows and columns
+    one = patch_cost_volume(d_tgt, d_refs, inv, K, T, hyp, False, 4, invalid, step=4)
+    torch.testing.assert_close(one, per_pixel[:, :3, 1::4, 1::4], atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="step=3 must divide stride=4"):
+        patch_cost_volume(d_tgt, d_refs, inv, K, T, hyp, step=3)
+    with pytest.raises(ValueError, match="needs grid='reference'"):
+        patch_cost_volume(d_tgt, gray[1:][None], inv, K, T, hyp, step=2, grid="target")
+    with pytest.raises(ValueError, match="patch_step=2 must be 1, 2 or 4"):
+        VIMDRefiner(working_hw=WORK, image_cost=True, patch_step=2, patch_grid="target")
+    model = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True, patch_step=2).eval()
+    perturb_heads(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()

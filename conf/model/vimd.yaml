@@ -62,6 +62,7 @@ net:
   image_cost: true
   feature_cost: true          # the stride-4 feature cost (false: patch cost only, no ResNet)
   patch_grid: reference       # reference | target: the grid the cost's 3x3 patches are taken in
+  patch_step: 1               # 2: the patch cost at every 2nd pixel of a cell (a quarter of the warps)
   # Gauss-Newton steps aligning each reference to the target photometrically with the initial
   # depth before the iterations (0: VIO poses as given; needs image_cost). The prior is the
   # VIO error per axis (vimd.ops.pose_refinement). On in model=vimd_fast, where it was

@@ -260,6 +260,7 @@ def patch_cost_volume(
     stride: int = FEATURE_STRIDE,
     invalid: InvalidCost = "zero",
     grid: PatchGrid = "reference",
+    step: int = 1,
 ) -> torch.Tensor:
     """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
 
@@ -278,13 +279,21 @@ def patch_cost_volume(
         invalid: what an invalid warp costs (module docstring).
         grid: the pixel grid the patches are taken in (module docstring); with ``target`` a
             patch is valid where all its nine pixels are.
+        step: the cost is evaluated at every ``step``-th pixel of a cell in each direction
+            (``grid="reference"`` only; ``step`` divides ``stride``): at 2 the 3x3 patches of
+            the four pixels still cover the 4x4 cell, at a quarter of the warps.
 
     Returns:
         ``(B, len(hypotheses) [+ 1], H / stride, W / stride)``: the mean of
-        ``mean_r (1 - cos) * valid`` (``zero``) over each feature cell.
+        ``mean_r (1 - cos) * valid`` (``zero``) over each feature cell's evaluated pixels.
     """
     if grid not in PATCH_GRIDS:
         raise ValueError(f"patch_cost_volume: grid={grid!r}; expected one of {PATCH_GRIDS}")
+    if step < 1 or stride % step or (step > 1 and grid != "reference"):
+        raise ValueError(
+            f"patch_cost_volume: step={step} must divide stride={stride}, and step > 1 needs "
+            f"grid='reference' (got {grid!r}: its patches need every warped pixel)"
+        )
     b, r = d_refs.shape[:2]
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
@@ -293,6 +302,13 @@ def patch_cost_volume(
     # Shared by every hypothesis: the reprojection's depth-independent part and the target's
     # unit descriptors (normalising them once halves the per-hypothesis passes over 9 channels).
     rays, offset = _reprojection(K, T, d_refs)
+    if step > 1:
+        # The evaluated pixels: (step - 1) // 2 + k * step in each direction of every cell.
+        first = (step - 1) // 2
+        rays = rays.unflatten(1, d_tgt.shape[-2:])[:, first::step, first::step].flatten(1, 2)
+        d_tgt = d_tgt[..., first::step, first::step]
+        inv_depth = inv_depth[..., first::step, first::step]
+    pool = stride // step
     unit_tgt = unit_vectors(d_tgt)[:, None]
     d_refs = d_refs.flatten(0, 1)
     costs, centre_valid = [], None
@@ -306,9 +322,9 @@ def patch_cost_volume(
         warped = warped.unflatten(0, (b, r))
         sim = (unit_tgt * warped).sum(2, keepdim=True) * inverse_norm(warped, dim=2)
         cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
-        costs.append(F.avg_pool2d(cost, stride))
+        costs.append(F.avg_pool2d(cost, pool))
         if validity and i == centre:
-            centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), stride)
+            centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), pool)
     if centre_valid is not None:
         costs.append(centre_valid)
     return torch.cat(costs, dim=1)

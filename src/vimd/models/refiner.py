@@ -64,6 +64,9 @@ Beyond the paper (each an option; the paper's choice is the first value):
   (the reference's grey image is warped with the whole depth map and the patches are taken in
   the target's grid, so they match at the true depth on slanted and near surfaces too; a frame
   then packs its grey image, not its nine descriptor channels: :mod:`vimd.models.cost_volume`).
+* ``patch_step``: the patch cost is evaluated at every ``patch_step``-th working pixel of a
+  feature cell in each direction (1: all 16): at 2 the four pixels' 3x3 patches still cover the
+  cell, for a quarter of the warps and cosines (``reference`` grid only).
 * ``pose_refinement``: Gauss-Newton steps of direct photometric alignment of each reference to
   the target with the initial depth, before the iterations (:mod:`vimd.ops.pose_refinement`;
   ``0``: the VIO poses as given). The cost's optimum follows the VIO pose error, not the true
@@ -200,9 +203,9 @@ class VIMDRefiner(nn.Module):
         pose_refinement, pose_realign, pose_prior_rotation_deg, pose_prior_translation_m: the
             photometric alignment of the VIO poses (module docstring).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
-        cost_hypotheses, cost_validity, cost_contrast, knot_inputs, context_image: see the
-            module docstring (paper: ``minmax``, ``fixed``, ``ga``, ``relu``, ``depth``,
-            ``(1.0,)``, ``False``, ``False``, ``False``, ``False``).
+        cost_hypotheses, cost_validity, cost_contrast, knot_inputs, context_image, patch_step:
+            see the module docstring (paper: ``minmax``, ``fixed``, ``ga``, ``relu``,
+            ``depth``, ``(1.0,)``, ``False``, ``False``, ``False``, ``False``, ``1``).
     """
 
     method_name = "vimd"
@@ -248,6 +251,7 @@ class VIMDRefiner(nn.Module):
         image_cost: bool = False,
         feature_cost: bool = True,
         patch_grid: PatchGrid = "reference",
+        patch_step: int = 1,
         pose_refinement: int = 0,
         pose_realign: bool = False,
         pose_prior_rotation_deg: float = 0.25,
@@ -290,6 +294,11 @@ class VIMDRefiner(nn.Module):
             )
         if num_refs < 0:
             raise ValueError(f"VIMDRefiner: num_refs={num_refs} must be >= 0")
+        if patch_step not in (1, 2, 4) or (patch_step > 1 and patch_grid != "reference"):
+            raise ValueError(
+                f"VIMDRefiner: patch_step={patch_step} must be 1, 2 or 4, and above 1 needs "
+                f"patch_grid='reference' (got {patch_grid!r})"
+            )
         if pose_refinement < 0:
             raise ValueError(f"VIMDRefiner: pose_refinement={pose_refinement} must be >= 0")
         if pose_realign and not pose_refinement:
@@ -343,6 +352,7 @@ class VIMDRefiner(nn.Module):
         self.cost_invalid = cost_invalid
         self.cost_parallax = cost_parallax
         self.cost_contrast = cost_contrast
+        self.patch_step = patch_step
         self.knot_inputs = knot_inputs
         self.context_image = context_image
         self.image_cost = image_cost
@@ -557,6 +567,7 @@ class VIMDRefiner(nn.Module):
             validity,
             invalid=self.cost_invalid,
             grid=self.patch_grid,
+            step=self.patch_step,
         )
         return self._contrast(cost)
 

@@ -153,15 +153,18 @@ def sample_reprojected(
 
     Args:
         features_ref: ``(B, C, H, W)`` reference features (or an image).
-        rays, offset: ``(B, H * W, 3)`` and ``(B, 1, 3)`` from :func:`reprojection`.
-        inv_depth_tgt: ``(B, 1, H, W)`` target inverse depth (1/m), clamped to >= 1e-6.
+        rays, offset: ``(B, h * w, 3)`` and ``(B, 1, 3)`` from :func:`reprojection` (made for
+            the reference's ``(H, W)``; ``h * w`` rays: all its pixels, or a subset of them).
+        inv_depth_tgt: ``(B, 1, h, w)`` target inverse depth (1/m) at the rays' pixels, clamped
+            to >= 1e-6.
         min_depth: reference-frame depth below which a projection counts as behind the camera.
 
     Returns:
-        ``warped (B, C, H, W)`` (bilinear, zeros outside) and ``valid (B, 1, H, W)`` (float
+        ``warped (B, C, h, w)`` (bilinear, zeros outside) and ``valid (B, 1, h, w)`` (float
         0/1): 1 where the projection lands inside the reference image and in front of it.
     """
-    b, _, h, w = features_ref.shape
+    b, _, h_ref, w_ref = features_ref.shape
+    h, w = inv_depth_tgt.shape[-2:]
     q = inv_depth_tgt.clamp_min(1e-6).reshape(b, h * w, 1).to(rays.dtype)
     cam = rays + q * offset  # (B, HW, 3) = (z gx, z gy, z) * q
     zq = cam[..., 2:]
@@ -178,8 +181,8 @@ def sample_reprojected(
     # round to ~1e-13 px, which can land just outside the image (seen with float64 inverses);
     # the tolerance is 1e-4 px in grid units.
     g_abs = g.abs()
-    inside = (g_abs[..., :1] <= 1.0 + 2e-4 / max(w - 1, 1)) & (
-        g_abs[..., 1:] <= 1.0 + 2e-4 / max(h - 1, 1)
+    inside = (g_abs[..., :1] <= 1.0 + 2e-4 / max(w_ref - 1, 1)) & (
+        g_abs[..., 1:] <= 1.0 + 2e-4 / max(h_ref - 1, 1)
     )
     valid = inside & (zq > min_depth * q)
     return warped, valid.reshape(b, 1, h, w).to(features_ref.dtype)
