@@ -207,7 +207,8 @@ def test_export_cli_errors(tmp_path: Path, capsys, trained_run: Path) -> None:  
 
 def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match,
-    with the patch cost and the parallax input of model=vimd_fast in the graph."""
+    with the patch cost (every second pixel), the parallax input and the cost contrast in the
+    graph."""
     pytest.importorskip("onnxruntime")
     from vimd.models.refiner import VIMDRefiner
 
@@ -226,6 +227,8 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
         context_image=True,
         image_cost=True,
         cost_parallax=True,
+        cost_contrast=True,
+        patch_step=2,
     )
     net = _perturbed(net.eval())
     assert input_names(net) == (*INPUT_NAMES, "scaffold_raw", "knots")
