@@ -74,6 +74,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 NATIVE_HW = (480, 640)
 WORKING_HW = (288, 384)
+CHEAP = ["model.net.patch_step=2", "model.net.context_width=32"]
 # The refiners of the table: (row name, conf/model config, overrides). vimd_paper is the
 # paper's refiner, vimd the default residual recipe, vimd_cpu the accuracy benchmark's
 # CPU-sized refiner (patch cost only, 64-channel GRU), vimd_fast the issue-14 variant.
@@ -84,9 +85,19 @@ REFINERS = (
     ("vimd_fast (3 it)", "vimd_fast", []),
     ("vimd_fast (2 it)", "vimd_fast", ["model.iterations=2"]),
     ("vimd_fast (0 it)", "vimd_fast", ["model.iterations=0"]),
+    # Cheaper iterations and context, measured for accuracy in docs/accuracy_benchmark_2026-12-22.md
+    # (section 8): the patch cost at every second pixel of a cell, a 32-channel context stage.
+    ("vimd_fast, patch_step 2, context 32 (3 it)", "vimd_fast", CHEAP),
+    ("vimd_fast, patch_step 2, context 32 (2 it)", "vimd_fast", [*CHEAP, "model.iterations=2"]),
 )
 # The refiners of the runtime table and of the streaming rows.
-DEPLOYED = ("vimd (3 it)", "vimd_fast (3 it)", "vimd_fast (2 it)")
+DEPLOYED = (
+    "vimd (3 it)",
+    "vimd_fast (3 it)",
+    "vimd_fast (2 it)",
+    "vimd_fast, patch_step 2, context 32 (3 it)",
+    "vimd_fast, patch_step 2, context 32 (2 it)",
+)
 REFERENCE_MS = 716.0
 ITERS = 3
 CPU_RUNTIMES = (
@@ -605,8 +616,7 @@ def main(argv: list[str] | None = None) -> None:
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
     print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
-    for it in (3, 2):
-        name = f"vimd_fast ({it} it)"
+    for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
         fast = next(r.ms for r in rows if r.model == name)
         line = f"{name} / sml (eager fp32): {fast / ms_sml:.2f} per frame (target <= 1.3)"
         if name in streams:
