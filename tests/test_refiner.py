@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -11,9 +13,11 @@ from helpers.views import render_pair, rendered_views
 from vimd.models.cost_volume import (
     NEUTRAL_COST,
     PARALLAX_MAX_PX,
+    VERTEX_MAX_SPANS,
     cosine_similarity,
     hypothesis_contrast,
     hypothesis_parallax,
+    hypothesis_vertex,
     mean_over_references,
     patch_cost_volume,
     patch_descriptors,
@@ -944,6 +948,64 @@ def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> N
     assert len(computed) == len(seen) == 2
     for cost, read in zip(computed, seen, strict=True):
         assert cost.shape[1] == 4 and torch.equal(read, hypothesis_contrast(cost, (0.9, 1, 1.1)))
+    perturb_heads(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(**x).final_inv_depth).all()
+
+
+@pytest.mark.parametrize("hypotheses", [(0.9, 1.0, 1.1), (1.1, 0.8, 1.0, 0.9, 1.25)])
+def test_hypothesis_vertex_finds_the_minimum_of_a_parabola(hypotheses: tuple[float, ...]) -> None:
+    # Costs sampled from a(x - x*)^2 + c in x = log factor: the step to the vertex is x* (in
+    # spans of the centre's neighbours), the curvature 2a; for any texture level c and any a.
+    x = torch.tensor([math.log(f) for f in hypotheses])
+    below, above = (
+        math.log(max(f for f in hypotheses if f < 1)),
+        math.log(min(f for f in hypotheses if f > 1)),
+    )
+    span = 0.5 * (above - below)
+    targets = torch.tensor([0.0, 0.03, -0.05, 0.12, 0.4, -0.4])
+    a = torch.tensor([4.0, 2.0, 8.0, 3.0, 4.0, 4.0])
+    level = torch.tensor([0.3, 0.1, 0.5, 0.2, 0.3, 0.3])
+    cost = a[:, None] * (x[None] - targets[:, None]) ** 2 + level[:, None]  # (6, n)
+    validity = torch.rand(6, 1)
+    out = hypothesis_vertex(torch.cat([cost, validity], 1)[..., None, None], hypotheses)
+    assert out.shape == (6, 2, 1, 1)
+    step, curvature = out[:, 0, 0, 0], out[:, 1, 0, 0]
+    expected = (targets / span).clamp(-VERTEX_MAX_SPANS, VERTEX_MAX_SPANS)
+    torch.testing.assert_close(step, expected, atol=1e-4, rtol=1e-4)
+    assert step[4] == VERTEX_MAX_SPANS and step[5] == -VERTEX_MAX_SPANS  # beyond: bounded
+    torch.testing.assert_close(curvature, 2 * a * span**2)
+    # No minimum between the neighbours (concave): a bounded step towards the lower one.
+    concave = torch.tensor([0.31, 0.32, 0.30])[None, :, None, None]  # factors 0.9 / 1 / 1.1
+    step = hypothesis_vertex(concave, (0.9, 1.0, 1.1))[0, 0, 0, 0]
+    assert 0 < step <= VERTEX_MAX_SPANS  # 1.1 costs less than 0.9
+    with pytest.raises(ValueError, match="need a factor either side"):
+        hypothesis_vertex(cost[..., None, None], (1.0, 1.1, 1.2))
+
+
+def test_cost_vertex_appends_each_costs_vertex_to_what_the_update_reads() -> None:
+    with pytest.raises(ValueError, match="cost_vertex=True needs cost='cosine'"):
+        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_vertex=True, cost_hypotheses=(0.9, 1, 1.1))
+    with pytest.raises(ValueError, match="need a factor either side"):
+        VIMDRefiner(working_hw=WORK, cost_vertex=True)
+    kw = {"working_hw": WORK, "iterations": 2, "image_cost": True, "cost_validity": True}
+    kw |= {"cost_hypotheses": (0.9, 1.0, 1.1)}
+    torch.manual_seed(0)
+    model = VIMDRefiner(**kw, cost_vertex=True).eval()
+    # feature cost 3 + 2, validity, patch cost 3 + 2: batch-normalised before the cost stream
+    first = model.update.projection.cost_stream[0]
+    assert isinstance(first, torch.nn.BatchNorm2d) and first.num_features == 11
+    seen: list[torch.Tensor] = []
+    model.update.projection.cost_stream.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
+    x = make_inputs(b=1)
+    with torch.no_grad():
+        pred = model(**x)
+    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    read = seen[0]
+    feature, patch = read[:, :6], read[:, 6:]  # [3 costs, validity, 2 vertex], [3 costs, 2]
+    hyp = (0.9, 1.0, 1.1)
+    torch.testing.assert_close(feature[:, 4:], hypothesis_vertex(feature[:, :3], hyp))
+    torch.testing.assert_close(patch[:, 3:], hypothesis_vertex(patch[:, :3], hyp))
     perturb_heads(model)
     with torch.no_grad():
         assert torch.isfinite(model(**x).final_inv_depth).all()

@@ -30,6 +30,7 @@ or behind it) costs is ``invalid``:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Literal, get_args
 
@@ -396,3 +397,70 @@ def hypothesis_parallax(
     dist = (hi - lo).square().sum(dim=1, keepdim=True).sqrt() * pixel_scale
     dist = dist.clamp(max=PARALLAX_MAX_PX).unflatten(0, (b, r)).mean(dim=1)
     return torch.log1p(dist)
+
+
+# Bounds of hypothesis_vertex: the smallest curvature its Newton step divides by (cost per
+# (log inverse depth)^2; a cell's cost changes by ~0.02 over one 10 % step where the cost
+# resolves depth, a curvature of ~4), and the largest step, in spans of the hypotheses.
+VERTEX_MIN_CURVATURE = 0.5
+VERTEX_MAX_SPANS = 2.0
+
+
+def vertex_hypotheses(hypotheses: Sequence[float]) -> tuple[int, int, int]:
+    """Indices of the centre hypothesis and its nearest neighbours below and above it, as
+    ``(below, centre, above)``, for :func:`hypothesis_vertex` (``ValueError`` without both)."""
+    centre = _centre(hypotheses)
+    order = sorted(range(len(hypotheses)), key=lambda i: hypotheses[i])
+    k = order.index(centre)
+    if k == 0 or k == len(hypotheses) - 1:
+        raise ValueError(
+            f"hypothesis_vertex: cost_hypotheses={list(hypotheses)} need a factor either side "
+            f"of the centre {hypotheses[centre]}"
+        )
+    return order[k - 1], centre, order[k + 1]
+
+
+def hypothesis_vertex(cost: torch.Tensor, hypotheses: Sequence[float]) -> torch.Tensor:
+    """Where a parabola through the centre hypothesis and its two neighbours has its minimum.
+
+    A cost's differences between hypotheses say which way the match improves, but how far
+    depends on the texture (the cost's level and curvature), the parallax (how many pixels a
+    10 % change moves a match: baseline, depth, focal length) and the working size, so an update
+    that learned to read them in one world misreads them under another field of view or
+    texture. The vertex of the parabola through the three costs, in log inverse depth, is the
+    sub-hypothesis step a matcher would take (a Newton step), and it is free of all three: it
+    keeps its meaning wherever the cost is locally quadratic. Its reliability is the curvature,
+    returned with it.
+
+    Newton step ``-slope / max(curvature, VERTEX_MIN_CURVATURE)`` from the centre, where slope
+    and curvature are those of the parabola at the centre; with no minimum between the
+    neighbours (flat or concave) that is a bounded step towards the lower neighbour; at most
+    ``VERTEX_MAX_SPANS`` spans either way.
+
+    Args:
+        cost: ``(B, C, h, w)`` whose first ``len(hypotheses)`` channels are one per hypothesis.
+        hypotheses: inverse-depth factors, with at least one either side of the centre (the one
+            closest to 1).
+
+    Returns:
+        ``(B, 2, h, w)``: the step in spans (one span: the mean log distance from the centre to
+        its neighbours, so +1 is ~ the next larger factor) and the curvature times a span
+        squared (for even spacing ``c_- + c_+ - 2 c_0``, cost units).
+    """
+    if len(hypotheses) > cost.shape[1]:
+        raise ValueError(
+            f"hypothesis_vertex: {len(hypotheses)} hypotheses for a cost with {cost.shape[1]} "
+            "channels"
+        )
+    lo, centre, hi = vertex_hypotheses(hypotheses)
+    x_lo, x_c, x_hi = (math.log(hypotheses[i]) for i in (lo, centre, hi))
+    h_lo, h_hi = x_c - x_lo, x_hi - x_c
+    span = 0.5 * (h_lo + h_hi)
+    y_lo, y_c, y_hi = cost[:, lo : lo + 1], cost[:, centre : centre + 1], cost[:, hi : hi + 1]
+    right, left = (y_hi - y_c) / h_hi, (y_c - y_lo) / h_lo
+    # The parabola's derivative at the centre and its (constant) second derivative.
+    slope = (right * h_lo + left * h_hi) / (h_lo + h_hi)
+    curvature = 2.0 * (right - left) / (h_lo + h_hi)
+    step = -slope / curvature.clamp_min(VERTEX_MIN_CURVATURE) / span
+    step = step.clamp(-VERTEX_MAX_SPANS, VERTEX_MAX_SPANS)
+    return torch.cat([step, curvature * span**2], dim=1)

@@ -52,6 +52,12 @@ Beyond the paper (each an option; the paper's choice is the first value):
   larger than the differences that say which way the depth should move, and a randomly
   initialised projection mixes the two, so the update learns late (or never) to read the
   differences. The same information, conditioned for learning; off: the costs as computed.
+* ``cost_vertex``: two more update inputs per cost, the Newton step to the minimum of the
+  parabola through the centre hypothesis and its neighbours (in hypothesis spans) and that
+  parabola's curvature (:func:`vimd.models.cost_volume.hypothesis_vertex`), batch-normalised
+  with the costs. The step is free of the texture's contrast, the parallax and the field of
+  view, which scale the raw differences, so what the update learns to read from it can carry
+  over to cameras and scenes it was not trained on.
 * ``image_cost``: one more cost per hypothesis from zero-mean 3x3 grey patches at the *working*
   resolution, averaged over each feature cell. At a 128x160 working size a 10 % depth error
   moves a pixel by a fraction of a stride-4 feature pixel for a 0.10 m baseline, below what the
@@ -100,9 +106,11 @@ from vimd.models.cost_volume import (
     feature_cost_volume,
     hypothesis_contrast,
     hypothesis_parallax,
+    hypothesis_vertex,
     patch_cost_volume,
     patch_descriptors,
     unpack_descriptors,
+    vertex_hypotheses,
 )
 from vimd.models.features import FeatureEncoder
 from vimd.models.prediction import DepthPrediction
@@ -203,9 +211,10 @@ class VIMDRefiner(nn.Module):
         pose_refinement, pose_realign, pose_prior_rotation_deg, pose_prior_translation_m: the
             photometric alignment of the VIO poses (module docstring).
         scaffold_encoding, depth_encoding, init_base, init_scale, output_upsample,
-        cost_hypotheses, cost_validity, cost_contrast, knot_inputs, context_image, patch_step:
-            see the module docstring (paper: ``minmax``, ``fixed``, ``ga``, ``relu``,
-            ``depth``, ``(1.0,)``, ``False``, ``False``, ``False``, ``False``, ``1``).
+        cost_hypotheses, cost_validity, cost_contrast, cost_vertex, knot_inputs, context_image,
+        patch_step: see the module docstring (paper: ``minmax``, ``fixed``, ``ga``, ``relu``,
+            ``depth``, ``(1.0,)``, ``False``, ``False``, ``False``, ``False``, ``False``,
+            ``1``).
     """
 
     method_name = "vimd"
@@ -246,6 +255,7 @@ class VIMDRefiner(nn.Module):
         cost_invalid: InvalidCost = "zero",
         cost_parallax: bool = False,
         cost_contrast: bool = False,
+        cost_vertex: bool = False,
         knot_inputs: bool = False,
         context_image: bool = False,
         image_cost: bool = False,
@@ -283,6 +293,13 @@ class VIMDRefiner(nn.Module):
                 f"VIMDRefiner: cost_contrast=True needs cost='cosine' (got {cost!r}): the "
                 "contrast is taken between one-channel hypotheses"
             )
+        if cost_vertex:
+            if cost != "cosine" and feature_cost:
+                raise ValueError(
+                    f"VIMDRefiner: cost_vertex=True needs cost='cosine' (got {cost!r}): the "
+                    "vertex is fitted to one-channel hypotheses"
+                )
+            vertex_hypotheses(hypotheses)  # raises without a factor either side of 1
         if cost_invalid == "neutral" and cost != "cosine" and feature_cost:
             raise ValueError(
                 f"VIMDRefiner: cost_invalid='neutral' needs cost='cosine' (got {cost!r}): the "
@@ -352,6 +369,7 @@ class VIMDRefiner(nn.Module):
         self.cost_invalid = cost_invalid
         self.cost_parallax = cost_parallax
         self.cost_contrast = cost_contrast
+        self.cost_vertex = cost_vertex
         self.patch_step = patch_step
         self.knot_inputs = knot_inputs
         self.context_image = context_image
@@ -376,14 +394,18 @@ class VIMDRefiner(nn.Module):
         self.update: UpdateBlock | None = None
         if iterations > 0:
             cost_dim = 0
+            vertex_dim = 2 if cost_vertex else 0
             if feature_cost:
                 self.fnet = FeatureEncoder(feature_dim, feature_model, pretrained_path)
-                cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses)
+                cost_dim = (1 if cost == "cosine" else feature_dim) * len(hypotheses) + vertex_dim
             cost_dim += 1 if cost_validity else 0
             cost_dim += 1 if cost_parallax else 0
-            cost_dim += len(hypotheses) if image_cost else 0
+            cost_dim += len(hypotheses) + vertex_dim if image_cost else 0
+            # Normalised costs: the contrast's differences and the vertex's curvature are small
+            # against the cost's level.
+            cost_norm = cost_contrast or cost_vertex
             self.update = UpdateBlock(
-                cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim, cost_contrast
+                cost_dim, hidden_dim, context_dim, proj_dim, uncertainty, head_dim, cost_norm
             )
         # Zero-initialised output layers: ds_init = 1 (ReLU(1 + 0) or exp(0)) and
         # ds = 1 + 0.5 tanh(0) = 1, so the untrained refiner reproduces its base (Z_GA or
@@ -572,10 +594,12 @@ class VIMDRefiner(nn.Module):
         return self._contrast(cost)
 
     def _contrast(self, cost: torch.Tensor) -> torch.Tensor:
-        """``(B, C, h, w)`` one cost's channels, as the update reads them (``cost_contrast``)."""
-        if not self.cost_contrast:
-            return cost
-        return hypothesis_contrast(cost, self.cost_hypotheses)
+        """``(B, C, h, w)`` one cost's channels, as the update reads them (``cost_contrast``),
+        followed by the vertex of its hypotheses (``cost_vertex``: ``C + 2`` channels)."""
+        read = hypothesis_contrast(cost, self.cost_hypotheses) if self.cost_contrast else cost
+        if not self.cost_vertex:
+            return read
+        return torch.cat([read, hypothesis_vertex(cost, self.cost_hypotheses)], dim=1)
 
     def _refine_poses(
         self,
