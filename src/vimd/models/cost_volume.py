@@ -114,6 +114,24 @@ def inverse_norm(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
     return torch.rsqrt((x * x).sum(dim, keepdim=True).clamp_min(_NORM_EPS**2))
 
 
+def dot_and_square(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``<a, b>`` and ``<b, b>`` over dim 2 of ``(B, 1 | R, C, H, W)`` and ``(B, R, C, H, W)``,
+    each ``(B, R, 1, H, W)``.
+
+    The same sums as ``(a * b).sum(2, keepdim=True)`` and ``(b * b).sum(2, keepdim=True)`` to
+    float rounding, accumulated one channel plane at a time: a reduction over the channels of a
+    few-channel NCHW tensor is strided on the CPU, and the broadcast product materialises a
+    tensor as large as ``b``; for the patch cost's nine channels at 288x384 this is ~3x faster.
+    """
+    dot = a[:, :, :1] * b[:, :, :1]
+    square = b[:, :, :1].square()
+    for c in range(1, b.shape[2]):
+        plane = b[:, :, c : c + 1]
+        dot = torch.addcmul(dot, a[:, :, c : c + 1], plane)
+        square = torch.addcmul(square, plane, plane)
+    return dot, square
+
+
 def unit_vectors(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
     """``x / max(|x|, eps)`` along ``dim``: ``cosine_similarity(a, b)`` is
     ``(unit_vectors(a) * b).sum(dim) * inverse_norm(b)``."""
@@ -321,7 +339,8 @@ def patch_cost_volume(
             warped = patch_descriptors(warped)
             valid = patch_validity(valid)
         warped = warped.unflatten(0, (b, r))
-        sim = (unit_tgt * warped).sum(2, keepdim=True) * inverse_norm(warped, dim=2)
+        dot, square = dot_and_square(unit_tgt, warped)
+        sim = dot * torch.rsqrt(square.clamp_min(_NORM_EPS**2))
         cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
         costs.append(F.avg_pool2d(cost, pool))
         if validity and i == centre:
