@@ -55,7 +55,9 @@ net:
   cost_invalid: zero          # zero | neutral: the cost of an invalid warp (refiner docstring)
   cost_parallax: false        # + the pixels a 10 % inverse-depth change moves each match
   cost_contrast: false        # costs as [level, differences]: the update wakes early (report 12-22 s7)
-  cost_vertex: false          # + each cost's parabola-vertex step and curvature (refiner docstring)
+  # + each cost's parabola-vertex step and curvature (refiner docstring); with cost_contrast on
+  # two seeds -7.3 / -4.5 / +4.8 % (docs/accuracy_benchmark_2026-12-24.md, section 1): off
+  cost_vertex: false
   knot_inputs: true           # knot density + mean knot log ratio as context inputs
   context_image: false        # the target image (grey) as a context input
   # + a 3x3 patch cost at the working resolution per hypothesis (working size a multiple of
