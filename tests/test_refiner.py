@@ -917,6 +917,17 @@ def test_hypothesis_contrast_is_the_level_and_the_differences_from_it() -> None:
         hypothesis_contrast(cost, (0.8, 0.9, 1.0, 1.1, 1.2))
 
 
+def cost_stream_inputs(model: VIMDRefiner) -> list[torch.Tensor]:
+    """What the update's cost stream reads in each iteration of one forward of an untrained
+    refiner, which (zero-initialised update head) still returns its start."""
+    seen: list[torch.Tensor] = []
+    model.update.projection.cost_stream.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
+    with torch.no_grad():
+        pred = model(**make_inputs(b=1))
+    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    return seen
+
+
 def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> None:
     with pytest.raises(ValueError, match="cost_contrast=True needs cost='cosine'"):
         VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_contrast=True)
@@ -938,19 +949,13 @@ def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> N
         return computed[-1]
 
     monkeypatch.setattr(refiner_module, "patch_cost_volume", recording_cost)
-    seen: list[torch.Tensor] = []
-    model.update.projection.cost_stream.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
-    x = make_inputs(b=1)
-    with torch.no_grad():
-        pred = model(**x)
-    # zero-initialised update head: the untrained refiner still returns its start
-    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
+    seen = cost_stream_inputs(model)
     assert len(computed) == len(seen) == 2
     for cost, read in zip(computed, seen, strict=True):
         assert cost.shape[1] == 4 and torch.equal(read, hypothesis_contrast(cost, (0.9, 1, 1.1)))
     perturb_heads(model)
     with torch.no_grad():
-        assert torch.isfinite(model(**x).final_inv_depth).all()
+        assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
 
 
 @pytest.mark.parametrize("hypotheses", [(0.9, 1.0, 1.1), (1.1, 0.8, 1.0, 0.9, 1.25)])
@@ -995,20 +1000,14 @@ def test_cost_vertex_appends_each_costs_vertex_to_what_the_update_reads() -> Non
     # feature cost 3 + 2, validity, patch cost 3 + 2: batch-normalised before the cost stream
     first = model.update.projection.cost_stream[0]
     assert isinstance(first, torch.nn.BatchNorm2d) and first.num_features == 11
-    seen: list[torch.Tensor] = []
-    model.update.projection.cost_stream.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
-    x = make_inputs(b=1)
-    with torch.no_grad():
-        pred = model(**x)
-    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
-    read = seen[0]
+    read = cost_stream_inputs(model)[0]
     feature, patch = read[:, :6], read[:, 6:]  # [3 costs, validity, 2 vertex], [3 costs, 2]
     hyp = (0.9, 1.0, 1.1)
     torch.testing.assert_close(feature[:, 4:], hypothesis_vertex(feature[:, :3], hyp))
     torch.testing.assert_close(patch[:, 3:], hypothesis_vertex(patch[:, :3], hyp))
     perturb_heads(model)
     with torch.no_grad():
-        assert torch.isfinite(model(**x).final_inv_depth).all()
+        assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
 
 
 @pytest.mark.parametrize("invalid", ["zero", "neutral"])
