@@ -7,6 +7,8 @@ per cost:
 
 * ``hit``: the fraction of valid cells whose lowest cost lies within 5 % of the truth (factor
   0.95, 1.0 or 1.05; chance is 3/13 = 0.23): how often a single cell resolves depth;
+* ``seen``: the fraction of the cells (with ``--depth-range``, of those at that true depth)
+  that both references see at every factor, the cells the two columns above are taken over;
 * the mean cost curve over all cells (a minimum at 1.0 means the cost is unbiased; its depth
   at +-10 % tells how much signal a GRU step gets).
 
@@ -18,6 +20,8 @@ the VIO relative-pose error of the frames are printed first.
 
     python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.10
     python benchmarks/bench_cost_resolution.py --data synthetic_large --min-translation 0.03
+    python benchmarks/bench_cost_resolution.py --data synthetic_ood_noise --depth-range 0 1 \
+        --poses gt
 
 ``--sweep`` adds the upper bound of what the cost can do for the refiner without learning: a
 windowed plane sweep around GA x robust scaffold (the refiner's start). The patch cost at the
@@ -240,6 +244,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--poses", choices=("vio", "gt"), default="vio")
     p.add_argument("--weights", type=Path, default=None, help="FeatureEncoder state dict")
     p.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("NEAR", "FAR"),
+        help="only the cells whose true depth (m) is in [NEAR, FAR), e.g. 0 1 for near surfaces",
+    )
+    p.add_argument(
         "--sweep", type=int, nargs="*", default=None, metavar="W", help="sweep windows (e.g. 9 17)"
     )
     p.add_argument(
@@ -301,20 +313,34 @@ def main(argv: list[str] | None = None) -> int:
             K = scale_intrinsics(s["K"][None], native, hw)
             inv = F.interpolate(inv_native, size=hw, mode="area")
             valid = F.interpolate(valid_native, size=hw, mode="area") > 0.99
-            cost, _ = cost_curves(desc, inv, valid, K, T)
+            if args.depth_range is not None:
+                near, far = args.depth_range
+                depth = 1.0 / inv.clamp_min(1e-6)
+                valid &= (depth >= near) & (depth < far)
+            cost, seen = cost_curves(desc, inv, valid, K, T)
+            entry = results.setdefault(name, {"hit": [], "curve": [], "cells": [0, 0]})
+            entry["cells"][0] += int(valid.sum())
+            entry["cells"][1] += int(seen.sum())
             if cost.shape[1] == 0:
                 continue
             best = torch.tensor(FACTORS)[cost.argmin(dim=0)]
             hit = torch.isin(best, torch.tensor(sorted(NEAR_TRUTH))).float().mean()
-            entry = results.setdefault(name, {"hit": [], "curve": []})
             entry["hit"].append(float(hit))
             entry["curve"].append(cost.mean(dim=1).numpy())
     print(
-        f"{'cost':18s} {'hit':>6s}   mean cost at factors " + " ".join(f"{f:.2f}" for f in FACTORS)
+        f"{'cost':18s} {'hit':>6s} {'seen':>6s}   mean cost at factors "
+        + " ".join(f"{f:.2f}" for f in FACTORS)
     )
     for name, r in results.items():
+        if not r["curve"]:
+            print(f"{name:18s} no cell seen by the references at every factor")
+            continue
         curve = np.mean(r["curve"], axis=0)
-        print(f"{name:18s} {np.mean(r['hit']):6.3f}   " + " ".join(f"{v:.3f}" for v in curve))
+        seen = r["cells"][1] / max(r["cells"][0], 1)
+        print(
+            f"{name:18s} {np.mean(r['hit']):6.3f} {seen:6.3f}   "
+            + " ".join(f"{v:.3f}" for v in curve)
+        )
     print(f"(hit chance {len(NEAR_TRUTH) / len(FACTORS):.2f})")
     if args.sweep is not None:
         priors = [tuple(p) for p in args.pose_prior or []]

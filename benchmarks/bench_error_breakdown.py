@@ -6,7 +6,10 @@ error (1/km) at 0 and at K refinement iterations, grouped three ways:
 * per sequence (the sequence folder of each test frame);
 * per ground-truth depth bin (m): near surfaces dominate iMAE, far ones are where a 0.10 m
   baseline leaves the multi-view cost no parallax;
-* per 3x3 patch norm of the target image (the texture the patch cost matches on).
+* per 3x3 patch norm of the target image (the texture the patch cost matches on);
+* per number of references that see the pixel (its true depth moved with the exact poses
+  lands inside the reference image): where none does, the cost carries no evidence and the
+  update moves the pixel on context alone. Needs the ground-truth poses (synthetic worlds).
 
 Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iterations and
 ``delta``: the bin's share of the change of the overall pixel-mean iMAE (the deltas of one
@@ -31,6 +34,7 @@ import torch
 from hydra.utils import instantiate
 
 from vimd.models.cost_volume import patch_descriptors
+from vimd.ops.geometry import warp
 from vimd.workflow.runs import load_model
 from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
@@ -82,6 +86,15 @@ class Breakdown:
         return out
 
 
+def references_seeing(inv_depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """How many references see each target pixel: ``(B, 1, H, W)`` inverse depth, ``(B, 3, 3)``
+    intrinsics and ``(B, R, 4, 4)`` target-to-reference poses -> ``(B, 1, H, W)`` counts."""
+    count = torch.zeros_like(inv_depth)
+    for r in range(T.shape[1]):
+        count += warp(inv_depth, inv_depth, K, T[:, r])[1]
+    return count
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument(
@@ -90,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default="synthetic_ood_noise", help="data config (a test split)")
     p.add_argument("--iters", type=int, default=3, help="iterations compared with 0")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("overrides", nargs="*", help="more eval.py overrides (data.* keys)")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        help="more eval.py overrides (data.* and model.* keys, e.g. model.use_gt_poses=true)",
+    )
     args = p.parse_args(argv)
     if not args.ckpt.is_file():
         raise SystemExit(
@@ -103,9 +120,16 @@ def main(argv: list[str] | None = None) -> int:
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
-    model, _ = load_model(args.ckpt, composed=cfg, who="bench_error_breakdown.py")
+    model, _ = load_model(
+        args.ckpt, composed=cfg, overrides=args.overrides, who="bench_error_breakdown.py"
+    )
     model.eval()
-    groups = {"sequence": Breakdown(), "depth (m)": Breakdown(), "patch norm": Breakdown()}
+    groups = {
+        "sequence": Breakdown(),
+        "depth (m)": Breakdown(),
+        "patch norm": Breakdown(),
+        "references seeing the pixel": Breakdown(),
+    }
     with torch.no_grad():
         for batch in dm.test_dataloader():
             pred0 = model.forward_batch(batch, iters=0).prediction.final_inv_depth
@@ -127,6 +151,11 @@ def main(argv: list[str] | None = None) -> int:
                 for b in range(len(edges) - 1):
                     m = valid & (values >= edges[b]) & (values < edges[b + 1])
                     groups[key].add(_bin_label(edges, b), e0[m], ek[m])
+            if "T_ref_tgt_gt" in batch:
+                seen = references_seeing(inv_gt, batch["K"], batch["T_ref_tgt_gt"])
+                for n in range(batch["T_ref_tgt_gt"].shape[1] + 1):
+                    m = valid & (seen == n)
+                    groups["references seeing the pixel"].add(f"{n}", e0[m], ek[m])
     print(f"{args.ckpt} on {args.data} (test split), 0 vs {args.iters} iterations, iMAE 1/km")
     for name, breakdown in groups.items():
         print(f"\n{name}\n")

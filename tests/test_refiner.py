@@ -15,6 +15,8 @@ from vimd.models.cost_volume import (
     PARALLAX_MAX_PX,
     VERTEX_MAX_SPANS,
     cosine_similarity,
+    feature_cost_per_reference,
+    feature_cost_volume,
     hypothesis_contrast,
     hypothesis_parallax,
     hypothesis_vertex,
@@ -790,6 +792,68 @@ def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> 
         VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_invalid="neutral")
 
 
+def test_consistent_invalid_cost_judges_every_hypothesis_by_the_same_references() -> None:
+    # The second reference is moved sideways so that, near the image border, its warp leaves
+    # the image at some hypotheses and not at others. With "zero" such a hypothesis sheds that
+    # reference's cost and looks better; with "consistent" a pixel's hypotheses all average
+    # the references valid at every one of them (the known answer, from the per-reference
+    # costs), and the neutral cost where none is.
+    v = rendered_views()
+    d = patch_descriptors(v["images"])
+    d_tgt, d_refs = d[:1], d[1:][None]
+    inv = 1.0 / v["depth"].clamp_min(0.1)
+    T = v["T"].clone()
+    T[:, 1, 0, 3] += 0.4
+    hyp = (0.8, 1.0, 1.25)
+    per_ref = [feature_cost_per_reference(d_tgt, d_refs, inv * f, v["K"], T) for f in hyp]
+    valid = torch.stack([val for _, val in per_ref])  # (3, 1, R, 1, H, W)
+    every = valid.amin(dim=0)
+    mixed = (valid.amax(dim=0) > every).any(dim=1)
+    assert 0.02 < float(mixed.float().mean()) < 0.5  # the case this mode is for
+    n = every.sum(dim=1)
+    expected = torch.cat(
+        [
+            torch.where(n > 0, (c * every).sum(dim=1) / n.clamp_min(1), NEUTRAL_COST)
+            for c, _ in per_ref
+        ],
+        dim=1,
+    )
+    got = patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, hyp, True, 1, "consistent")
+    torch.testing.assert_close(got[:, :3], expected)
+    torch.testing.assert_close(got[:, 3:], every.mean(dim=1))
+    feature = feature_cost_volume(
+        d_tgt, d_refs, inv, v["K"], T, hyp, validity=True, invalid="consistent"
+    )
+    torch.testing.assert_close(feature, got)
+    # "zero" at a mixed pixel: a hypothesis that loses a reference sheds its cost, so it is
+    # cheaper than the same views judged consistently (0 where no reference is left)
+    zero = patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, hyp, False, 1)
+    lost = (valid.sum(dim=2) == every.sum(dim=1, keepdim=True))[:, 0, 0] & mixed[0, 0]  # (3,H,W)
+    lost &= valid.sum(dim=2)[:, 0, 0] < valid.sum(dim=2).amax(dim=0)[0, 0]
+    assert lost.any()
+    shed = zero[0, :3][lost]
+    assert bool((shed < got[0, :3][lost]).all())
+    pooled = patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, hyp, True, 4, "consistent")
+    torch.testing.assert_close(pooled, F.avg_pool2d(got, 4))
+    # one hypothesis: consistent is neutral
+    torch.testing.assert_close(
+        patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, (1.0,), True, 4, "consistent"),
+        patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, (1.0,), True, 4, "neutral"),
+    )
+    first = patch_cost_volume(
+        d_tgt, d_refs[:, :0], inv, v["K"], T[:, :0], hyp, True, 4, "consistent"
+    )
+    assert torch.equal(first[:, :3], torch.full_like(first[:, :3], NEUTRAL_COST))
+    with pytest.raises(ValueError, match="cost_invalid='consistent' needs cost='cosine'"):
+        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_invalid="consistent")
+    model = VIMDRefiner(
+        working_hw=WORK, iterations=2, image_cost=True, cost_invalid="consistent"
+    ).eval()
+    perturb_heads(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
+
+
 def test_hypothesis_parallax_is_the_analytic_disparity_change() -> None:
     # A camera moved sideways by b in front of a fronto-parallel plane at depth Z: disparity is
     # f b / Z, so +-10 % of inverse depth moves the match by 0.2 f b / Z pixels everywhere; a
@@ -1010,7 +1074,7 @@ def test_cost_vertex_appends_each_costs_vertex_to_what_the_update_reads() -> Non
         assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
 
 
-@pytest.mark.parametrize("invalid", ["zero", "neutral"])
+@pytest.mark.parametrize("invalid", ["zero", "neutral", "consistent"])
 def test_patch_cost_at_every_second_pixel_is_the_mean_of_those_pixels_costs(invalid: str) -> None:
     views = rendered_views((H, W))
     gray = views["images"].mean(1, keepdim=True)

@@ -52,7 +52,7 @@ net:
   output_upsample: scale      # depth | scale
   cost_hypotheses: [0.9, 1.0, 1.1]  # inverse-depth factors of the cost ([1.0]: the paper's one)
   cost_validity: true         # append the fraction of valid warps to the cost
-  cost_invalid: zero          # zero | neutral: the cost of an invalid warp (refiner docstring)
+  cost_invalid: zero          # zero | neutral | consistent: the cost of an invalid warp (refiner docstring)
   cost_parallax: false        # + the pixels a 10 % inverse-depth change moves each match
   cost_contrast: false        # costs as [level, differences]: the update wakes early (report 12-22 s7)
   # + each cost's parabola-vertex step and curvature (refiner docstring); with cost_contrast on

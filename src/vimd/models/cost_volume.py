@@ -26,6 +26,14 @@ or behind it) costs is ``invalid``:
 * ``neutral``: the mean over the valid references only, and where none is valid the cost of
   two unrelated views (``1 - cos`` of uncorrelated descriptors is 1 in expectation), so a
   hypothesis without evidence is neither better nor worse than any other (cosine cost only).
+  But where a reference sees a pixel at some hypotheses and not at others, the set of
+  references averaged still changes from one hypothesis to the next.
+* ``consistent``: over several hypotheses, a reference counts for a pixel only where its warp
+  is valid at *every* hypothesis, and each hypothesis's cost is the mean over those references
+  (the ``neutral`` cost where none is left): every hypothesis of a pixel is then judged by the
+  same views, so leaving a reference's image neither helps nor hurts a hypothesis; the
+  validity channel is the fraction of references that count. At one hypothesis it is
+  ``neutral``.
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ from vimd.ops.geometry import (
 )
 
 CostKind = Literal["cosine", "sqdiff"]
-InvalidCost = Literal["zero", "neutral"]
+InvalidCost = Literal["zero", "neutral", "consistent"]
 INVALID_COSTS: tuple[str, ...] = get_args(InvalidCost)
 PatchGrid = Literal["reference", "target"]
 PATCH_GRIDS: tuple[str, ...] = get_args(PatchGrid)
@@ -69,13 +77,14 @@ def mean_over_references(
 ) -> torch.Tensor:
     """``(B, R, C, h, w)`` per-reference costs, ``(B, R, 1, h, w)`` validity -> ``(B, C, h, w)``.
 
-    ``zero``: ``mean_r cost * valid``; ``neutral``: the mean over valid references,
-    :data:`NEUTRAL_COST` where none is valid (module docstring).
+    ``zero``: ``mean_r cost * valid``; ``neutral`` (and ``consistent``, whose ``valid`` is
+    the validity at every hypothesis): the mean over valid references, :data:`NEUTRAL_COST`
+    where none is valid (module docstring).
     """
     valid = valid.to(cost.dtype)
     if invalid == "zero":
         return (cost * valid).mean(dim=1)
-    if invalid != "neutral":
+    if invalid not in INVALID_COSTS:
         raise ValueError(f"invalid={invalid!r}; expected one of {INVALID_COSTS}")
     n_valid = valid.sum(dim=1)
     mean = (cost * valid).sum(dim=1) / n_valid.clamp_min(1.0)
@@ -88,7 +97,7 @@ def no_reference_cost(
     """``(B, n_cost [+ 1], h, w)`` cost of a target without references (a stream's first
     frame): what an invalid warp costs, and validity 0."""
     empty = like.new_zeros(like.shape[0], n_cost + int(validity), *hw)
-    if invalid == "neutral":
+    if invalid != "zero":
         empty[:, :n_cost] = NEUTRAL_COST
     return empty
 
@@ -216,29 +225,64 @@ def feature_cost(
         ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``sqdiff``; with ``validity`` one
         more channel.
     """
-    if invalid == "neutral" and kind != "cosine":
-        raise ValueError(
-            f"feature_cost(invalid='neutral') is defined for the cosine cost, not {kind!r}"
-        )
-    b, r = f_refs.shape[:2]
+    _check_invalid(invalid, kind)
     c, h, w = f_tgt.shape[1:]
-    out_c = 1 if kind == "cosine" else c
-    if r == 0:  # first frame of a stream: no evidence; the invalid-mask value of the cost
-        return no_reference_cost(f_tgt, out_c, validity, invalid, (h, w))
+    if f_refs.shape[1] == 0:  # first frame of a stream: no evidence; the invalid-mask value
+        return no_reference_cost(f_tgt, 1 if kind == "cosine" else c, validity, invalid, (h, w))
+    cost, valid = feature_cost_per_reference(f_tgt, f_refs, inv_depth, K, T, kind, reprojected)
+    return _reduce_references(cost, valid, validity, invalid)
+
+
+def _check_invalid(invalid: InvalidCost, kind: CostKind) -> None:
+    if invalid not in INVALID_COSTS:
+        raise ValueError(f"invalid={invalid!r}; expected one of {INVALID_COSTS}")
+    if invalid != "zero" and kind != "cosine":
+        raise ValueError(
+            f"feature_cost(invalid={invalid!r}) is defined for the cosine cost, not {kind!r}"
+        )
+
+
+def _reduce_references(
+    cost: torch.Tensor, valid: torch.Tensor, validity: bool, invalid: InvalidCost
+) -> torch.Tensor:
+    """``(B, R, C, h, w)`` costs and ``(B, R, 1, h, w)`` validity -> ``(B, C [+ 1], h, w)``."""
+    mean = mean_over_references(cost, valid, invalid)
+    if validity:
+        return torch.cat([mean, valid.to(cost.dtype).mean(dim=1)], dim=1)
+    return mean
+
+
+def feature_cost_per_reference(
+    f_tgt: torch.Tensor,
+    f_refs: torch.Tensor,
+    inv_depth: torch.Tensor,
+    K: torch.Tensor,
+    T: torch.Tensor,
+    kind: CostKind = "cosine",
+    reprojected: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`feature_cost` before the mean over references (arguments as there): ``(B, R, C',
+    h, w)`` costs (``C' = 1`` for ``cosine``) and ``(B, R, 1, h, w)`` 0/1 validity."""
+    b, r = f_refs.shape[:2]
     rays, offset = _reprojection(K, T, f_refs) if reprojected is None else reprojected
     warped, valid = sample_reprojected(
         f_refs.flatten(0, 1), rays, offset, inv_depth.repeat_interleave(r, 0)
     )
     warped = warped.unflatten(0, (b, r))
-    valid = valid.unflatten(0, (b, r))
     if kind == "cosine":
         cost = 1.0 - cosine_similarity(f_tgt[:, None], warped, dim=2)
     else:
         cost = (f_tgt[:, None] - warped).square()
-    mean = mean_over_references(cost, valid, invalid)
-    if validity:
-        return torch.cat([mean, valid.to(cost.dtype).mean(dim=1)], dim=1)
-    return mean
+    return cost, valid.unflatten(0, (b, r))
+
+
+def seen_at_every_hypothesis(valid: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Per-hypothesis ``(B, R, 1, h, w)`` validities -> where a reference is valid at all of
+    them (the references that count with ``invalid="consistent"``)."""
+    seen = valid[0]
+    for v in valid[1:]:
+        seen = torch.minimum(seen, v)
+    return seen
 
 
 def feature_cost_volume(
@@ -256,6 +300,17 @@ def feature_cost_volume(
     the costs concatenated; with ``validity`` one channel, that of the current depth."""
     # The poses are the same for every hypothesis: one reprojection serves them all.
     shared = _reprojection(K, T, f_refs) if f_refs.shape[1] else None
+    if invalid == "consistent" and shared is not None:
+        _check_invalid(invalid, kind)
+        per_ref = [
+            feature_cost_per_reference(f_tgt, f_refs, inv_depth * f, K, T, kind, shared)
+            for f in hypotheses
+        ]
+        seen = seen_at_every_hypothesis([v for _, v in per_ref])
+        means = [mean_over_references(c, seen, invalid) for c, _ in per_ref]
+        if validity:
+            means.append(seen.to(means[0].dtype).mean(dim=1))
+        return torch.cat(means, dim=1)
     costs = [
         feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity, invalid, shared)
         for f in hypotheses
@@ -293,7 +348,8 @@ def patch_cost_volume(
         K: ``(B, 3, 3)`` intrinsics at the working resolution.
         T: ``(B, R, 4, 4)`` target-to-reference poses.
         hypotheses: inverse-depth factors.
-        validity: append the valid fraction at the hypothesis closest to 1, per cell.
+        validity: append the valid fraction at the hypothesis closest to 1, per cell (with
+            ``consistent``: of the references valid at every hypothesis).
         stride: the feature cell (``H`` and ``W`` are multiples of it).
         invalid: what an invalid warp costs (module docstring).
         grid: the pixel grid the patches are taken in (module docstring); with ``target`` a
@@ -331,6 +387,7 @@ def patch_cost_volume(
     unit_tgt = unit_vectors(d_tgt)[:, None]
     d_refs = d_refs.flatten(0, 1)
     costs, centre_valid = [], None
+    per_ref: list[tuple[torch.Tensor, torch.Tensor]] = []
     for i, factor in enumerate(hypotheses):
         warped, valid = sample_reprojected(
             d_refs, rays, offset, (inv_depth * factor).repeat_interleave(r, 0)
@@ -341,10 +398,19 @@ def patch_cost_volume(
         warped = warped.unflatten(0, (b, r))
         dot, square = dot_and_square(unit_tgt, warped)
         sim = dot * torch.rsqrt(square.clamp_min(_NORM_EPS**2))
-        cost = mean_over_references(1.0 - sim, valid.unflatten(0, (b, r)), invalid)
+        valid = valid.unflatten(0, (b, r))
+        if invalid == "consistent":  # reduced once every hypothesis's validity is known
+            per_ref.append((1.0 - sim, valid))
+            continue
+        cost = mean_over_references(1.0 - sim, valid, invalid)
         costs.append(F.avg_pool2d(cost, pool))
         if validity and i == centre:
-            centre_valid = F.avg_pool2d(valid.unflatten(0, (b, r)).mean(dim=1), pool)
+            centre_valid = F.avg_pool2d(valid.mean(dim=1), pool)
+    if per_ref:
+        seen = seen_at_every_hypothesis([v for _, v in per_ref])
+        costs = [F.avg_pool2d(mean_over_references(c, seen, invalid), pool) for c, _ in per_ref]
+        if validity:
+            centre_valid = F.avg_pool2d(seen.mean(dim=1), pool)
     if centre_valid is not None:
         costs.append(centre_valid)
     return torch.cat(costs, dim=1)

@@ -41,7 +41,9 @@ Beyond the paper (each an option; the paper's choice is the first value):
 * ``cost_invalid``: ``zero`` (an invalid warp costs 0) or ``neutral`` (the cost averages the
   valid references only, and is the cost of unrelated views where none is valid): with
   ``zero`` a hypothesis whose warp leaves the reference looks better than one that stays in,
-  which pulls near surfaces nearer under wide fields of view (:mod:`vimd.models.cost_volume`).
+  which pulls near surfaces nearer under wide fields of view (:mod:`vimd.models.cost_volume`);
+  or ``consistent``: ``neutral`` over only the references that see the pixel at every
+  hypothesis, so all hypotheses of a pixel are judged by the same views.
 * ``cost_parallax``: one more update input, how many pixels a +-10 % inverse-depth change
   moves each match (:func:`vimd.models.cost_volume.hypothesis_parallax`), so the update can
   tell a cost that is flat because the geometry cannot resolve depth (far surfaces, short
@@ -300,10 +302,10 @@ class VIMDRefiner(nn.Module):
                     "vertex is fitted to one-channel hypotheses"
                 )
             vertex_hypotheses(hypotheses)  # raises without a factor either side of 1
-        if cost_invalid == "neutral" and cost != "cosine" and feature_cost:
+        if cost_invalid != "zero" and cost != "cosine" and feature_cost:
             raise ValueError(
-                f"VIMDRefiner: cost_invalid='neutral' needs cost='cosine' (got {cost!r}): the "
-                "neutral value is the cosine cost of unrelated views"
+                f"VIMDRefiner: cost_invalid={cost_invalid!r} needs cost='cosine' (got {cost!r}): "
+                "the neutral value is the cosine cost of unrelated views"
             )
         if not 0 < min_depth < max_depth:
             raise ValueError(
