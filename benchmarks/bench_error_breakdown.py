@@ -9,11 +9,14 @@ error (1/km) at 0 and at K refinement iterations, grouped three ways:
 * per 3x3 patch norm of the target image (the texture the patch cost matches on);
 * per number of references that see the pixel (its true depth moved with the exact poses
   lands inside the reference image): where none does, the cost carries no evidence and the
-  update moves the pixel on context alone. Needs the ground-truth poses (synthetic worlds).
+  update moves the pixel on context alone. Needs the ground-truth poses (synthetic worlds);
+* the last two crossed: nearer or farther than 1 m, by references seeing the pixel.
 
-Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iterations and
+Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iterations,
 ``delta``: the bin's share of the change of the overall pixel-mean iMAE (the deltas of one
-grouping sum to the total change), so the rows that make the iterations hurt stand out. The
+grouping sum to the total change), so the rows that make the iterations hurt stand out, and
+``bias``: the mean signed inverse-depth error (prediction - truth, 1/km; positive = too near)
+at 0 and K iterations, which tells a push in one direction from noise. The
 model is rebuilt from the checkpoint's own config (:func:`vimd.workflow.runs.load_model`).
 
     python benchmarks/bench_error_breakdown.py --data synthetic_ood_noise
@@ -55,34 +58,35 @@ def _sequence(path: str) -> str:
 
 
 class Breakdown:
-    """Sums of the 0- and K-iteration errors and pixel counts per group label."""
+    """Per group label: sums of the 0- and K-iteration errors, absolute and signed, and the
+    pixel count."""
 
     def __init__(self) -> None:
-        self.sums: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0, 0.0])
+        self.sums: dict[str, list[float]] = defaultdict(lambda: [0.0] * 5)
 
     def add(self, label: str, e0: torch.Tensor, ek: torch.Tensor) -> None:
+        """``e0``, ``ek``: the group's signed errors (prediction - truth) at 0 and K it."""
         s = self.sums[label]
-        s[0] += float(e0.sum())
-        s[1] += float(ek.sum())
-        s[2] += float(e0.numel())
+        s[0] += float(e0.abs().sum())
+        s[1] += float(ek.abs().sum())
+        s[2] += float(e0.sum())
+        s[3] += float(ek.sum())
+        s[4] += float(e0.numel())
 
     def rows(self, iters: int) -> list[str]:
-        total = sum(s[2] for s in self.sums.values())
+        total = sum(s[4] for s in self.sums.values())
         out = [
-            f"| group | pixels | iMAE 0 it | iMAE {iters} it | delta |",
-            "|---|---:|---:|---:|---:|",
+            f"| group | pixels | iMAE 0 it | iMAE {iters} it | delta | bias 0 it | "
+            f"bias {iters} it |",
+            "|---|---:|---:|---:|---:|---:|---:|",
         ]
-        for label, (s0, sk, n) in self.sums.items():
-            if n:
-                out.append(
-                    f"| {label} | {n / total:.3f} | {s0 / n:.2f} | {sk / n:.2f} | "
-                    f"{(sk - s0) / total:+.2f} |"
-                )
-        s0 = sum(s[0] for s in self.sums.values())
-        sk = sum(s[1] for s in self.sums.values())
-        out.append(
-            f"| all | 1.000 | {s0 / total:.2f} | {sk / total:.2f} | {(sk - s0) / total:+.2f} |"
-        )
+        labelled = [(label, s) for label, s in self.sums.items() if s[4]]
+        all_sums = [sum(s[i] for s in self.sums.values()) for i in range(5)]
+        for label, (a0, ak, b0, bk, n) in [*labelled, ("all", all_sums)]:
+            out.append(
+                f"| {label} | {n / total:.3f} | {a0 / n:.2f} | {ak / n:.2f} | "
+                f"{(ak - a0) / total:+.2f} | {b0 / n:+.2f} | {bk / n:+.2f} |"
+            )
         return out
 
 
@@ -129,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         "depth (m)": Breakdown(),
         "patch norm": Breakdown(),
         "references seeing the pixel": Breakdown(),
+        "depth x references seeing the pixel": Breakdown(),
     }
     with torch.no_grad():
         for batch in dm.test_dataloader():
@@ -136,8 +141,8 @@ def main(argv: list[str] | None = None) -> int:
             predk = model.forward_batch(batch, iters=args.iters).prediction.final_inv_depth
             gt, valid = batch["gt_depth"], batch["gt_valid"].bool()
             inv_gt = 1.0 / gt.clamp_min(1e-6)
-            e0 = (pred0 - inv_gt).abs() * 1000.0
-            ek = (predk - inv_gt).abs() * 1000.0
+            e0 = (pred0 - inv_gt) * 1000.0
+            ek = (predk - inv_gt) * 1000.0
             norm = patch_descriptors(batch["image"]).norm(dim=1, keepdim=True)
             paths = list((batch.get("meta") or {}).get("image_path") or [])
             for i in range(gt.shape[0]):
@@ -156,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
                 for n in range(batch["T_ref_tgt_gt"].shape[1] + 1):
                     m = valid & (seen == n)
                     groups["references seeing the pixel"].add(f"{n}", e0[m], ek[m])
+                    for name, side in (("< 1 m", gt < 1.0), (">= 1 m", gt >= 1.0)):
+                        cross = groups["depth x references seeing the pixel"]
+                        cross.add(f"{name}, {n}", e0[m & side], ek[m & side])
     print(f"{args.ckpt} on {args.data} (test split), 0 vs {args.iters} iterations, iMAE 1/km")
     for name, breakdown in groups.items():
         print(f"\n{name}\n")

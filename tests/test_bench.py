@@ -60,17 +60,29 @@ def test_bench_runtimes_on_a_tiny_refiner(capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_error_breakdown_rows_sum_to_the_total_change() -> None:
-    # Two bins with known errors: 3 pixels 10 -> 4 and 1 pixel 20 -> 30. Pixel-mean iMAE
-    # 12.5 -> 10.5; the bins' deltas (-18/4 and +10/4) sum to the total change (-2).
+    # Two bins with known signed errors: 3 pixels +10 -> -4 and 1 pixel 20 -> 30. Pixel-mean
+    # iMAE 12.5 -> 10.5; the bins' deltas (-18/4 and +10/4) sum to the total change (-2); the
+    # bias is the signed mean (near +10 -> -4, all (30 + 20) / 4 = 12.5 -> (-12 + 30) / 4 = 4.5).
     import bench_error_breakdown as breakdown
 
     b = breakdown.Breakdown()
-    b.add("near", torch.full((3,), 10.0), torch.full((3,), 4.0))
+    b.add("near", torch.full((3,), 10.0), torch.full((3,), -4.0))
     b.add("far", torch.tensor([20.0]), torch.tensor([30.0]))
     rows = b.rows(3)
-    assert rows[2] == "| near | 0.750 | 10.00 | 4.00 | -4.50 |"
-    assert rows[3] == "| far | 0.250 | 20.00 | 30.00 | +2.50 |"
-    assert rows[-1] == "| all | 1.000 | 12.50 | 10.50 | -2.00 |"
+    assert rows[0].endswith("| bias 0 it | bias 3 it |")
+    assert rows[2] == "| near | 0.750 | 10.00 | 4.00 | -4.50 | +10.00 | -4.00 |"
+    assert rows[3] == "| far | 0.250 | 20.00 | 30.00 | +2.50 | +20.00 | +30.00 |"
+    assert rows[-1] == "| all | 1.000 | 12.50 | 10.50 | -2.00 | +12.50 | +4.50 |"
+    # references seeing a pixel: for a fronto-parallel plane 2 m away (f = 50 px, 64 px wide),
+    # a reference at the target's pose sees every pixel and one whose points are 1 m further
+    # left (u' = u - f b / Z = u - 25) only the columns u >= 25
+    K = torch.tensor([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])[None]
+    inv = torch.full((1, 1, 48, 64), 0.5)
+    T = torch.eye(4).repeat(1, 2, 1, 1)
+    T[0, 1, 0, 3] = -1.0  # target-to-reference: points move 1 m left, i.e. 25 px
+    seen = breakdown.references_seeing(inv, K, T)[0, 0]
+    assert torch.equal(seen[:, 25:], torch.full_like(seen[:, 25:], 2.0))
+    assert torch.equal(seen[:, :25], torch.full_like(seen[:, :25], 1.0))
     assert breakdown._sequence("/x/void_500/data/synth_test_007/image/000012.png") == (
         "synth_test_007"
     )
