@@ -240,3 +240,51 @@ def test_last_checkpoint_follows_every_epoch(
     assert last["epoch"] == 2 and last["global_step"] == 6
     (best,) = [p for p in ckpt_dir.glob("epoch_*.ckpt")]
     assert best.name.startswith("epoch_000")  # no later epoch improved on it
+
+
+def test_ema_callbacks_checkpoint_holds_the_moving_average(
+    tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]
+) -> None:
+    """`callbacks=ema`: last.ckpt's state_dict (what eval.py loads) is the exponential moving
+    average of the weights after each optimizer step from update_starting_at_step on, the raw
+    weights are kept beside it, and a model loaded from it is the average."""
+    from vimd.workflow.runs import load_model
+
+    tmp = tmp_path_factory.mktemp("ema")
+    record = tmp / "steps.pt"
+    decay, start = 0.6, 2
+    overrides = [
+        *tiny_overrides,
+        "callbacks=ema",
+        f"callbacks.weight_averaging.decay={decay}",
+        f"callbacks.weight_averaging.update_starting_at_step={start}",
+        "+callbacks.recorder._target_=helpers.recorder.WeightRecorder",
+        f"+callbacks.recorder.path={record}",
+        "trainer.max_epochs=3",
+        "test=false",
+        "callbacks.image_logger.every_n_steps=0",
+        "callbacks.image_logger.val_batches=0",
+    ]
+    cfg = compose("train", overrides, tmp)
+    train(cfg)
+    steps = torch.load(record, weights_only=True)["steps"]
+    assert len(steps) == 6
+    last_path = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
+    last = torch.load(last_path, weights_only=True, map_location="cpu")
+    # the average's first update (after step start + 1) copies the weights, then each step
+    # blends in decay * average + (1 - decay) * weights
+    trained = [k for k in steps[0] if not torch.equal(steps[0][k], steps[-1][k])]
+    assert trained
+    moved = 0.0
+    for key in trained:
+        expected = steps[start][key].clone()
+        for w in steps[start + 1 :]:
+            expected = decay * expected + (1.0 - decay) * w[key]
+        torch.testing.assert_close(last["state_dict"][key], expected)
+        torch.testing.assert_close(last["current_model_state"][key], steps[-1][key])
+        moved = max(moved, float((expected - steps[-1][key]).abs().max()))
+    assert moved > 1e-3  # the average is not the last iterate
+    model, _ = load_model(last_path)
+    loaded = model.state_dict()
+    for key in trained:
+        torch.testing.assert_close(loaded[key], last["state_dict"][key])
