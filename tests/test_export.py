@@ -207,8 +207,8 @@ def test_export_cli_errors(tmp_path: Path, capsys, trained_run: Path) -> None:  
 
 def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match,
-    with the patch cost (every second pixel), the parallax input, the cost contrast and the
-    cost's vertex in the graph."""
+    with the patch cost (every second pixel, references counted where they see every
+    hypothesis), the parallax input, the cost contrast and the cost's vertex in the graph."""
     pytest.importorskip("onnxruntime")
     from vimd.models.refiner import VIMDRefiner
 
@@ -229,6 +229,7 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
         cost_parallax=True,
         cost_contrast=True,
         cost_vertex=True,
+        cost_invalid="consistent",
         patch_step=2,
     )
     net = _perturbed(net.eval())
