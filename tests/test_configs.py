@@ -203,8 +203,12 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     net = bench.model.net
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
     assert net.hidden_dim == 32 and list(net.working_hw) == [128, 160]
-    # the parallax input and the neutral invalid cost were measured and stay options (off)
-    assert not net.cost_parallax and net.cost_invalid == "zero" and net.patch_grid == "reference"
+    # the parallax input and the target-grid patches were measured and stay options (off); the
+    # update reads the cost's contrast and vertex over the references seeing every hypothesis
+    assert not net.cost_parallax and net.patch_grid == "reference"
+    assert net.cost_contrast and net.cost_vertex and net.cost_invalid == "consistent"
+    vimd = cfg_factory("train", ["model=vimd"]).model.net
+    assert not vimd.cost_contrast and not vimd.cost_vertex and vimd.cost_invalid == "zero"
     # the VIO poses aligned photometrically before the iterations, under the VIO error's prior
     assert net.pose_refinement == 5
     assert (net.pose_prior_rotation_deg, net.pose_prior_translation_m) == (0.25, 0.005)

@@ -21,3 +21,17 @@ net:
   # and 38.05 / 79.50 / 38.09 without (docs/accuracy_benchmark_2026-12-22.md, section 4).
   # model.net.pose_refinement=0 gives the VIO poses as they are.
   pose_refinement: 5
+  # The update reads each cost as its level and the other hypotheses' differences from it
+  # (cost_contrast) and the Newton step to its parabola's vertex with its curvature
+  # (cost_vertex), over the references that see the pixel at every hypothesis
+  # (cost_invalid=consistent: a hypothesis whose warp leaves a reference no longer sheds that
+  # reference's cost and looks better, which pushed near wide-angle surfaces towards the
+  # camera). 3 it iMAE large / ood_prior / ood_noise 33.08 / 70.19 / 31.68 (seed 42) and
+  # 34.44 / 73.75 / 34.87 (seed 7) against 36.11 / 73.75 / 32.77 and 37.32 / 77.49 / 34.68
+  # without the three (two-seed means -8.1 / -4.8 / -1.3 %); contrast + vertex alone lost
+  # +4.8 % on ood_noise (docs/accuracy_benchmark_2026-12-24.md, section 5).
+  # model.net.cost_contrast=false model.net.cost_vertex=false model.net.cost_invalid=zero
+  # restores the costs as computed.
+  cost_contrast: true
+  cost_vertex: true
+  cost_invalid: consistent
