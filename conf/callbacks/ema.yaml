@@ -4,7 +4,11 @@
 # and the model after training are the averaged weights; each checkpoint also keeps the raw
 # ones (current_model_state), so `ckpt_path=last` resumes both exactly. An average over the
 # last part of the trajectory lands in a flatter region of the loss than its last iterate,
-# which is what carries over to data a network did not train on (SWA / SWAD).
+# which is what usually carries over to data a network did not train on (SWA / SWAD).
+# Measured on the accuracy benchmark's recipe (two seeds): 3 it iMAE +1.9 / 0.0 / +3.8 %
+# (large / ood_prior / ood_noise) against the last iterate: under the cosine schedule the
+# average of steps 400-1000 is pulled back by weights not yet as good as the last ones
+# (docs/accuracy_benchmark_2026-12-24.md, section 6). An option, off by default.
 defaults:
   - default
   - _self_
