@@ -4,10 +4,10 @@ Runs the user's own commands, nothing else:
 
 1. ``python train.py experiment=synthetic_benchmark`` (VIMD) and the same with ``model=sml``,
    each in ``<out>/runs/<model>`` and capped at ``--budget-min`` minutes of training
-   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1000``). The trainings
-   run one after the other with all cores (``--train-jobs 1``): a VIMD step takes 1.87 s with
-   two threads against 2.4-3.2 s on one thread beside a second training, so 1,000 steps fit
-   the 45 minutes one at a time (~31 min of steps) but not two at once (~55 min each).
+   (``trainer.max_time``; the recipe itself stops at ``trainer.max_steps=1300``). The trainings
+   run one after the other with all cores (``--train-jobs 1``): a VIMD step took 1.87 s with
+   two threads against 2.4-3.2 s on one thread beside a second training (2026-12-22 machine),
+   so 1,300 steps fit the 45 minutes one at a time (~41 min of steps) but not two at once.
    ``--skip-train`` reuses the run directories.
 2. ``python eval.py ckpt_path=<run>/checkpoints/last.ckpt data=<world>
    eval.reduction=[0,50,80]`` (VIMD also with ``eval.iters=[0,K]``) and ``python eval.py

@@ -10,7 +10,15 @@ error (1/km) at 0 and at K refinement iterations, grouped three ways:
 * per number of references that see the pixel (its true depth moved with the exact poses
   lands inside the reference image): where none does, the cost carries no evidence and the
   update moves the pixel on context alone. Needs the ground-truth poses (synthetic worlds);
-* the last two crossed: nearer or farther than 1 m, by references seeing the pixel.
+* the last two crossed: nearer or farther than 1 m, by references seeing the pixel;
+* per scene family and per monocular-prior error family of the sequence, crossed with coarse
+  depth bins (the generator's draws, read from the ``world.json`` that ``vimd-synth
+  --randomize`` writes next to each sequence; absent elsewhere, and then these rows are empty).
+  A sequence with several prior families counts in each of them.
+
+``--start ga`` compares the K-iteration prediction with the GA baseline instead of the model's
+0 iterations: the "0 it" columns are then GA's own error and bias, e.g. where the global fit
+leaves near surfaces too far (its regression to the mean) in one world and not in another.
 
 Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iterations,
 ``delta``: the bin's share of the change of the overall pixel-mean iMAE (the deltas of one
@@ -30,7 +38,9 @@ Measured in docs/accuracy_benchmark_2026-12-22.md.
 from __future__ import annotations
 
 import argparse
+import json
 from collections import defaultdict
+from functools import cache
 from pathlib import Path
 
 import torch
@@ -45,6 +55,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CKPT = REPO / "logs" / "bench_accuracy" / "runs" / "vimd" / "checkpoints" / "last.ckpt"
 DEPTH_BINS_M = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, float("inf"))
 PATCH_NORM_BINS = (0.0, 0.01, 0.02, 0.04, 0.08, 0.16, float("inf"))
+COARSE_DEPTH_BINS_M = (0.0, 1.0, 2.0, 4.0, float("inf"))
 
 
 def _bin_label(edges: tuple[float, ...], i: int) -> str:
@@ -55,6 +66,22 @@ def _sequence(path: str) -> str:
     """``.../data/<sequence>/image/<frame>.png`` -> ``<sequence>``."""
     parts = Path(path).parts
     return parts[-3] if len(parts) >= 3 else path
+
+
+@cache
+def sequence_world(image_path: str) -> tuple[str, tuple[str, ...]] | None:
+    """``.../<sequence>/image/<frame>.png`` -> the sequence's scene family and prior-error
+    families from ``<sequence>/world.json`` (``None`` where the file is absent)."""
+    path = Path(image_path).parents[1] / "world.json"
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text())
+        return str(info["family"]), tuple(str(f) for f in info["prior_families"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise SystemExit(
+            f"bench_error_breakdown.py: {path}: not a vimd-synth world.json ({err})"
+        ) from err
 
 
 class Breakdown:
@@ -73,10 +100,11 @@ class Breakdown:
         s[3] += float(ek.sum())
         s[4] += float(e0.numel())
 
-    def rows(self, iters: int) -> list[str]:
+    def rows(self, iters: int, start: str = "0 it") -> list[str]:
+        """Markdown rows; ``start`` names what the K iterations are compared with."""
         total = sum(s[4] for s in self.sums.values())
         out = [
-            f"| group | pixels | iMAE 0 it | iMAE {iters} it | delta | bias 0 it | "
+            f"| group | pixels | iMAE {start} | iMAE {iters} it | delta | bias {start} | "
             f"bias {iters} it |",
             "|---|---:|---:|---:|---:|---:|---:|",
         ]
@@ -108,6 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=3, help="iterations compared with 0")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(
+        "--start",
+        choices=("model", "ga"),
+        default="model",
+        help="what K iterations are compared with: the model's 0 iterations or GA",
+    )
+    p.add_argument(
         "overrides",
         nargs="*",
         help="more eval.py overrides (data.* and model.* keys, e.g. model.use_gt_poses=true)",
@@ -134,10 +168,13 @@ def main(argv: list[str] | None = None) -> int:
         "patch norm": Breakdown(),
         "references seeing the pixel": Breakdown(),
         "depth x references seeing the pixel": Breakdown(),
+        "scene family x depth (m)": Breakdown(),
+        "prior family x depth (m)": Breakdown(),
     }
     with torch.no_grad():
         for batch in dm.test_dataloader():
-            pred0 = model.forward_batch(batch, iters=0).prediction.final_inv_depth
+            out0 = model.forward_batch(batch, iters=0)
+            pred0 = out0.ga_inv if args.start == "ga" else out0.prediction.final_inv_depth
             predk = model.forward_batch(batch, iters=args.iters).prediction.final_inv_depth
             gt, valid = batch["gt_depth"], batch["gt_valid"].bool()
             inv_gt = 1.0 / gt.clamp_min(1e-6)
@@ -149,6 +186,19 @@ def main(argv: list[str] | None = None) -> int:
                 v = valid[i]
                 label = _sequence(str(paths[i])) if i < len(paths) else "?"
                 groups["sequence"].add(label, e0[i][v], ek[i][v])
+                world = sequence_world(str(paths[i])) if i < len(paths) else None
+                if world is None:
+                    continue
+                for b in range(len(COARSE_DEPTH_BINS_M) - 1):
+                    m = v & (gt[i] >= COARSE_DEPTH_BINS_M[b]) & (gt[i] < COARSE_DEPTH_BINS_M[b + 1])
+                    depth = _bin_label(COARSE_DEPTH_BINS_M, b)
+                    groups["scene family x depth (m)"].add(
+                        f"{world[0]}, {depth}", e0[i][m], ek[i][m]
+                    )
+                    for family in world[1]:
+                        groups["prior family x depth (m)"].add(
+                            f"{family}, {depth}", e0[i][m], ek[i][m]
+                        )
             for key, values, edges in (
                 ("depth (m)", gt, DEPTH_BINS_M),
                 ("patch norm", norm, PATCH_NORM_BINS),
@@ -164,10 +214,11 @@ def main(argv: list[str] | None = None) -> int:
                     for name, side in (("< 1 m", gt < 1.0), (">= 1 m", gt >= 1.0)):
                         cross = groups["depth x references seeing the pixel"]
                         cross.add(f"{name}, {n}", e0[m & side], ek[m & side])
-    print(f"{args.ckpt} on {args.data} (test split), 0 vs {args.iters} iterations, iMAE 1/km")
+    start = "GA" if args.start == "ga" else "0 iterations"
+    print(f"{args.ckpt} on {args.data} (test split), {start} vs {args.iters} iterations, 1/km")
     for name, breakdown in groups.items():
         print(f"\n{name}\n")
-        print("\n".join(breakdown.rows(args.iters)))
+        print("\n".join(breakdown.rows(args.iters, "GA" if args.start == "ga" else "0 it")))
     return 0
 
 

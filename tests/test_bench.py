@@ -5,6 +5,7 @@ rows add up."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -86,3 +87,38 @@ def test_error_breakdown_rows_sum_to_the_total_change() -> None:
     assert breakdown._sequence("/x/void_500/data/synth_test_007/image/000012.png") == (
         "synth_test_007"
     )
+
+
+def test_error_breakdown_reads_the_generator_draws_of_a_sequence(tmp_path: Path) -> None:
+    """The scene and prior families come from the world.json vimd-synth writes next to a
+    sequence (written here by the real writer for one randomised sequence); none elsewhere; a
+    malformed file names itself; the GA start renames the columns."""
+    import bench_error_breakdown as breakdown
+
+    from vimd.synthetic.writers.void import write_void
+
+    root = tmp_path / "void_release"
+    write_void(
+        root,
+        n_train_sequences=1,
+        n_test_sequences=0,
+        n_frames=3,
+        height=48,
+        width=64,
+        workers=1,
+        randomize={},
+    )
+    (seq,) = sorted(p for p in (root / "void_150" / "data").iterdir() if p.is_dir())
+    info = json.loads((seq / "world.json").read_text())
+    image = str(seq / "image" / "000000.png")
+    family, priors = breakdown.sequence_world(image)
+    assert family == info["family"] and list(priors) == info["prior_families"] and priors
+    assert breakdown.sequence_world(str(tmp_path / "plain" / "image" / "0.png")) is None
+    bad = tmp_path / "bad"
+    (bad / "image").mkdir(parents=True)
+    (bad / "world.json").write_text('{"family": "room"}')
+    with pytest.raises(SystemExit, match="world.json"):
+        breakdown.sequence_world(str(bad / "image" / "0.png"))
+    b = breakdown.Breakdown()
+    b.add("near", torch.full((2,), -5.0), torch.full((2,), 1.0))
+    assert b.rows(3, "GA")[0].startswith("| group | pixels | iMAE GA | iMAE 3 it |")

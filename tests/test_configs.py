@@ -196,7 +196,7 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
 
 
 def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
-    """`experiment=synthetic_benchmark` trains the fast refiner for 1,000 steps under a cosine
+    """`experiment=synthetic_benchmark` trains the fast refiner for 1,300 steps under a cosine
     learning rate with the VIO poses refined photometrically, `model=sml` under it gets only the
     shared sizing, and the paper's refiner keeps the paper's single cost and the VIO poses."""
     bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
@@ -214,7 +214,7 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert (net.pose_prior_rotation_deg, net.pose_prior_translation_m) == (0.25, 0.005)
     assert bench.hydra.runtime.choices["model"] == "vimd_fast"
     assert bench.model.scheduler._target_ == "vimd.models.schedules.WarmupCosineLR"
-    assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1000
+    assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1300
     assert bench.model.training_gt_fraction == 0.5
     # the paper's per-epoch StepLR stays one option away
     step = cfg_factory("train", ["experiment=synthetic_benchmark", "model/scheduler=step"])
@@ -231,7 +231,7 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     assert cfg_factory("train", ["model=vimd"]).model.training_poses == "vio"
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
     assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
-    assert sml.model.scheduler.total_steps == 1000 and sml.model.loss.space == "log"
+    assert sml.model.scheduler.total_steps == 1300 and sml.model.loss.space == "log"
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
     full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
     assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost

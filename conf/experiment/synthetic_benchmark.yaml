@@ -1,16 +1,18 @@
 # @package _global_
 # The accuracy benchmark's training recipe (benchmarks/bench_accuracy.py), sized for a 2-core
 # CPU: the large randomised synthetic world (0.10 m keyframes) at a 128x160 working size,
-# 1,000 steps with a cosine learning rate (docs/accuracy_benchmark_2026-12-20.md, section 7).
+# 1,300 steps with a cosine learning rate (docs/accuracy_benchmark_2026-12-20.md, section 7;
+# 1,300 instead of 1,000: docs/accuracy_benchmark_2026-12-24.md, section 8).
 #   python train.py experiment=synthetic_benchmark                 # VIMD (model=vimd_fast)
 #   python train.py experiment=synthetic_benchmark model=sml       # the SML baseline
 #   python train.py experiment=synthetic_benchmark model=vimd      # the full-size refiner
 #   python train.py experiment=synthetic_benchmark data=void data.root=<VOID-layout set>
 # The benchmark also caps each training with trainer.max_time (its --budget-min, 45 min) and
 # trains one model at a time with both cores (bench_train_step.py: 1.87 s per step with two
-# threads, 2.11 s with one, 2026-12-22), so 1,000 steps take ~31 min of steps plus the
-# validations. Two trainings side by side on one core each took ~55 min each (2.4-3.2 s per
-# step): under the 45-min cap such runs stop early, above the cosine's floor.
+# threads, 2.11 s with one, 2026-12-22), so 1,300 steps take ~41 min of steps plus five
+# validations on that machine. Two trainings side by side on one core each took ~55 min each
+# per 1,000 steps there (2.4-3.2 s per step): under the 45-min cap such runs stop early,
+# above the cosine's floor.
 defaults:
   - override /data: synthetic_large
   # The 32-channel update: with it the iterations read the cost on every seed tried (section
@@ -29,7 +31,10 @@ optim:
   # the start but learned nothing in a CPU budget; 3e-4 with the patch cost is this recipe.
   lr: 3.0e-4
 trainer:
-  max_steps: 1000
+  # 1,300: two seeds, against 1,000, -3.6 / -2.0 / -7.4 % iMAE (large / ood_prior / ood_noise)
+  # and the iterations no longer hurt on ood_noise (3 it / 0 it 0.92 / 0.98 against 0.97 /
+  # 1.08); 1,600 would not fit the 45-min budget on the 12-22 machine (section 8).
+  max_steps: 1300
   max_epochs: 40
   num_sanity_val_steps: 0
   log_every_n_steps: 10
