@@ -68,6 +68,16 @@ def _sequence(path: str) -> str:
     return parts[-3] if len(parts) >= 3 else path
 
 
+def binned(
+    values: torch.Tensor, valid: torch.Tensor, edges: tuple[float, ...]
+) -> list[tuple[str, torch.Tensor]]:
+    """``(label, mask)`` per bin ``[edges[b], edges[b + 1])`` of ``values``, within ``valid``."""
+    return [
+        (_bin_label(edges, b), valid & (values >= edges[b]) & (values < edges[b + 1]))
+        for b in range(len(edges) - 1)
+    ]
+
+
 @cache
 def sequence_world(image_path: str) -> tuple[str, tuple[str, ...]] | None:
     """``.../<sequence>/image/<frame>.png`` -> the sequence's scene family and prior-error
@@ -189,9 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                 world = sequence_world(str(paths[i])) if i < len(paths) else None
                 if world is None:
                     continue
-                for b in range(len(COARSE_DEPTH_BINS_M) - 1):
-                    m = v & (gt[i] >= COARSE_DEPTH_BINS_M[b]) & (gt[i] < COARSE_DEPTH_BINS_M[b + 1])
-                    depth = _bin_label(COARSE_DEPTH_BINS_M, b)
+                for depth, m in binned(gt[i], v, COARSE_DEPTH_BINS_M):
                     groups["scene family x depth (m)"].add(
                         f"{world[0]}, {depth}", e0[i][m], ek[i][m]
                     )
@@ -203,9 +211,8 @@ def main(argv: list[str] | None = None) -> int:
                 ("depth (m)", gt, DEPTH_BINS_M),
                 ("patch norm", norm, PATCH_NORM_BINS),
             ):
-                for b in range(len(edges) - 1):
-                    m = valid & (values >= edges[b]) & (values < edges[b + 1])
-                    groups[key].add(_bin_label(edges, b), e0[m], ek[m])
+                for label, m in binned(values, valid, edges):
+                    groups[key].add(label, e0[m], ek[m])
             if "T_ref_tgt_gt" in batch:
                 seen = references_seeing(inv_gt, batch["K"], batch["T_ref_tgt_gt"])
                 for n in range(batch["T_ref_tgt_gt"].shape[1] + 1):
@@ -214,11 +221,11 @@ def main(argv: list[str] | None = None) -> int:
                     for name, side in (("< 1 m", gt < 1.0), (">= 1 m", gt >= 1.0)):
                         cross = groups["depth x references seeing the pixel"]
                         cross.add(f"{name}, {n}", e0[m & side], ek[m & side])
-    start = "GA" if args.start == "ga" else "0 iterations"
-    print(f"{args.ckpt} on {args.data} (test split), {start} vs {args.iters} iterations, 1/km")
+    start = "GA" if args.start == "ga" else "0 it"
+    print(f"{args.ckpt} on {args.data} (test split), {start} vs {args.iters} it, 1/km")
     for name, breakdown in groups.items():
         print(f"\n{name}\n")
-        print("\n".join(breakdown.rows(args.iters, "GA" if args.start == "ga" else "0 it")))
+        print("\n".join(breakdown.rows(args.iters, start)))
     return 0
 
 

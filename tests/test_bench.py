@@ -119,6 +119,12 @@ def test_error_breakdown_reads_the_generator_draws_of_a_sequence(tmp_path: Path)
     (bad / "world.json").write_text('{"family": "room"}')
     with pytest.raises(SystemExit, match="world.json"):
         breakdown.sequence_world(str(bad / "image" / "0.png"))
+    # coarse bins: half-open, the last one open-ended, invalid pixels in none
+    depth = torch.tensor([0.5, 1.0, 1.5, 7.0, 0.2])
+    valid = torch.tensor([True, True, True, True, False])
+    bins = breakdown.binned(depth, valid, breakdown.COARSE_DEPTH_BINS_M)
+    assert [label for label, _ in bins] == ["[0, 1)", "[1, 2)", "[2, 4)", "[4, inf)"]
+    assert [m.nonzero().flatten().tolist() for _, m in bins] == [[0], [1, 2], [], [3]]
     b = breakdown.Breakdown()
     b.add("near", torch.full((2,), -5.0), torch.full((2,), 1.0))
     assert b.rows(3, "GA")[0].startswith("| group | pixels | iMAE GA | iMAE 3 it |")
