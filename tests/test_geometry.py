@@ -168,9 +168,9 @@ def test_reprojection_is_linear_in_inverse_depth() -> None:
     for depth in (0.5, 2.0, 7.0):
         d = torch.full((1, 1, H, W), depth, dtype=torch.float64)
         pixels, z = project(transform_points(T, backproject(d, K)), K)
-        cam = rays + offset / depth  # (1, HW, 3)
-        zq = cam[..., 2]
-        gx, gy = cam[..., 0] / zq, cam[..., 1] / zq
+        cam = rays + offset / depth  # (1, 3, HW)
+        zq = cam[:, 2]
+        gx, gy = cam[:, 0] / zq, cam[:, 1] / zq
         assert torch.allclose(gx, 2 * pixels[:, 0].flatten(1) / (W - 1) - 1, atol=1e-10)
         assert torch.allclose(gy, 2 * pixels[:, 1].flatten(1) / (H - 1) - 1, atol=1e-10)
         assert torch.allclose(zq * depth, z.flatten(1), atol=1e-10)

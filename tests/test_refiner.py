@@ -30,7 +30,7 @@ from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
 from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
-from vimd.models.update import SepConvGRU
+from vimd.models.update import SepConvGRU, same_layout
 from vimd.ops.geometry import relative_pose, scale_intrinsics
 from vimd.ops.pose_refinement import (
     image_gradients,
@@ -214,6 +214,25 @@ def test_channels_last_does_not_change_outputs() -> None:
         torch.testing.assert_close(
             a(**x).final_inv_depth, b(**x).final_inv_depth, atol=1e-5, rtol=1e-4
         )
+
+
+def test_gru_inputs_stay_channels_last() -> None:
+    """A one-channel plane appended to channels-last maps keeps the concatenation channels-last
+    (same values), so the channels-last GRU's convolutions get [h, x] without a copy."""
+    like = torch.rand(1, 3, 4, 5).contiguous(memory_format=torch.channels_last)
+    plane = torch.rand(1, 1, 4, 5)
+    assert not torch.cat([like, plane], 1).is_contiguous(memory_format=torch.channels_last)
+    kept = torch.cat([like, same_layout(plane, like)], 1)
+    assert kept.is_contiguous(memory_format=torch.channels_last) and not kept.is_contiguous()
+    assert torch.equal(kept, torch.cat([like, plane], 1))
+    assert same_layout(plane, like.contiguous()) is plane
+    model = VIMDRefiner(working_hw=WORK, iterations=1, channels_last=True).eval()
+    seen = []
+    model.update.gru.zr_h.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
+    with torch.no_grad():
+        model(**make_inputs(b=1))
+    assert seen and seen[0].is_contiguous(memory_format=torch.channels_last)
+    assert not seen[0].is_contiguous()
 
 
 def test_batchnorm_folding_keeps_outputs() -> None:
@@ -929,6 +948,41 @@ def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size(
     with torch.no_grad():
         ref = model(frames[2], x["ga_inv"], x["scaffold"], x["K"], frames[[1, 0], 0][None], T)
     torch.testing.assert_close(preds[2].final_inv_depth, ref.final_inv_depth, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"feature_cost": False},
+        {"feature_cost": False, "patch_grid": "target"},
+        {"feature_cost": True},
+    ],
+)
+def test_packed_frames_refine_as_the_unpacked_ones(kwargs: dict) -> None:
+    """refine() on encode_images' packed tensors (the exported and cached layout) gives what
+    forward() gives from encode_frames' unpacked patch channels, which skip the packing."""
+    torch.manual_seed(0)
+    model = VIMDRefiner(
+        working_hw=WORK, iterations=2, image_cost=True, cost_hypotheses=(0.9, 1.0, 1.1), **kwargs
+    )
+    perturb_heads(model)
+    model.eval()
+    x = make_inputs(b=1)
+    frames = torch.cat([x["image"][:, None], x["ref_images"]], dim=1).flatten(0, 1)
+    with torch.no_grad():
+        images = model.prepare_image(frames)
+        features, patches = model.encode_frames(images)
+        packed = model.encode_images(images)
+        ref = model(**x)
+        out = model.refine(
+            x["ga_inv"], x["scaffold"], x["K"], packed[:1], packed[None, 1:], x["T_ref_tgt"]
+        )
+    assert features.shape == (3, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
+    channels = 1 if kwargs.get("patch_grid") == "target" else 9
+    assert patches is not None and patches.shape == (3, channels, *WORK)
+    assert torch.equal(packed[:, model.feature_dim :], F.pixel_unshuffle(patches, 4))
+    # to float rounding: the encoder's channels-last features are copied by the packing
+    torch.testing.assert_close(out.final_inv_depth, ref.final_inv_depth, atol=1e-6, rtol=1e-6)
 
 
 def test_training_forward_exposes_encoder_features_only() -> None:

@@ -380,7 +380,7 @@ def patch_cost_volume(
     if step > 1:
         # The evaluated pixels: (step - 1) // 2 + k * step in each direction of every cell.
         first = (step - 1) // 2
-        rays = rays.unflatten(1, d_tgt.shape[-2:])[:, first::step, first::step].flatten(1, 2)
+        rays = rays.unflatten(2, d_tgt.shape[-2:])[..., first::step, first::step].flatten(2, 3)
         d_tgt = d_tgt[..., first::step, first::step]
         inv_depth = inv_depth[..., first::step, first::step]
     pool = stride // step

@@ -443,19 +443,42 @@ class VIMDRefiner(nn.Module):
             (``patch_grid="target"``: the ``16`` of the grey image, whose patches the cost
             takes after warping).
         """
+        features, patches = self.encode_frames(images)
+        if patches is None:
+            return features
+        packed = F.pixel_unshuffle(patches, FEATURE_STRIDE)
+        return packed if features.shape[1] == 0 else torch.cat([features, packed], dim=1)
+
+    def encode_frames(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`encode_images` before the packing: the encoder's features and the patch
+        channels at the working resolution, as :meth:`refine` takes them (``descriptors``).
+
+        Args:
+            images: ``(N, 3, H_w, W_w)`` RGB in [0, 1].
+
+        Returns:
+            ``features (N, feature_dim, H_w/4, W_w/4)`` (0 channels without the feature cost)
+            and, with ``image_cost``, ``(N, 9, H_w, W_w)`` patch descriptors (``patch_grid=
+            "target"``: ``(N, 1, H_w, W_w)`` grey), else ``None``.
+        """
         if self.update is None:
             raise RuntimeError("VIMDRefiner was built with iterations=0: it has no feature encoder")
-        parts = [] if self.fnet is None else [self.fnet(self._nhwc(images))]
+        hw = images.shape[-2:]
+        patches = None
         if self.image_cost:
-            if any(int(x) % FEATURE_STRIDE for x in images.shape[-2:]):
+            if any(int(x) % FEATURE_STRIDE for x in hw):
                 raise ValueError(
-                    f"VIMDRefiner(image_cost=True): images of {tuple(images.shape[-2:])} at the "
+                    f"VIMDRefiner(image_cost=True): images of {tuple(hw)} at the "
                     f"working size; it must be a multiple of {FEATURE_STRIDE} (set working_hw)"
                 )
             grey = images.mean(dim=1, keepdim=True)
             patches = grey if self.patch_grid == "target" else patch_descriptors(grey)
-            parts.append(F.pixel_unshuffle(patches, FEATURE_STRIDE))
-        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        if self.fnet is not None:
+            features = self.fnet(self._nhwc(images))
+        else:
+            cells = (-(-int(hw[0]) // FEATURE_STRIDE), -(-int(hw[1]) // FEATURE_STRIDE))
+            features = images.new_zeros(images.shape[0], 0, *cells)
+        return features, patches
 
     def prepare_image(self, image: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` -> ``(N, 3, H_w, W_w)`` at the working resolution, clamped to [0, 1]."""
@@ -495,6 +518,7 @@ class VIMDRefiner(nn.Module):
         iters = self.iterations if iters is None else iters
         self._check_iters(iters)
         f_tgt = f_refs = T = None
+        descriptors = None
         if iters > 0:
             r = self.num_refs
             if ref_images.shape[1] < r or T_ref_tgt.shape[1] < r:
@@ -504,9 +528,14 @@ class VIMDRefiner(nn.Module):
                 )
             b = image.shape[0]
             frames = torch.cat([image[:, None], ref_images[:, :r]], dim=1).flatten(0, 1)
-            feats = self.encode_images(self.prepare_image(frames))
+            # Unpacked: packing the patch channels space-to-depth (encode_images) only to
+            # unpack them in refine costs ~7 % of a 288x384 forward.
+            feats, patches = self.encode_frames(self.prepare_image(frames))
             feats = feats.unflatten(0, (b, 1 + r))
             f_tgt, f_refs, T = feats[:, 0], feats[:, 1:], T_ref_tgt[:, :r]
+            if patches is not None:
+                patches = patches.unflatten(0, (b, 1 + r))
+                descriptors = (patches[:, 0], patches[:, 1:])
         pred = self.refine(
             ga_inv,
             scaffold,
@@ -518,6 +547,7 @@ class VIMDRefiner(nn.Module):
             scaffold_raw=scaffold_raw,
             knots=knots,
             image=image if self.context_image else None,
+            descriptors=descriptors,
         )
         if self.training and self.fnet is not None and f_tgt is not None and f_refs is not None:
             c = self.feature_dim  # the encoder's part (without packed patch descriptors)
@@ -683,6 +713,7 @@ class VIMDRefiner(nn.Module):
         scaffold_raw: torch.Tensor | None = None,
         knots: torch.Tensor | None = None,
         image: torch.Tensor | None = None,
+        descriptors: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> DepthPrediction:
         """Everything after the feature encoder (shared by :meth:`forward` and streaming).
 
@@ -698,6 +729,11 @@ class VIMDRefiner(nn.Module):
             scaffold_raw: ``(B, 1, H, W)`` un-normalised scaffold (see :meth:`forward`).
             knots: ``(B, 1, H, W)`` knot ratios (see :meth:`forward`).
             image: ``(B, 3, H, W)`` target RGB in [0, 1] (needed with ``context_image``).
+            descriptors: with ``image_cost``, the target's ``(B, P, H_w, W_w)`` and the
+                references' ``(B, R, P, H_w, W_w)`` patch channels unpacked
+                (:meth:`encode_frames`); ``f_tgt`` / ``f_refs`` then hold the encoder's
+                features only. ``None``: they are packed behind the features
+                (:meth:`encode_images`).
 
         Returns:
             :class:`DepthPrediction` (see :meth:`forward`).
@@ -754,10 +790,12 @@ class VIMDRefiner(nn.Module):
             d_tgt = d_refs = None
             T_vio, aligned_images = T_ref_tgt, None
             if self.image_cost:
-                # Unpacked once here, not in every iteration's cost (4.5 ms a call at 288x384).
                 c = self.feature_dim
-                d_tgt = unpack_descriptors(f_tgt[:, c:])
-                d_refs = unpack_descriptors(f_refs[:, :, c:])
+                if descriptors is not None:
+                    d_tgt, d_refs = descriptors
+                else:  # unpacked once here, not in every iteration's cost
+                    d_tgt = unpack_descriptors(f_tgt[:, c:])
+                    d_refs = unpack_descriptors(f_refs[:, :, c:])
                 if self.pose_refinement:
                     aligned_images = (d_tgt, d_refs)
                     T_ref_tgt = self._refine_poses(d_tgt, d_refs, z, K_work, T_vio)

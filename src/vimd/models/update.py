@@ -58,7 +58,21 @@ class Projection(nn.Module):
     def forward(self, inv_depth: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
         """``inv_depth (B,1,h,w)`` normalised, ``cost (B,cost_dim,h,w)`` -> ``(B,out_dim,h,w)``."""
         merged = self.merge(torch.cat([self.cost_stream(cost), self.depth_stream(inv_depth)], 1))
-        return torch.cat([merged, inv_depth], dim=1)
+        return torch.cat([merged, same_layout(inv_depth, merged)], dim=1)
+
+
+def same_layout(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``x`` with ``like``'s memory format (channels-last or not).
+
+    A one-channel plane's default strides read as NCHW even when the model runs channels-last,
+    and ``torch.cat`` of mixed layouts writes NCHW: the GRU's convolutions would then copy
+    every ``[h, x]`` back to channels-last (12 copies of 96 channels per forward).
+    ``contiguous(memory_format=...)`` keeps a one-channel plane's strides as they are, so the
+    plane is copied into a channels-last buffer.
+    """
+    if like.is_contiguous() or not like.is_contiguous(memory_format=torch.channels_last):
+        return x
+    return torch.empty_like(x, memory_format=torch.channels_last).copy_(x)
 
 
 class SepConvGRU(nn.Module):

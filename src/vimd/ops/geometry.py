@@ -122,8 +122,11 @@ def reprojection(
         hw: ``(H, W)`` of the target and reference images.
 
     Returns:
-        ``rays (B, H * W, 3)`` and ``offset (B, 1, 3)``: ``rays + q * offset`` is
-        ``(z * gx, z * gy, z) * q`` with ``z`` the point's depth in the reference camera.
+        ``rays (B, 3, H * W)`` and ``offset (B, 3, 1)``: ``rays + q * offset`` is
+        ``(z * gx, z * gy, z) * q`` with ``z`` the point's depth in the reference camera. Planes
+        rather than points: every per-depth operation then runs over contiguous planes with one
+        scalar per batch row (the ``(B, HW, 3)`` layout broadcasts over a last dimension of 3,
+        ~3x slower on the CPU).
     """
     h, w = hw
     dtype = K.dtype if K.is_floating_point() else torch.float32
@@ -139,7 +142,7 @@ def reprojection(
     grid = pixel_grid(h, w, K.device, dtype).reshape(1, 3, h * w)
     rays = (P @ T[:, :3, :3] @ torch.linalg.inv(K)) @ grid  # (B, 3, HW)
     offset = P @ T[:, :3, 3:]  # (B, 3, 1)
-    return rays.transpose(1, 2).contiguous(), offset.transpose(1, 2)
+    return rays, offset
 
 
 def sample_reprojected(
@@ -153,7 +156,7 @@ def sample_reprojected(
 
     Args:
         features_ref: ``(B, C, H, W)`` reference features (or an image).
-        rays, offset: ``(B, h * w, 3)`` and ``(B, 1, 3)`` from :func:`reprojection` (made for
+        rays, offset: ``(B, 3, h * w)`` and ``(B, 3, 1)`` from :func:`reprojection` (made for
             the reference's ``(H, W)``; ``h * w`` rays: all its pixels, or a subset of them).
         inv_depth_tgt: ``(B, 1, h, w)`` target inverse depth (1/m) at the rays' pixels, clamped
             to >= 1e-6.
@@ -165,14 +168,14 @@ def sample_reprojected(
     """
     b, _, h_ref, w_ref = features_ref.shape
     h, w = inv_depth_tgt.shape[-2:]
-    q = inv_depth_tgt.clamp_min(1e-6).reshape(b, h * w, 1).to(rays.dtype)
-    cam = rays + q * offset  # (B, HW, 3) = (z gx, z gy, z) * q
-    zq = cam[..., 2:]
-    safe = torch.where(zq.abs() < 1e-12, torch.full_like(zq, 1e-12), zq)
-    g = cam[..., :2] / safe  # (B, HW, 2)
+    q = inv_depth_tgt.clamp_min(1e-6).reshape(b, 1, h * w).to(rays.dtype)
+    cam = torch.addcmul(rays, offset, q)  # (B, 3, HW) = (z gx, z gy, z) * q
+    zq = cam[:, 2:]
+    safe = torch.where(zq.abs() < 1e-12, 1e-12, zq)
+    g = cam[:, :2] / safe  # (B, 2, HW)
     warped = F.grid_sample(
         features_ref,
-        g.reshape(b, h, w, 2).to(features_ref.dtype),
+        g.transpose(1, 2).reshape(b, h, w, 2).to(features_ref.dtype),
         mode="bilinear",
         padding_mode="zeros",
         align_corners=True,
@@ -181,8 +184,8 @@ def sample_reprojected(
     # round to ~1e-13 px, which can land just outside the image (seen with float64 inverses);
     # the tolerance is 1e-4 px in grid units.
     g_abs = g.abs()
-    inside = (g_abs[..., :1] <= 1.0 + 2e-4 / max(w_ref - 1, 1)) & (
-        g_abs[..., 1:] <= 1.0 + 2e-4 / max(h_ref - 1, 1)
+    inside = (g_abs[:, :1] <= 1.0 + 2e-4 / max(w_ref - 1, 1)) & (
+        g_abs[:, 1:] <= 1.0 + 2e-4 / max(h_ref - 1, 1)
     )
     valid = inside & (zq > min_depth * q)
     return warped, valid.reshape(b, 1, h, w).to(features_ref.dtype)

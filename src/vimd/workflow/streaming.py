@@ -28,6 +28,9 @@ from vimd.models.refiner import VIMDRefiner
 from vimd.ops.geometry import invert_pose
 from vimd.workflow.runtime import to_device
 
+# A frame as VIMDRefiner.encode_frames returns it: features and patch channels (or None).
+FrameCodes = tuple[torch.Tensor, torch.Tensor | None]
+
 
 class StreamingRefiner:
     """Run a :class:`VIMDRefiner` over a frame sequence, encoding every frame once.
@@ -60,7 +63,8 @@ class StreamingRefiner:
         self.cache_size = max(int(cache_size), 1)
         self.num_refs = refiner.num_refs if num_refs is None else num_refs
         self.min_baseline = min_baseline
-        self.cache: OrderedDict[object, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        # frame id -> (features, patch channels or None, T_world_cam), kept unpacked.
+        self.cache: OrderedDict[object, tuple[FrameCodes, torch.Tensor]] = OrderedDict()
         self.num_encoded = 0  # feature-encoder calls, for tests and profiling
         self._next_id = 0
 
@@ -68,13 +72,15 @@ class StreamingRefiner:
         """Forget all cached frames (new sequence)."""
         self.cache.clear()
 
-    def features(self, frame_id: object, image: torch.Tensor) -> torch.Tensor:
-        """Cached features ``(B, C, h, w)`` of ``image (B, 3, H, W)``; encoded only on a miss."""
+    def features(self, frame_id: object, image: torch.Tensor) -> FrameCodes:
+        """Cached :meth:`VIMDRefiner.encode_frames` of ``image (B, 3, H, W)``: the features
+        ``(B, C, h, w)`` and the patch channels ``(B, P, H_w, W_w)`` (or ``None``); encoded
+        only on a miss."""
         if frame_id in self.cache:
             self.cache.move_to_end(frame_id)
             return self.cache[frame_id][0]
         self.num_encoded += 1
-        return self.refiner.encode_images(self.refiner.prepare_image(image))
+        return self.refiner.encode_frames(self.refiner.prepare_image(image))
 
     def _select_refs(self, T_world_cam: torch.Tensor, exclude: object) -> list[object]:
         past = [k for k in reversed(self.cache) if k != exclude]  # most recent first
@@ -121,17 +127,16 @@ class StreamingRefiner:
         if frame_id is None:
             frame_id = self._next_id
         self._next_id += 1
-        f_tgt = self.features(frame_id, image)
+        codes = self.features(frame_id, image)
+        f_tgt, d_tgt = codes
         refs = self._select_refs(T_world_cam, frame_id)
-        b = image.shape[0]
-        if refs:
-            f_refs = torch.stack([self.cache[k][0] for k in refs], dim=1)
-            T = torch.stack(
-                [invert_pose(self.cache[k][1]) @ T_world_cam for k in refs], dim=1
-            )  # T_ref_tgt = inv(T_world_ref) @ T_world_tgt, (B, R, 4, 4)
-        else:
-            f_refs = f_tgt.new_zeros(b, 0, *f_tgt.shape[1:])
-            T = T_world_cam.new_zeros(b, 0, 4, 4)
+        ref_codes = [self.cache[k][0] for k in refs]
+        f_refs = _stack_refs([f for f, _ in ref_codes], f_tgt)
+        descriptors = None
+        if d_tgt is not None:  # the same refiner encoded every cached frame
+            descriptors = (d_tgt, _stack_refs([d for _, d in ref_codes if d is not None], d_tgt))
+        # T_ref_tgt = inv(T_world_ref) @ T_world_tgt, (B, R, 4, 4)
+        T = _stack_refs([invert_pose(self.cache[k][1]) @ T_world_cam for k in refs], T_world_cam)
         pred = self.refiner.refine(
             ga_inv,
             scaffold,
@@ -143,12 +148,21 @@ class StreamingRefiner:
             scaffold_raw=scaffold_raw,
             knots=knots,
             image=image if self.refiner.context_image else None,
+            descriptors=descriptors,
         )
-        self.cache[frame_id] = (f_tgt, T_world_cam)
+        self.cache[frame_id] = (codes, T_world_cam)
         self.cache.move_to_end(frame_id)
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
         return pred
+
+
+def _stack_refs(per_ref: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """``R`` tensors shaped like ``like (B, ...)`` -> ``(B, R, ...)``, also for ``R = 0`` (the
+    first frame of a stream)."""
+    if not per_ref:
+        return like.new_zeros(like.shape[0], 0, *like.shape[1:])
+    return torch.stack(per_ref, dim=1)
 
 
 def stream_sequences(
