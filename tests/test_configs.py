@@ -196,9 +196,10 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
 
 
 def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
-    """`experiment=synthetic_benchmark` trains the fast refiner for 1,300 steps under a cosine
-    learning rate with the VIO poses refined photometrically, `model=sml` under it gets only the
-    shared sizing, and the paper's refiner keeps the paper's single cost and the VIO poses."""
+    """`experiment=synthetic_benchmark` trains the fast refiner (the patch cost at every second
+    pixel of a cell) for 1,300 steps under a cosine learning rate with the VIO poses refined
+    photometrically, `model=sml` under it gets only the shared sizing, and the paper's refiner
+    keeps the paper's single cost and the VIO poses."""
     bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
     net = bench.model.net
     assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
@@ -207,6 +208,9 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     # update reads the cost's contrast and vertex over the references seeing every hypothesis
     assert not net.cost_parallax and net.patch_grid == "reference"
     assert net.cost_contrast and net.cost_vertex and net.cost_invalid == "consistent"
+    # the fast variant's patch cost at every second pixel of a cell, the context at full width
+    assert net.patch_step == 2 and net.context_width == 48
+    assert cfg_factory("train", ["model=vimd_cpu"]).model.net.patch_step == 1
     vimd = cfg_factory("train", ["model=vimd"]).model.net
     assert not vimd.cost_contrast and not vimd.cost_vertex and vimd.cost_invalid == "zero"
     # the VIO poses aligned photometrically before the iterations, under the VIO error's prior

@@ -1,4 +1,5 @@
-# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU.
+# The fast refiner (issue 14): model=vimd_cpu with a 32-channel GRU and the patch cost at every
+# second pixel of a feature cell.
 # After the cost fix (vimd.models.cost_volume.cosine_similarity) the update block is the
 # largest part of the refiner that a config can shrink without touching the paper's structure:
 # its separable convolutions are ~4x cheaper at 32 channels than at 64; the context encoder and
@@ -35,3 +36,11 @@ net:
   cost_contrast: true
   cost_vertex: true
   cost_invalid: consistent
+  # The patch cost at every second pixel of each 4x4 feature cell in each direction (whose four
+  # 3x3 patches still cover the cell): a quarter of the warps and cosines, the cost was 38 % of
+  # the forward at 288x384. 3 it iMAE large / ood_prior / ood_noise 32.76 / 69.23 / 30.45
+  # (seed 42) and 33.97 / 74.14 / 32.42 (seed 7) against 32.22 / 68.54 / 30.48 and 33.20 /
+  # 73.04 / 32.20 at every pixel (two-seed means +2.0 / +1.3 / +0.3 %, within issue 14's 3 %);
+  # with model.net.context_width=32 as well +3.6 / +3.5 / +3.1 %, so the context keeps its 48
+  # (docs/accuracy_benchmark_2026-12-24.md, section 13). model.net.patch_step=1: every pixel.
+  patch_step: 2
