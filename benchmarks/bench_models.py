@@ -46,7 +46,10 @@ needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 Streaming: a :class:`vimd.workflow.streaming.StreamingRefiner` (BatchNorm folded) over a
 sequence of frames, so each frame's feature map is computed once and reused as a reference (ms
 per frame), for each of :data:`DEPLOYED`. Issue-14 targets: ``vimd_fast`` <= 1.3x SML per
-single frame and <= 1.0x streaming.
+single frame and <= 1.0x streaming; the last lines time the BN-folded ``vimd_fast`` rows, their
+streaming and SML round-robin (:func:`interleaved`: ``2 * --runs`` rounds, each model once per
+round) and give the median of the per-round ratios, which a shared machine's drifting speed
+does not move as it moves the separate medians of the table.
 
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
 and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.6 x 716 ms,
@@ -74,7 +77,6 @@ from torch.utils.flop_counter import FlopCounterMode
 
 NATIVE_HW = (480, 640)
 WORKING_HW = (288, 384)
-CHEAP = ["model.net.patch_step=2", "model.net.context_width=32"]
 # The refiners of the table: (row name, conf/model config, overrides). vimd_paper is the
 # paper's refiner, vimd the default residual recipe, vimd_cpu the accuracy benchmark's
 # CPU-sized refiner (patch cost only, 64-channel GRU), vimd_fast the issue-14 variant.
@@ -85,18 +87,18 @@ REFINERS = (
     ("vimd_fast (3 it)", "vimd_fast", []),
     ("vimd_fast (2 it)", "vimd_fast", ["model.iterations=2"]),
     ("vimd_fast (0 it)", "vimd_fast", ["model.iterations=0"]),
-    # Cheaper iterations and context, measured for accuracy in docs/accuracy_benchmark_2026-12-22.md
-    # (section 8): the patch cost at every second pixel of a cell, a 32-channel context stage.
-    ("vimd_fast, patch_step 2, context 32 (3 it)", "vimd_fast", CHEAP),
-    ("vimd_fast, patch_step 2, context 32 (2 it)", "vimd_fast", [*CHEAP, "model.iterations=2"]),
+    # The options measured for the fast variant (docs/accuracy_benchmark_2026-12-24.md, section
+    # 13): the patch cost at every pixel (vimd_fast before 2026-12-24's adoption of patch_step
+    # 2: within 3 % of its accuracy), and the 32-channel context stage (+3.1-3.6 %, not taken).
+    ("vimd_fast, patch_step 1 (3 it)", "vimd_fast", ["model.net.patch_step=1"]),
+    ("vimd_fast, context 32 (3 it)", "vimd_fast", ["model.net.context_width=32"]),
 )
 # The refiners of the runtime table and of the streaming rows.
 DEPLOYED = (
     "vimd (3 it)",
     "vimd_fast (3 it)",
     "vimd_fast (2 it)",
-    "vimd_fast, patch_step 2, context 32 (3 it)",
-    "vimd_fast, patch_step 2, context 32 (2 it)",
+    "vimd_fast, patch_step 1 (3 it)",
 )
 REFERENCE_MS = 716.0
 ITERS = 3
@@ -203,33 +205,65 @@ def config_net(model: str, overrides: list[str] = ()) -> nn.Module:
     return instantiate(cfg.model.net).eval()
 
 
-def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
-    """Median and minimum ms per frame of a StreamingRefiner (BatchNorm folded) over
-    ``frames`` frames, each frame's features computed once and reused as a reference."""
+def streaming_call(refiner: nn.Module) -> Callable[[], Any]:
+    """One frame of a StreamingRefiner (BatchNorm folded) per call: four images in turn, the
+    camera 5 cm further along x each frame, every frame's features computed once and reused
+    as a reference by the next two."""
     from vimd.workflow.streaming import StreamingRefiner
 
     x = inputs()
     stream = StreamingRefiner(refiner, cache_size=4)
     g = torch.Generator().manual_seed(1)
     images = [torch.rand(1, 3, *NATIVE_HW, generator=g) for _ in range(4)]
-    times = []
+    frame = iter(range(10**9))
+
+    def call() -> Any:
+        i = next(frame)
+        pose = torch.eye(4)[None].clone()
+        pose[0, 0, 3] = 0.05 * i
+        return stream.step(
+            images[i % 4],
+            x["ga_inv"],
+            x["scaffold"],
+            x["K"],
+            pose,
+            scaffold_raw=x["scaffold_raw"],
+            knots=x["knots"],
+        )
+
+    return call
+
+
+def bench_streaming(refiner: nn.Module, frames: int, warmup: int) -> tuple[float, float]:
+    """Median and minimum ms per frame of :func:`streaming_call` over ``frames`` frames."""
+    return time_ms(streaming_call(refiner), frames, warmup)
+
+
+def interleaved(
+    calls: dict[str, Callable[[], Any]], reference: str, rounds: int, warmup: int
+) -> dict[str, tuple[float, float]]:
+    """Median ms of each call and its median ratio to ``reference``'s, timed round-robin.
+
+    Every round runs each call once, so a change of the shared machine's speed (other tenants;
+    SML's own time moved 1.4x within one sequential run) falls on all of them alike, and the
+    per-round ratios cancel it where medians of separate blocks do not.
+    """
+    times: dict[str, list[float]] = {name: [] for name in calls}
     with torch.inference_mode():
-        for i in range(warmup + frames):
-            pose = torch.eye(4)[None].clone()
-            pose[0, 0, 3] = 0.05 * i
-            t0 = time.perf_counter()
-            stream.step(
-                images[i % 4],
-                x["ga_inv"],
-                x["scaffold"],
-                x["K"],
-                pose,
-                scaffold_raw=x["scaffold_raw"],
-                knots=x["knots"],
-            )
-            if i >= warmup:
-                times.append((time.perf_counter() - t0) * 1000.0)
-    return statistics.median(times), min(times)
+        for i in range(warmup + rounds):
+            for name, fn in calls.items():
+                t0 = time.perf_counter()
+                fn()
+                if i >= warmup:
+                    times[name].append((time.perf_counter() - t0) * 1000.0)
+    ref = times[reference]
+    return {
+        name: (
+            statistics.median(ts),
+            statistics.median(t / r for t, r in zip(ts, ref, strict=True)),
+        )
+        for name, ts in times.items()
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -616,12 +650,25 @@ def main(argv: list[str] | None = None) -> None:
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
     print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
-    for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
-        fast = next(r.ms for r in rows if r.model == name)
-        line = f"{name} / sml (eager fp32): {fast / ms_sml:.2f} per frame (target <= 1.3)"
-        if name in streams:
-            line += f", {streams[name][0] / ms_sml:.2f} streaming (target <= 1.0)"
-        print(line)
+    if device.type == "cpu":
+        # The issue-14 targets, from round-robin timing (see interleaved) of the deployed
+        # (BN-folded) refiners, their streaming and SML, all eager fp32.
+        calls: dict[str, Callable[[], Any]] = {"sml": lambda: sml(**x)}
+        for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
+            fused = nets[name].fused_for_inference()
+            calls[name] = lambda fused=fused: fused(**x)
+            calls[f"{name}, streaming"] = streaming_call(nets[name].fused_for_inference())
+        ratios = interleaved(calls, "sml", rounds=2 * args.runs, warmup=args.warmup)
+        print(
+            f"issue-14 targets, {2 * args.runs} interleaved rounds (median ms, median of the "
+            f"per-round ratios to sml; sml {ratios['sml'][0]:.1f} ms):"
+        )
+        for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
+            (ms, ratio), (ms_s, ratio_s) = ratios[name], ratios[f"{name}, streaming"]
+            print(
+                f"  {name}: {ms:.1f} ms, {ratio:.2f}x sml per frame (target <= 1.3); "
+                f"streaming {ms_s:.1f} ms, {ratio_s:.2f}x (target <= 1.0)"
+            )
     if device.type == "cpu":
         ms_paper = next(r.ms for r in rows if r.model == "vimd_paper (3 it)")
         print(

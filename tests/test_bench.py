@@ -128,3 +128,47 @@ def test_error_breakdown_reads_the_generator_draws_of_a_sequence(tmp_path: Path)
     b = breakdown.Breakdown()
     b.add("near", torch.full((2,), -5.0), torch.full((2,), 1.0))
     assert b.rows(3, "GA")[0].startswith("| group | pixels | iMAE GA | iMAE 3 it |")
+
+
+def test_interleaved_ratios_are_per_round_and_streaming_runs_a_stream(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The round-robin timer's ratio is the median of the per-round ratios: a call that always
+    takes twice the reference's time reads 2.0 while the machine slows every round (separate
+    medians would read otherwise), on a fake clock; the streaming call runs one frame of a
+    stream per call."""
+    from types import SimpleNamespace
+
+    from vimd.models.refiner import VIMDRefiner
+
+    clock = [0.0]
+    monkeypatch.setattr(bench_models, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
+    rounds = iter(range(100))
+    speed = [1.0]
+
+    def reference() -> None:
+        speed[0] = 1.0 + next(rounds)  # ms per unit of work this round
+        clock[0] += speed[0] / 1000.0
+
+    def twice() -> None:
+        clock[0] += 2 * speed[0] / 1000.0
+
+    def thrice_first_rounds() -> None:  # 3x in the first two measured rounds, then 1x
+        clock[0] += (3 if speed[0] <= 3 else 1) * speed[0] / 1000.0
+
+    out = bench_models.interleaved(
+        {"ref": reference, "twice": twice, "other": thrice_first_rounds},
+        "ref",
+        rounds=5,
+        warmup=1,
+    )
+    assert out["ref"] == pytest.approx((4.0, 1.0))  # rounds 2..6 take 2..6 ms
+    assert out["twice"] == pytest.approx((8.0, 2.0))
+    assert out["other"][1] == pytest.approx(1.0)  # median of 3, 3, 1, 1, 1
+    monkeypatch.undo()
+    net = VIMDRefiner(working_hw=(32, 48), iterations=1, image_cost=True, feature_cost=False)
+    call = bench_models.streaming_call(net.eval())
+    with torch.inference_mode():
+        for _ in range(3):
+            pred = call()
+    assert pred.final_inv_depth.shape == (1, 1, *bench_models.NATIVE_HW)
