@@ -68,8 +68,11 @@ def same_layout(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     and ``torch.cat`` of mixed layouts writes NCHW: the GRU's convolutions would then copy
     every ``[h, x]`` back to channels-last (12 copies of 96 channels per forward).
     ``contiguous(memory_format=...)`` keeps a one-channel plane's strides as they are, so the
-    plane is copied into a channels-last buffer.
+    plane is copied into a channels-last buffer. Traced or compiled graphs (ONNX export,
+    ``torch.compile``) choose their own layouts: ``x`` as it is.
     """
+    if torch.jit.is_tracing() or torch.compiler.is_compiling():
+        return x
     if like.is_contiguous() or not like.is_contiguous(memory_format=torch.channels_last):
         return x
     return torch.empty_like(x, memory_format=torch.channels_last).copy_(x)
