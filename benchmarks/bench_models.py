@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_models.py [--threads 2] [--runs 10] [--warmup 3] [--quick]
-        [--runtimes torch torch-bf16 compile onnxruntime ...] [--device cpu|cuda]
+        [--runtimes torch torch-bf16 compile onnxruntime ...] [--device cpu|cuda] [--targets-only]
 
 All models run on one 480x640 frame (batch 1) with 2 reference frames; the refiner and SML at
 the 288x384 working size with native 480x640 output, DPT-Hybrid at its own input size
@@ -550,6 +550,34 @@ def print_table(rows: list[Row], sml_ms: float | None, title: str) -> None:
         )
 
 
+def target_lines(
+    refiners: dict[str, nn.Module], x: dict[str, torch.Tensor], args: argparse.Namespace
+) -> list[str]:
+    """The issue-14 target lines: the BN-folded ``refiners``, their streaming and SML (eager
+    fp32, CPU) timed round-robin (:func:`interleaved`, ``2 * --runs`` rounds)."""
+    from vimd.models.sml import SMLModel
+
+    sml = SMLModel().eval()
+    calls: dict[str, Callable[[], Any]] = {"sml": lambda: sml(**x)}
+    for name, net in refiners.items():
+        fused = net.fused_for_inference()
+        calls[name] = lambda fused=fused: fused(**x)
+        calls[f"{name}, streaming"] = streaming_call(net.fused_for_inference())
+    ratios = interleaved(calls, "sml", rounds=2 * args.runs, warmup=args.warmup)
+    load = os.getloadavg()[0]
+    lines = [
+        f"issue-14 targets, {2 * args.runs} interleaved rounds (median ms, median of the "
+        f"per-round ratios to sml; sml {ratios['sml'][0]:.1f} ms; load average {load:.2f}):"
+    ]
+    for name in refiners:
+        (ms, ratio), (ms_s, ratio_s) = ratios[name], ratios[f"{name}, streaming"]
+        lines.append(
+            f"  {name}: {ms:.1f} ms, {ratio:.2f}x sml per frame (target <= 1.3); "
+            f"streaming {ms_s:.1f} ms, {ratio_s:.2f}x (target <= 1.0)"
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -567,6 +595,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="skip DPT-Hybrid, the extras and (on the CPU) torch.compile and dynamic int8",
     )
+    parser.add_argument(
+        "--targets-only",
+        action="store_true",
+        help="only the issue-14 target lines (round-robin timing of vimd_fast and SML)",
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -583,6 +616,16 @@ def main(argv: list[str] | None = None) -> None:
     from vimd.models.sml import SMLModel
 
     x = inputs(device=device)
+    if args.targets_only:
+        if device.type != "cpu":
+            raise SystemExit("bench_models: --targets-only times the CPU targets; drop --device")
+        fast = {name: config_net(m, ov) for name, m, ov in REFINERS if name in DEPLOYED}
+        print(
+            "\n".join(
+                target_lines({n: v for n, v in fast.items() if n.startswith("vimd_fast")}, x, args)
+            )
+        )
+        return
     rows: list[Row] = []
 
     def run(name: str, model: nn.Module, call: Callable[[], Any]) -> float:
@@ -623,6 +666,14 @@ def main(argv: list[str] | None = None) -> None:
                 nets[name].fused_for_inference(), frames=args.runs, warmup=args.warmup
             )
 
+    # Before the runtimes: their sessions' thread pools can keep spinning after a call, which
+    # slowed the many small ops of the refiners more than SML's convolutions.
+    targets = (
+        target_lines({n: nets[n] for n in DEPLOYED if n.startswith("vimd_fast")}, x, args)
+        if device.type == "cpu"
+        else []
+    )
+
     # Runtimes: the deployable forms (BN folded refiners, SML) with perturbed weights.
     print("runtimes:", " ".join(runtimes), flush=True)
     deploy = {f"{n}, BN folded": perturbed(nets[n]).fused_for_inference() for n in DEPLOYED}
@@ -650,25 +701,7 @@ def main(argv: list[str] | None = None) -> None:
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
     print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
-    if device.type == "cpu":
-        # The issue-14 targets, from round-robin timing (see interleaved) of the deployed
-        # (BN-folded) refiners, their streaming and SML, all eager fp32.
-        calls: dict[str, Callable[[], Any]] = {"sml": lambda: sml(**x)}
-        for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
-            fused = nets[name].fused_for_inference()
-            calls[name] = lambda fused=fused: fused(**x)
-            calls[f"{name}, streaming"] = streaming_call(nets[name].fused_for_inference())
-        ratios = interleaved(calls, "sml", rounds=2 * args.runs, warmup=args.warmup)
-        print(
-            f"issue-14 targets, {2 * args.runs} interleaved rounds (median ms, median of the "
-            f"per-round ratios to sml; sml {ratios['sml'][0]:.1f} ms):"
-        )
-        for name in (n for n in DEPLOYED if n.startswith("vimd_fast")):
-            (ms, ratio), (ms_s, ratio_s) = ratios[name], ratios[f"{name}, streaming"]
-            print(
-                f"  {name}: {ms:.1f} ms, {ratio:.2f}x sml per frame (target <= 1.3); "
-                f"streaming {ms_s:.1f} ms, {ratio_s:.2f}x (target <= 1.0)"
-            )
+    print("\n".join(targets))
     if device.type == "cpu":
         ms_paper = next(r.ms for r in rows if r.model == "vimd_paper (3 it)")
         print(
