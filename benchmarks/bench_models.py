@@ -100,6 +100,8 @@ DEPLOYED = (
     "vimd_fast (2 it)",
     "vimd_fast, patch_step 1 (3 it)",
 )
+# The deployed rows the issue-14 targets are about.
+FAST = tuple(n for n in DEPLOYED if n.startswith("vimd_fast"))
 REFERENCE_MS = 716.0
 ITERS = 3
 CPU_RUNTIMES = (
@@ -245,7 +247,7 @@ def interleaved(
     """Median ms of each call and its median ratio to ``reference``'s, timed round-robin.
 
     Every round runs each call once, so a change of the shared machine's speed (other tenants;
-    SML's own time moved 1.4x within one sequential run) falls on all of them alike, and the
+    SML's own time moved up to 2x within one sequential run) falls on all of them alike, and the
     per-round ratios cancel it where medians of separate blocks do not.
     """
     times: dict[str, list[float]] = {name: [] for name in calls}
@@ -619,12 +621,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.targets_only:
         if device.type != "cpu":
             raise SystemExit("bench_models: --targets-only times the CPU targets; drop --device")
-        fast = {name: config_net(m, ov) for name, m, ov in REFINERS if name in DEPLOYED}
-        print(
-            "\n".join(
-                target_lines({n: v for n, v in fast.items() if n.startswith("vimd_fast")}, x, args)
-            )
-        )
+        fast = {name: config_net(m, ov) for name, m, ov in REFINERS if name in FAST}
+        print("\n".join(target_lines(fast, x, args)))
         return
     rows: list[Row] = []
 
@@ -666,13 +664,9 @@ def main(argv: list[str] | None = None) -> None:
                 nets[name].fused_for_inference(), frames=args.runs, warmup=args.warmup
             )
 
-    # Before the runtimes: their sessions' thread pools can keep spinning after a call, which
-    # slowed the many small ops of the refiners more than SML's convolutions.
-    targets = (
-        target_lines({n: nets[n] for n in DEPLOYED if n.startswith("vimd_fast")}, x, args)
-        if device.type == "cpu"
-        else []
-    )
+    # Before the runtimes: timed after them, one run read 1.25x / 1.21x where every other read
+    # 0.85-0.95x / 0.79-0.89x (their sessions' thread pools are the likely competitor).
+    targets = target_lines({n: nets[n] for n in FAST}, x, args) if device.type == "cpu" else []
 
     # Runtimes: the deployable forms (BN folded refiners, SML) with perturbed weights.
     print("runtimes:", " ".join(runtimes), flush=True)

@@ -959,7 +959,7 @@ def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size(
     ],
 )
 def test_packed_frames_refine_as_the_unpacked_ones(kwargs: dict) -> None:
-    """refine() on encode_images' packed tensors (the exported and cached layout) gives what
+    """refine() on encode_images' packed tensors (the exported graph's layout) gives what
     forward() gives from encode_frames' unpacked patch channels, which skip the packing."""
     torch.manual_seed(0)
     model = VIMDRefiner(

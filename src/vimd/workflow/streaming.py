@@ -63,7 +63,7 @@ class StreamingRefiner:
         self.cache_size = max(int(cache_size), 1)
         self.num_refs = refiner.num_refs if num_refs is None else num_refs
         self.min_baseline = min_baseline
-        # frame id -> (features, patch channels or None, T_world_cam), kept unpacked.
+        # frame id -> ((features, unpacked patch channels or None), T_world_cam)
         self.cache: OrderedDict[object, tuple[FrameCodes, torch.Tensor]] = OrderedDict()
         self.num_encoded = 0  # feature-encoder calls, for tests and profiling
         self._next_id = 0
