@@ -59,13 +59,11 @@ and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import logging
 import os
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -297,49 +295,9 @@ def _final(out: Any) -> torch.Tensor:
     return out.detach().float().cpu()
 
 
-def _clean_identity_initializers(src: Path, dst: Path) -> Path:
-    """Copy of the ONNX graph where ``Identity(initializer)`` nodes (the exporter's dedup of
-    equal weights) are replaced by initializers: the quantizers need Conv weights to be
-    initializers ("Expected onnx::Conv_... to be an initializer")."""
-    import onnx
-
-    model = onnx.load(str(src))
-    inits = {i.name: i for i in model.graph.initializer}
-    keep = []
-    for node in model.graph.node:
-        if node.op_type == "Identity" and node.input[0] in inits:
-            t = onnx.TensorProto()
-            t.CopyFrom(inits[node.input[0]])
-            t.name = node.output[0]
-            model.graph.initializer.append(t)
-        else:
-            keep.append(node)
-    del model.graph.node[:]
-    model.graph.node.extend(keep)
-    onnx.save(model, str(dst))
-    return dst
-
-
-@contextlib.contextmanager
-def _quiet_quantizer() -> Iterator[None]:
-    """No "consider pre-processing" warnings from onnxruntime's quantizer (root logger)."""
-    logging.disable(logging.WARNING)
-    try:
-        yield
-    finally:
-        logging.disable(logging.NOTSET)
-
-
-class _Calibration:
-    """onnxruntime CalibrationDataReader over a few synthetic inputs."""
-
-    def __init__(self, names: list[str], n: int = 4) -> None:
-        self.batches = iter(
-            [{k: v.numpy() for k, v in inputs(seed=10 + s).items() if k in names} for s in range(n)]
-        )
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self.batches, None)
+def _calibration_feeds(names: list[str], n: int = 4) -> list[dict[str, np.ndarray]]:
+    """A few synthetic inputs (the benchmark has no dataset) as int8 calibration frames."""
+    return [{k: v.numpy() for k, v in inputs(seed=10 + s).items() if k in names} for s in range(n)]
 
 
 class OnnxGraphs:
@@ -362,38 +320,34 @@ class OnnxGraphs:
 
     def clean(self) -> Path:
         if "clean" not in self._paths:
+            from vimd.workflow.export import clean_identity_initializers
+
             dst = self.folder / f"{self.name}.clean.onnx"
-            self._paths["clean"] = _clean_identity_initializers(self.fp32(), dst)
+            self._paths["clean"] = clean_identity_initializers(self.fp32(), dst)
         return self._paths["clean"]
 
     def int8_static(self) -> Path:
+        """The QDQ graph of ``vimd-infer``/``eval.py``'s int8 runtimes
+        (:func:`vimd.workflow.export.quantize_int8`), calibrated on synthetic inputs."""
         if "int8" not in self._paths:
             import onnxruntime as ort
-            from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
-            src = self.clean()
+            from vimd.workflow.export import quantize_int8
+
+            src = self.fp32()
             names = [i.name for i in ort.InferenceSession(str(src)).get_inputs()]
             dst = self.folder / f"{self.name}.int8.onnx"
-            with _quiet_quantizer():
-                quantize_static(
-                    str(src),
-                    str(dst),
-                    _Calibration(names),
-                    quant_format=QuantFormat.QDQ,
-                    op_types_to_quantize=["Conv"],
-                    per_channel=True,
-                    activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8,
-                )
-            self._paths["int8"] = dst
+            self._paths["int8"] = quantize_int8(src, dst, _calibration_feeds(names))
         return self._paths["int8"]
 
     def int8_dynamic(self) -> Path:
         if "int8dyn" not in self._paths:
             from onnxruntime.quantization import QuantType, quantize_dynamic
 
+            from vimd.workflow.export import quiet_quantizer
+
             dst = self.folder / f"{self.name}.int8dyn.onnx"
-            with _quiet_quantizer():
+            with quiet_quantizer():
                 quantize_dynamic(str(self.clean()), str(dst), weight_type=QuantType.QInt8)
             self._paths["int8dyn"] = dst
         return self._paths["int8dyn"]

@@ -28,8 +28,16 @@ eval:
   # Refinement iterations at test time (paper Tab. V: [0, 3]); null = the model's.
   iters: null
   # Where the refiner runs: torch, torch-bf16 (autocast), or its exported ONNX graph in
-  # onnxruntime | openvino | openvino-bf16 (what deployment changes; GA and the scaffold stay
-  # in torch fp32).
+  # onnxruntime | openvino | openvino-bf16 | onnxruntime-int8 | openvino-int8 (what deployment
+  # changes; GA and the scaffold stay in torch fp32).
   runtime: torch
+  # The int8 runtimes (onnxruntime-int8 | openvino-int8: the graph statically quantized, Conv
+  # weights per channel, activations uint8) measure their activation ranges on `frames` frames
+  # spread over the data's `split` (train: frames the test split never sees; test: the
+  # optimistic case) with `method` (minmax | entropy | percentile).
+  calibration:
+    split: train
+    frames: 16
+    method: minmax
   # Sparsification / AUSE and calibration of the log-variance head (models that have one).
   uncertainty: true

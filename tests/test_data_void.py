@@ -212,6 +212,37 @@ def test_relative_depth_modes(void_copy: Path, tmp_path: Path) -> None:
     np.testing.assert_allclose(s["rel_depth"][0].numpy(), expected, rtol=1e-6)
 
 
+def test_unaugmented_dataset_is_the_train_split_as_evaluation_reads_it(void_root: Path) -> None:
+    """The int8 calibration frames (eval.calibration.split=train): every training frame, the
+    held-out validation sequence too, read without augmentation or pose noise (equal on two
+    reads, equal to the same frame in the validation set) and never the test frames."""
+    aug = {"hflip_prob": 1.0, "pose_noise": True}
+    dm = make_dm("void", void_root, augmentation=aug, pose_noise_translation=0.05)
+    dm.setup("fit")
+    calib = dm.unaugmented_dataset("train")
+    train_val = {
+        (f.sequence, f.timestamp) for name in ("train", "val") for f, _ in dm.datasets[name].items
+    }
+    frames = {(f.sequence, f.timestamp) for f, _ in calib.items}
+    assert train_val <= frames
+    dm.setup("test")
+    assert not frames & {(f.sequence, f.timestamp) for f, _ in dm.datasets["test"].items}
+    val_frame = dm.datasets["val"].items[0][0]
+    key = (val_frame.sequence, val_frame.timestamp)
+    i = next(j for j, (f, _) in enumerate(calib.items) if (f.sequence, f.timestamp) == key)
+    a, b = calib[i], calib[i]
+    torch.testing.assert_close(a["image"], b["image"])
+    plain = make_dm("void", void_root, augmentation={"enabled": False})
+    plain.setup("fit")
+    for k in ("image", "T_ref_tgt", "sparse_depth"):
+        torch.testing.assert_close(a[k], plain.datasets["val"][0][k])
+    noisy = dm.datasets["val"][0]["T_ref_tgt"]  # the evaluation pose noise: not applied
+    assert (noisy - a["T_ref_tgt"]).abs().max() > 1e-4
+    assert dm.unaugmented_dataset("test") is dm.datasets["test"]
+    with pytest.raises(ValueError, match="split 'val'"):
+        dm.unaugmented_dataset("val")
+
+
 def test_validation_split_is_deterministic(void_root: Path) -> None:
     a, b = make_dm("void", void_root), make_dm("void", void_root)
     a.setup("fit")

@@ -277,3 +277,61 @@ def test_eval_runtime_runs_the_exported_graph_with_the_torch_metrics(
             )
     finally:
         torch.set_num_threads(threads)
+
+
+def test_eval_int8_runtime_is_calibrated_on_frames_the_test_never_sees(
+    tmp_path_factory: pytest.TempPathFactory,
+    trained_run: Path,
+    tiny_overrides: tuple[str, ...],
+) -> None:
+    """``eval.runtime=onnxruntime-int8`` quantizes the exported graph with ranges measured on
+    ``eval.calibration.frames`` frames of the data's train split (no augmentation) and reports
+    it under its own name: within 3 % of the torch metrics (int8 rounding) but not equal;
+    calibrating on the test split instead builds another graph; a split or estimator that does
+    not exist is refused naming it."""
+    pytest.importorskip("onnxruntime")
+    ckpt = sorted((trained_run / "checkpoints").glob("epoch_*.ckpt"))[0]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        base = [*tiny_overrides, f"ckpt_path={ckpt}", "eval.calibration.frames=3"]
+        ref = evaluate(compose("eval", base, tmp_path_factory.mktemp("int8_torch")))
+        cfg = compose(
+            "eval", [*base, "eval.runtime=onnxruntime-int8"], tmp_path_factory.mktemp("i8")
+        )
+        got = evaluate(cfg)
+        int8 = got["vimd[runtime=onnxruntime-int8]"]["0"]
+        assert got["ga"] == ref["ga"]
+        for k in METRIC_KEYS - {"n_images"}:
+            assert int8[k] == pytest.approx(ref["vimd"]["0"][k], rel=0.03), k
+        assert int8["mae"] != ref["vimd"]["0"]["mae"]
+        cache = Path(cfg.paths.output_dir) / ".onnx_cache"
+        graphs = sorted(p.name for p in cache.glob("refiner-*.int8-*.onnx"))
+        assert len(graphs) == 1
+        on_test = compose(
+            "eval",
+            [*base, "eval.runtime=onnxruntime-int8", "eval.calibration.split=test"],
+            tmp_path_factory.mktemp("i8_test"),
+        )
+        evaluate(on_test)
+        test_graphs = sorted(
+            p.name for p in (Path(on_test.paths.output_dir) / ".onnx_cache").glob("*.int8-*.onnx")
+        )
+        assert len(test_graphs) == 1 and test_graphs != graphs  # other frames, other ranges
+        tmp = tmp_path_factory.mktemp("i8_bad")
+        with pytest.raises(ValueError, match="split 'val'; expected train or test"):
+            evaluate(
+                compose(
+                    "eval", [*base, "eval.runtime=openvino-int8", "eval.calibration.split=val"], tmp
+                )
+            )
+        with pytest.raises(ValueError, match="calibration method 'kl'"):
+            evaluate(
+                compose(
+                    "eval",
+                    [*base, "eval.runtime=onnxruntime-int8", "eval.calibration.method=kl"],
+                    tmp,
+                )
+            )
+    finally:
+        torch.set_num_threads(threads)

@@ -283,3 +283,60 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path, runtime: str) -> Non
         runner(**x, iters=2, scaffold_raw=extra["scaffold_raw"])
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):
         OnnxRefiner(net, tmp_path / "cache", runtime="tensorrt")
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime-int8", "openvino-int8"])
+def test_int8_refiner_quantizes_the_graph_it_calibrates(tmp_path: Path, runtime: str) -> None:
+    """The int8 runtimes (vimd-infer / eval.py): the cached fp32 graph quantized in QDQ form
+    (every Conv's input and weight quantized; nothing else), calibrated on the frames given,
+    cached under a name that changes with them; the result near torch's (int8 rounding: under
+    3 % mean relative) but not equal, so it did run quantized. Without frames, with frames of
+    another size or an unknown estimator, it refuses naming the problem."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip(runtime.split("-")[0])
+    from vimd.models.refiner import VIMDRefiner
+    from vimd.workflow.export import OnnxRefiner, quantize_int8
+
+    torch.manual_seed(0)
+    net = _perturbed(VIMDRefiner(working_hw=(32, 48), iterations=2).eval())
+    names = input_names(net)
+
+    def frames(seeds: range, h: int = 48, w: int = 64) -> list[dict[str, torch.Tensor]]:
+        return [
+            dict(zip(names, example_inputs(1, h, w, 2, seed=s, names=names), strict=True))
+            for s in seeds
+        ]
+
+    cache = tmp_path / "cache"
+    runner = OnnxRefiner(net, cache, threads=1, runtime=runtime, calibration=frames(range(4)))
+    x = frames(range(10, 11))[0]
+    with torch.no_grad():
+        ref = net(**x, iters=2).final_inv_depth
+        got = runner(**x, iters=2).final_inv_depth
+    rel = ((got - ref).abs() / ref.abs()).mean().item()
+    assert 0 < rel < 0.03, rel
+    fp32 = runner.graph_path(48, 64, 2, 2)
+    int8 = sorted(p for p in cache.glob("*.onnx") if p != fp32)
+    assert fp32.is_file() and len(int8) == 1 and ".int8-" in int8[0].name
+    ops = [n.op_type for n in onnx.load(str(int8[0])).graph.node]
+    convs = ops.count("Conv")
+    assert convs == [n.op_type for n in onnx.load(str(fp32)).graph.node].count("Conv") > 0
+    # Each Conv reads a dequantized activation and a dequantized weight.
+    assert ops.count("DequantizeLinear") >= 2 * convs and ops.count("QuantizeLinear") >= convs
+    assert not list(cache.glob(".*")), "no temporary file is left behind"
+    # Other frames, another graph (the ranges are part of the graph).
+    other = OnnxRefiner(net, cache, threads=1, runtime=runtime, calibration=frames(range(4, 6)))
+    with torch.no_grad():
+        other(**x, iters=2)
+    assert len([p for p in cache.glob("*.onnx") if p != fp32]) == 2
+    with pytest.raises(ValueError, match="needs calibration frames"):
+        OnnxRefiner(net, cache, runtime=runtime)
+    with pytest.raises(ValueError, match="calibration method 'kl'"):
+        OnnxRefiner(
+            net, cache, runtime=runtime, calibration=frames(range(1)), calibration_method="kl"
+        )
+    small = OnnxRefiner(net, cache, runtime=runtime, calibration=frames(range(1), 32, 48))
+    with pytest.raises(ValueError, match="calibration frame 0 is 32x48 .* runs at 48x64"):
+        small(**x, iters=2)
+    with pytest.raises(ValueError, match="no calibration frames"):
+        quantize_int8(fp32, tmp_path / "x.onnx", [])

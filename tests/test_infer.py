@@ -198,6 +198,17 @@ def _compare_runtimes(seq: Path, trained_run: Path, tmp_path: Path) -> None:
             np.testing.assert_allclose(got, np.load(f.depth_npy), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="none to export"):
         predict(seq, None, tmp_path / "ga", model="ga", runtime="onnxruntime", **common)
+    # int8: the cached fp32 graph quantized, calibrated on frames of the input itself.
+    argv_int8 = [*argv, "--runtime", "onnxruntime-int8", "--calibration-frames", "2"]
+    assert main([*argv_int8, "--out", str(tmp_path / "int8")]) == 0
+    assert len(sorted(cache.glob("refiner-*.int8-*.onnx"))) == 1
+    rel = [
+        np.abs(
+            np.load(tmp_path / "int8" / "depth_npy" / f"{f.name}.npy") / np.load(f.depth_npy) - 1
+        )
+        for f in ref
+    ]
+    assert 0 < float(np.mean(rel)) < 0.03, float(np.mean(rel))
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):
         predict(seq, ckpt, tmp_path / "x", runtime="tensorrt", **common)
 

@@ -220,6 +220,19 @@ class VimdDataModule(L.LightningDataModule):
         if self.val_split == "test" and "test" in self.datasets:
             self.datasets["val"] = self.datasets["test"]
 
+    def unaugmented_dataset(self, split: str) -> MultiViewDataset:
+        """Every frame of the ``"train"`` (held-out validation sequences included) or ``"test"``
+        split as evaluation sees frames: no augmentation, the evaluation targets, no pose
+        noise; the frames an int8 graph is calibrated on (``eval.calibration``)."""
+        if split not in ("train", "test"):
+            raise ValueError(f"{self.name}: split {split!r}; expected train or test")
+        if split == "test":
+            self.setup("test")
+            return self.datasets["test"]
+        ds = self._new_dataset(self.index_split("train"), train=False)
+        ds.pose_noise = (0.0, 0.0)
+        return ds
+
     def set_reduction(self, percent: float) -> None:
         """Drop ``percent`` % of valid sparse points in every split from now on (seeded)."""
         if not 0.0 <= percent <= 100.0:

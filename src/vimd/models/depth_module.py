@@ -224,6 +224,28 @@ class DepthModule(L.LightningModule):
         Returns:
             :class:`BatchOutput`; predictions clamped to ``[1/max_depth, 1/min_depth]``.
         """
+        rel_inv, aligned, inputs = self.refiner_inputs(batch, gt_poses=gt_poses)
+        pred = self.net(**inputs, iters=self.iterations if iters is None else iters)
+        return BatchOutput(
+            rel_inv,
+            aligned.ga_inv,
+            aligned.scaffold,
+            aligned.scaffold_raw,
+            self.checked_prediction(pred, batch),
+            aligned.fit,
+        )
+
+    def refiner_inputs(
+        self, batch: dict[str, Any], *, gt_poses: bool | None = None
+    ) -> tuple[torch.Tensor, AlignedInputs, dict[str, torch.Tensor]]:
+        """The backbone's prior, its alignment, and the refiner's keyword inputs for ``batch``
+        exactly as :meth:`forward_batch` feeds them (``image``, ``ga_inv``, ``scaffold``,
+        ``K``, ``ref_images``, ``T_ref_tgt``, ``scaffold_raw``, ``knots``; each ``(B, ...)``):
+        also what an int8 graph is calibrated on (:mod:`vimd.workflow.export`).
+
+        Args:
+            gt_poses: ``T_ref_tgt`` from ``T_ref_tgt_gt`` (``None``: ``use_gt_poses``).
+        """
         for key in ("ref_images", "T_ref_tgt"):
             if key not in batch:
                 raise KeyError(
@@ -237,25 +259,17 @@ class DepthModule(L.LightningModule):
                 f"gt) but the batch has no {pose_key!r}: this dataset has no ground-truth poses"
             )
         rel_inv, aligned = self.align_prior(batch)
-        pred = self.net(
-            batch["image"],
-            aligned.ga_inv,
-            aligned.scaffold,
-            batch["K"],
-            batch["ref_images"],
-            batch[pose_key],
-            iters=self.iterations if iters is None else iters,
-            scaffold_raw=aligned.scaffold_raw,
-            knots=aligned.knots,
-        )
-        return BatchOutput(
-            rel_inv,
-            aligned.ga_inv,
-            aligned.scaffold,
-            aligned.scaffold_raw,
-            self.checked_prediction(pred, batch),
-            aligned.fit,
-        )
+        inputs = {
+            "image": batch["image"],
+            "ga_inv": aligned.ga_inv,
+            "scaffold": aligned.scaffold,
+            "K": batch["K"],
+            "ref_images": batch["ref_images"],
+            "T_ref_tgt": batch[pose_key],
+            "scaffold_raw": aligned.scaffold_raw,
+            "knots": aligned.knots,
+        }
+        return rel_inv, aligned, inputs
 
     def align_prior(self, batch: dict[str, Any]) -> tuple[torch.Tensor, AlignedInputs]:
         """The pipeline's front for the target frames only: the backbone's relative inverse

@@ -17,7 +17,9 @@ Options (the ``eval`` node; each a list to sweep inside one job):
 ``eval.runtime=torch-bf16`` runs the refiner under bf16 autocast and
 ``eval.runtime=onnxruntime|openvino|openvino-bf16`` from its exported graph (as ``vimd-infer
 --runtime`` does), so the accuracy of a deployed runtime is measured with the
-same protocol.
+same protocol; ``eval.runtime=onnxruntime-int8|openvino-int8`` from that graph quantized to int8,
+calibrated on ``eval.calibration.frames`` frames of the data's ``eval.calibration.split``
+(``train``: frames the test never sees).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from vimd.results import (
     write_metrics_files,
     write_uncertainty_files,
 )
-from vimd.workflow.export import use_runtime
+from vimd.workflow.export import INT8_RUNTIMES, calibration_inputs, use_runtime
 from vimd.workflow.runs import (
     is_fresh,
     load_model,
@@ -280,8 +282,23 @@ def evaluate(cfg: DictConfig) -> Results:
             )
         # The refiner in another runtime (its exported graph), to measure what deployment
         # changes; GA and the scaffold stay in torch.
+        runtime = str(ev_cfg.get("runtime") or "torch")
+        calibration = None
+        calib_cfg = ev_cfg.get("calibration") or {}
+        if runtime in INT8_RUNTIMES:
+            split = str(calib_cfg.get("split", "train"))
+            frames = int(calib_cfg.get("frames", 16))
+            calibration = calibration_inputs(
+                model, datamodule.unaugmented_dataset(split), frames, model.device
+            )
+            log.info("%s: calibrating on %d frames of the %s split", runtime, frames, split)
         use_runtime(
-            model, str(ev_cfg.get("runtime") or "torch"), output_dir / ".onnx_cache", "eval.runtime"
+            model,
+            runtime,
+            output_dir / ".onnx_cache",
+            "eval.runtime",
+            calibration=calibration,
+            calibration_method=str(calib_cfg.get("method", "minmax")),
         )
         write_records(cfg, output_dir, extra={"ckpt_path": ckpt})
         callbacks = instantiate_group(cfg.get("callbacks"), "callback")

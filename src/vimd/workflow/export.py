@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import logging
+import os
 import sys
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -381,15 +383,163 @@ class OpenVinoSession:
         return [np.asarray(result[self.compiled.output(n)]) for n in output_names]
 
 
+def clean_identity_initializers(src: str | Path, dst: str | Path) -> Path:
+    """Copy of the ONNX graph ``src`` in which ``Identity(initializer)`` nodes (the exporter's
+    dedup of equal weights) are replaced by initializers: onnxruntime's quantizers need every
+    Conv weight to be an initializer ("Expected onnx::Conv_... to be an initializer")."""
+    import onnx
+
+    model = onnx.load(str(src))
+    inits = {i.name: i for i in model.graph.initializer}
+    keep = []
+    for node in model.graph.node:
+        if node.op_type == "Identity" and node.input[0] in inits:
+            t = onnx.TensorProto()
+            t.CopyFrom(inits[node.input[0]])
+            t.name = node.output[0]
+            model.graph.initializer.append(t)
+        else:
+            keep.append(node)
+    del model.graph.node[:]
+    model.graph.node.extend(keep)
+    onnx.save(model, str(dst))
+    return Path(dst)
+
+
+@contextlib.contextmanager
+def quiet_quantizer() -> Iterator[None]:
+    """No "consider pre-processing" warnings from onnxruntime's quantizer (root logger)."""
+    logging.disable(logging.WARNING)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+class _FeedReader:
+    """onnxruntime's ``CalibrationDataReader`` protocol over a list of input feeds."""
+
+    def __init__(self, feeds: Iterable[dict[str, np.ndarray]]) -> None:
+        self._feeds = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._feeds, None)
+
+
+# Activation-range estimators of the static int8 calibration (onnxruntime's names).
+CALIBRATION_METHODS = ("minmax", "entropy", "percentile")
+
+
+def quantize_int8(
+    src: str | Path,
+    dst: str | Path,
+    feeds: Sequence[dict[str, np.ndarray]],
+    method: str = "minmax",
+) -> Path:
+    """Statically quantize the fp32 graph ``src`` to int8 into ``dst`` (written whole or not
+    at all): every Conv in QDQ form, weights int8 per output channel, activations uint8 with
+    ranges measured by running ``feeds`` (the graph's inputs, one dict per calibration frame)
+    through the fp32 graph. onnxruntime runs the QDQ graph with int8 kernels and OpenVINO
+    compiles it to int8 (``onnxruntime-int8``, ``openvino-int8``).
+
+    Args:
+        method: the range estimator, one of :data:`CALIBRATION_METHODS`.
+    """
+    from onnxruntime.quantization import (
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+
+    methods = {
+        "minmax": CalibrationMethod.MinMax,
+        "entropy": CalibrationMethod.Entropy,
+        "percentile": CalibrationMethod.Percentile,
+    }
+    if method not in methods:
+        raise ValueError(
+            f"calibration method {method!r}; expected one of {', '.join(CALIBRATION_METHODS)}"
+        )
+    if not feeds:
+        raise ValueError(f"quantize_int8: no calibration frames for {src}")
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    stem = f".{dst.name}.{os.getpid()}"
+    clean = dst.with_name(f"{stem}.clean.onnx")
+    tmp = dst.with_name(f"{stem}.tmp.onnx")
+    try:
+        clean_identity_initializers(src, clean)
+        with quiet_quantizer():
+            quantize_static(
+                str(clean),
+                str(tmp),
+                _FeedReader(feeds),
+                quant_format=QuantFormat.QDQ,
+                # Conv is ~all the refiner's arithmetic; quantizing the grid_sample warps,
+                # norms and the cosine cost as well would cost accuracy for little time.
+                op_types_to_quantize=["Conv"],
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=methods[method],
+            )
+        os.replace(tmp, dst)
+    finally:
+        for leftover in (clean, tmp, *dst.parent.glob(f"{stem}*")):
+            leftover.unlink(missing_ok=True)
+    return dst
+
+
 # vimd-infer's exported-graph runtimes: the session of each.
 GRAPH_RUNTIMES: dict[str, Any] = {
     "onnxruntime": lambda path, threads: onnx_session(path, threads),
+    "onnxruntime-int8": lambda path, threads: onnx_session(path, threads),
     "openvino": lambda path, threads: OpenVinoSession(path, threads, "f32"),
     "openvino-bf16": lambda path, threads: OpenVinoSession(path, threads, "bf16"),
+    "openvino-int8": lambda path, threads: OpenVinoSession(path, threads, "f32"),
 }
+# The graph runtimes that run the statically quantized graph (:func:`quantize_int8`); they need
+# calibration frames (:func:`calibration_inputs`).
+INT8_RUNTIMES = ("onnxruntime-int8", "openvino-int8")
 # Where a trained refiner can run: eager torch (fp32 or under bf16 autocast) or one of the
 # graph runtimes.
 RUNTIMES = ("torch", "torch-bf16", *GRAPH_RUNTIMES)
+
+
+def calibration_inputs(
+    module: nn.Module, dataset: Any, frames: int, device: torch.device | str = "cpu"
+) -> list[dict[str, torch.Tensor]]:
+    """The refiner's inputs for ``frames`` frames of ``dataset`` spread evenly over it (the
+    calibration frames of an int8 graph), computed as inference computes them
+    (``DepthModule.refiner_inputs``: the backbone, GA and scaffold of each frame).
+
+    Args:
+        module: the ``DepthModule``.
+        dataset: a ``vimd.data.MultiViewDataset`` (a sample per index).
+        frames: how many (all of them when the dataset has fewer).
+        device: where the module runs.
+
+    Returns:
+        one dict per frame of ``(1, ...)`` CPU float32 tensors keyed by the refiner's input
+        names (``None`` inputs dropped).
+    """
+    from vimd.data.sample import collate_samples
+    from vimd.workflow.runtime import to_device
+
+    if frames < 1:
+        raise ValueError(f"calibration frames must be >= 1, got {frames}")
+    n = len(dataset)
+    if n == 0:
+        raise ValueError("calibration: the dataset has no frames")
+    picks = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(frames, n))})
+    out = []
+    with torch.no_grad():
+        for i in picks:
+            batch = to_device(collate_samples([dataset[i]]), torch.device(device))
+            _, _, inputs = module.refiner_inputs(batch)
+            out.append({k: v.detach().float().cpu() for k, v in inputs.items() if v is not None})
+    return out
 
 
 class AutocastRefiner(nn.Module):
@@ -424,7 +574,14 @@ class AutocastRefiner(nn.Module):
         return pred
 
 
-def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str) -> None:
+def use_runtime(
+    module: nn.Module,
+    runtime: str,
+    cache_dir: str | Path,
+    who: str,
+    calibration: Sequence[dict[str, torch.Tensor]] | None = None,
+    calibration_method: str = "minmax",
+) -> None:
     """Run ``module.net`` (a ``DepthModule``'s refiner) in ``runtime`` from now on.
 
     ``torch`` leaves the module as it is; a graph runtime replaces the net by an
@@ -436,6 +593,8 @@ def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str
         runtime: a key of :data:`RUNTIMES`.
         cache_dir: folder of the exported graphs.
         who: the option that asked, named in the errors (``--runtime``, ``eval.runtime``).
+        calibration: the int8 runtimes' calibration frames (:func:`calibration_inputs`).
+        calibration_method: their range estimator (:data:`CALIBRATION_METHODS`).
     """
     if runtime not in RUNTIMES:
         raise ValueError(f"{who}: runtime {runtime!r}; expected one of {', '.join(RUNTIMES)}")
@@ -451,14 +610,29 @@ def use_runtime(module: nn.Module, runtime: str, cache_dir: str | Path, who: str
     if runtime == "torch-bf16":
         module.net = AutocastRefiner(net)
     else:
-        module.net = OnnxRefiner(net, cache_dir, runtime=runtime)
+        module.net = OnnxRefiner(
+            net,
+            cache_dir,
+            runtime=runtime,
+            calibration=calibration,
+            calibration_method=calibration_method,
+        )
+
+
+def tensors_digest(feeds: Sequence[dict[str, torch.Tensor]], extra: str = "") -> str:
+    """A short SHA-256 of a list of named tensors (and ``extra``): the cache key of an int8
+    graph, which depends on its calibration frames as much as on the weights."""
+    h = hashlib.sha256(extra.encode())
+    for feed in feeds:
+        for name in sorted(feed):
+            h.update(name.encode())
+            h.update(feed[name].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
 
 
 def weights_digest(net: nn.Module) -> str:
     """A short SHA-256 of the net's class, graph inputs and state dict: the cache key that
     keeps an exported graph from being reused for other weights or options."""
-    import hashlib
-
     h = hashlib.sha256(f"{type(net).__module__}.{type(net).__qualname__}".encode())
     h.update(repr(input_names(net)).encode())
     for name, t in net.state_dict().items():
@@ -469,7 +643,7 @@ def weights_digest(net: nn.Module) -> str:
 
 class OnnxRefiner(nn.Module):
     """A refiner run from its exported graph by onnxruntime or OpenVINO, called like the
-    refiner (``vimd-infer --runtime onnxruntime|openvino|openvino-bf16``).
+    refiner (``vimd-infer --runtime onnxruntime|openvino|openvino-bf16|...-int8``).
 
     The graph is exported on first use for each input signature (height, width, references,
     iterations), at batch 1, into ``cache_dir`` as ``refiner-<weights digest>-<H>x<W>-r<R>-
@@ -477,12 +651,19 @@ class OnnxRefiner(nn.Module):
     time, so the last, smaller batch of a sequence needs no second graph. Only the inputs the
     session lists are fed (the exporter drops the ones the graph never reads).
 
+    The int8 runtimes (:data:`INT8_RUNTIMES`) quantize that graph (:func:`quantize_int8`) with
+    activation ranges from ``calibration``, cached beside it as ``...-it<iters>.int8-<digest of
+    the frames and method>.onnx``.
+
     Args:
         net: the PyTorch refiner (``DepthModule.net``), kept for the export.
         cache_dir: folder of the exported graphs.
         threads: the runtime's intra-op threads (``None``: torch's count).
         runtime: a key of :data:`GRAPH_RUNTIMES` (``onnxruntime``, ``openvino``,
-            ``openvino-bf16``).
+            ``openvino-bf16``, ``onnxruntime-int8``, ``openvino-int8``).
+        calibration: the int8 runtimes' calibration frames, one dict of ``(1, ...)`` refiner
+            inputs per frame at the size the refiner will run (:func:`calibration_inputs`).
+        calibration_method: the range estimator (:data:`CALIBRATION_METHODS`).
     """
 
     def __init__(
@@ -491,13 +672,27 @@ class OnnxRefiner(nn.Module):
         cache_dir: str | Path,
         threads: int | None = None,
         runtime: str = "onnxruntime",
+        calibration: Sequence[dict[str, torch.Tensor]] | None = None,
+        calibration_method: str = "minmax",
     ) -> None:
         super().__init__()
         if runtime not in GRAPH_RUNTIMES:
             raise ValueError(
                 f"OnnxRefiner: runtime {runtime!r}; expected one of {', '.join(GRAPH_RUNTIMES)}"
             )
+        if runtime in INT8_RUNTIMES and not calibration:
+            raise ValueError(
+                f"OnnxRefiner: runtime {runtime} quantizes the graph and needs calibration "
+                "frames (vimd.workflow.export.calibration_inputs)"
+            )
+        if calibration_method not in CALIBRATION_METHODS:
+            raise ValueError(
+                f"OnnxRefiner: calibration method {calibration_method!r}; expected one of "
+                f"{', '.join(CALIBRATION_METHODS)}"
+            )
         self.runtime = runtime
+        self.calibration = list(calibration or [])
+        self.calibration_method = calibration_method
         self.net = net.eval()
         self.cache_dir = Path(cache_dir)
         self.threads = threads
@@ -517,8 +712,6 @@ class OnnxRefiner(nn.Module):
         if key not in self._sessions:
             path = self.graph_path(*key)
             if not path.is_file():
-                import os
-
                 tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
                 log.info("vimd-infer: exporting the refiner to %s", path)
                 try:
@@ -526,8 +719,37 @@ class OnnxRefiner(nn.Module):
                     os.replace(tmp, path)  # a concurrent run sees the whole file or none
                 finally:
                     tmp.unlink(missing_ok=True)
+            if self.runtime in INT8_RUNTIMES:
+                path = self.int8_graph(path, height, width, refs)
             self._sessions[key] = GRAPH_RUNTIMES[self.runtime](path, self.threads)
         return self._sessions[key]
+
+    def int8_graph(self, fp32: Path, height: int, width: int, refs: int) -> Path:
+        """The int8 graph of ``fp32`` calibrated on :attr:`calibration` (cached)."""
+        for i, f in enumerate(self.calibration):
+            h, w = (int(n) for n in f["image"].shape[-2:])
+            r = int(f["ref_images"].shape[1])
+            if (h, w, r) != (height, width, refs):
+                raise ValueError(
+                    f"OnnxRefiner: calibration frame {i} is {h}x{w} with {r} references; the "
+                    f"refiner runs at {height}x{width} with {refs}: calibrate on frames of the "
+                    "size the model is run at"
+                )
+        digest = tensors_digest(self.calibration, self.calibration_method)
+        path = fp32.with_name(f"{fp32.stem}.int8-{digest}.onnx")
+        if not path.is_file():
+            import onnxruntime as ort
+
+            wanted = {i.name for i in ort.InferenceSession(str(fp32)).get_inputs()}
+            feeds = [{k: v.numpy() for k, v in f.items() if k in wanted} for f in self.calibration]
+            log.info(
+                "quantizing the refiner to int8 (%d calibration frames, %s): %s",
+                len(feeds),
+                self.calibration_method,
+                path,
+            )
+            quantize_int8(fp32, path, feeds, self.calibration_method)
+        return path
 
     def forward(
         self,

@@ -49,7 +49,13 @@ from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
-from vimd.workflow.export import RUNTIMES, use_runtime
+from vimd.workflow.export import (
+    CALIBRATION_METHODS,
+    INT8_RUNTIMES,
+    RUNTIMES,
+    calibration_inputs,
+    use_runtime,
+)
 from vimd.workflow.runtime import PARAMETER_FREE, load_model, to_device
 from vimd.workflow.streaming import stream_sequences
 from vimd.workflow.visualisation import (
@@ -131,6 +137,8 @@ def predict(
     streaming: bool = False,
     stream_cache: int = 4,
     min_baseline: float = 0.10,
+    calibration_frames: int = 16,
+    calibration_method: str = "minmax",
 ) -> list[PredictedFrame]:
     """Predict dense metric depth (and uncertainty) for every frame of a sequence.
 
@@ -147,7 +155,10 @@ def predict(
             ``onnxruntime`` / ``openvino`` / ``openvino-bf16``: the refiner (``model.net``)
             exported to ONNX on the fly (:class:`vimd.workflow.export.OnnxRefiner`) and run by
             that runtime on the CPU (OpenVINO was the fastest CPU runtime in
-            benchmarks/bench_models.py). The backbone, GA and scaffold stay in torch fp32.
+            benchmarks/bench_models.py); ``onnxruntime-int8`` / ``openvino-int8``: that graph
+            statically quantized to int8 (:func:`vimd.workflow.export.quantize_int8`),
+            calibrated on ``calibration_frames`` frames spread over the input (unlabelled: the
+            data the model is deployed on). The backbone, GA and scaffold stay in torch fp32.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
             a graph is reused while the weights, options and input size are the same.
         streaming: run frame by frame through :func:`vimd.workflow.streaming.stream_sequences`: each
@@ -155,6 +166,8 @@ def predict(
             ``min_baseline`` m away among the ``stream_cache`` cached ones (as on a robot;
             the batched default uses the dataset's past and future references). Needs a vimd
             refiner and ``runtime="torch"``; ``batch_size`` is then 1.
+        calibration_frames, calibration_method: the int8 runtimes' calibration
+            (:data:`vimd.workflow.export.CALIBRATION_METHODS`).
 
     Returns:
         one :class:`PredictedFrame` per target frame, in input order.
@@ -186,7 +199,17 @@ def predict(
     )
     module = load_model(checkpoint, config, overrides, model).to(dev)
     cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
-    use_runtime(module, runtime, cache, "--runtime")
+    calibration = None
+    if runtime in INT8_RUNTIMES:
+        calibration = calibration_inputs(module, dataset, calibration_frames, dev)
+    use_runtime(
+        module,
+        runtime,
+        cache,
+        "--runtime",
+        calibration=calibration,
+        calibration_method=calibration_method,
+    )
     if streaming:
         outputs: Iterable[tuple[dict, BatchOutput]] = stream_sequences(
             module,
@@ -308,7 +331,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         choices=list(RUNTIMES),
         default="torch",
         help="run the refiner in torch (fp32 / bf16 autocast) or, exported to ONNX on the "
-        "fly, in onnxruntime or OpenVINO (fp32 / bf16; CPU)",
+        "fly, in onnxruntime or OpenVINO (fp32 / bf16 / int8; CPU)",
+    )
+    p.add_argument(
+        "--calibration-frames",
+        type=int,
+        default=16,
+        help="frames of the input the int8 runtimes measure activation ranges on",
+    )
+    p.add_argument(
+        "--calibration-method",
+        choices=list(CALIBRATION_METHODS),
+        default="minmax",
+        help="the int8 runtimes' activation-range estimator",
     )
     p.add_argument(
         "--onnx-cache",
@@ -353,6 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             streaming=args.streaming,
             stream_cache=args.stream_cache,
             min_baseline=args.min_baseline,
+            calibration_frames=args.calibration_frames,
+            calibration_method=args.calibration_method,
         )
     except (DatasetError, FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         print(f"vimd-infer: {e}", file=sys.stderr)
