@@ -297,7 +297,7 @@ def _record_poses(module: DepthModule, monkeypatch: pytest.MonkeyPatch) -> list[
     forward = module.net.forward
 
     def recording(*args: object, **kwargs: object) -> object:
-        seen.append(args[5])  # T_ref_tgt (B, R, 4, 4)
+        seen.append(kwargs["T_ref_tgt"])  # (B, R, 4, 4); forward_batch passes it by name
         return forward(*args, **kwargs)
 
     monkeypatch.setattr(module.net, "forward", recording)
