@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -319,19 +320,20 @@ def test_eval_int8_runtime_is_calibrated_on_frames_the_test_never_sees(
         )
         assert len(test_graphs) == 1 and test_graphs != graphs  # other frames, other ranges
         tmp = tmp_path_factory.mktemp("i8_bad")
-        with pytest.raises(ValueError, match="split 'val'; expected train or test"):
-            evaluate(
-                compose(
-                    "eval", [*base, "eval.runtime=openvino-int8", "eval.calibration.split=val"], tmp
+        bad = {
+            "split=val": "eval.calibration.split='val'; expected train or test",
+            "method=kl": "eval.calibration.method='kl'; expected one of minmax",
+            "frames=0": "eval.calibration.frames=0; expected an integer >= 1",
+            "frames=many": "eval.calibration.frames='many'",
+        }
+        for override, message in bad.items():
+            with pytest.raises(ValueError, match=re.escape(message)):
+                evaluate(
+                    compose(
+                        "eval",
+                        [*base, "eval.runtime=openvino-int8", f"eval.calibration.{override}"],
+                        tmp,
+                    )
                 )
-            )
-        with pytest.raises(ValueError, match="calibration method 'kl'"):
-            evaluate(
-                compose(
-                    "eval",
-                    [*base, "eval.runtime=onnxruntime-int8", "eval.calibration.method=kl"],
-                    tmp,
-                )
-            )
     finally:
         torch.set_num_threads(threads)

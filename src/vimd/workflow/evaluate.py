@@ -47,7 +47,12 @@ from vimd.results import (
     write_metrics_files,
     write_uncertainty_files,
 )
-from vimd.workflow.export import INT8_RUNTIMES, calibration_inputs, use_runtime
+from vimd.workflow.export import (
+    CALIBRATION_METHODS,
+    INT8_RUNTIMES,
+    calibration_inputs,
+    use_runtime,
+)
 from vimd.workflow.runs import (
     is_fresh,
     load_model,
@@ -184,6 +189,24 @@ def uncertainty_quality(
     return evaluator if evaluator.n_images > 0 else None
 
 
+def calibration_options(node: Any) -> tuple[str, int, str]:
+    """``(split, frames, method)`` of ``eval.calibration`` (the int8 runtimes' calibration),
+    checked before any frame is computed; an error names the key."""
+    node = node or {}
+    split = str(node.get("split", "train"))
+    if split not in ("train", "test"):
+        raise ValueError(f"eval.calibration.split={split!r}; expected train or test")
+    frames = node.get("frames", 16)
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"eval.calibration.frames={frames!r}; expected an integer >= 1")
+    method = str(node.get("method", "minmax"))
+    if method not in CALIBRATION_METHODS:
+        raise ValueError(
+            f"eval.calibration.method={method!r}; expected one of {', '.join(CALIBRATION_METHODS)}"
+        )
+    return split, frames, method
+
+
 def run_evaluation(
     cfg: DictConfig,
     model: DepthModule,
@@ -283,11 +306,9 @@ def evaluate(cfg: DictConfig) -> Results:
         # The refiner in another runtime (its exported graph), to measure what deployment
         # changes; GA and the scaffold stay in torch.
         runtime = str(ev_cfg.get("runtime") or "torch")
+        split, frames, calib_method = calibration_options(ev_cfg.get("calibration"))
         calibration = None
-        calib_cfg = ev_cfg.get("calibration") or {}
         if runtime in INT8_RUNTIMES:
-            split = str(calib_cfg.get("split", "train"))
-            frames = int(calib_cfg.get("frames", 16))
             calibration = calibration_inputs(
                 model, datamodule.unaugmented_dataset(split), frames, model.device
             )
@@ -298,7 +319,7 @@ def evaluate(cfg: DictConfig) -> Results:
             output_dir / ".onnx_cache",
             "eval.runtime",
             calibration=calibration,
-            calibration_method=str(calib_cfg.get("method", "minmax")),
+            calibration_method=calib_method,
         )
         write_records(cfg, output_dir, extra={"ckpt_path": ckpt})
         callbacks = instantiate_group(cfg.get("callbacks"), "callback")
