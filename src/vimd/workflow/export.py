@@ -15,6 +15,11 @@ by the exporter; feed a session only the names it lists.
 The backbone, GA and scaffold stay outside (they run once per frame in any deployment). The
 export is checked against PyTorch with onnxruntime on a synthetic input and the max abs error
 is printed. Feature warping uses ``grid_sample``, which ONNX has from opset 16.
+
+The same graph runs the refiner in the other runtimes of ``vimd-infer --runtime`` and
+``eval.py eval.runtime`` (:class:`OnnxRefiner`); the int8 ones quantize it first
+(:func:`quantize_int8`) with activation ranges from calibration frames
+(:func:`calibration_inputs`).
 """
 
 from __future__ import annotations
