@@ -129,8 +129,11 @@ def test_eval_yaml_defines_the_test_protocol(tmp_path: Path) -> None:
     """conf/eval.yaml carries the `eval` node, so every test protocol option is a plain
     `eval.KEY=...` override (never `+eval.KEY=...`)."""
     cfg = compose("eval", [], tmp_path)
-    assert set(cfg.eval) == {"reduction", "pose_noise", "iters", "uncertainty", "runtime"}
+    keys = {"reduction", "pose_noise", "iters", "uncertainty", "runtime", "calibration"}
+    assert set(cfg.eval) == keys
     assert cfg.eval.runtime == "torch"  # the refiner as trained unless asked otherwise
+    # int8 calibrates on frames the test split never sees unless asked otherwise.
+    assert dict(cfg.eval.calibration) == {"split": "train", "frames": 16, "method": "minmax"}
 
 
 def test_option_parsing() -> None:
