@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import re
 import subprocess
 import sys
@@ -340,3 +341,7 @@ def test_int8_refiner_quantizes_the_graph_it_calibrates(tmp_path: Path, runtime:
         small(**x, iters=2)
     with pytest.raises(ValueError, match="no calibration frames"):
         quantize_int8(fp32, tmp_path / "x.onnx", [])
+    # Release the engines' sessions here, not in a later test's garbage collection (the
+    # pytest.raises tracebacks above hold these frames in reference cycles).
+    del runner, other, small
+    gc.collect()
