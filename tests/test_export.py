@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import re
 import subprocess
 import sys
@@ -292,9 +293,33 @@ def test_int8_refiner_quantizes_the_graph_it_calibrates(tmp_path: Path, runtime:
     (every Conv's input and weight quantized; nothing else), calibrated on the frames given,
     cached under a name that changes with them; the result near torch's (int8 rounding: under
     3 % mean relative) but not equal, so it did run quantized. Without frames, with frames of
-    another size or an unknown estimator, it refuses naming the problem."""
+    another size or an unknown estimator, it refuses naming the problem.
+
+    OpenVINO runs in a child process: after its int8 CPU kernels had run in the pytest process,
+    a later test's subprocess call crashed that process (SIGSEGV in test_faults, twice in the
+    full suite; never with this case deselected)."""
     pytest.importorskip("onnxruntime")
     pytest.importorskip(runtime.split("-")[0])
+    if runtime == "onnxruntime-int8":
+        check_int8_refiner(tmp_path, runtime)
+        return
+    code = "import sys; from pathlib import Path; import test_export as t; "
+    code += "t.check_int8_refiner(Path(sys.argv[1]), sys.argv[2])"
+    tests_dir = str(Path(__file__).resolve().parent)
+    path = os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")])
+    env = dict(os.environ, PYTHONPATH=path)
+    res = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path), runtime],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+
+
+def check_int8_refiner(tmp_path: Path, runtime: str) -> None:
+    """The body of :func:`test_int8_refiner_quantizes_the_graph_it_calibrates`."""
     from vimd.models.refiner import VIMDRefiner
     from vimd.workflow.export import OnnxRefiner, quantize_int8
 
