@@ -25,9 +25,10 @@ SML, with the fixed graph the runtime needs):
 * ``cudagraph`` (CUDA only): the fixed-iteration forward captured once in a CUDA graph and
   replayed (static input buffers), which removes the per-kernel launch cost;
   ``compile-cudagraphs``: ``torch.compile(mode="reduce-overhead")`` (inductor + CUDA graphs);
-* ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes (:func:`vimd.workflow.export.
-  export_onnx`), fp32; ``onnxruntime-int8``: that graph with static int8 quantization (QDQ,
-  per-channel Conv weights, activations calibrated on 4 synthetic inputs);
+* ``onnxruntime``: onnxruntime on the graph ``vimd-export`` writes
+  (:func:`vimd.workflow.export.onnx_graph.export_onnx`), fp32; ``onnxruntime-int8``: that
+  graph with static int8 quantization (QDQ, per-channel Conv weights, activations calibrated
+  on 4 synthetic inputs);
   ``onnxruntime-int8-dyn``: dynamic int8 quantization (weights only; ConvInteger);
 * ``openvino``: OpenVINO on the same ONNX graph, fp32; ``openvino-bf16``: OpenVINO's bf16
   inference precision (AMX/AVX512-BF16 where the CPU has them); ``openvino-int8``: OpenVINO on
@@ -309,7 +310,7 @@ class OnnxGraphs:
 
     def fp32(self) -> Path:
         if "fp32" not in self._paths:
-            from vimd.workflow.export import export_onnx
+            from vimd.workflow.export.onnx_graph import export_onnx
 
             path = self.folder / f"{self.name}.onnx"
             # The model's own iteration count, so the graph computes what eager torch does.
@@ -320,7 +321,7 @@ class OnnxGraphs:
 
     def clean(self) -> Path:
         if "clean" not in self._paths:
-            from vimd.workflow.export import clean_identity_initializers
+            from vimd.workflow.export.int8 import clean_identity_initializers
 
             dst = self.folder / f"{self.name}.clean.onnx"
             self._paths["clean"] = clean_identity_initializers(self.fp32(), dst)
@@ -328,11 +329,11 @@ class OnnxGraphs:
 
     def int8_static(self) -> Path:
         """The QDQ graph of ``vimd-infer``/``eval.py``'s int8 runtimes
-        (:func:`vimd.workflow.export.quantize_int8`), calibrated on synthetic inputs."""
+        (:func:`vimd.workflow.export.int8.quantize_int8`), calibrated on synthetic inputs."""
         if "int8" not in self._paths:
             import onnxruntime as ort
 
-            from vimd.workflow.export import quantize_int8
+            from vimd.workflow.export.int8 import quantize_int8
 
             src = self.fp32()
             names = [i.name for i in ort.InferenceSession(str(src)).get_inputs()]
@@ -344,7 +345,7 @@ class OnnxGraphs:
         if "int8dyn" not in self._paths:
             from onnxruntime.quantization import QuantType, quantize_dynamic
 
-            from vimd.workflow.export import quiet_quantizer
+            from vimd.workflow.export.int8 import quiet_quantizer
 
             dst = self.folder / f"{self.name}.int8dyn.onnx"
             with quiet_quantizer():
@@ -354,7 +355,7 @@ class OnnxGraphs:
 
 
 def _ort_call(path: Path, x: dict[str, torch.Tensor], threads: int) -> Callable[[], Any]:
-    from vimd.workflow.export import onnx_session
+    from vimd.workflow.export.sessions import onnx_session
 
     sess = onnx_session(path, threads)
     feed = {i.name: x[i.name].cpu().numpy() for i in sess.get_inputs()}
@@ -364,7 +365,7 @@ def _ort_call(path: Path, x: dict[str, torch.Tensor], threads: int) -> Callable[
 def _ov_call(
     path: Path, x: dict[str, torch.Tensor], threads: int, precision: str
 ) -> Callable[[], Any]:
-    from vimd.workflow.export import OpenVinoSession
+    from vimd.workflow.export.sessions import OpenVinoSession
 
     sess = OpenVinoSession(path, threads, precision)
     feed = {i.name: x[i.name].cpu().numpy() for i in sess.get_inputs()}

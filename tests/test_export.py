@@ -15,19 +15,22 @@ import torch
 from helpers.views import rendered_views
 
 from vimd.ops.pose_refinement import refine_relative_poses, twist_to_pose
-from vimd.workflow.export import (
+from vimd.workflow.export.cli import main
+from vimd.workflow.export.onnx_compat import (
+    antialias_matrix,
+    inverse_3x3,
+    onnx_friendly_inverse,
+    onnx_friendly_resize,
+)
+from vimd.workflow.export.onnx_graph import (
     INPUT_NAMES,
     RefinerExport,
-    antialias_matrix,
     check_onnx,
     example_inputs,
     export_onnx,
     input_names,
-    inverse_3x3,
-    main,
-    onnx_friendly_inverse,
-    onnx_friendly_resize,
 )
+from vimd.workflow.export.runtimes import OnnxRefiner
 from vimd.workflow.runtime import load_model
 
 
@@ -257,7 +260,6 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path, runtime: str) -> Non
     pytest.importorskip("onnxruntime")
     pytest.importorskip(runtime)
     from vimd.models.refiner import VIMDRefiner
-    from vimd.workflow.export import OnnxRefiner, input_names
 
     torch.manual_seed(0)
     net = VIMDRefiner(working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True)
@@ -321,7 +323,7 @@ def test_int8_refiner_quantizes_the_graph_it_calibrates(tmp_path: Path, runtime:
 def check_int8_refiner(tmp_path: Path, runtime: str) -> None:
     """The body of :func:`test_int8_refiner_quantizes_the_graph_it_calibrates`."""
     from vimd.models.refiner import VIMDRefiner
-    from vimd.workflow.export import OnnxRefiner, quantize_int8
+    from vimd.workflow.export.int8 import quantize_int8
 
     torch.manual_seed(0)
     net = _perturbed(VIMDRefiner(working_hw=(32, 48), iterations=2).eval())

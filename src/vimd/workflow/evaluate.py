@@ -47,12 +47,8 @@ from vimd.results import (
     write_metrics_files,
     write_uncertainty_files,
 )
-from vimd.workflow.export import (
-    CALIBRATION_METHODS,
-    INT8_RUNTIMES,
-    calibration_inputs,
-    use_runtime,
-)
+from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
+from vimd.workflow.export.runtimes import INT8_RUNTIMES, use_runtime
 from vimd.workflow.runs import (
     is_fresh,
     load_model,

@@ -49,13 +49,8 @@ from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
-from vimd.workflow.export import (
-    CALIBRATION_METHODS,
-    INT8_RUNTIMES,
-    RUNTIMES,
-    calibration_inputs,
-    use_runtime,
-)
+from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
+from vimd.workflow.export.runtimes import INT8_RUNTIMES, RUNTIMES, use_runtime
 from vimd.workflow.runtime import PARAMETER_FREE, load_model, to_device
 from vimd.workflow.streaming import stream_sequences
 from vimd.workflow.visualisation import (
@@ -153,10 +148,10 @@ def predict(
         depth_range: colour range of the previews (m).
         runtime: ``torch``; ``torch-bf16`` (the refiner under bf16 autocast); or
             ``onnxruntime`` / ``openvino`` / ``openvino-bf16``: the refiner (``model.net``)
-            exported to ONNX on the fly (:class:`vimd.workflow.export.OnnxRefiner`) and run by
-            that runtime on the CPU (OpenVINO was the fastest CPU runtime in
+            exported to ONNX on the fly (:class:`vimd.workflow.export.runtimes.OnnxRefiner`)
+            and run by that runtime on the CPU (OpenVINO was the fastest CPU runtime in
             benchmarks/bench_models.py); ``onnxruntime-int8`` / ``openvino-int8``: that graph
-            statically quantized to int8 (:func:`vimd.workflow.export.quantize_int8`),
+            statically quantized to int8 (:func:`vimd.workflow.export.int8.quantize_int8`),
             calibrated on ``calibration_frames`` frames spread over the input (unlabelled: the
             data the model is deployed on). The backbone, GA and scaffold stay in torch fp32.
         onnx_cache: folder of the exported graphs (``None``: ``<out_dir>/.onnx_cache``);
@@ -167,7 +162,7 @@ def predict(
             the batched default uses the dataset's past and future references). Needs a vimd
             refiner and ``runtime="torch"``; ``batch_size`` is then 1.
         calibration_frames, calibration_method: the int8 runtimes' calibration
-            (:data:`vimd.workflow.export.CALIBRATION_METHODS`).
+            (:data:`vimd.workflow.export.int8.CALIBRATION_METHODS`).
 
     Returns:
         one :class:`PredictedFrame` per target frame, in input order.
