@@ -9,7 +9,7 @@ import hydra
 from omegaconf import DictConfig
 
 from vimd.workflow.evaluate import evaluate
-from vimd.workflow.runs import run_cli
+from vimd.workflow.runtime import run_cli
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")

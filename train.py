@@ -5,7 +5,7 @@ import os
 import hydra
 from omegaconf import DictConfig
 
-from vimd.workflow.runs import run_cli
+from vimd.workflow.runtime import run_cli
 from vimd.workflow.train import train
 
 

@@ -24,8 +24,8 @@ Each row prints the fraction of pixels, the pixel-mean iMAE at 0 and K iteration
 ``delta``: the bin's share of the change of the overall pixel-mean iMAE (the deltas of one
 grouping sum to the total change), so the rows that make the iterations hurt stand out, and
 ``bias``: the mean signed inverse-depth error (prediction - truth, 1/km; positive = too near)
-at 0 and K iterations, which tells a push in one direction from noise. The
-model is rebuilt from the checkpoint's own config (:func:`vimd.workflow.runs.load_model`).
+at 0 and K iterations, which tells a push in one direction from noise. The model is rebuilt
+from the checkpoint's own config (:func:`vimd.workflow.runs.model_loader.load_model`).
 
     python benchmarks/bench_error_breakdown.py --data synthetic_ood_noise
 
@@ -48,7 +48,7 @@ from hydra.utils import instantiate
 
 from vimd.models.cost_volume import patch_descriptors
 from vimd.ops.geometry import warp
-from vimd.workflow.runs import load_model
+from vimd.workflow.runs.model_loader import load_model
 from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
 REPO = Path(__file__).resolve().parents[1]

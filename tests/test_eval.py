@@ -17,8 +17,8 @@ from hydra.utils import instantiate
 
 from vimd.results import print_results, reduction_key, write_metrics_files
 from vimd.workflow.evaluate import evaluate, parse_pose_noise
-from vimd.workflow.runs import CheckpointError
-from vimd.workflow.runtime import load_checkpoint_weights
+from vimd.workflow.runs.checkpoint_files import load_weights
+from vimd.workflow.runs.errors import CheckpointError
 
 
 def test_ga_eval_over_reductions_writes_documented_metrics(
@@ -110,17 +110,17 @@ def test_checkpoint_loading_is_weights_only_and_checked(
     run = trained_run
     cfg = compose("eval", tiny_overrides, tmp_path)
     model = instantiate(cfg.model)
-    ckpt = load_checkpoint_weights(model, run / "checkpoints" / "last.ckpt")
+    ckpt = load_weights(model, run / "checkpoints" / "last.ckpt")
     assert ckpt["global_step"] == 2
     # A checkpoint holding a pickled object is refused by weights_only=True, naming the file.
     bad = tmp_path / "pickled.ckpt"
     torch.save({"state_dict": {}, "obj": Path("x")}, bad)
     with pytest.raises(CheckpointError, match="pickled.ckpt"):
-        load_checkpoint_weights(model, bad)
+        load_weights(model, bad)
     sml_overrides = [*tiny_overrides, "model=sml", "model.net.working_hw=[64,64]"]
     sml = instantiate(compose("eval", sml_overrides, tmp_path).model)
     with pytest.raises(RuntimeError, match="does not fit"):
-        load_checkpoint_weights(sml, run / "checkpoints" / "last.ckpt")
+        load_weights(sml, run / "checkpoints" / "last.ckpt")
     with pytest.raises(ValueError, match="needs ckpt_path"):
         evaluate(compose("eval", tiny_overrides, tmp_path))
 
@@ -207,14 +207,14 @@ def test_model_config_from_checkpoint_then_only_the_users_keys(
     model groups on the command line; every differing key is listed in one warning."""
     from omegaconf import OmegaConf
 
-    from vimd.workflow.runs import model_config_for_checkpoint
+    from vimd.workflow.runs.checkpoint_config import model_config_for_checkpoint
     from vimd.workflow.runtime import ensure_hydra_config
 
     stored = compose("eval", ["ablation=no_gru", "model.net.working_hw=[128,160]"], tmp_path)
     user = ["ablation=full", "model.net.working_hw=[32,48]"]
     composed = compose("eval", user, tmp_path)
     ensure_hydra_config(composed)
-    with caplog.at_level("WARNING", logger="vimd.workflow.runs"):
+    with caplog.at_level("WARNING", logger="vimd.workflow.runs.checkpoint_config"):
         model = model_config_for_checkpoint(stored, composed, user, "ckpt", "eval.py")
     # ablation=full given: its keys (iterations, uncertainty, loss) come from the composed
     # config; the working size from the command line.

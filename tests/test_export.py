@@ -31,7 +31,7 @@ from vimd.workflow.export.onnx_graph import (
     input_names,
 )
 from vimd.workflow.export.runtimes import OnnxRefiner
-from vimd.workflow.runtime import load_model
+from vimd.workflow.runs.model_loader import load_model
 
 
 def test_inverse_3x3_matches_linalg() -> None:
@@ -43,7 +43,7 @@ def test_inverse_3x3_matches_linalg() -> None:
 def test_export_matches_pytorch(tmp_path: Path, trained_run: Path) -> None:
     pytest.importorskip("onnxruntime")
     run = trained_run
-    net = _perturbed(load_model(run / "checkpoints" / "last.ckpt").net.eval())
+    net = _perturbed(load_model(run / "checkpoints" / "last.ckpt")[0].net.eval())
     names = input_names(net)  # the default refiner also reads scaffold_raw and knots
     x = example_inputs(1, 48, 64, 2, seed=3, names=names)
     with torch.no_grad():
@@ -187,7 +187,7 @@ def test_export_void_setup_matches_pytorch(tmp_path: Path, trained_run: Path) ->
     2.6e-6 on the log-variance (perturbed weights, float32 through 3 GRU iterations)."""
     pytest.importorskip("onnxruntime")
     ckpt = trained_run / "checkpoints" / "last.ckpt"
-    net = _perturbed(load_model(ckpt, overrides=["model.net.working_hw=[288,384]"]).net.eval())
+    net = _perturbed(load_model(ckpt, overrides=["model.net.working_hw=[288,384]"])[0].net.eval())
     x = example_inputs(1, 480, 640, 2, seed=1, names=input_names(net))
     with torch.no_grad():
         inv, log_var = RefinerExport(net, 3)(*x)

@@ -26,17 +26,16 @@ from omegaconf import OmegaConf
 
 import vimd.files
 from vimd.files import WriteError, atomic_write_bytes
-from vimd.workflow.runs import (
+from vimd.workflow.runs.checkpoint_config import RUN_CONFIG_KEY
+from vimd.workflow.runs.checkpoint_files import (
     CHECKSUM_KEY,
-    RUN_CONFIG_KEY,
     AtomicCheckpointIO,
-    CheckpointError,
-    UnsafeConfigError,
     load_weights,
     read_checkpoint,
+    resolve_ckpt_path,
     state_dict_checksum,
 )
-from vimd.workflow.runtime import resolve_ckpt_path
+from vimd.workflow.runs.errors import CheckpointError, UnsafeConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 TORCH_HINT = "weights_only=False"
@@ -78,7 +77,7 @@ def test_failed_checkpoint_write_keeps_the_previous_one(
 _KILL_DURING_SAVE = """
 import os, signal, sys, torch
 from pathlib import Path
-from vimd.workflow.runs import AtomicCheckpointIO
+from vimd.workflow.runs.checkpoint_files import AtomicCheckpointIO
 last = Path(sys.argv[1])
 io = AtomicCheckpointIO()
 io.save_checkpoint({"state_dict": {"w": torch.ones(64, 64)}, "epoch": 0}, last)
@@ -209,7 +208,7 @@ def _payload_run(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 
 def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
-    from vimd.workflow.runtime import load_model
+    from vimd.workflow.runs.model_loader import load_model
 
     run, ckpt, marker = _payload_run(tmp_path)
     with pytest.raises(UnsafeConfigError) as err:
@@ -218,7 +217,7 @@ def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
     assert "config_resolved.yaml" in str(err.value)
     assert not marker.exists()
     # The same payload inside the checkpoint's own config, and behind a vimd.* name.
-    for target in ("torch.load", "vimd.workflow.runs.torch.load"):
+    for target in ("torch.load", "vimd.workflow.runs.checkpoint_files.torch.load"):
         cfg = {"model": {"_target_": target, "f": str(tmp_path / "evil.pkl"), "weights_only": 0}}
         inner = _tiny_ckpt(tmp_path / "inner.ckpt", **{RUN_CONFIG_KEY: {"config": cfg}})
         with pytest.raises(UnsafeConfigError, match=f"model._target_='{target}'"):
@@ -227,7 +226,7 @@ def test_payload_config_next_to_a_checkpoint_is_refused(tmp_path: Path) -> None:
 
 
 def test_payload_in_a_run_folder_is_refused_on_resume(tmp_path: Path, cfg_factory: object) -> None:
-    from vimd.workflow.runs import restore_run_config
+    from vimd.workflow.runs.records import restore_run_config
 
     cfg = cfg_factory("train", ["ckpt_path=last"])  # type: ignore[operator]
     run, _ckpt, marker = _payload_run(tmp_path)
@@ -238,6 +237,44 @@ def test_payload_in_a_run_folder_is_refused_on_resume(tmp_path: Path, cfg_factor
     with pytest.raises(UnsafeConfigError, match=r"callbacks\.evil\._target_='builtins\.exec'"):
         restore_run_config(cfg, run)
     assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    "old", ["vimd.workflow.runs.AtomicCheckpointIO", "vimd.runs.AtomicCheckpointIO"]
+)
+def test_run_folder_naming_the_old_checkpoint_writer_resumes(
+    tmp_path: Path, cfg_factory: object, old: str
+) -> None:
+    """A run recorded before ``vimd.workflow.runs`` split into modules names its checkpoint
+    writer by the old class path: the resume upgrades it, passes the allow-list and builds
+    the same writer."""
+    from hydra.utils import instantiate
+
+    from vimd.workflow.runs.records import restore_run_config
+
+    cfg = cfg_factory("train", ["ckpt_path=last"])  # type: ignore[operator]
+    recorded = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
+    recorded.pop("hydra", None)
+    recorded.trainer.plugins = [{"_target_": old}]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config_resolved.yaml").write_text(OmegaConf.to_yaml(recorded))
+    restored = restore_run_config(cfg, run)
+    target = "vimd.workflow.runs.checkpoint_files.AtomicCheckpointIO"
+    assert restored.trainer.plugins[0]._target_ == target
+    assert type(instantiate(restored.trainer.plugins[0])) is AtomicCheckpointIO
+
+
+def test_every_moved_class_names_a_class_that_exists() -> None:
+    """Each old class path of :data:`MOVED_CLASSES` (and its older ``vimd.<module>`` form)
+    upgrades to a class the allow-list accepts."""
+    from vimd.workflow.runs.config_safety import MOVED_CLASSES, moved_target, target_allowed
+
+    for old, new in MOVED_CLASSES.items():
+        older = "vimd." + old.removeprefix("vimd.workflow.")
+        assert moved_target(old) == moved_target(older) == new
+        assert target_allowed(new), new
+        assert not target_allowed(old), f"{old} still resolves: the entry is not needed"
 
 
 # ---------------------------------------------------------------------------------------------

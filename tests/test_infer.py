@@ -15,7 +15,7 @@ import vimd
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.indexers import detect_input
 from vimd.workflow.inference import main, predict
-from vimd.workflow.runs import CHECKSUM_KEY, state_dict_checksum
+from vimd.workflow.runs.checkpoint_files import CHECKSUM_KEY, state_dict_checksum
 
 
 @pytest.fixture
@@ -239,7 +239,7 @@ def test_streaming_equals_the_batched_pipeline_with_past_references(
     from vimd.data.dataset import MultiViewDataset
     from vimd.data.indexers import index_void_sequence
     from vimd.data.sample import collate_samples
-    from vimd.workflow.runtime import load_model
+    from vimd.workflow.runs.model_loader import load_model
 
     seq = infer_sequence
     ckpt = _pose_sensitive_checkpoint(trained_run, tmp_path / "sensitive.ckpt")
@@ -252,7 +252,7 @@ def test_streaming_equals_the_batched_pipeline_with_past_references(
         names
     )
 
-    module = load_model(ckpt)
+    module, _ = load_model(ckpt)
     past = MultiViewDataset(
         index_void_sequence(seq),
         dataset="past",
@@ -286,7 +286,7 @@ def test_checkpoints_naming_moved_modules_still_load(
     """A checkpoint written before the modules moved (its stored config names
     ``vimd.lightning.DepthModule``, ``vimd.alignment.SparseAligner``) loads, with the moved
     classes renamed, and predicts the same depth as the checkpoint itself."""
-    from vimd.workflow.runs import RUN_CONFIG_KEY
+    from vimd.workflow.runs.checkpoint_config import RUN_CONFIG_KEY
 
     src = trained_run / "checkpoints" / "last.ckpt"
     ckpt = torch.load(src, weights_only=True)

@@ -21,8 +21,8 @@ from helpers.workflow import (
 )
 from omegaconf import OmegaConf, open_dict
 
-from vimd.workflow.runs import CheckpointError
-from vimd.workflow.runtime import resolve_ckpt_path
+from vimd.workflow.runs.checkpoint_files import resolve_ckpt_path
+from vimd.workflow.runs.errors import CheckpointError
 from vimd.workflow.train import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -248,7 +248,7 @@ def test_ema_callbacks_checkpoint_holds_the_moving_average(
     """`callbacks=ema`: last.ckpt's state_dict (what eval.py loads) is the exponential moving
     average of the weights after each optimizer step from update_starting_at_step on, the raw
     weights are kept beside it, and a model loaded from it is the average."""
-    from vimd.workflow.runs import load_model
+    from vimd.workflow.runs.model_loader import load_model
 
     tmp = tmp_path_factory.mktemp("ema")
     record = tmp / "steps.pt"

@@ -7,8 +7,9 @@ sweep:
   # One folder per job, by number: override lists make names longer than a file name may be
   # (each job's overrides are in <job>/.hydra/overrides.yaml, which vimd-report reads).
   subdir: ${hydra.job.num}
-# No .hydra/ from Hydra itself: train.py / eval.py write it (vimd.workflow.runs.write_records) once the
-# job has been validated, so a mistyped resume never overwrites a run's record.
+# No .hydra/ from Hydra itself: train.py / eval.py write it
+# (vimd.workflow.runs.records.write_records) once the job has been validated, so a mistyped
+# resume never overwrites a run's record.
 output_subdir: null
 job:
   chdir: false

@@ -37,4 +37,4 @@ enable_model_summary: true
 # (a crash or a full disk keeps the previous last.ckpt, on any filesystem), with a checksum of
 # the weights that every load verifies.
 plugins:
-  - _target_: vimd.workflow.runs.AtomicCheckpointIO
+  - _target_: vimd.workflow.runs.checkpoint_files.AtomicCheckpointIO

@@ -49,19 +49,15 @@ from vimd.results import (
 )
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
 from vimd.workflow.export.runtimes import INT8_RUNTIMES, use_runtime
-from vimd.workflow.runs import (
-    is_fresh,
-    load_model,
-    remove_failed_run,
-    task_overrides,
-    write_records,
-)
+from vimd.workflow.runs.checkpoint_files import resolve_ckpt_path
+from vimd.workflow.runs.model_loader import load_model
+from vimd.workflow.runs.overrides import task_overrides
+from vimd.workflow.runs.records import is_fresh, remove_failed_run, write_records
 from vimd.workflow.runtime import (
     ensure_hydra_config,
     finish_wandb,
     instantiate_group,
     quiet_third_party,
-    resolve_ckpt_path,
     to_device,
 )
 
@@ -263,8 +259,8 @@ def evaluate(cfg: DictConfig) -> Results:
     """Evaluate ``cfg.ckpt_path`` (or the parameter-free ``ga``) on the test split.
 
     A checkpoint's model is rebuilt from the checkpoint's own config plus only the model keys
-    given on the command line (:func:`vimd.workflow.runs.load_model`); the composed ``model``
-    node is used for ``model=ga`` without a checkpoint.
+    given on the command line (:func:`vimd.workflow.runs.model_loader.load_model`); the
+    composed ``model`` node is used for ``model=ga`` without a checkpoint.
     """
     ensure_hydra_config(cfg)
     quiet_third_party()

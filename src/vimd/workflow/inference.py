@@ -51,7 +51,8 @@ from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
 from vimd.workflow.export.runtimes import INT8_RUNTIMES, RUNTIMES, use_runtime
-from vimd.workflow.runtime import PARAMETER_FREE, load_model, to_device
+from vimd.workflow.runs.model_loader import PARAMETER_FREE, load_model
+from vimd.workflow.runtime import to_device
 from vimd.workflow.streaming import stream_sequences
 from vimd.workflow.visualisation import (
     annotated_row,
@@ -141,7 +142,7 @@ def predict(
         input_path: VOID-like sequence folder, TartanAir trajectory or ``.bag``.
         checkpoint: Lightning checkpoint of a vimd/sml run (``None`` with ``model="ga"``).
         out_dir: output folder (``depth/``, ``depth_npy/``, ``uncertainty/``, ``preview/``).
-        config, overrides, model: see :func:`vimd.workflow.runtime.load_model`.
+        config, overrides, model: see :func:`vimd.workflow.runs.model_loader.load_model`.
         prepared_root: TartanAir preparation output (sparse depth, VIO poses).
         height, width: resize inputs (``None``: native); outputs are at this size.
         iters: refinement iterations (``None``: the model's).
@@ -192,7 +193,10 @@ def predict(
         if device
         else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     )
-    module = load_model(checkpoint, config, overrides, model).to(dev)
+    module, _ = load_model(
+        checkpoint, config=config, overrides=overrides, model=model, who="vimd-infer"
+    )
+    module = module.to(dev)
     cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
     calibration = None
     if runtime in INT8_RUNTIMES:

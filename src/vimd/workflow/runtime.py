@@ -1,50 +1,39 @@
 """The plumbing every vimd job shares, below ``train``, ``evaluate``, ``inference`` and
-``export``: Hydra configs outside ``@hydra.main``, config groups, checkpoints and models,
-devices, W&B runs and console noise.
+``export``: Hydra configs outside ``@hydra.main``, config groups, devices, W&B runs, console
+noise and the command-line entry points' error handling.
 
 * :func:`compose_config` -- the one way to compose ``conf/<name>.yaml`` outside ``@hydra.main``
   (tests, notebooks, ``vimd-prepare cache-depth``, the parameter-free models of
-  :func:`load_model`); :func:`ensure_hydra_config` installs its ``hydra`` node.
-* :func:`instantiate_group`, :func:`resolve_ckpt_path`, :func:`finish_wandb`.
-* :func:`load_model` (a checkpoint, or ``ga`` / ``scaffold`` from ``conf/``) and
-  :func:`load_checkpoint_weights`: the loaders of ``eval.py``, ``vimd-infer``,
-  :func:`vimd.predict` and ``vimd-export`` (:mod:`vimd.workflow.runs` checks the files).
+  :func:`vimd.workflow.runs.model_loader.load_model`); :func:`ensure_hydra_config` installs its
+  ``hydra`` node.
+* :func:`instantiate_group`, :func:`to_device`, :func:`finish_wandb`, :func:`quiet_third_party`.
+* :func:`run_cli` and :func:`user_errors`: ``train.py`` and ``eval.py`` print a user error as
+  one line instead of a traceback.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.loggers import Logger, WandbLogger
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, open_dict
 
-from vimd.workflow.runs import (
-    MODEL_MODULES,
-    CheckpointError,
-    check_targets,
-    checkpoint_problem,
-    load_weights,
-    newest_good_checkpoint,
-)
-from vimd.workflow.runs import load_model as load_checkpoint_model
+from vimd.data.io import DatasetError
+from vimd.files import WriteError
+from vimd.workflow.runs.errors import RunConfigError
 
 log = logging.getLogger(__name__)
-
-# Models without weights: built from their config, no checkpoint needed.
-PARAMETER_FREE = ("ga", "scaffold")
-
-
-# ---------------------------------------------------------------------------------------------
-# Configs outside @hydra.main
-# ---------------------------------------------------------------------------------------------
 
 
 def find_conf_dir() -> Path:
@@ -82,9 +71,6 @@ def compose_config(
 
     Install the result with :func:`ensure_hydra_config` before resolving ``${hydra:...}``.
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     GlobalHydra.instance().clear()
     with initialize_config_dir(
         config_dir=str(conf_dir if conf_dir is not None else find_conf_dir()),
@@ -128,103 +114,6 @@ def instantiate_group(node: DictConfig | None, what: str) -> list[Any]:
     return out
 
 
-def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
-    """``None`` | ``last`` (-> ``<run dir>/checkpoints/last.ckpt``) | a run dir | a file.
-
-    A file that is empty or not a complete ``torch.save`` archive (an interrupted save, a full
-    disk) is refused here, before anything of the run is touched, with a
-    :class:`vimd.workflow.runs.CheckpointError` naming it and the newest good checkpoint beside it.
-    """
-    if ckpt_path is None or str(ckpt_path) == "":
-        return None
-    p = Path(str(ckpt_path))
-    if str(ckpt_path) == "last":
-        p = output_dir / "checkpoints" / "last.ckpt"
-        if not p.is_file():
-            raise FileNotFoundError(
-                f"ckpt_path=last but {p} does not exist; resume with the old run dir: "
-                "`python train.py ckpt_path=last hydra.run.dir=<that run dir>`"
-            )
-    elif p.is_dir():
-        candidates = [p / "checkpoints" / "last.ckpt", p / "last.ckpt"]
-        found = [c for c in candidates if c.is_file()]
-        if not found:
-            raise FileNotFoundError(f"ckpt_path={p} is a directory without checkpoints/last.ckpt")
-        p = found[0]
-    elif not p.is_file():
-        raise FileNotFoundError(f"ckpt_path={p} does not exist")
-    problem = checkpoint_problem(p)
-    if problem is not None:
-        good = newest_good_checkpoint(p.parent, exclude=p)
-        hint = (
-            f"the newest good checkpoint there is {good}: resume with ckpt_path={good}"
-            if good is not None
-            else "no other complete checkpoint is in that folder: retrain, or restore a copy"
-        )
-        raise CheckpointError(f"ckpt_path: checkpoint {p} {problem}; {hint}")
-    return str(p)
-
-
-# ---------------------------------------------------------------------------------------------
-# Models and checkpoints
-# ---------------------------------------------------------------------------------------------
-
-
-def load_checkpoint_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
-    """Load a Lightning checkpoint's ``state_dict`` into ``model`` (``weights_only=True``):
-    see :func:`vimd.workflow.runs.load_weights`."""
-    return load_weights(model, path)
-
-
-def parameter_free_config(model: str, overrides: Sequence[str] = ()) -> DictConfig:
-    """``{"model": ..., "optim": {"lr": 0}}`` of a parameter-free model (``ga``, ``scaffold``)
-    composed from ``conf/`` (``model=<model>``, the precomputed backbone, no experiment), then
-    the ``model.KEY=VALUE`` dotlist ``overrides``."""
-    composed = compose_config(
-        "train", [f"model={model}", "model/backbone=precomputed", "~experiment"]
-    )
-    cfg = OmegaConf.create(
-        {"model": OmegaConf.to_container(composed.model, resolve=False), "optim": {"lr": 0.0}}
-    )
-    if overrides:
-        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-    return cfg
-
-
-def load_model(
-    checkpoint: str | Path | None,
-    config: str | Path | DictConfig | None = None,
-    overrides: Sequence[str] = (),
-    model: str | None = None,
-) -> torch.nn.Module:
-    """Instantiate ``DepthModule`` for a checkpoint and load its weights: the one loader of
-    ``vimd-infer``, :func:`vimd.predict` and ``vimd-export``
-    (:func:`vimd.workflow.runs.load_model`, which ``eval.py`` calls with its composed config).
-
-    Args:
-        checkpoint: Lightning ``.ckpt`` (``None`` only with a parameter-free ``model``).
-        config: a run config (file or DictConfig) with a ``model`` node to use instead of the
-            checkpoint's own (a warning lists where they differ).
-        overrides: ``model.KEY=VALUE`` dotlist applied to the checkpoint's model config
-            (``model.iterations=0``).
-        model: a parameter-free model, ``"ga"`` or ``"scaffold"`` (GA x scaffold), built from
-            ``conf/model/<model>.yaml`` (:func:`parameter_free_config`).
-    """
-    if model in PARAMETER_FREE:
-        cfg = parameter_free_config(model, overrides)
-        check_targets(cfg.model, "vimd-infer --set", MODEL_MODULES, prefix="model.")
-        module = instantiate(cfg.model)
-        if checkpoint is not None:
-            load_weights(module, checkpoint)
-        return module.eval()
-    if checkpoint is None:
-        raise ValueError("load_model: give a checkpoint (or model='ga' / 'scaffold')")
-    module, _ = load_checkpoint_model(
-        checkpoint, config=config, overrides=overrides, who="vimd-infer"
-    )
-    return module
-
-
 def to_device(batch: Any, device: torch.device) -> Any:
     """A collated batch with every tensor (in nested dicts too) on ``device``."""
     if isinstance(batch, torch.Tensor):
@@ -232,11 +121,6 @@ def to_device(batch: Any, device: torch.device) -> Any:
     if isinstance(batch, dict):
         return {k: to_device(v, device) for k, v in batch.items()}
     return batch
-
-
-# ---------------------------------------------------------------------------------------------
-# Loggers and console noise
-# ---------------------------------------------------------------------------------------------
 
 
 def finish_wandb(loggers: list[Logger], exit_code: int | None = None) -> None:
@@ -271,3 +155,18 @@ def quiet_third_party() -> None:
     tips = _DropMessages(["💡 Tip:"])
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
         logging.getLogger(name).addFilter(tips)
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Errors whose message says all a user needs: printed alone, without a traceback."""
+    return (DatasetError, RunConfigError, FileNotFoundError, WriteError)
+
+
+def run_cli(job: Callable[[DictConfig], Any], cfg: DictConfig, prog: str) -> Any:
+    """Run ``job(cfg)``; a user error (missing dataset, bad resume, missing file) prints one
+    line ``<prog>: <message>`` and exits with status 2 instead of a traceback."""
+    try:
+        return job(cfg)
+    except user_errors() as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

@@ -31,13 +31,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from vimd.results import clean_metrics, print_results, reduction_key, write_metrics_files
 from vimd.workflow.callbacks import LogHyperparams
-from vimd.workflow.runs import (
-    ConfigInCheckpoint,
-    RunConfigError,
+from vimd.workflow.runs.checkpoint_config import ConfigInCheckpoint
+from vimd.workflow.runs.checkpoint_files import load_weights, resolve_ckpt_path
+from vimd.workflow.runs.errors import RunConfigError
+from vimd.workflow.runs.overrides import hydra_choices
+from vimd.workflow.runs.records import (
     has_record,
-    hydra_choices,
     is_fresh,
-    load_weights,
     remove_failed_run,
     restore_run_config,
     write_records,
@@ -47,7 +47,6 @@ from vimd.workflow.runtime import (
     finish_wandb,
     instantiate_group,
     quiet_third_party,
-    resolve_ckpt_path,
 )
 
 log = logging.getLogger(__name__)
@@ -85,7 +84,7 @@ def train(cfg: DictConfig) -> float | None:
     training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists.
 
     ``ckpt_path=last`` (or any checkpoint) into a run dir that already holds a run resumes that
-    run with its own recorded config (:func:`vimd.workflow.runs.restore_run_config`); its
+    run with its own recorded config (:func:`vimd.workflow.runs.records.restore_run_config`); its
     records are rewritten only after the checkpoint was shown to fit the model. A job that fails
     before it wrote a checkpoint leaves no run dir behind.
     """

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vimd.workflow.export.onnx_graph import check_onnx, export_onnx
-from vimd.workflow.runtime import load_model
+from vimd.workflow.runs.model_loader import load_model
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -31,7 +31,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
     args = p.parse_args(argv)
     try:
-        module = load_model(args.checkpoint, args.config, args.overrides)
+        module, _ = load_model(
+            args.checkpoint, config=args.config, overrides=args.overrides, who="vimd-export"
+        )
         net = module.net.eval()
         path = export_onnx(
             net, args.out, args.iters, args.height, args.width, args.batch, args.refs, args.opset

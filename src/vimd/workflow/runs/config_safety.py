@@ -1,0 +1,206 @@
+"""No code from a run folder: the classes a config read from a run folder or a checkpoint may
+name, and the upgrade of the classes that moved since it was written.
+
+A run folder's YAML (and the config inside a checkpoint) is data from wherever the folder came
+from: before anything of it is instantiated, :func:`check_targets` allows only classes defined
+in ``vimd``, ``torch.optim`` and the named ``torch.nn`` blocks of :data:`TORCH_NN_BLOCKS` (a
+resume also Lightning's callbacks, loggers and ``Trainer``, and any target of the job's own
+composed config).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from hydra.utils import get_object
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from vimd.workflow.runs.errors import UnsafeConfigError
+
+log = logging.getLogger(__name__)
+
+TORCH_NN_BLOCKS: frozenset[str] = frozenset(
+    f"torch.nn.{name}"
+    for name in (
+        "Identity",
+        "ReLU",
+        "LeakyReLU",
+        "GELU",
+        "SiLU",
+        "Sigmoid",
+        "Tanh",
+        "Softplus",
+        "Dropout",
+        "BatchNorm2d",
+        "GroupNorm",
+        "InstanceNorm2d",
+        "LayerNorm",
+        "Conv2d",
+        "Linear",
+    )
+)
+# The modules that moved into vimd.ops and vimd.workflow (see MOVED_MODULES).
+OPS_MODULES = ("geometry", "alignment", "scaffold", "metrics", "uncertainty")
+WORKFLOW_MODULES = (
+    "visualisation",
+    "callbacks",
+    "loggers",
+    "runs",
+    "runtime",
+    "streaming",
+    "export",
+    "cache_depth",
+    "report",
+    "train",
+    "evaluate",
+    "inference",
+    "prepare_cli",
+)
+# Modules whose classes a model config may name.
+MODEL_MODULES: tuple[str, ...] = ("vimd", "torch.optim")
+# A resumed training run also rebuilds its trainer, callbacks and loggers.
+TRAINING_MODULES: tuple[str, ...] = (
+    *MODEL_MODULES,
+    "lightning.pytorch.callbacks",
+    "lightning.pytorch.loggers",
+    "lightning.pytorch.trainer",
+)
+
+
+def config_targets(node: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """Every ``(dotted key, target)`` of a config (``_target_`` at any depth, in lists too)."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        node = OmegaConf.to_container(node, resolve=False)
+    out: list[tuple[str, str]] = []
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if k == "_target_":
+                out.append((key, str(v)))
+            else:
+                out += config_targets(v, key + ".")
+    elif isinstance(node, (list, tuple)):
+        for i, v in enumerate(node):
+            out += config_targets(v, f"{prefix[:-1]}[{i}].")
+    return out
+
+
+# Modules that moved (old name -> new): the configs stored in earlier runs' folders and
+# checkpoints name their classes by the old path, which no longer imports.
+MOVED_MODULES: dict[str, str] = {
+    "vimd.lightning": "vimd.models.depth_module",
+    "vimd.depth_module": "vimd.models.depth_module",
+    **{f"vimd.{m}": f"vimd.ops.{m}" for m in OPS_MODULES},
+    **{f"vimd.{m}": f"vimd.workflow.{m}" for m in WORKFLOW_MODULES},
+}
+# Classes of modules that split into packages (old class path -> new), applied after
+# MOVED_MODULES: ``conf/trainer/default.yaml`` named ``vimd.workflow.runs.AtomicCheckpointIO``.
+MOVED_CLASSES: dict[str, str] = {
+    "vimd.workflow.runs.AtomicCheckpointIO": (
+        "vimd.workflow.runs.checkpoint_files.AtomicCheckpointIO"
+    ),
+    "vimd.workflow.runs.ConfigInCheckpoint": (
+        "vimd.workflow.runs.checkpoint_config.ConfigInCheckpoint"
+    ),
+    "vimd.workflow.export.RefinerExport": "vimd.workflow.export.onnx_graph.RefinerExport",
+    "vimd.workflow.export.OpenVinoSession": "vimd.workflow.export.sessions.OpenVinoSession",
+    "vimd.workflow.export.AutocastRefiner": "vimd.workflow.export.runtimes.AutocastRefiner",
+    "vimd.workflow.export.OnnxRefiner": "vimd.workflow.export.runtimes.OnnxRefiner",
+}
+
+
+def moved_target(target: str) -> str:
+    """The current path of a ``_target_`` written before its module or class moved
+    (:data:`MOVED_MODULES`, then :data:`MOVED_CLASSES`); ``target`` itself when none did."""
+    module, _, name = target.rpartition(".")
+    if module in MOVED_MODULES:
+        target = f"{MOVED_MODULES[module]}.{name}"
+    return MOVED_CLASSES.get(target, target)
+
+
+def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
+    """``cfg`` with every ``_target_`` of a moved module or class (:func:`moved_target`) renamed
+    to its new path (logged once, naming ``where``); the same object when none moved."""
+
+    moved: list[str] = []
+
+    def rewrite(node: Any) -> Any:
+        if isinstance(node, Mapping):
+            out = {k: rewrite(v) for k, v in node.items()}
+            target = out.get("_target_")
+            if isinstance(target, str):
+                new = moved_target(target)
+                if new != target:
+                    out["_target_"] = new
+                    moved.append(f"{target} -> {new}")
+            return out
+        if isinstance(node, list):
+            return [rewrite(v) for v in node]
+        return node
+
+    upgraded = rewrite(OmegaConf.to_container(cfg, resolve=False))
+    if not moved:
+        return cfg
+    log.info("%s: classes of moved modules renamed: %s", where, ", ".join(sorted(set(moved))))
+    return OmegaConf.create(upgraded)
+
+
+def _module_of(target: str) -> str:
+    return target.rsplit(".", 1)[0] if "." in target else ""
+
+
+def _in_modules(name: str, modules: Sequence[str]) -> bool:
+    return any(name == m or name.startswith(m + ".") for m in modules)
+
+
+def target_allowed(target: str, modules: Sequence[str] = MODEL_MODULES) -> bool:
+    """Whether ``target`` names a class *defined* in one of ``modules`` (or a named
+    ``torch.nn`` block). The name alone is not trusted:
+    ``vimd.workflow.runs.checkpoint_files.torch.load`` starts with ``vimd.`` but is
+    ``torch.load``, so the object is located and its own module checked. Functions are refused
+    (``vimd.files.atomic_write_text`` would write any file)."""
+    if target in TORCH_NN_BLOCKS:
+        return True
+    if not _in_modules(_module_of(target), modules):
+        return False
+    try:
+        obj = get_object(target)
+    except Exception:  # noqa: BLE001 - an unknown target is refused, not imported further
+        return False
+    return isinstance(obj, type) and _in_modules(str(getattr(obj, "__module__", "")), modules)
+
+
+def check_targets(
+    cfg: Any,
+    where: str,
+    modules: Sequence[str] = MODEL_MODULES,
+    also_allowed: Sequence[str] = (),
+    prefix: str = "",
+) -> None:
+    """Refuse a config from ``where`` (a run folder's YAML, a checkpoint) that names a
+    ``_target_`` outside the allow-list, before anything of it is instantiated.
+
+    Args:
+        cfg: the config (node) about to be instantiated.
+        where: the file it came from, for the message.
+        modules: packages whose classes are allowed (:data:`MODEL_MODULES`,
+            :data:`TRAINING_MODULES`).
+        also_allowed: exact targets allowed besides (those of the job's own composed config).
+        prefix: the dotted key of ``cfg`` in its file (``model.``), for the message.
+
+    Raises:
+        UnsafeConfigError: naming the key and the target.
+    """
+    extra = set(also_allowed)
+    for key, target in config_targets(cfg, prefix):
+        if target in extra or target_allowed(target, modules):
+            continue
+        raise UnsafeConfigError(
+            f"{where}: refusing to instantiate {key}={target!r}: configs read from a run "
+            f"folder or checkpoint may only name classes of {', '.join(modules)} or the torch.nn "
+            "blocks of vimd.workflow.runs.config_safety.TORCH_NN_BLOCKS. If you trust this file, "
+            "rebuild the "
+            "model from the package's conf/ with explicit options instead"
+        )
