@@ -29,7 +29,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from hydra.utils import instantiate
+from tqdm.auto import tqdm
 
+from vimd.data.io import read_rgb
 from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
 log = logging.getLogger(__name__)
@@ -135,10 +138,6 @@ def run_cache(
     The image is read as ``(H, W, 3)`` RGB in [0, 1] (:func:`vimd.data.io.read_rgb`), the
     backbone maps ``(1, 3, H, W)`` to ``(1, 1, H, W)``, and ``(H, W)`` float32 is saved.
     """
-    from tqdm.auto import tqdm
-
-    from vimd.data.io import read_rgb
-
     todo = [(i, o) for i, o in targets if overwrite or not Path(o).is_file()]
     skipped = len(targets) - len(todo)
     if limit is not None:
@@ -167,8 +166,6 @@ def run_cache(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vimd-prepare cache-depth [overrides] [flags]``; returns an exit code."""
-    from hydra.utils import instantiate
-
     args, overrides = _parse(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = compose_cache_config(overrides)

@@ -27,7 +27,7 @@ import io
 import logging
 import math
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +35,10 @@ import cv2
 import numpy as np
 import torch
 from omegaconf import DictConfig
+from rich.progress import track
 from torch.utils.data import DataLoader
 
+from vimd.data import Frame
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.indexers import (
     detect_input,
@@ -87,11 +89,6 @@ class PredictedFrame:
     image: Path | None = None
     height: int = 0
     width: int = 0
-
-
-# --------------------------------------------------------------------------------------------
-# Prediction
-# --------------------------------------------------------------------------------------------
 
 
 def write_depth_png(path: Path, depth_m: np.ndarray) -> None:
@@ -168,17 +165,8 @@ def predict(
     Returns:
         one :class:`PredictedFrame` per target frame, in input order.
     """
-    kind = detect_input(input_path)
-    if kind == "void":
-        sequences = index_void_sequence(input_path, ground_truth=False)
-    elif kind == "tartanair":
-        sequences = index_tartanair_trajectory(input_path, prepared_root)
-    else:
-        sequences = index_bag(input_path, Path(out_dir) / ".bag_cache")
-    if runtime not in RUNTIMES:
-        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
-    if streaming and runtime != "torch":
-        raise ValueError(f"streaming runs the refiner in torch; got runtime {runtime!r}")
+    kind, sequences = _index_input(input_path, prepared_root, Path(out_dir))
+    _check_runtime(runtime, streaming)
     dataset = MultiViewDataset(
         sequences,
         dataset=f"infer:{kind}",
@@ -188,29 +176,16 @@ def predict(
         reference_fallback=True,
         options=ViewOptions(height=height, width=width, load_relative_depth="auto"),
     )
-    dev = (
-        torch.device(device)
-        if device
-        else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    )
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     module, _ = load_model(
         checkpoint, config=config, overrides=overrides, model=model, who="vimd-infer"
     )
     module = module.to(dev)
     cache = Path(onnx_cache) if onnx_cache is not None else Path(out_dir) / ".onnx_cache"
-    calibration = None
-    if runtime in INT8_RUNTIMES:
-        calibration = calibration_inputs(module, dataset, calibration_frames, dev)
-    use_runtime(
-        module,
-        runtime,
-        cache,
-        "--runtime",
-        calibration=calibration,
-        calibration_method=calibration_method,
-    )
+    _use_runtime(module, runtime, cache, dataset, dev, calibration_frames, calibration_method)
+    outputs: Iterable[tuple[dict, BatchOutput]]
     if streaming:
-        outputs: Iterable[tuple[dict, BatchOutput]] = stream_sequences(
+        outputs = stream_sequences(
             module,
             dataset,
             iters=iters,
@@ -219,24 +194,94 @@ def predict(
             device=dev,
         )
     else:
-        loader = DataLoader(
-            dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples
-        )
-        outputs = (
-            (batch, module.forward_batch(batch, iters=iters))
-            for batch in (to_device(b, dev) for b in loader)
-        )
-
-    from rich.progress import track
-
-    results: list[PredictedFrame] = []
-    for batch, res in track(
+        outputs = _batched_predictions(module, dataset, batch_size, iters, dev)
+    return _write_all(
         outputs,
+        module,
+        Path(out_dir),
         total=len(dataset) if streaming else math.ceil(len(dataset) / batch_size),
         description=f"vimd-infer {Path(input_path).name}",
-        disable=not progress,
-    ):
-        results += _write_outputs(batch, res, module, Path(out_dir), previews, depth_range)
+        progress=progress,
+        previews=previews,
+        depth_range=depth_range,
+    )
+
+
+def _check_runtime(runtime: str, streaming: bool) -> None:
+    """Refuse an unknown runtime, and streaming in any but eager torch."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if streaming and runtime != "torch":
+        raise ValueError(f"streaming runs the refiner in torch; got runtime {runtime!r}")
+
+
+def _index_input(
+    input_path: str | Path, prepared_root: str | Path | None, out_dir: Path
+) -> tuple[str, dict[str, list[Frame]]]:
+    """``(kind, sequences)`` of the input (:func:`vimd.data.indexers.detect_input`): a bag is
+    extracted into ``<out_dir>/.bag_cache``."""
+    kind = detect_input(input_path)
+    if kind == "void":
+        return kind, index_void_sequence(input_path, ground_truth=False)
+    if kind == "tartanair":
+        return kind, index_tartanair_trajectory(input_path, prepared_root)
+    return kind, index_bag(input_path, out_dir / ".bag_cache")
+
+
+def _use_runtime(
+    module: DepthModule,
+    runtime: str,
+    cache: Path,
+    dataset: MultiViewDataset,
+    device: torch.device,
+    calibration_frames: int,
+    calibration_method: str,
+) -> None:
+    """Run the module's refiner in ``runtime`` (:func:`vimd.workflow.export.runtimes.
+    use_runtime`); the int8 runtimes calibrate on ``calibration_frames`` frames of the input."""
+    calibration = None
+    if runtime in INT8_RUNTIMES:
+        calibration = calibration_inputs(module, dataset, calibration_frames, device)
+    use_runtime(
+        module,
+        runtime,
+        cache,
+        "--runtime",
+        calibration=calibration,
+        calibration_method=calibration_method,
+    )
+
+
+def _batched_predictions(
+    module: DepthModule,
+    dataset: MultiViewDataset,
+    batch_size: int,
+    iters: int | None,
+    device: torch.device,
+) -> Iterator[tuple[dict, BatchOutput]]:
+    """``(batch, output)`` of every batch of ``dataset`` in order, references from the past
+    and the future as the dataset chose them."""
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
+    for batch in loader:
+        batch = to_device(batch, device)
+        yield batch, module.forward_batch(batch, iters=iters)
+
+
+def _write_all(
+    outputs: Iterable[tuple[dict, BatchOutput]],
+    module: DepthModule,
+    out: Path,
+    *,
+    total: int,
+    description: str,
+    progress: bool,
+    previews: bool,
+    depth_range: tuple[float, float],
+) -> list[PredictedFrame]:
+    """Write the files of every batch of ``outputs`` (a progress bar of ``total`` steps)."""
+    results: list[PredictedFrame] = []
+    for batch, res in track(outputs, total=total, description=description, disable=not progress):
+        results += _write_outputs(batch, res, module, out, previews, depth_range)
     return results
 
 

@@ -22,12 +22,11 @@ from collections.abc import Sequence
 
 from vimd.data.io import DatasetError
 from vimd.data.prepare import add_commands
+from vimd.vio.errors import VioError
+from vimd.workflow.cache_depth import main as cache_depth_main
 
 
 def cmd_cache_depth(argv: list[str]) -> int:
-    # Imported lazily: the backbone stack (timm, weights) is only needed for this subcommand.
-    from vimd.workflow.cache_depth import main as cache_depth_main
-
     result = cache_depth_main(argv)
     return int(result or 0)
 
@@ -53,8 +52,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
         return 2
     except ValueError as err:  # vimd.vio errors (bad IMU, failed initialisation, ...)
-        from vimd.vio.errors import VioError
-
         if not isinstance(err, VioError):
             raise
         print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
