@@ -66,9 +66,9 @@ def build_fixtures(root: Path, frames: int, hw: tuple[int, int]) -> None:
 
 
 def make_datamodules(root: Path, batch_size: int, workers: int) -> dict[str, VimdDataModule]:
-    from vimd.data.ar_table import ARTableDataModule
-    from vimd.data.tartanair import TartanAirDataModule
-    from vimd.data.void import VoidDataModule
+    from vimd.preparation.ar_table import ARTableDataModule
+    from vimd.preparation.tartanair import TartanAirDataModule
+    from vimd.preparation.void import VoidDataModule
 
     common = {
         "batch_size": batch_size,

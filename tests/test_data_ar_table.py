@@ -10,10 +10,11 @@ import pytest
 import torch
 from helpers.data import assert_warp_consistent, make_dm
 
-from vimd.data.ar_table import ARTableDataModule, bag_fingerprint
+from vimd.data.bags import bag_fingerprint
 from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
 from vimd.data.io import DatasetError, read_trajectory
 from vimd.ops.geometry import invert_pose
+from vimd.preparation.ar_table import ARTableDataModule
 from vimd.synthetic.writers.bag import ar_table_intrinsics, write_bag
 from vimd.workflow.prepare_cli import main as prepare_main
 

@@ -17,12 +17,12 @@ from helpers.data import assert_warp_consistent, make_dm
 from vimd.data.io import DatasetError, read_trajectory, write_trajectory
 from vimd.data.tartanair import (
     CV_WORLD_TO_ZUP,
-    TartanAirDataModule,
     find_trajectories,
     read_tartanair_poses,
     split_trajectories,
 )
 from vimd.ops.geometry import NED_TO_OPENCV, invert_pose, pose_from_quat
+from vimd.preparation.tartanair import TartanAirDataModule
 from vimd.synthetic.imu import simulate_imu
 from vimd.synthetic.writers.common import read_imu_text
 from vimd.synthetic.writers.tartanair import tartanair_intrinsics, write_tartanair

@@ -19,8 +19,9 @@ from helpers.data import assert_warp_consistent, make_dm, photometric_error
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.io import DatasetError
 from vimd.data.references import select_references
-from vimd.data.void import SyntheticDataModule, VoidDataModule, index_void
+from vimd.data.void import index_void
 from vimd.ops.geometry import relative_pose, scale_intrinsics
+from vimd.preparation.void import SyntheticDataModule, VoidDataModule
 from vimd.synthetic.writers.void import void_intrinsics, write_void
 
 H, W = 48, 64

@@ -403,7 +403,7 @@ def shifted_bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _ar_dm(root: Path, cache: Path, seq: str, **kw: object):  # type: ignore[no-untyped-def]
-    from vimd.data.ar_table import ARTableDataModule
+    from vimd.preparation.ar_table import ARTableDataModule
 
     opts: dict[str, object] = {"time_shift": 0.0, "min_translation": 0.02, "pose_source": "gt"}
     return ARTableDataModule(root=str(root), cache_root=str(cache), sequences=[seq], **(opts | kw))
@@ -496,7 +496,7 @@ class _SequenceDM:
     @staticmethod
     def make(seq: Path, **kw: object):  # type: ignore[no-untyped-def]
         from vimd.data.datamodule import VimdDataModule
-        from vimd.data.indexers import index_void_sequence
+        from vimd.preparation.indexers import index_void_sequence
 
         class DM(VimdDataModule):
             name = "faults"
@@ -590,7 +590,7 @@ def test_ga_fallbacks_are_logged_and_counted(
 
 
 def test_option_errors_name_the_key(tmp_path: Path) -> None:
-    from vimd.data.void import VoidDataModule
+    from vimd.preparation.void import VoidDataModule
     from vimd.workflow.evaluate import parse_iters, parse_pose_noise, parse_reductions
 
     for kw, match in (
@@ -674,7 +674,7 @@ def test_truncated_dpt_weights_name_the_file(tmp_path: Path) -> None:
 _GENERATE = """
 import logging, sys
 logging.basicConfig(level=logging.INFO, format="%(process)d %(message)s")
-from vimd.data.void import SyntheticDataModule
+from vimd.preparation.void import SyntheticDataModule
 gen = dict(height=24, width=32, n_frames=6, n_train_sequences=1, n_test_sequences=1,
            progress=False)
 dm = SyntheticDataModule(root=sys.argv[1], generation=gen, min_translation=0.0)

@@ -13,7 +13,7 @@ import torch
 
 import vimd
 from vimd.data.dataset import MultiViewDataset
-from vimd.data.indexers import detect_input
+from vimd.preparation.indexers import detect_input
 from vimd.workflow.inference import main, predict
 from vimd.workflow.runs import CHECKSUM_KEY, state_dict_checksum
 
@@ -77,8 +77,8 @@ def test_infer_on_a_bag(tmp_path: Path) -> None:
     """A synthetic AR Table bag; the prior cache is filled with inverse ground truth (what
     `vimd-prepare cache-depth` would write with a perfect network), so GA must recover the
     ground-truth depth from the sparse points."""
-    from vimd.data.indexers import index_bag
     from vimd.data.io import read_depth
+    from vimd.preparation.indexers import index_bag
     from vimd.synthetic.writers.bag import write_bag
 
     bag, _gt = write_bag(tmp_path / "table_synth.bag", n_frames=10, height=48, width=64)
@@ -237,8 +237,8 @@ def test_streaming_equals_the_batched_pipeline_with_past_references(
     past, one future reference) differs 100x more, so the comparison sees which references
     were used."""
     from vimd.data.dataset import MultiViewDataset
-    from vimd.data.indexers import index_void_sequence
     from vimd.data.sample import collate_samples
+    from vimd.preparation.indexers import index_void_sequence
     from vimd.workflow.runtime import load_model
 
     seq = infer_sequence
@@ -307,7 +307,7 @@ def test_checkpoints_naming_moved_modules_still_load(
 def test_sequence_index_reads_ground_truth_only_when_asked(infer_sequence: Path) -> None:
     """A sequence folder's frames carry its ``ground_truth/`` (evaluation over a folder);
     vimd-infer's index (``ground_truth=False``) carries none, nor do its samples."""
-    from vimd.data.indexers import index_void_sequence
+    from vimd.preparation.indexers import index_void_sequence
 
     seq = infer_sequence
     frames = index_void_sequence(seq)[seq.name]

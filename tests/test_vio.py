@@ -147,7 +147,7 @@ def test_vio_recovers_the_trajectory_and_landmark_depths(void_seq: Path, tmp_pat
 
 
 def test_data_vio_gtsam_samples_warp_onto_the_target(void_seq: Path, tmp_path: Path) -> None:
-    from vimd.data.void import VoidDataModule
+    from vimd.preparation.void import VoidDataModule
 
     dm = VoidDataModule(
         root=str(void_seq),
@@ -298,7 +298,7 @@ def test_run_vio_on_a_bag(tmp_path: Path) -> None:
 def test_prepare_tartanair_with_gtsam(tmp_path: Path) -> None:
     """`vimd-prepare tartanair --vio gtsam` -> data.vio=gtsam samples that warp consistently."""
     from vimd.data.io import DatasetError
-    from vimd.data.tartanair import TartanAirDataModule
+    from vimd.preparation.tartanair import TartanAirDataModule
     from vimd.workflow.prepare_cli import main as prepare_main
 
     root = write_tartanair(tmp_path / "ta", seed=2, n_frames=30, height=H, width=W)

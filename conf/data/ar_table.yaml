@@ -9,7 +9,7 @@ defaults:
   - _self_
 
 data:
-  _target_: vimd.data.ar_table.ARTableDataModule
+  _target_: vimd.preparation.ar_table.ARTableDataModule
   # Folder with <sequence>.bag and <sequence>_groundtruth.txt (patterns below).
   root: ${paths.data_dir}/ar_table
   cache_root: ${paths.cache_dir}/ar_table

@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 data:
-  _target_: vimd.data.void.SyntheticDataModule
+  _target_: vimd.preparation.void.SyntheticDataModule
   # Generated trees live in <root>/<hash of generation>/void_release (regenerated on change).
   root: ${paths.cache_dir}/synthetic
   # Which generated density to read (must be listed in generation.densities).

@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 data:
-  _target_: vimd.data.tartanair.TartanAirDataModule
+  _target_: vimd.preparation.tartanair.TartanAirDataModule
   # Folder with <env>/<Easy|Hard>/P00N/ trajectories.
   root: ${paths.data_dir}/tartanair
   # Output of `vimd-prepare tartanair` (imu.txt, sparse_depth/, pose_vio.txt per trajectory).

@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 data:
-  _target_: vimd.data.void.VoidDataModule
+  _target_: vimd.preparation.void.VoidDataModule
   # The void_release folder (containing void_150/, void_500/, void_1500/).
   root: ${paths.data_dir}/void_release
   # Sparse points per frame: 150, 500 or 1500.

@@ -9,10 +9,10 @@ from typing import Any
 import lightning as L
 import torch
 
-from vimd.data.ar_table import ARTableDataModule
-from vimd.data.tartanair import TartanAirDataModule
-from vimd.data.void import VoidDataModule
 from vimd.ops.geometry import warp
+from vimd.preparation.ar_table import ARTableDataModule
+from vimd.preparation.tartanair import TartanAirDataModule
+from vimd.preparation.void import VoidDataModule
 
 # Per format: the DataModule and the small-world options every test of it starts from.
 DATAMODULES: dict[str, tuple[type[L.LightningDataModule], dict[str, Any]]] = {

@@ -1,4 +1,4 @@
-"""Datasets, LightningDataModules and dataset preparation.
+"""Datasets: the on-disk formats, their readers and indexers, samples and the shared DataModule.
 
 Modules:
 
@@ -17,16 +17,16 @@ Modules:
 * :mod:`vimd.data.splits`       validation carved from the training sequences
 * :mod:`vimd.data.datamodule`   the shared ``VimdDataModule`` (``set_reduction``,
   ``set_pose_noise``)
-* :mod:`vimd.data.void`       ``VoidDataModule`` (VOID release) and ``SyntheticDataModule``
-* :mod:`vimd.data.tartanair`  ``TartanAirDataModule`` and the TartanAir preparation
-* :mod:`vimd.data.ar_table`   ``ARTableDataModule`` (ROS1 bags via rosbags, cached extraction)
-* :mod:`vimd.data.openvins`   import of OpenVINS trajectories and sparse depth
-* :mod:`vimd.data.indexers`   the inputs of ``vimd-infer`` (VOID folder, TartanAir trajectory, bag)
-* :mod:`vimd.data.prepare`    the dataset commands of ``vimd-prepare``
-                              (:mod:`vimd.workflow.prepare_cli`)
+* :mod:`vimd.data.void`         the VOID layout indexed (release and synthetic world)
+* :mod:`vimd.data.tartanair`    TartanAir trajectories and their prepared output indexed
+* :mod:`vimd.data.ar_table`     AR Table bags: frames extracted and matched, the cache indexed
+* :mod:`vimd.data.bags`         ROS1 bags opened and their messages decoded (rosbags)
+* :mod:`vimd.data.openvins`     import of OpenVINS trajectories and sparse depth
 
-The DataModules are exported lazily (``from vimd.data import VoidDataModule``) so importing
-:mod:`vimd.data.sample` does not pull in Lightning.
+The dataset DataModules, and the preparation that combines these readers with the synthetic
+world and the VIO, live one layer up in :mod:`vimd.preparation`. The names below are exported
+lazily (``from vimd.data import VimdDataModule``) so importing :mod:`vimd.data.sample` does
+not pull in Lightning.
 """
 
 from __future__ import annotations
@@ -42,10 +42,6 @@ _EXPORTS = {
     "Frame": "vimd.data.frame",
     "MultiViewDataset": "vimd.data.dataset",
     "VimdDataModule": "vimd.data.datamodule",
-    "VoidDataModule": "vimd.data.void",
-    "SyntheticDataModule": "vimd.data.void",
-    "TartanAirDataModule": "vimd.data.tartanair",
-    "ARTableDataModule": "vimd.data.ar_table",
 }
 
 __all__ = sorted(_EXPORTS)

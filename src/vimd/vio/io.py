@@ -28,6 +28,7 @@ Output (:func:`write_output`), the layout every DataModule reads::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 from collections.abc import Callable, Iterator
@@ -39,6 +40,11 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vimd.data.bags import decode_image, header_stamp, imu_row, open_reader, to_rgb8
+from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
+from vimd.data.io import read_trajectory
+from vimd.data.openvins import interpolate_poses
+from vimd.data.tartanair import read_tartanair_poses
 from vimd.vio.config import Calibration, check_calibration, read_calibration
 from vimd.vio.errors import CalibrationError, VioInputError
 from vimd.vio.imu import ImuStream
@@ -222,8 +228,6 @@ def open_tartanair_trajectory(
     imu = read_imu_file(imu_path or traj / "imu.txt", max_gap_periods)
     gt = None
     if (traj / "pose_left.txt").is_file():
-        from vimd.data.tartanair import read_tartanair_poses
-
         gt = read_tartanair_poses(traj / "pose_left.txt")
         if len(gt) != len(images):
             raise VioInputError(
@@ -250,8 +254,6 @@ def open_tartanair_trajectory(
 
 def ar_table_calibration(hw: tuple[int, int]) -> Calibration:
     """The AR Table colour camera (Kalibr) and ``T_cam_imu``, scaled to ``hw``."""
-    from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
-
     cal = Calibration(
         AR_TABLE_K, AR_TABLE_HW, AR_TABLE_T_CAM_IMU, time_shift=0.0, source="AR Table defaults"
     )
@@ -266,13 +268,9 @@ def open_bag(
     max_gap_periods: float = 5.0,
 ) -> VioInput:
     """A ROS1 bag (see the module docstring); images are streamed, IMU read up front."""
-    from rosbags.highlevel import AnyReader
-
-    from vimd.data.ar_table import _stamp, decode_image, to_rgb8
-
     if not bag.is_file():
         raise VioInputError(f"{bag}: bag file not found")
-    with AnyReader([bag]) as reader:
+    with contextlib.closing(open_reader(bag)) as reader:
         topics = {c.topic: c for c in reader.connections}
         for topic, role in ((color_topic, "image"), (imu_topic, "IMU")):
             if topic not in topics:
@@ -281,14 +279,12 @@ def open_bag(
                 )
         rows = []
         for conn, t_ns, raw in reader.messages(connections=[topics[imu_topic]]):
-            msg = reader.deserialize(raw, conn.msgtype)
-            w, a = msg.angular_velocity, msg.linear_acceleration
-            rows.append([_stamp(msg, t_ns), w.x, w.y, w.z, a.x, a.y, a.z])
+            rows.append(imu_row(reader.deserialize(raw, conn.msgtype), t_ns))
         times = []
         hw: tuple[int, int] | None = None
         for conn, t_ns, raw in reader.messages(connections=[topics[color_topic]]):
             msg = reader.deserialize(raw, conn.msgtype)
-            times.append(_stamp(msg, t_ns))
+            times.append(header_stamp(msg, t_ns))
             if hw is None:
                 hw = (int(msg.height), int(msg.width))
     if not times or hw is None:
@@ -302,9 +298,6 @@ def open_bag(
     gt = None
     gt_path = bag.with_name(f"{bag.stem}_groundtruth.txt")
     if gt_path.is_file():
-        from vimd.data.io import read_trajectory
-        from vimd.data.openvins import interpolate_poses
-
         t_gt, T_gt = read_trajectory(gt_path)
         t_imu = t_arr + cal.time_shift
         inside = (t_imu >= t_gt[0]) & (t_imu <= t_gt[-1])
@@ -315,7 +308,7 @@ def open_bag(
             gt[inside] = T_w_imu @ np.linalg.inv(cal.T_cam_imu)
 
     def iterate() -> Iterator[tuple[int, np.ndarray]]:
-        with AnyReader([bag]) as reader:
+        with contextlib.closing(open_reader(bag)) as reader:
             conn = [c for c in reader.connections if c.topic == color_topic]
             for i, (c, _, raw) in enumerate(reader.messages(connections=conn)):
                 msg = reader.deserialize(raw, c.msgtype)

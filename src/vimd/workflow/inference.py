@@ -1,6 +1,6 @@
 """`vimd.predict(...)` and the ``vimd-infer`` CLI: dense metric depth for a sequence.
 
-Input (detected from the path, :mod:`vimd.data.indexers`):
+Input (detected from the path, :mod:`vimd.preparation.indexers`):
 
 * a **VOID-like sequence folder**: ``image/*.png``, ``sparse_depth/*.png`` (m x 256),
   ``validity_map/*.png`` (optional), ``absolute_pose/*.txt`` (camera-to-world), ``K.txt``,
@@ -38,17 +38,17 @@ from omegaconf import DictConfig
 from torch.utils.data import DataLoader
 
 from vimd.data.dataset import MultiViewDataset
-from vimd.data.indexers import (
-    detect_input,
-    index_bag,
-    index_tartanair_trajectory,
-    index_void_sequence,
-)
 from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
+from vimd.preparation.indexers import (
+    detect_input,
+    index_bag,
+    index_tartanair_trajectory,
+    index_void_sequence,
+)
 from vimd.workflow.export import (
     CALIBRATION_METHODS,
     INT8_RUNTIMES,

@@ -5,7 +5,7 @@ Subcommands::
     vimd-prepare tartanair --root TARTANAIR --output PREPARED [--trajectories env/Easy/P000 ...]
     vimd-prepare openvins --frames IMAGE_DIR --output OUT [--trajectory traj.txt] ...
     vimd-prepare ar_table --root BAGS --cache-root CACHE [--sequences table1 ...]
-        The dataset commands, implemented in :mod:`vimd.data.prepare` (options there).
+        The dataset commands, implemented in :mod:`vimd.preparation.commands` (options there).
     vimd-prepare cache-depth ...
         Precompute monocular priors (implemented in :mod:`vimd.workflow.cache_depth`: it
         composes the whole config and runs a backbone, so it sits above ``vimd.data``).
@@ -21,7 +21,7 @@ import sys
 from collections.abc import Sequence
 
 from vimd.data.io import DatasetError
-from vimd.data.prepare import add_commands
+from vimd.preparation.commands import add_commands
 
 
 def cmd_cache_depth(argv: list[str]) -> int:

@@ -404,6 +404,8 @@ MOVED_MODULES: dict[str, str] = {
     "vimd.depth_module": "vimd.models.depth_module",
     **{f"vimd.{m}": f"vimd.ops.{m}" for m in OPS_MODULES},
     **{f"vimd.{m}": f"vimd.workflow.{m}" for m in WORKFLOW_MODULES},
+    # The dataset DataModules moved above data, synthetic and vio (vimd.preparation).
+    **{f"vimd.data.{m}": f"vimd.preparation.{m}" for m in ("void", "tartanair", "ar_table")},
 }
 
 

@@ -137,7 +137,7 @@ def write_void(
     ``(seed, split, index)`` alone, so the tree is the same for any number of workers.
 
     ``revision`` does not change the output: it is a tag that a data config sets in its
-    ``generation`` dict so that :class:`vimd.data.void.SyntheticDataModule`, whose cache key
+    ``generation`` dict so that :class:`vimd.preparation.void.SyntheticDataModule`, whose cache key
     hashes that dict (not the code), regenerates a cached tree after a generator change.
 
     Returns:

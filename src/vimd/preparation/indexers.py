@@ -17,8 +17,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from vimd.data import Frame
+from vimd.data.frame import Frame
 from vimd.data.io import DatasetError, read_intrinsics, read_pose
+from vimd.data.tartanair import index_tartanair
+from vimd.preparation.ar_table import ARTableDataModule
 
 
 def index_void_sequence(folder: str | Path, ground_truth: bool = True) -> dict[str, list[Frame]]:
@@ -68,8 +70,6 @@ def index_tartanair_trajectory(
 ) -> dict[str, list[Frame]]:
     """Index one TartanAir trajectory ``<root>/<env>/<Easy|Hard>/<P000>`` with its prepared
     sparse depth and VIO poses under ``prepared_root``."""
-    from vimd.data.tartanair import index_tartanair
-
     traj = Path(folder).resolve()
     if len(traj.parts) < 4:
         raise DatasetError(f"{traj}: expected <root>/<env>/<Easy|Hard>/<P...> for TartanAir")
@@ -80,14 +80,12 @@ def index_tartanair_trajectory(
 
 def index_bag(path: str | Path, cache_root: str | Path, **options: Any) -> dict[str, list[Frame]]:
     """Index an AR Table-style ROS bag: extract it (cached) with
-    :class:`vimd.data.ar_table.ARTableDataModule` and return its frames.
+    :class:`vimd.preparation.ar_table.ARTableDataModule` and return its frames.
 
     The bag's ground-truth trajectory ``<stem>_groundtruth.txt`` must sit next to it (the
     extraction simulates sparse VIO depth and poses from it); ``options`` are further
     ``ARTableDataModule`` arguments (topics, intrinsics, ``window_s``...).
     """
-    from vimd.data.ar_table import ARTableDataModule
-
     bag = Path(path).resolve()
     options.setdefault("window_s", None)  # inference: the whole bag, not the paper's minute
     dm = ARTableDataModule(

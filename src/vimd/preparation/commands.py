@@ -27,7 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from vimd.data.io import DatasetError
+from vimd.data.openvins import import_openvins
+from vimd.data.tartanair import find_trajectories
 from vimd.ops.geometry import pose_from_quat
+from vimd.preparation.ar_table import ARTableDataModule
+from vimd.preparation.tartanair import prepare_trajectory
 
 log = logging.getLogger("vimd.prepare")
 
@@ -68,8 +72,6 @@ def _error_model(args: argparse.Namespace) -> dict[str, float]:
 
 
 def cmd_tartanair(args: argparse.Namespace) -> int:
-    from vimd.data.tartanair import find_trajectories, prepare_trajectory
-
     found = find_trajectories(args.root)
     ids = args.trajectories or sorted(found)
     missing = [i for i in ids if i not in found]
@@ -118,8 +120,6 @@ def cmd_tartanair(args: argparse.Namespace) -> int:
 
 
 def cmd_openvins(args: argparse.Namespace) -> int:
-    from vimd.data.openvins import import_openvins
-
     frames_dir = Path(args.frames)
     frames = sorted(p for p in frames_dir.glob("*.png"))
     if not frames:
@@ -146,8 +146,6 @@ def cmd_openvins(args: argparse.Namespace) -> int:
 
 
 def cmd_ar_table(args: argparse.Namespace) -> int:
-    from vimd.data.ar_table import ARTableDataModule
-
     dm = ARTableDataModule(
         root=args.root,
         cache_root=args.cache_root,
