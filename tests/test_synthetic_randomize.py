@@ -16,13 +16,13 @@ import pytest
 from hydra.utils import instantiate
 
 from vimd.data.io import encode_depth_png
+from vimd.synthetic.plan import plan_sequence
 from vimd.synthetic.prior import PriorOptions, monocular_prior
 from vimd.synthetic.randomize import (
     PRIOR_FAMILIES,
     SCENE_FAMILIES,
     DomainRandomization,
     horizontal_fov_deg,
-    plan_sequence,
 )
 from vimd.synthetic.render import render
 from vimd.synthetic.scene import SceneOptions, random_scene

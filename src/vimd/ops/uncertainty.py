@@ -31,6 +31,8 @@ import numpy as np
 import torch
 from scipy.special import erfinv
 
+from vimd.files import atomic_write_bytes
+
 ErrorMetric = Literal["mae", "rmse"]
 Distribution = Literal["laplace", "gaussian"]
 
@@ -299,8 +301,6 @@ def _save_figure(plt: Any, fig: Any, path: str | Path) -> Path:
     """Lay out, write (creating the folder, through a temporary file and a rename) and close
     ``fig``; returns the PNG path."""
     import io
-
-    from vimd.files import atomic_write_bytes
 
     fig.tight_layout()
     buf = io.BytesIO()

@@ -13,7 +13,8 @@ The default data of ``python train.py`` and the source of every loader test's fi
 * :mod:`~vimd.synthetic.prior` - :func:`monocular_prior`, the affine-invariant depth prior.
 * :mod:`~vimd.synthetic.world` - :class:`WorldOptions`, :func:`generate_sequence`.
 * :mod:`~vimd.synthetic.randomize` - :class:`DomainRandomization` (per-sequence ranges of
-  everything above: the ``data=synthetic_large`` world), :func:`plan_sequence`.
+  everything above: the ``data=synthetic_large`` world).
+* :mod:`~vimd.synthetic.plan` - :func:`plan_sequence`: one sequence's settings drawn from them.
 * :mod:`~vimd.synthetic.raycast` - the compiled (numba) ray caster behind :func:`render`.
 * :mod:`~vimd.synthetic.parallel` - :func:`run_parallel`, worker processes for the writers.
 * :mod:`~vimd.synthetic.writers` - one module per format: :func:`write_void`,
@@ -21,8 +22,9 @@ The default data of ``python train.py`` and the source of every loader test's fi
 """
 
 from vimd.synthetic.imu import ImuData, ImuNoise, integrate_imu, simulate_imu
+from vimd.synthetic.plan import plan_sequence
 from vimd.synthetic.prior import PriorOptions, global_fit_error, monocular_prior
-from vimd.synthetic.randomize import DomainRandomization, plan_sequence
+from vimd.synthetic.randomize import DomainRandomization
 from vimd.synthetic.render import render
 from vimd.synthetic.scene import Scene, SceneOptions, random_scene
 from vimd.synthetic.trajectory import TrajectoryOptions, random_trajectory

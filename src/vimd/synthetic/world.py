@@ -48,7 +48,7 @@ class WorldOptions:
         randomize: per-sequence domain randomisation
             (:class:`~vimd.synthetic.randomize.DomainRandomization`; ``None`` = off). Only
             :func:`~vimd.synthetic.writers.void.write_void` applies it (per sequence, through
-            :func:`~vimd.synthetic.randomize.plan_sequence`); it is never a shortcut target.
+            :func:`~vimd.synthetic.plan.plan_sequence`); it is never a shortcut target.
     """
 
     scene: SceneOptions = field(default_factory=SceneOptions)

@@ -27,6 +27,8 @@ import yaml
 
 from vimd.vio.config import vio_config
 from vimd.vio.errors import VioError
+from vimd.vio.io import open_input
+from vimd.vio.run import run_and_write
 
 
 def parse_overrides(items: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -91,9 +93,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vimd-vio``; returns the exit status."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from vimd.vio.io import open_input
-    from vimd.vio.run import run_and_write
-
     out = Path(args.out)
     try:
         cfg = vio_config(**parse_overrides(args.set))

@@ -39,6 +39,7 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vimd.vio.backend import triangulate_linear
 from vimd.vio.config import InitConfig
 from vimd.vio.errors import InitializationError
 from vimd.vio.imu import ImuStream
@@ -156,8 +157,6 @@ def rotation_aided_sfm(
         ``T_c0_ck (4, 4)`` per keyframe (unit first-to-partner baseline) and
         ``{track id: point (3,)}`` in the first camera frame.
     """
-    from vimd.vio.backend import triangulate_linear
-
     n = len(features)
     K_inv = np.linalg.inv(K)
     thr = pixel_threshold / K[0, 0]

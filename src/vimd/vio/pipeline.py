@@ -29,7 +29,7 @@ import numpy as np
 from vimd.vio.backend import KeyframeState, SlidingWindowSmoother
 from vimd.vio.config import Calibration, VioConfig
 from vimd.vio.errors import InitializationError, VioInputError
-from vimd.vio.frontend import FeatureTracker
+from vimd.vio.frontend import FeatureTracker, rotate_pixels
 from vimd.vio.imu import END_TOLERANCE_SAMPLES, ImuStream, preintegration_params
 from vimd.vio.initialization import (
     align_visual_inertial,
@@ -240,8 +240,6 @@ class VisualInertialOdometry:
         # Enough rotation-compensated parallax between the first and the last keyframe?
         common, i0, i1 = np.intersect1d(first.ids, last.ids, return_indices=True)
         if len(common) >= 8:
-            from vimd.vio.frontend import rotate_pixels
-
             pred = rotate_pixels(first.uv[i0], self.calib.K, self._R_cam(first.t, last.t))
             parallax = float(np.median(np.linalg.norm(last.uv[i1] - pred, axis=1)))
         else:

@@ -18,7 +18,7 @@ from vimd.data.calibrations import VOID_HW, VOID_K
 from vimd.data.io import write_depth_png, write_rgb, write_validity
 from vimd.synthetic.imu import ImuData, simulate_imu
 from vimd.synthetic.parallel import run_parallel
-from vimd.synthetic.randomize import plan_sequence
+from vimd.synthetic.plan import plan_sequence
 from vimd.synthetic.vio import track_sparse_points
 from vimd.synthetic.world import (
     SequenceData,
