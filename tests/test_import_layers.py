@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
 _TORCH_FREE_WORKERS = (
     "vimd.ops.geometry imports torch; the synthetic generation workers start without it"
 )
+_PENDING_SPLIT = "pending: owned by workflow (runs.py and export.py are being split by role)"
 FUNCTION_IMPORTS_ALLOWED: dict[tuple[str, str], str] = {
     ("vimd", "vimd.workflow.inference"): "`import vimd` runs first on every vimd import: light",
     ("vimd.results", "vimd.ops.uncertainty"): "vimd-report reads results without torch",
@@ -47,15 +48,14 @@ FUNCTION_IMPORTS_ALLOWED: dict[tuple[str, str], str] = {
     ("vimd.synthetic.writers.common", "vimd.ops.geometry"): _TORCH_FREE_WORKERS,
     ("vimd.synthetic.writers.tartanair", "vimd.ops.geometry"): _TORCH_FREE_WORKERS,
     ("vimd.synthetic.writers.void", "vimd.ops.geometry"): _TORCH_FREE_WORKERS,
-    ("vimd.workflow.cache_depth", "vimd.data.io"): "pending: owned by workflow",
-    ("vimd.workflow.callbacks", "vimd.files"): "pending: owned by workflow",
-    ("vimd.workflow.export", "vimd.data.sample"): "pending: owned by workflow",
-    ("vimd.workflow.export", "vimd.workflow.runtime"): "pending: owned by workflow",
-    ("vimd.workflow.export", "vimd.models.prediction"): "pending: owned by workflow",
-    ("vimd.workflow.prepare_cli", "vimd.workflow.cache_depth"): "pending: owned by workflow",
-    ("vimd.workflow.prepare_cli", "vimd.vio.errors"): "pending: owned by workflow",
-    ("vimd.workflow.runs", "vimd.data.io"): "pending: owned by workflow",
-    ("vimd.workflow.runs", "vimd.files"): "pending: owned by workflow",
+    ("vimd.workflow.export", "vimd.data.sample"): _PENDING_SPLIT,
+    ("vimd.workflow.export", "vimd.workflow.runtime"): _PENDING_SPLIT,
+    ("vimd.workflow.export", "vimd.models.prediction"): _PENDING_SPLIT,
+    ("vimd.workflow.prepare_cli", "vimd.workflow.cache_depth"): (
+        "the backbone stack (timm, weights) loads only for vimd-prepare cache-depth"
+    ),
+    ("vimd.workflow.runs", "vimd.data.io"): _PENDING_SPLIT,
+    ("vimd.workflow.runs", "vimd.files"): _PENDING_SPLIT,
 }
 
 

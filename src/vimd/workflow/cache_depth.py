@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vimd.data.io import read_rgb
 from vimd.workflow.runtime import compose_config, ensure_hydra_config
 
 log = logging.getLogger(__name__)
@@ -136,8 +137,6 @@ def run_cache(
     backbone maps ``(1, 3, H, W)`` to ``(1, 1, H, W)``, and ``(H, W)`` float32 is saved.
     """
     from tqdm.auto import tqdm
-
-    from vimd.data.io import read_rgb
 
     todo = [(i, o) for i, o in targets if overwrite or not Path(o).is_file()]
     skipped = len(targets) - len(todo)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
+from vimd.files import atomic_write_bytes
 from vimd.models.losses import DepthLoss
 from vimd.workflow.visualisation import (
     annotated_row,
@@ -166,8 +167,6 @@ class DepthImageLogger(pl.Callback):
                 logger.experiment.add_image(key, image, step, dataformats="HWC")
         if self.save_dir is not None:
             import cv2
-
-            from vimd.files import atomic_write_bytes
 
             name = key.replace("/", "_") + f"_step{step:07d}.png"
             ok, png = cv2.imencode(".png", image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 
 from vimd.data.io import DatasetError
 from vimd.preparation.commands import add_commands
+from vimd.vio.errors import VioError
 
 
 def cmd_cache_depth(argv: list[str]) -> int:
@@ -53,8 +54,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
         return 2
     except ValueError as err:  # vimd.vio errors (bad IMU, failed initialisation, ...)
-        from vimd.vio.errors import VioError
-
         if not isinstance(err, VioError):
             raise
         print(f"vimd-prepare {args.command}: error: {err}", file=sys.stderr)
