@@ -160,68 +160,101 @@ def rotation_aided_sfm(
     n = len(features)
     K_inv = np.linalg.inv(K)
     thr = pixel_threshold / K[0, 0]
-    rng = np.random.default_rng(seed)
+    j, Tj, points = _first_baseline(features, K_inv, R_c0_c, min_tracks, thr, seed)
+    rays = [_rays(uv, K_inv) for _, uv in features]
+    poses: dict[int, np.ndarray] = {0: np.eye(4), j: Tj}
+    for k in [m for m in range(1, n) if m != j]:
+        ids_k = features[k][0]
+        sel = [(i, f) for i, f in zip(ids_k, rays[k], strict=True) if int(i) in points]
+        if len(sel) < 6:
+            raise InitializationError(
+                f"keyframe {k} of the initialisation sees only {len(sel)} reconstructed points"
+            )
+        X = np.array([points[int(i)] for i, _ in sel])
+        F = np.array([f for _, f in sel])
+        poses[k] = _pose(R_c0_c[k], _position_from_points(R_c0_c[k], X, F, thr))
+    Ts = [poses[k] for k in range(n)]
+    return Ts, _triangulate_tracks(features, rays, Ts, thr)
 
-    def rays(uv: np.ndarray) -> np.ndarray:
-        return np.c_[uv, np.ones(len(uv))] @ K_inv.T
 
+def _rays(uv: np.ndarray, K_inv: np.ndarray) -> np.ndarray:
+    """Pixels ``(N, 2)`` -> rays ``(N, 3)`` at depth 1 (normalised image coordinates)."""
+    return np.c_[uv, np.ones(len(uv))] @ K_inv.T
+
+
+def _first_baseline(
+    features: list[tuple[np.ndarray, np.ndarray]],
+    K_inv: np.ndarray,
+    R_c0_c: list[np.ndarray],
+    min_tracks: int,
+    thr: float,
+    seed: int,
+) -> tuple[int, np.ndarray, dict[int, np.ndarray]]:
+    """The farthest keyframe ``j`` sharing ``min_tracks`` tracks with the first one, its pose
+    ``T_c0_cj`` (unit baseline) and the shared points triangulated (first camera frame)."""
     ids0, uv0 = features[0]
     pair = None
-    for j in range(n - 1, 0, -1):
+    for j in range(len(features) - 1, 0, -1):
         common, i0, ij = np.intersect1d(ids0, features[j][0], return_indices=True)
         if len(common) >= max(min_tracks, 8):
-            pair = (j, common, rays(uv0[i0]), rays(features[j][1][ij]))
+            pair = (j, common, _rays(uv0[i0], K_inv), _rays(features[j][1][ij], K_inv))
             break
     if pair is None:
         raise InitializationError(
             f"no keyframe shares {min_tracks} tracks with the first one (structure from motion)"
         )
     j, common, f0, fj = pair
-    c, inl = _translation_ransac(f0, fj, R_c0_c[j], thr, rng)
-    poses: dict[int, np.ndarray] = {0: np.eye(4)}
+    c, inl = _translation_ransac(f0, fj, R_c0_c[j], thr, np.random.default_rng(seed))
+    T0 = np.eye(4)
     # The sign of the baseline: the one that puts the points in front of both cameras.
-    best_n, points = -1, {}
+    best_n, points, T_best = -1, {}, T0
     for sign in (1.0, -1.0):
         Tj = _pose(R_c0_c[j], sign * c)
         pts = {}
         for i, a, b in zip(common[inl], f0[inl], fj[inl], strict=True):
-            X = triangulate_linear([poses[0], Tj], [a, b])
-            if np.all(np.isfinite(X)) and _reproj_ok(X, [poses[0], Tj], [a, b], thr):
+            X = triangulate_linear([T0, Tj], [a, b])
+            if np.all(np.isfinite(X)) and _reproj_ok(X, [T0, Tj], [a, b], thr):
                 pts[int(i)] = X
         if len(pts) > best_n:
-            best_n, points, poses[j] = len(pts), pts, Tj
+            best_n, points, T_best = len(pts), pts, Tj
     if len(points) < min_tracks // 2:
         raise InitializationError(
             f"only {len(points)} points triangulated between keyframes 0 and {j}"
         )
-    for k in [m for m in range(1, n) if m != j]:
-        ids_k, uv_k = features[k]
-        sel = [(i, f) for i, f in zip(ids_k, rays(uv_k), strict=True) if int(i) in points]
-        if len(sel) < 6:
-            raise InitializationError(
-                f"keyframe {k} of the initialisation sees only {len(sel)} reconstructed points"
-            )
-        R = R_c0_c[k]
-        X = np.array([points[int(i)] for i, _ in sel])
-        F = np.array([f for _, f in sel])
-        keep = np.ones(len(sel), bool)
-        ck = np.zeros(3)
-        for _ in range(3):
-            # f x R^T (X - c) = 0  ->  [f]x R^T c = [f]x R^T X  (3 rows, rank 2, per point)
-            A = np.concatenate([_skew(f) @ R.T for f in F[keep]])
-            b = np.concatenate([_skew(f) @ R.T @ x for x, f in zip(X[keep], F[keep], strict=True)])
-            ck = np.linalg.lstsq(A, b, rcond=None)[0]
-            Xc = (X - ck) @ R
-            err = np.linalg.norm(Xc[:, :2] / Xc[:, 2:3] - F[:, :2], axis=1)
-            new_keep = (err < thr) & (Xc[:, 2] > 0)
-            if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
-                break
-            keep = new_keep
-        poses[k] = _pose(R, ck)
-    # Every track seen in two or more keyframes, triangulated from all of them.
+    return j, T_best, points
+
+
+def _position_from_points(R: np.ndarray, X: np.ndarray, F: np.ndarray, thr: float) -> np.ndarray:
+    """A camera's position ``(3,)`` from known points ``X (P, 3)`` seen along rays ``F (P, 3)``
+    with its rotation ``R`` known: linear least squares, refit without the points off by more
+    than ``thr`` (normalised image units) or behind the camera."""
+    keep = np.ones(len(X), bool)
+    ck = np.zeros(3)
+    for _ in range(3):
+        # f x R^T (X - c) = 0  ->  [f]x R^T c = [f]x R^T X  (3 rows, rank 2, per point)
+        A = np.concatenate([_skew(f) @ R.T for f in F[keep]])
+        b = np.concatenate([_skew(f) @ R.T @ x for x, f in zip(X[keep], F[keep], strict=True)])
+        ck = np.linalg.lstsq(A, b, rcond=None)[0]
+        Xc = (X - ck) @ R
+        err = np.linalg.norm(Xc[:, :2] / Xc[:, 2:3] - F[:, :2], axis=1)
+        new_keep = (err < thr) & (Xc[:, 2] > 0)
+        if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return ck
+
+
+def _triangulate_tracks(
+    features: list[tuple[np.ndarray, np.ndarray]],
+    rays: list[np.ndarray],
+    poses: list[np.ndarray],
+    thr: float,
+) -> dict[int, np.ndarray]:
+    """Every track seen in two or more keyframes, triangulated from all of them (the ones that
+    reproject within ``thr``)."""
     obs: dict[int, list[tuple[int, np.ndarray]]] = {}
-    for k, (ids_k, uv_k) in enumerate(features):
-        for i, f in zip(ids_k, rays(uv_k), strict=True):
+    for k, (ids_k, _) in enumerate(features):
+        for i, f in zip(ids_k, rays[k], strict=True):
             obs.setdefault(int(i), []).append((k, f))
     out: dict[int, np.ndarray] = {}
     for i, o in obs.items():
@@ -232,7 +265,7 @@ def rotation_aided_sfm(
         X = triangulate_linear(Ts, fs)
         if np.all(np.isfinite(X)) and _reproj_ok(X, Ts, fs, thr):
             out[i] = X
-    return [poses[k] for k in range(n)], out
+    return out
 
 
 @dataclass
