@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from types import SimpleNamespace as Msg
 
 import numpy as np
 import pytest
 import torch
 from helpers.data import assert_warp_consistent, make_dm
 
-from vimd.data.bags import bag_fingerprint
+from vimd.data.bags import bag_fingerprint, decode_image, header_stamp, imu_row, to_depth_m
 from vimd.data.calibrations import AR_TABLE_T_CAM_IMU
 from vimd.data.io import DatasetError, read_trajectory
 from vimd.ops.geometry import invert_pose
@@ -222,3 +223,28 @@ def test_openvins_sources(bags: Path, tmp_path: Path) -> None:
     assert sorted(zip(v.tolist(), u.tolist(), strict=True)) == [(10, 10 + i), (20, 30)]
     assert s["sparse_depth"][0, 10, 10 + i].item() == pytest.approx((1500 + i) / 1000, abs=1 / 512)
     torch.testing.assert_close(s["T_ref_tgt"], s["T_ref_tgt_gt"], atol=1e-5, rtol=0)
+
+
+def test_bag_message_decoding() -> None:
+    """data.bags on hand-made messages: header stamp (or the record time when unset), a
+    big-endian 16UC1 image with row padding, the IMU row, an unknown encoding."""
+    stamped = Msg(header=Msg(stamp=Msg(sec=12, nanosec=500_000_000)))
+    assert header_stamp(stamped, 99_000_000_000) == pytest.approx(12.5)
+    unset = Msg(header=Msg(stamp=Msg(sec=0, nanosec=0)))
+    assert header_stamp(unset, 3_250_000_000) == pytest.approx(3.25)
+    depth_mm = np.array([[1000, 2500], [65535, 0]], dtype=">u2")
+    rows = np.zeros((2, 6), np.uint8)  # step 6 bytes: 4 of pixels + 2 of padding per row
+    rows[:, :4] = depth_mm.view(np.uint8).reshape(2, 4)
+    msg = Msg(encoding="16UC1", is_bigendian=1, height=2, width=2, step=6, data=rows.ravel())
+    arr, enc = decode_image(msg, "test")
+    assert enc == "16uc1" and arr.dtype == np.uint16
+    np.testing.assert_array_equal(arr, depth_mm.astype(np.uint16))
+    np.testing.assert_allclose(to_depth_m(arr, enc), [[1.0, 2.5], [65.535, 0.0]], rtol=1e-6)
+    imu = Msg(
+        header=Msg(stamp=Msg(sec=1, nanosec=0)),
+        angular_velocity=Msg(x=0.1, y=0.2, z=0.3),
+        linear_acceleration=Msg(x=1.0, y=2.0, z=9.8),
+    )
+    assert imu_row(imu, 0) == pytest.approx([1.0, 0.1, 0.2, 0.3, 1.0, 2.0, 9.8])
+    with pytest.raises(DatasetError, match="test: unsupported image encoding 'yuv422'"):
+        decode_image(Msg(encoding="yuv422"), "test")
