@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 from helpers.data import assert_warp_consistent, make_dm, photometric_error
+from hydra.utils import get_class
+from omegaconf import OmegaConf
 
 from vimd.data.dataset import MultiViewDataset
 from vimd.data.io import DatasetError
@@ -23,6 +25,7 @@ from vimd.data.void import index_void
 from vimd.ops.geometry import relative_pose, scale_intrinsics
 from vimd.preparation.void import SyntheticDataModule, VoidDataModule
 from vimd.synthetic.writers.void import void_intrinsics, write_void
+from vimd.workflow.runs import target_allowed, upgrade_moved_targets
 
 H, W = 48, 64
 
@@ -557,3 +560,23 @@ def test_frames_without_ground_truth_give_samples_without_it(void_root: Path) ->
     strict = ViewOptions(sparse_outlier_m=1e-6)
     kept = MultiViewDataset(no_gt, options=strict, **kw)[0]
     torch.testing.assert_close(kept["sparse_valid"], without["sparse_valid"])
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("vimd.data.void.VoidDataModule", "vimd.preparation.void.VoidDataModule"),
+        ("vimd.data.void.SyntheticDataModule", "vimd.preparation.void.SyntheticDataModule"),
+        (
+            "vimd.data.tartanair.TartanAirDataModule",
+            "vimd.preparation.tartanair.TartanAirDataModule",
+        ),
+        ("vimd.data.ar_table.ARTableDataModule", "vimd.preparation.ar_table.ARTableDataModule"),
+    ],
+)
+def test_stored_configs_name_the_moved_datamodules(old: str, new: str) -> None:
+    """A run config written before the DataModules moved to vimd.preparation still loads."""
+    stored = OmegaConf.create({"data": {"_target_": old, "batch_size": 2}})
+    upgraded = upgrade_moved_targets(stored, "stored run")
+    assert upgraded.data._target_ == new and upgraded.data.batch_size == 2
+    assert target_allowed(new) and get_class(new).__module__ == new.rpartition(".")[0]
