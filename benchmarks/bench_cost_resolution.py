@@ -37,10 +37,10 @@ the start depth (the refiner's ``pose_refinement``) and prints their pose errors
     python benchmarks/bench_cost_resolution.py --frames 32 --sweep 9 --pose-prior 0.5 0.02 \
         --pose-prior 0.25 0.005
 
-Measured (docs/accuracy_benchmark_2026-12-17.md; pose refinement in -12-22.md, section 4): at
-0.03 m keyframes the VIO pose error is 11 % of the baseline and no cost resolves depth better
-than chance; at 0.10 m the patch cost at the 128x160 working size finds the truth within 5 %
-for 52 % of the pixels with exact poses (34 % with VIO poses), the stride-4 features 27 %
+Measured (docs/notes/accuracy_benchmark_2026-12-17.md; pose refinement in -12-22.md, section
+4): at 0.03 m keyframes the VIO pose error is 11 % of the baseline and no cost resolves depth
+better than chance; at 0.10 m the patch cost at the 128x160 working size finds the truth within
+5 % for 52 % of the pixels with exact poses (34 % with VIO poses), the stride-4 features 27 %
 (chance 23 %).
 """
 

@@ -32,7 +32,7 @@ model is rebuilt from the checkpoint's own config (:func:`vimd.workflow.runs.loa
 ``--ckpt`` defaults to the VIMD run of ``benchmarks/bench_accuracy.py``'s default ``--out``
 (which ``make bench`` runs first).
 
-Measured in docs/accuracy_benchmark_2026-12-22.md.
+Measured in docs/notes/accuracy_benchmark_2026-12-22.md.
 """
 
 from __future__ import annotations
