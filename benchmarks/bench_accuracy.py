@@ -22,6 +22,12 @@ Runs the user's own commands, nothing else:
 
     .venv/bin/python benchmarks/bench_accuracy.py --out logs/bench_accuracy --budget-min 45
 
+A run of the shipped recipe (no ``--train-arg``, the default models and iterations) also
+writes the accuracy section of ``docs/results.md`` (:mod:`results_page`), stamped with the
+commit, date and machine it was measured on (saved as ``<out>/stamp.json``);
+``--write-results <out>`` writes that section again from an earlier run's ``report.csv``,
+``report.md`` and ``stamp.json`` without running anything.
+
 Targets (issue "Make the method work"; printed as PASS/MISS, never asserted): on every
 out-of-distribution world VIMD iMAE <= 0.75x GA, <= 0.92x SML and <= 0.85x the better of GA
 and scaffold, VIMD with K iterations <= 0.97x with 0, never worse than GA on any metric; on the
@@ -35,10 +41,13 @@ import concurrent.futures
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import results_page
 
 REPO = Path(__file__).resolve().parents[1]
 METRICS = ("mae", "rmse", "absrel", "imae", "irmse", "iabsrel")
@@ -275,6 +284,93 @@ def write_report(out: Path, rows: list[dict], checks: list[tuple[str, bool]], in
     fig.savefig(out / "report.png", dpi=100)
 
 
+# The results page's column labels of the methods that are not VIMD.
+METHOD_LABELS = {
+    "ga": "GA",
+    "scaffold": "GA x scaffold",
+    "scaffold_robust": "GA x robust scaffold",
+    "sml": "SML",
+}
+
+
+def method_label(method: str) -> str:
+    """The results page's column of a report method: ``vimd[3 it]`` -> ``VIMD 3 it``."""
+    if method in METHOD_LABELS:
+        return METHOD_LABELS[method]
+    inner = re.fullmatch(r"vimd\[(.+)\]", method)
+    return f"VIMD {inner.group(1)}" if inner else method
+
+
+def _deployed_iters(methods: list[str]) -> int | None:
+    """The largest K of the ``vimd[K it]`` methods (the deployed iteration count)."""
+    ks = [int(m.group(1)) for x in methods if (m := re.fullmatch(r"vimd\[(\d+) it\]", x))]
+    return max(ks) if ks else None
+
+
+def accuracy_section(
+    rows: list[dict], checks: list[tuple[str, bool]], stamp: results_page.Stamp
+) -> str:
+    """The accuracy section of docs/results.md: one iMAE table (world x reduction rows, one
+    column per method, VIMD's ratios to GA and SML) and the targets."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    k = _deployed_iters(methods)
+    vimd = f"vimd[{k} it]"
+    header = ["world", "reduction %", *map(method_label, methods)]
+    ratios = [b for b in ("ga", "sml") if vimd in methods and b in methods]
+    header += [f"{method_label(vimd)} / {method_label(b)}" for b in ratios]
+    imae = {(r["world"], int(r["reduction"]), r["method"]): float(r["imae"]) for r in rows}
+    table = []
+    for world, red in dict.fromkeys((r["world"], int(r["reduction"])) for r in rows):
+        cells = [world, str(red)]
+        cells += [
+            f"{imae[(world, red, m)]:.2f}" if (world, red, m) in imae else "–" for m in methods
+        ]
+        for base in ratios:
+            v, b = imae.get((world, red, vimd)), imae.get((world, red, base))
+            cells.append(f"{v / b:.3f}" if v is not None and b else "–")
+        table.append(cells)
+    lines = [
+        "## Accuracy on unseen worlds",
+        "",
+        stamp.text(),
+        "",
+        "iMAE in 1/km (lower is better) on the held-out sequences of the training world "
+        f"(`{IN_DISTRIBUTION}`) and on worlds made with generator settings training never used "
+        f"({', '.join(f'`{w}`' for w in OUT_OF_DISTRIBUTION)}), with 0 / 50 / 80 % of the VIO "
+        "points removed. VIMD and SML are trained by `python train.py "
+        "experiment=synthetic_benchmark` and evaluated from `checkpoints/last.ckpt`; the "
+        "perturbed-pose pass runs at 0 % only. The six metrics of every row are in the run's "
+        "`report.md`.",
+        "",
+        results_page.markdown_table(header, table, numeric=2),
+    ]
+    if checks:
+        lines += ["", "Targets (0 % reduction):", ""]
+        lines += [f"- {'PASS' if ok else 'MISS'}: {text}" for text, ok in checks]
+    return "\n".join(lines)
+
+
+def read_report(out: Path) -> tuple[list[dict], list[tuple[str, bool]]]:
+    """The rows of ``<out>/report.csv`` and the target checks of ``<out>/report.md``."""
+    with (out / "report.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    checks: list[tuple[str, bool]] = []
+    report = out / "report.md"
+    if report.is_file():
+        targets_part = report.read_text().split("## Targets", 1)[-1]
+        for line in targets_part.splitlines():
+            if m := re.fullmatch(r"- (PASS|MISS): (.+)", line.strip()):
+                checks.append((m.group(2), m.group(1) == "PASS"))
+    return rows, checks
+
+
+def write_results_page(out: Path, page: Path = results_page.PAGE) -> Path:
+    """Write docs/results.md's accuracy section from the benchmark output in ``out``."""
+    rows, checks = read_report(out)
+    stamp = results_page.Stamp.load(out / "stamp.json")
+    return results_page.write_section("accuracy", accuracy_section(rows, checks, stamp), page)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=REPO / "logs" / "bench_accuracy")
@@ -292,7 +388,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--train-jobs", type=int, default=1, help="trainings at once (1 thread each if > 1)"
     )
+    parser.add_argument(
+        "--write-results",
+        type=Path,
+        metavar="OUT",
+        help="write the accuracy section of --results-page from the report in OUT, run nothing",
+    )
+    parser.add_argument("--results-page", type=Path, default=results_page.PAGE)
     args = parser.parse_args(argv)
+    if args.write_results is not None:
+        print(f"wrote {write_results_page(args.write_results.resolve(), args.results_page)}")
+        return 0
+    given = sys.argv[1:] if argv is None else argv
+    stamp = results_page.Stamp.now(" ".join(["python benchmarks/bench_accuracy.py", *given]))
     global REUSE_EVALS
     REUSE_EVALS = args.reuse_evals
     os.environ.setdefault("WANDB_MODE", "offline")
@@ -322,6 +430,12 @@ def main(argv: list[str] | None = None) -> int:
         f"({'; '.join(timings) or 'reused runs'}); `{' '.join(sys.argv)}`."
     )
     write_report(out, rows, checks, info)
+    stamp.save(out / "stamp.json")
+    shipped = not args.train_arg and args.models == parser.get_default("models")
+    if shipped and args.iters == parser.get_default("iters"):
+        print(f"wrote {write_results_page(out, args.results_page)}")
+    else:
+        print(f"{args.results_page} not written (not the shipped recipe); --write-results {out}")
     return 0
 
 

@@ -51,6 +51,11 @@ streaming and SML round-robin (:func:`interleaved`: ``2 * --runs`` rounds, each 
 round) and give the median of the per-round ratios, which a shared machine's drifting speed
 does not move as it moves the separate medians of the table.
 
+Results page: a CPU run with the default runtimes saves its rows to ``<--out>/speed.json``
+(with the stamp of the commit, date and machine it ran on) and writes the speed section of
+``docs/results.md`` (:mod:`results_page`); ``--write-results <out>`` writes that section again
+from a saved ``speed.json`` without timing anything.
+
 For scale (issue 5): a straightforward refiner implementation took ~716 ms/frame (137.6 GFLOP)
 and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.6 x 716 ms,
 <= 10 M parameters, ~90 GFLOP; streaming <= 320 ms/frame.
@@ -59,8 +64,11 @@ and SML ~134 ms (15.5 GFLOP) on a comparable 2-core machine. Targets: vimd <= 0.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -69,9 +77,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import results_page
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
+
+from vimd.files import atomic_write_text
 
 NATIVE_HW = (480, 640)
 WORKING_HW = (288, 384)
@@ -534,6 +545,94 @@ def target_lines(
     return lines
 
 
+def speed_record(
+    rows: list[Row],
+    streams: dict[str, tuple[float, float]],
+    runtime_rows: list[Row],
+    targets: list[str],
+    args: argparse.Namespace,
+    stamp: results_page.Stamp,
+) -> dict[str, Any]:
+    """What ``speed.json`` holds: the eager, streaming and runtime rows, the per-model target
+    lines (the first of :func:`target_lines` is its header) and the settings."""
+    streaming = [
+        Row(f"{name} streaming, per frame (BN folded)", "torch", ms=ms, ms_min=ms_min)
+        for name, (ms, ms_min) in streams.items()
+    ]
+    settings = (
+        f"batch 1, {NATIVE_HW[0]}x{NATIVE_HW[1]} frames, {WORKING_HW[0]}x{WORKING_HW[1]} "
+        f"working size, two references, {args.threads} threads, median and minimum of "
+        f"{args.runs} forwards after {args.warmup}"
+    )
+    groups = {"eager": rows, "streaming": streaming, "runtimes": runtime_rows}
+    record: dict[str, Any] = {k: [dataclasses.asdict(r) for r in v] for k, v in groups.items()}
+    return record | {"targets": targets[1:], "settings": settings, "stamp": stamp}
+
+
+def speed_section(record: dict[str, Any]) -> str:
+    """The speed section of docs/results.md from a :func:`speed_record` (or its JSON): one
+    table (eager rows, streaming, then each runtime; "vs SML" against SML on the same
+    runtime, eager SML for the eager and streaming rows) and the round-robin target lines."""
+    stamp = record["stamp"]
+    stamp = stamp if isinstance(stamp, results_page.Stamp) else results_page.Stamp(**stamp)
+    eager_sml = next((r["ms"] for r in record["eager"] if r["model"] == "sml"), None)
+    sml_by_runtime = {r["runtime"]: r["ms"] for r in record["runtimes"] if r["model"] == "sml"}
+    table = []
+    for group in ("eager", "streaming", "runtimes"):
+        for r in record[group]:
+            sml = sml_by_runtime.get(r["runtime"]) if group == "runtimes" else eager_sml
+            ratio = r["ms"] / sml if r["ms"] and sml else None
+            delta = r.get("delta")
+            table.append(
+                [
+                    r["model"],
+                    r["runtime"],
+                    _fmt(r.get("params"), ".2f"),
+                    _fmt(r.get("gflop"), ".1f"),
+                    _fmt(r["ms"], ".1f"),
+                    _fmt(r.get("ms_min"), ".1f"),
+                    _fmt(ratio, ".2f"),
+                    "" if delta is None else f"{delta:.3f} %",
+                    r.get("note", ""),
+                ]
+            )
+    header = ["model", "runtime", "params (M)", "GFLOP", "median ms", "min ms", "vs SML"]
+    header += ["Δ vs fp32", "note"]
+    lines = [
+        "## Speed",
+        "",
+        stamp.text(),
+        "",
+        f"`benchmarks/bench_models.py`: {record['settings']}. Eager rows: PyTorch fp32 as "
+        "`python train.py model=<name>` builds the refiner; streaming: ms per frame of a "
+        "stream, every frame encoded once; runtime rows: the deployed graphs (BatchNorm "
+        "folded, perturbed weights), Δ vs fp32 the mean relative change of the inverse depth "
+        "against eager fp32. vs SML: the time over SML's on the same runtime.",
+        "",
+        results_page.markdown_table(header, table, numeric=2),
+    ]
+    if record.get("targets"):
+        lines += [
+            "",
+            "Issue-14 targets, timed round-robin (median of the per-round ratios to SML):",
+            "",
+        ]
+        lines += [f"- {line.strip()}" for line in record["targets"]]
+    return "\n".join(lines)
+
+
+def save_speed_record(record: dict[str, Any], out: Path) -> Path:
+    """``<out>/speed.json``, the input of ``--write-results``."""
+    data = record | {"stamp": dataclasses.asdict(record["stamp"])}
+    return atomic_write_text(out / "speed.json", json.dumps(data, indent=1) + "\n")
+
+
+def write_results_page(out: Path, page: Path = results_page.PAGE) -> Path:
+    """Write docs/results.md's speed section from ``<out>/speed.json``."""
+    record = json.loads((out / "speed.json").read_text())
+    return results_page.write_section("speed", speed_section(record), page)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -556,7 +655,20 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="only the issue-14 target lines (round-robin timing of vimd_fast and SML)",
     )
+    parser.add_argument("--out", type=Path, default=results_page.REPO / "logs" / "bench_models")
+    parser.add_argument(
+        "--write-results",
+        type=Path,
+        metavar="OUT",
+        help="write the speed section of --results-page from OUT/speed.json, time nothing",
+    )
+    parser.add_argument("--results-page", type=Path, default=results_page.PAGE)
     args = parser.parse_args(argv)
+    if args.write_results is not None:
+        print(f"wrote {write_results_page(args.write_results.resolve(), args.results_page)}")
+        return
+    given = sys.argv[1:] if argv is None else argv
+    stamp = results_page.Stamp.now(" ".join(["python benchmarks/bench_models.py", *given]))
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("bench_models: --device cuda but torch sees no CUDA device")
@@ -657,6 +769,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{ms_paper / REFERENCE_MS:.2f}x "
             f"(target <= 0.60x = {0.6 * REFERENCE_MS:.0f} ms); streaming target <= 320 ms/frame"
         )
+    record = speed_record(rows, streams, runtime_rows, targets, args, stamp)
+    print(f"wrote {save_speed_record(record, args.out.resolve())}")
+    if device.type == "cpu" and args.runtimes is None:
+        print(f"wrote {write_results_page(args.out.resolve(), args.results_page)}")
 
 
 if __name__ == "__main__":

@@ -172,3 +172,152 @@ def test_interleaved_ratios_are_per_round_and_streaming_runs_a_stream(
         for _ in range(3):
             pred = call()
     assert pred.final_inv_depth.shape == (1, 1, *bench_models.NATIVE_HW)
+
+
+# --------------------------------------------------------------------------------------------
+# docs/results.md: each benchmark writes its section from its own output.
+# --------------------------------------------------------------------------------------------
+
+STAMP = {"commit": "abc1234", "date": "2026-12-25", "machine": "Test CPU (2 cores), torch 9"}
+
+
+def _accuracy_rows() -> list[dict]:
+    """A small benchmark result: three worlds, 0 and 50 % reduction, four methods and the
+    perturbed-pose pass (0 % only), with the report's ratio columns."""
+    import bench_accuracy
+
+    imae = {"ga": 50.25, "sml": 45.5, "vimd[0 it]": 40.75, "vimd[3 it]": 30.125}
+    rows = []
+    for w, world in enumerate(("synthetic_large", "synthetic_ood_prior", "synthetic_ood_noise")):
+        for red in (0, 50):
+            values = {m: v * (1 + w) + red / 10 for m, v in imae.items()}
+            if red == 0:
+                values["vimd[3 it, poses +0.05m/1deg]"] = 33.0 + w
+            for method, v in values.items():
+                row = {"world": world, "reduction": red, "method": method, "n_images": 4}
+                row |= {k: v + i for i, k in enumerate(bench_accuracy.METRICS)}
+                row["imae"] = v
+                row["vs_ga"] = v / values["ga"]
+                row["vs_scaffold"] = v / values["ga"]
+                row["vs_best_baseline"] = v / values["ga"]
+                row["vs_sml"] = v / values["sml"]
+                rows.append(row)
+    return rows
+
+
+def test_accuracy_results_page_round_trip(tmp_path: Path) -> None:
+    """`bench_accuracy.py --write-results <out>` turns a run's report.csv/report.md/stamp.json
+    into the page's accuracy section: every iMAE and ratio in the table is the report's, the
+    targets and the measurement's stamp come along, and a speed section already on the page
+    stays as it was, also when the section is written again."""
+    import bench_accuracy
+    import results_page
+
+    out = tmp_path / "bench"
+    out.mkdir()
+    rows = _accuracy_rows()
+    checks = bench_accuracy.targets(rows, 3)
+    bench_accuracy.write_report(out, rows, checks, "fake run")
+    results_page.Stamp(**STAMP, command="python benchmarks/bench_accuracy.py").save(
+        out / "stamp.json"
+    )
+    page = tmp_path / "results.md"
+    speed = "## Speed\n\nunchanged | text"
+    page.write_text(results_page.replace_section(results_page.HEADER, "speed", speed))
+    for _ in range(2):
+        assert bench_accuracy.main(["--write-results", str(out), "--results-page", str(page)]) == 0
+    text = page.read_text()
+    assert text.count("<!-- results:accuracy begin -->") == 1
+    assert text.index("results:accuracy begin") < text.index("results:speed begin")
+    assert results_page.read_section(text, "speed") == speed
+    section = results_page.read_section(text, "accuracy")
+    assert "Measured at commit `abc1234` on 2026-12-25 (UTC), Test CPU (2 cores)" in section
+    table = results_page.parse_table(section)
+    assert len(table) == 6  # (world, reduction) pairs
+    imae = {(r["world"], r["reduction"], r["method"]): r["imae"] for r in rows}
+    for line in table:
+        key = (line["world"], int(line["reduction %"]))
+        for method in dict.fromkeys(r["method"] for r in rows):
+            cell = line[bench_accuracy.method_label(method)]
+            value = imae.get((*key, method))
+            assert cell == ("–" if value is None else f"{value:.2f}"), (key, method, cell)
+        vimd, ga, sml = (imae[(*key, m)] for m in ("vimd[3 it]", "ga", "sml"))
+        assert float(line["VIMD 3 it / GA"]) == pytest.approx(vimd / ga, abs=5e-4)
+        assert float(line["VIMD 3 it / SML"]) == pytest.approx(vimd / sml, abs=5e-4)
+    assert bench_accuracy.method_label("vimd[3 it, poses +0.05m/1deg]") in table[0]
+    for text_, ok in checks:
+        assert f"- {'PASS' if ok else 'MISS'}: {text_}" in section
+
+
+def test_speed_results_page_round_trip(tmp_path: Path) -> None:
+    """`bench_models.py --write-results <out>` turns a saved speed.json into the page's speed
+    section: every time, parameter count and Δ is the record's, "vs SML" is the time over
+    SML's on the same runtime (eager SML for the eager and streaming rows)."""
+    import results_page
+
+    Row = bench_models.Row
+    eager = [Row("vimd (3 it)", "torch", 0.56, 15.8, 120.0, 116.4), Row("sml", "torch", ms=150.0)]
+    streams = {"vimd (3 it)": (90.0, 85.5)}
+    runtimes = [
+        Row("vimd (3 it), BN folded", "openvino", 0.5, 15.0, 80.0, 78.0, 0.0),
+        Row("sml", "openvino", 21.32, 15.5, 40.0, 39.0, 0.005),
+        Row("vimd (3 it), BN folded", "openvino-bf16", note="not installed (openvino)"),
+    ]
+    targets = ["header (dropped)", "  vimd (3 it): 120.0 ms, 0.80x sml per frame"]
+    args = argparse.Namespace(threads=2, runs=10, warmup=3)
+    stamp = results_page.Stamp(**STAMP)
+    record = bench_models.speed_record(eager, streams, runtimes, targets, args, stamp)
+    out = tmp_path / "bench"
+    bench_models.save_speed_record(record, out)
+    page = tmp_path / "results.md"
+    bench_models.main(["--write-results", str(out), "--results-page", str(page)])
+    section = results_page.read_section(page.read_text(), "speed")
+    assert section.startswith("## Speed\n\nMeasured at commit `abc1234` on 2026-12-25")
+    table = results_page.parse_table(section)
+    by = {(r["model"], r["runtime"]): r for r in table}
+    assert len(by) == len(table) == 6
+    row = by[("vimd (3 it)", "torch")]
+    assert (row["params (M)"], row["GFLOP"], row["median ms"], row["min ms"]) == (
+        "0.56",
+        "15.8",
+        "120.0",
+        "116.4",
+    )
+    assert row["vs SML"] == "0.80"
+    streaming = by[("vimd (3 it) streaming, per frame (BN folded)", "torch")]
+    assert (streaming["median ms"], streaming["min ms"], streaming["vs SML"]) == (
+        "90.0",
+        "85.5",
+        "0.60",
+    )
+    ov = by[("vimd (3 it), BN folded", "openvino")]
+    assert (ov["median ms"], ov["vs SML"], ov["Δ vs fp32"]) == ("80.0", "2.00", "0.000 %")
+    assert by[("sml", "openvino")]["Δ vs fp32"] == "0.005 %"
+    missing = by[("vimd (3 it), BN folded", "openvino-bf16")]
+    assert missing["median ms"] == "" and missing["note"] == "not installed (openvino)"
+    assert "- vimd (3 it): 120.0 ms, 0.80x sml per frame" in section
+    assert "header (dropped)" not in section
+
+
+def test_results_stamp_names_a_dirty_tree(tmp_path: Path) -> None:
+    """The stamp's commit is `git rev-parse --short HEAD`, with -dirty while a tracked file
+    differs from it; the machine names the cores and torch's version."""
+    import results_page
+
+    def git(*args: str) -> str:
+        cmd = ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args]
+        return subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    (tmp_path / "a.txt").write_text("1")
+    git("add", "a.txt")
+    git("commit", "-qm", "one")
+    head = git("rev-parse", "--short", "HEAD").strip()
+    (tmp_path / "untracked.txt").write_text("not part of the tree")
+    assert results_page.git_commit(tmp_path) == head
+    (tmp_path / "a.txt").write_text("2")
+    assert results_page.git_commit(tmp_path) == f"{head}-dirty"
+    stamp = results_page.Stamp.now("cmd", repo=tmp_path)
+    assert stamp.commit == f"{head}-dirty" and f"({os.cpu_count()} cores)" in stamp.machine
+    assert f"torch {torch.__version__.split('+')[0]}" in stamp.machine
+    assert results_page.Stamp.load(tmp_path / "none.json").commit == "unrecorded"
