@@ -342,7 +342,7 @@ def accuracy_section(
         "perturbed-pose pass runs at 0 % only. The six metrics of every row are in the run's "
         "`report.md`.",
         "",
-        results_page.markdown_table(header, table, numeric=2),
+        results_page.markdown_table(header, table, numeric=range(2, len(header))),
     ]
     if checks:
         lines += ["", "Targets (0 % reduction):", ""]

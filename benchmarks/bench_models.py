@@ -609,7 +609,7 @@ def speed_section(record: dict[str, Any]) -> str:
         "folded, perturbed weights), Δ vs fp32 the mean relative change of the inverse depth "
         "against eager fp32. vs SML: the time over SML's on the same runtime.",
         "",
-        results_page.markdown_table(header, table, numeric=2),
+        results_page.markdown_table(header, table, numeric=range(2, 8)),
     ]
     if record.get("targets"):
         lines += [

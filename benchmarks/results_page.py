@@ -22,7 +22,7 @@ import os
 import platform
 import re
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Container, Sequence
 from pathlib import Path
 
 from vimd.files import atomic_write_text
@@ -48,7 +48,9 @@ class Stamp:
     date: str  # UTC, YYYY-MM-DD
     machine: str
     command: str = ""
-    note: str = ""  # e.g. that the figures were carried over, not measured by this writer
+    # Where figures measured before this writer existed were copied from (they name the
+    # commit that reported them, not one this writer ran at).
+    carried_from: str = ""
 
     @classmethod
     def now(cls, command: str = "", repo: Path = REPO) -> Stamp:
@@ -57,9 +59,14 @@ class Stamp:
         return cls(git_commit(repo), date, machine(), command)
 
     def text(self) -> str:
-        line = f"Measured at commit `{self.commit}` on {self.date} (UTC), {self.machine}"
-        line += f": `{self.command}`." if self.command else "."
-        return f"{line} {self.note}".strip()
+        run = f" with `{self.command}`" if self.command else ""
+        if self.carried_from:
+            return (
+                f"Carried over, not re-measured: {self.carried_from}, reported in commit "
+                f"`{self.commit}` on {self.date} (UTC), measured on {self.machine}{run}. The "
+                "next run of the benchmark overwrites this section."
+            )
+        return f"Measured at commit `{self.commit}` on {self.date} (UTC), {self.machine}{run}."
 
     def save(self, path: Path) -> Path:
         return atomic_write_text(path, json.dumps(dataclasses.asdict(self), indent=1) + "\n")
@@ -140,9 +147,11 @@ def write_section(name: str, body: str, page: Path = PAGE) -> Path:
     return atomic_write_text(page, replace_section(text, name, body).rstrip() + "\n")
 
 
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]], numeric: int) -> str:
-    """A markdown table whose columns from ``numeric`` on are right-aligned."""
-    align = ["---" if i < numeric else "---:" for i in range(len(header))]
+def markdown_table(
+    header: Sequence[str], rows: Sequence[Sequence[str]], numeric: Container[int]
+) -> str:
+    """A markdown table whose ``numeric`` columns (indices) are right-aligned."""
+    align = ["---:" if i in numeric else "---" for i in range(len(header))]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(align) + "|"]
     lines += ["| " + " | ".join(cells) + " |" for cells in rows]
     return "\n".join(lines)
