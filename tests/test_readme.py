@@ -68,3 +68,43 @@ def test_pyproject_reads_without_setuptools_warnings() -> None:
     assert dist.metadata.license_expression == "MIT"
     # The old `license = { text = "MIT" }` gave "`project.license` as a TOML table is deprecated".
     assert not [str(w.message) for w in caught], [str(w.message)[:100] for w in caught]
+
+
+def test_readme_is_a_user_guide_that_points_to_the_results_page() -> None:
+    """At most 300 lines, no dated measurements or machine loads (figures live in
+    docs/results.md, which the benchmarks write), and the make targets it names exist."""
+    assert len(README.splitlines()) <= 300
+    assert not re.search(r"\b20\d\d-\d\d-\d\d\b", README), "a dated reference"
+    assert "load average" not in README and "docs/results.md" in README
+    phony = re.search(r"^\.PHONY: (.+)$", (REPO / "Makefile").read_text(), re.M).group(1).split()
+    named = set(re.findall(r"`make ([a-z-]+)", README)) | set(
+        re.findall(r"^make (\w+)", README, re.M)
+    )
+    assert named and named <= set(phony), named - set(phony)
+
+
+def test_commands_the_workflow_tests_run_are_written_in_the_readme() -> None:
+    """test_cli_workflow.py, test_export.py and test_train.py run these README lines as a user
+    types them; a README edit that changes one must change the test too."""
+    for command in (
+        "python train.py -m ablation=full,no_gru",
+        "python train.py ckpt_path=last hydra.run.dir=logs/train/runs/<run>",
+        "python eval.py ckpt_path=<no_gru run>",
+        "vimd-export --checkpoint <run>/checkpoints/last.ckpt --out refiner.onnx --iters 3 "
+        "--height 240 --width 320",
+    ):
+        assert command in README, command
+
+
+def test_markdown_links_of_the_readme_and_docs_resolve() -> None:
+    """Every relative link of README.md and docs/**/*.md names a file or folder that exists
+    (the dated reports moved to docs/notes/)."""
+    pages = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target:
+                continue
+            if not (page.parent / target).exists():
+                broken.append(f"{page.relative_to(REPO)}: {target}")
+    assert not broken, broken
