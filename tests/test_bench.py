@@ -232,6 +232,7 @@ def test_accuracy_results_page_round_trip(tmp_path: Path) -> None:
     assert results_page.read_section(text, "speed") == speed
     section = results_page.read_section(text, "accuracy")
     assert "Measured at commit `abc1234` on 2026-12-25 (UTC), Test CPU (2 cores)" in section
+    assert "with `python benchmarks/bench_accuracy.py`." in section
     table = results_page.parse_table(section)
     assert len(table) == 6  # (world, reduction) pairs
     imae = {(r["world"], r["reduction"], r["method"]): r["imae"] for r in rows}

@@ -108,3 +108,18 @@ def test_markdown_links_of_the_readme_and_docs_resolve() -> None:
             if not (page.parent / target).exists():
                 broken.append(f"{page.relative_to(REPO)}: {target}")
     assert not broken, broken
+
+
+def test_architecture_has_a_line_per_module() -> None:
+    """docs/architecture.md's tree names every module of src/vimd (the `__init__.py` files by
+    one line) and no module that is gone, as `- `vimd/<path>.py` — role` lines."""
+    text = (REPO / "docs" / "architecture.md").read_text()
+    listed = set(re.findall(r"^- `(vimd/[\w/]+\.py)` — \S", text, re.M))
+    src = REPO / "src"
+    modules = {
+        p.relative_to(src).as_posix()
+        for p in src.rglob("*.py")
+        if p.name != "__init__.py" or p.parent == src / "vimd"
+    }
+    assert modules - listed == set(), "modules without a line in docs/architecture.md"
+    assert listed - modules == set(), "lines of docs/architecture.md naming no module"
