@@ -88,6 +88,7 @@ def test_commands_the_workflow_tests_run_are_written_in_the_readme() -> None:
     types them; a README edit that changes one must change the test too."""
     for command in (
         "python train.py -m ablation=full,no_gru",
+        "python train.py -m ablation='glob(*)'",
         "python train.py ckpt_path=last hydra.run.dir=logs/train/runs/<run>",
         "python eval.py ckpt_path=<no_gru run>",
         "vimd-export --checkpoint <run>/checkpoints/last.ckpt --out refiner.onnx --iters 3 "
