@@ -559,8 +559,10 @@ def speed_record(
         Row(f"{name} streaming, per frame (BN folded)", "torch", ms=ms, ms_min=ms_min)
         for name, (ms, ms_min) in streams.items()
     ]
+    device = getattr(args, "device", "cpu")
+    where = torch.cuda.get_device_name(device) if device.startswith("cuda") else "CPU"
     settings = (
-        f"batch 1, {NATIVE_HW[0]}x{NATIVE_HW[1]} frames, {WORKING_HW[0]}x{WORKING_HW[1]} "
+        f"{where}, batch 1, {NATIVE_HW[0]}x{NATIVE_HW[1]} frames, {WORKING_HW[0]}x{WORKING_HW[1]} "
         f"working size, two references, {args.threads} threads, median and minimum of "
         f"{args.runs} forwards after {args.warmup}"
     )
@@ -655,7 +657,9 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="only the issue-14 target lines (round-robin timing of vimd_fast and SML)",
     )
-    parser.add_argument("--out", type=Path, default=results_page.REPO / "logs" / "bench_models")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="where speed.json goes (logs/bench_models[_cuda])"
+    )
     parser.add_argument(
         "--write-results",
         type=Path,
@@ -770,9 +774,11 @@ def main(argv: list[str] | None = None) -> None:
             f"(target <= 0.60x = {0.6 * REFERENCE_MS:.0f} ms); streaming target <= 320 ms/frame"
         )
     record = speed_record(rows, streams, runtime_rows, targets, args, stamp)
-    print(f"wrote {save_speed_record(record, args.out.resolve())}")
-    if device.type == "cpu" and args.runtimes is None:
-        print(f"wrote {write_results_page(args.out.resolve(), args.results_page)}")
+    suffix = "" if device.type == "cpu" else f"_{device.type}"
+    out = (args.out or results_page.REPO / "logs" / f"bench_models{suffix}").resolve()
+    print(f"wrote {save_speed_record(record, out)}")
+    if device.type == "cpu" and args.runtimes is None:  # the page's table is the CPU one
+        print(f"wrote {write_results_page(out, args.results_page)}")
 
 
 if __name__ == "__main__":
