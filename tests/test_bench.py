@@ -322,3 +322,26 @@ def test_results_stamp_names_a_dirty_tree(tmp_path: Path) -> None:
     assert stamp.commit == f"{head}-dirty" and f"({os.cpu_count()} cores)" in stamp.machine
     assert f"torch {torch.__version__.split('+')[0]}" in stamp.machine
     assert results_page.Stamp.load(tmp_path / "none.json").commit == "unrecorded"
+
+
+def test_accuracy_run_writes_the_page_only_for_the_shipped_recipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A benchmark run (trainings and evaluations replaced by the fake result) saves its stamp
+    and writes the accuracy section; with a --train-arg it is an experiment and leaves the
+    page alone."""
+    import bench_accuracy
+    import results_page
+
+    rows = _accuracy_rows()
+    monkeypatch.setattr(bench_accuracy, "collect", lambda *a: rows)
+    monkeypatch.setenv("WANDB_MODE", "offline")  # main() sets it when unset
+    page = tmp_path / "results.md"
+    common = ["--skip-train", "--results-page", str(page)]
+    bench_accuracy.main(["--out", str(tmp_path / "exp"), "--train-arg", "seed=7", *common])
+    assert not page.exists() and (tmp_path / "exp" / "stamp.json").is_file()
+    bench_accuracy.main(["--out", str(tmp_path / "run"), *common])
+    section = results_page.read_section(page.read_text(), "accuracy")
+    stamp = results_page.Stamp.load(tmp_path / "run" / "stamp.json")
+    assert stamp.text() in section and "--skip-train" in stamp.command
+    assert f"| synthetic_large | 0 | {rows[0]['imae']:.2f} |" in section
