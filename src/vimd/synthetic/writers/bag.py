@@ -10,8 +10,8 @@ import numpy as np
 
 from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
 from vimd.data.io import encode_depth_png
-from vimd.synthetic.imu import fit_pose_splines, simulate_imu
-from vimd.synthetic.world import derive_seed, generate_sequence, world_options
+from vimd.synthetic.imu import ImuData, fit_pose_splines, simulate_imu
+from vimd.synthetic.world import SequenceData, derive_seed, generate_sequence, world_options
 from vimd.synthetic.writers.common import (
     check_sizes,
     checked_extrinsic,
@@ -20,9 +20,19 @@ from vimd.synthetic.writers.common import (
     refuse_randomize,
 )
 
+# Start of the recording (s since the epoch): a plausible AR Table recording date.
+BAG_T0 = 1680000000.0
+# The RealSense driver's frame names.
+COLOR_FRAME = "d455_color_optical_frame"
+IMU_FRAME = "d455_imu_optical_frame"
+GROUND_TRUTH_RATE = 100.0  # Hz, the rate of the AR Table's motion-capture trajectories
+_IMAGE_TYPE = "sensor_msgs/msg/Image"
+_IMU_TYPE = "sensor_msgs/msg/Imu"
+
 
 def ar_table_intrinsics(height: int, width: int) -> np.ndarray:
     """The AR Table colour intrinsics (848x480 Kalibr) scaled to ``(height, width)``."""
+    # Lazy: ops.geometry imports torch, which the torch-free generation workers avoid.
     from vimd.ops.geometry import scale_intrinsics
 
     return np.asarray(scale_intrinsics(AR_TABLE_K, AR_TABLE_HW, (height, width)), dtype=np.float64)
@@ -65,9 +75,6 @@ def write_bag(
     Returns:
         ``(bag_path, trajectory_path)``.
     """
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     check_sizes(n_frames=n_frames, height=height, width=width)
     if n_frames < 3:
         raise ValueError(f"write_bag needs n_frames >= 3 for the IMU spline, got {n_frames}")
@@ -84,7 +91,6 @@ def write_bag(
     claim_outputs([path, traj_path], overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     K = ar_table_intrinsics(height, width)
-    t0 = 1680000000.0
     with progress_bar(progress, n_frames, "bag") as bar:
         data = generate_sequence(
             derive_seed(seed, "bag"),
@@ -93,7 +99,7 @@ def write_bag(
             height,
             width,
             opt,
-            t0=t0,
+            t0=BAG_T0,
             on_frame=lambda _: bar.advance(),
         )
     T_world_imu = data.T_world_cam @ T_ci
@@ -105,70 +111,116 @@ def write_bag(
         opt.gravity,
         derive_seed(seed, "bag-imu"),
     )
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    Image = ts.types["sensor_msgs/msg/Image"]
-    Imu = ts.types["sensor_msgs/msg/Imu"]
-    Header = ts.types["std_msgs/msg/Header"]
-    Time = ts.types["builtin_interfaces/msg/Time"]
-    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
-    Quaternion = ts.types["geometry_msgs/msg/Quaternion"]
+    _write_bag_messages(path, data, imu, (color_topic, depth_topic, imu_topic))
+    _write_ground_truth(traj_path, data.timestamps, T_world_imu)
+    return path, traj_path
 
-    def header(seq: int, t: float, frame: str) -> Any:
+
+class _RosMessages:
+    """Builds the serialized ROS1 messages of one stream sample (rosbags' Noetic types)."""
+
+    def __init__(self) -> None:
+        # Lazy: rosbags is needed by this writer only, not by every importer of vimd.synthetic.
+        from rosbags.typesys import Stores, get_typestore
+
+        self.typestore = get_typestore(Stores.ROS1_NOETIC)
+        types = self.typestore.types
+        self._image = types[_IMAGE_TYPE]
+        self._imu = types[_IMU_TYPE]
+        self._header = types["std_msgs/msg/Header"]
+        self._time = types["builtin_interfaces/msg/Time"]
+        self._vector3 = types["geometry_msgs/msg/Vector3"]
+        self._quaternion = types["geometry_msgs/msg/Quaternion"]
+
+    def header(self, seq: int, t: float, frame: str) -> Any:
         ns = int(round(t * 1e9))
-        return Header(seq=seq, stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+        return self._header(
+            seq=seq, stamp=self._time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame
+        )
 
-    with Writer(path) as writer:
-        c_color = writer.add_connection(color_topic, "sensor_msgs/msg/Image", typestore=ts)
-        c_depth = writer.add_connection(depth_topic, "sensor_msgs/msg/Image", typestore=ts)
-        c_imu = writer.add_connection(imu_topic, "sensor_msgs/msg/Imu", typestore=ts)
-        # Messages in time order, as a recorder would write them.
-        events: list[tuple[float, int, int]] = [(t, 0, i) for i, t in enumerate(data.timestamps)]
-        events += [(t, 1, k) for k, t in enumerate(imu.timestamps)]
-        events.sort()
+    def color_image(self, seq: int, t: float, rgb: np.ndarray) -> bytes:
+        """``rgb8`` image of ``rgb (H, W, 3) uint8``."""
+        height, width = rgb.shape[:2]
+        msg = self._image(
+            header=self.header(seq, t, COLOR_FRAME),
+            height=height,
+            width=width,
+            encoding="rgb8",
+            is_bigendian=0,
+            step=3 * width,
+            data=np.ascontiguousarray(rgb).reshape(-1),
+        )
+        return self.typestore.serialize_ros1(msg, _IMAGE_TYPE)
+
+    def depth_image(self, seq: int, t: float, depth: np.ndarray) -> bytes:
+        """``16UC1`` millimetre image of ``depth (H, W)`` metres, registered to the colour."""
+        height, width = depth.shape
+        depth_mm = encode_depth_png(depth, "png_mm", overflow="clip")
+        msg = self._image(
+            header=self.header(seq, t, COLOR_FRAME),
+            height=height,
+            width=width,
+            encoding="16UC1",
+            is_bigendian=0,
+            step=2 * width,
+            data=np.frombuffer(depth_mm.astype("<u2").tobytes(), dtype=np.uint8),
+        )
+        return self.typestore.serialize_ros1(msg, _IMAGE_TYPE)
+
+    def imu_sample(self, seq: int, t: float, gyro: np.ndarray, accel: np.ndarray) -> bytes:
+        """IMU sample of ``gyro (3,)`` rad/s and ``accel (3,)`` m/s^2, orientation unset."""
         cov = np.zeros(9)
-        no_orientation = np.r_[-1.0, np.zeros(8)]
-        for t, kind, i in events:
+        msg = self._imu(
+            header=self.header(seq, t, IMU_FRAME),
+            orientation=self._quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.r_[-1.0, np.zeros(8)],
+            angular_velocity=self._vector3(x=gyro[0], y=gyro[1], z=gyro[2]),
+            angular_velocity_covariance=cov,
+            linear_acceleration=self._vector3(x=accel[0], y=accel[1], z=accel[2]),
+            linear_acceleration_covariance=cov,
+        )
+        return self.typestore.serialize_ros1(msg, _IMU_TYPE)
+
+
+def _time_ordered_events(
+    frame_times: np.ndarray, imu_times: np.ndarray
+) -> list[tuple[float, int, int]]:
+    """``(t, kind, index)`` of every frame (kind 0) and IMU sample (kind 1), sorted by time, as
+    a recorder would write them (a frame before an IMU sample of the same time)."""
+    events: list[tuple[float, int, int]] = [(t, 0, i) for i, t in enumerate(frame_times)]
+    events += [(t, 1, k) for k, t in enumerate(imu_times)]
+    events.sort()
+    return events
+
+
+def _write_bag_messages(
+    path: Path, data: SequenceData, imu: ImuData, topics: tuple[str, str, str]
+) -> None:
+    """The colour, depth and IMU streams of ``data`` and ``imu`` into the bag at ``path``."""
+    from rosbags.rosbag1 import Writer
+
+    messages = _RosMessages()
+    color_topic, depth_topic, imu_topic = topics
+    with Writer(path) as writer:
+        ts = messages.typestore
+        c_color = writer.add_connection(color_topic, _IMAGE_TYPE, typestore=ts)
+        c_depth = writer.add_connection(depth_topic, _IMAGE_TYPE, typestore=ts)
+        c_imu = writer.add_connection(imu_topic, _IMU_TYPE, typestore=ts)
+        for t, kind, i in _time_ordered_events(data.timestamps, imu.timestamps):
             t_ns = int(round(t * 1e9))
             if kind == 0:
-                rgb = np.ascontiguousarray(data.images[i])
-                msg = Image(
-                    header=header(i, t, "d455_color_optical_frame"),
-                    height=height,
-                    width=width,
-                    encoding="rgb8",
-                    is_bigendian=0,
-                    step=3 * width,
-                    data=rgb.reshape(-1),
-                )
-                writer.write(c_color, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
-                depth_mm = encode_depth_png(data.depths[i], "png_mm", overflow="clip")
-                msg = Image(
-                    header=header(i, t, "d455_color_optical_frame"),
-                    height=height,
-                    width=width,
-                    encoding="16UC1",
-                    is_bigendian=0,
-                    step=2 * width,
-                    data=np.frombuffer(depth_mm.astype("<u2").tobytes(), dtype=np.uint8),
-                )
-                writer.write(c_depth, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+                writer.write(c_color, t_ns, messages.color_image(i, t, data.images[i]))
+                writer.write(c_depth, t_ns, messages.depth_image(i, t, data.depths[i]))
             else:
-                msg = Imu(
-                    header=header(i, t, "d455_imu_optical_frame"),
-                    orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
-                    orientation_covariance=no_orientation,
-                    angular_velocity=Vector3(x=imu.gyro[i, 0], y=imu.gyro[i, 1], z=imu.gyro[i, 2]),
-                    angular_velocity_covariance=cov,
-                    linear_acceleration=Vector3(
-                        x=imu.accel[i, 0], y=imu.accel[i, 1], z=imu.accel[i, 2]
-                    ),
-                    linear_acceleration_covariance=cov,
-                )
-                writer.write(c_imu, t_ns, ts.serialize_ros1(msg, "sensor_msgs/msg/Imu"))
-    # Ground truth at 100 Hz from the same splines the IMU was simulated from.
-    pos, rot = fit_pose_splines(data.timestamps, T_world_imu)
-    n_gt = int(np.floor((data.timestamps[-1] - data.timestamps[0]) * 100.0 + 1e-9)) + 1
-    t_gt = data.timestamps[0] + np.arange(n_gt) / 100.0
+                writer.write(c_imu, t_ns, messages.imu_sample(i, t, imu.gyro[i], imu.accel[i]))
+
+
+def _write_ground_truth(path: Path, timestamps: np.ndarray, T_world_imu: np.ndarray) -> None:
+    """IMU poses ``T_world_imu (N, 4, 4)`` at the frame ``timestamps (N,)`` resampled to
+    :data:`GROUND_TRUTH_RATE` from the same splines the IMU was simulated from."""
+    pos, rot = fit_pose_splines(timestamps, T_world_imu)
+    span = timestamps[-1] - timestamps[0]
+    n_gt = int(np.floor(span * GROUND_TRUTH_RATE + 1e-9)) + 1
+    t_gt = timestamps[0] + np.arange(n_gt) / GROUND_TRUTH_RATE
     rows = np.column_stack([t_gt, pos(t_gt), rot(t_gt).as_quat()])
-    np.savetxt(traj_path, rows, fmt="%.9f", header="timestamp(s) tx ty tz qx qy qz qw")
-    return path, traj_path
+    np.savetxt(path, rows, fmt="%.9f", header="timestamp(s) tx ty tz qx qy qz qw")

@@ -54,8 +54,8 @@ AUTO_PARALLEL_PIXELS = 2_000_000
 class DemoWorldConfig:
     """The default demo dataset that the ``synthetic`` DataModule generates on first use.
 
-    ``write_void(root, **DemoWorldConfig().as_kwargs())`` takes about 15 s of CPU time (35-45 s
-    wall-clock on two busy shared cores); ``benchmarks/bench_synth.py`` prints the time.
+    ``benchmarks/bench_synth.py`` prints the time ``write_void(root,
+    **DemoWorldConfig().as_kwargs())`` takes.
     """
 
     seed: int = 0
@@ -79,6 +79,7 @@ def demo_dataset_options() -> dict[str, Any]:
 
 def void_intrinsics(height: int, width: int) -> np.ndarray:
     """The VOID calibration ``(3, 3)`` scaled from 480x640 to ``(height, width)``."""
+    # Lazy: ops.geometry imports torch, which the generation workers start without.
     from vimd.ops.geometry import scale_intrinsics
 
     return np.asarray(scale_intrinsics(VOID_K, VOID_HW, (height, width)), dtype=np.float64)
@@ -160,9 +161,6 @@ def write_void(
     splits = [("train", i) for i in range(n_train_sequences)] + [
         ("test", i) for i in range(n_test_sequences)
     ]
-    lists: dict[tuple[int, str], dict[str, list[str]]] = {
-        (d, s): {k: [] for k in VOID_LIST_KEYS} for d in densities for s in ("train", "test")
-    }
     jobs = [
         _VoidJob(
             root=root,
@@ -179,31 +177,50 @@ def write_void(
         )
         for idx, (split, i) in enumerate(splits)
     ]
+    stamps = _run_void_jobs(jobs, workers, progress)
+    _write_void_lists(root, densities, [split for split, _ in splits], jobs, stamps)
+    return root
+
+
+def _run_void_jobs(jobs: list[_VoidJob], workers: int | None, progress: bool) -> list[list[str]]:
+    """Each job's sequence written (in worker processes or in this one); their timestamps."""
+    n_frames = jobs[0].n_frames
+    pixels = len(jobs) * n_frames * jobs[0].height * jobs[0].width
     n_workers = min(resolve_workers(workers), len(jobs))
-    if workers is None and len(jobs) * n_frames * height * width < AUTO_PARALLEL_PIXELS:
-        n_workers = 1  # starting processes (about 1-2 s) would cost more than it saves
-    results: list[list[str] | None] = [None] * len(jobs)
-    with progress_bar(progress, len(splits) * n_frames, "VOID") as bar:
+    if workers is None and pixels < AUTO_PARALLEL_PIXELS:
+        n_workers = 1  # starting the worker processes would cost more than they save
+    with progress_bar(progress, len(jobs) * n_frames, "VOID") as bar:
         if n_workers <= 1:
-            for k, job in enumerate(jobs):
-                results[k] = _write_void_job(job, on_frame=lambda _: bar.advance())
-        else:
-            # Fresh worker interpreters (vimd.synthetic.parallel explains why not fork/spawn).
-            # Each sequence depends only on its own seed: the same output for any worker count.
-            results = list(
-                run_parallel(
-                    "vimd.synthetic.writers.void:_write_void_job",
-                    jobs,
-                    n_workers,
-                    on_done=lambda _: bar.advance(n_frames),
-                )
+            return [_write_void_job(job, on_frame=lambda _: bar.advance()) for job in jobs]
+        # Fresh worker interpreters (vimd.synthetic.parallel explains why not fork/spawn).
+        # Each sequence depends only on its own seed: the same output for any worker count.
+        return list(
+            run_parallel(
+                "vimd.synthetic.writers.void:_write_void_job",
+                jobs,
+                n_workers,
+                on_done=lambda _: bar.advance(n_frames),
             )
-    for job, (split, _), stamps in zip(jobs, splits, results, strict=True):
-        assert stamps is not None
+        )
+
+
+def _write_void_lists(
+    root: Path,
+    densities: tuple[int, ...],
+    splits: list[str],
+    jobs: list[_VoidJob],
+    stamps: list[list[str]],
+) -> None:
+    """The ``void_<d>/{train,test}_<key>.txt`` file lists: one line per frame of every
+    sequence of the split (``splits[k]`` is job ``k``'s), in job order."""
+    lists: dict[tuple[int, str], dict[str, list[str]]] = {
+        (d, s): {k: [] for k in VOID_LIST_KEYS} for d in densities for s in ("train", "test")
+    }
+    for job, split, job_stamps in zip(jobs, splits, stamps, strict=True):
         for d in densities:
             rel_seq = f"void_{d}/data/{job.name}"
             entry = lists[(d, split)]
-            for ts in stamps:
+            for ts in job_stamps:
                 for key, folder in VOID_LIST_KEYS.items():
                     ext = "txt" if folder == "absolute_pose" else "png"
                     entry[key].append(
@@ -214,7 +231,6 @@ def write_void(
             (root / f"void_{d}" / f"{split}_{key}.txt").write_text(
                 "".join(f"{line}\n" for line in lines)
             )
-    return root
 
 
 @dataclass
