@@ -22,6 +22,7 @@ white pose noise in the camera frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -135,25 +136,10 @@ def track_sparse_points(
         # Spacing that lets n_points corners fit with room to spare (a quarter of the area
         # per point; tighter spacing than that clusters points on the strongest texture).
         min_distance = float(np.clip(np.sqrt(0.25 * h * w / n_points), 2.0, 40.0))
+    H_rot = _rotation_homographies(K, T_world_cam, n)
     sparse = np.zeros((n, h, w), np.float32)
     valid = np.zeros((n, h, w), bool)
-    lk = {
-        "winSize": (15, 15),
-        "maxLevel": 2,
-        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
-    }
-    H_rot: np.ndarray | None = None
-    if (K is None) != (T_world_cam is None):
-        raise ValueError("track_sparse_points: pass both K and T_world_cam, or neither")
-    if K is not None and T_world_cam is not None:
-        Kd = np.asarray(K, dtype=np.float64)
-        R = np.asarray(T_world_cam, dtype=np.float64)[:, :3, :3]
-        if R.shape[0] != n:
-            raise ValueError(f"track_sparse_points: {R.shape[0]} poses for {n} frames")
-        H_rot = np.zeros((n, 3, 3))
-        for i in range(1, n):
-            # Pixels of frame i-1 under pure rotation into frame i: K R_i^T R_{i-1} K^-1.
-            H_rot[i] = Kd @ R[i].T @ R[i - 1] @ np.linalg.inv(Kd)
+    # Tracked pixels (M, 2) x, y, and each landmark's persistent error factors (M,).
     pts = np.zeros((0, 2), np.float32)
     z_lm = np.zeros(0)
     f_lm = np.zeros(0)
@@ -161,50 +147,129 @@ def track_sparse_points(
     for i in range(n):
         gray = _to_gray(images[i])
         if prev_gray is not None and len(pts):
-            p0 = pts.reshape(-1, 1, 2)
-            if H_rot is not None:
-                guess = np.c_[pts, np.ones(len(pts))] @ H_rot[i].T
-                init = (guess[:, :2] / guess[:, 2:3]).astype(np.float32).reshape(-1, 1, 2)
-                p1, st, _ = cv2.calcOpticalFlowPyrLK(
-                    prev_gray, gray, p0, init, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk
-                )
-            else:
-                p1, st, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, p0, None, **lk)
-            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p1, None, **lk)
-            fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-            keep = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < fb_threshold)
-            p1 = p1.reshape(-1, 2)
-            keep &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
-            pts, z_lm, f_lm = p1[keep], z_lm[keep], f_lm[keep]
-        if len(pts) < n_points:
-            mask = np.full((h, w), 255, np.uint8)
-            for x, y in np.round(pts).astype(int):
-                cv2.circle(mask, (int(x), int(y)), int(np.ceil(min_distance)), 0, -1)
-            new = cv2.goodFeaturesToTrack(
-                gray,
-                maxCorners=n_points - len(pts),
-                qualityLevel=quality_level,
-                minDistance=min_distance,
-                mask=mask,
-                blockSize=3,
+            keep, pts = _track_corners(
+                prev_gray, gray, pts, None if H_rot is None else H_rot[i], fb_threshold
             )
+            z_lm, f_lm = z_lm[keep], f_lm[keep]
+        if len(pts) < n_points:
+            new = _detect_corners(gray, pts, n_points - len(pts), min_distance, quality_level)
             if new is not None:
-                new = new.reshape(-1, 2).astype(np.float32)
                 z_new, f_new = model.landmark_factors(len(new), rng)
                 pts = np.concatenate([pts, new])
                 z_lm = np.concatenate([z_lm, z_new])
                 f_lm = np.concatenate([f_lm, f_new])
         prev_gray = gray
-        if not len(pts):
-            continue
-        col = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
-        row = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
-        d_true = depths[i, row, col].astype(np.float64)
-        ok = np.isfinite(d_true) & (d_true > model.min_depth) & (d_true < model.max_depth)
-        d_noisy = model.apply(d_true[ok], z_lm[ok], f_lm[ok], rng)
-        sparse[i, row[ok], col[ok]] = d_noisy.astype(np.float32)
-        valid[i, row[ok], col[ok]] = True
+        if len(pts):
+            _measure_landmarks(sparse[i], valid[i], depths[i], pts, z_lm, f_lm, model, rng)
     return sparse, valid
+
+
+# Pyramidal Lucas-Kanade settings of the tracker: OpenCV's sample values.
+_LK_PARAMS: dict[str, Any] = {
+    "winSize": (15, 15),
+    "maxLevel": 2,
+    "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+}
+
+
+def _rotation_homographies(
+    K: np.ndarray | None, T_world_cam: np.ndarray | None, n: int
+) -> np.ndarray | None:
+    """``(n, 3, 3)`` maps of frame ``i-1``'s pixels into frame ``i`` under the cameras' relative
+    rotation alone (row 0 unused), or ``None`` without ``K (3, 3)`` and ``T_world_cam
+    (n, 4, 4)``."""
+    if (K is None) != (T_world_cam is None):
+        raise ValueError("track_sparse_points: pass both K and T_world_cam, or neither")
+    if K is None or T_world_cam is None:
+        return None
+    Kd = np.asarray(K, dtype=np.float64)
+    R = np.asarray(T_world_cam, dtype=np.float64)[:, :3, :3]
+    if R.shape[0] != n:
+        raise ValueError(f"track_sparse_points: {R.shape[0]} poses for {n} frames")
+    H_rot = np.zeros((n, 3, 3))
+    for i in range(1, n):
+        # Pixels of frame i-1 under pure rotation into frame i: K R_i^T R_{i-1} K^-1.
+        H_rot[i] = Kd @ R[i].T @ R[i - 1] @ np.linalg.inv(Kd)
+    return H_rot
+
+
+def _track_corners(
+    prev_gray: np.ndarray,
+    gray: np.ndarray,
+    pts: np.ndarray,
+    H_rot: np.ndarray | None,
+    fb_threshold: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """KLT of ``pts (M, 2) float32`` from ``prev_gray`` to ``gray`` (both ``(H, W) uint8``),
+    started at the rotation-compensated positions when ``H_rot (3, 3)`` is given.
+
+    Returns ``keep (M,) bool`` (tracked both ways within ``fb_threshold`` pixels and inside the
+    image) and the kept tracks' new positions ``(K, 2) float32``.
+    """
+    h, w = gray.shape
+    p0 = pts.reshape(-1, 1, 2)
+    if H_rot is not None:
+        guess = np.c_[pts, np.ones(len(pts))] @ H_rot.T
+        init = (guess[:, :2] / guess[:, 2:3]).astype(np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            prev_gray, gray, p0, init, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **_LK_PARAMS
+        )
+    else:
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, p0, None, **_LK_PARAMS)
+    pb, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p1, None, **_LK_PARAMS)
+    fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+    keep = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < fb_threshold)
+    p1 = p1.reshape(-1, 2)
+    keep &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+    return keep, p1[keep]
+
+
+def _detect_corners(
+    gray: np.ndarray,
+    pts: np.ndarray,
+    n_wanted: int,
+    min_distance: float,
+    quality_level: float,
+) -> np.ndarray | None:
+    """Up to ``n_wanted`` new Shi-Tomasi corners ``(M, 2) float32`` of ``gray (H, W)`` at least
+    ``min_distance`` from the tracked ``pts (K, 2)``, or ``None`` when there is none."""
+    mask = np.full(gray.shape, 255, np.uint8)
+    for x, y in np.round(pts).astype(int):
+        cv2.circle(mask, (int(x), int(y)), int(np.ceil(min_distance)), 0, -1)
+    new = cv2.goodFeaturesToTrack(
+        gray,
+        maxCorners=n_wanted,
+        qualityLevel=quality_level,
+        minDistance=min_distance,
+        mask=mask,
+        blockSize=3,
+    )
+    if new is None:
+        return None
+    return new.reshape(-1, 2).astype(np.float32)
+
+
+def _measure_landmarks(
+    sparse: np.ndarray,
+    valid: np.ndarray,
+    depth: np.ndarray,
+    pts: np.ndarray,
+    z_lm: np.ndarray,
+    f_lm: np.ndarray,
+    model: VioErrorModel,
+    rng: np.random.Generator,
+) -> None:
+    """Write the noisy depth of the landmarks at ``pts (M, 2)`` into one frame's ``sparse
+    (H, W) float32`` and ``valid (H, W) bool`` (in place), from the true ``depth (H, W)`` and
+    the landmarks' error factors ``z_lm, f_lm (M,)``."""
+    h, w = depth.shape
+    col = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+    row = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+    d_true = depth[row, col].astype(np.float64)
+    ok = np.isfinite(d_true) & (d_true > model.min_depth) & (d_true < model.max_depth)
+    d_noisy = model.apply(d_true[ok], z_lm[ok], f_lm[ok], rng)
+    sparse[row[ok], col[ok]] = d_noisy.astype(np.float32)
+    valid[row[ok], col[ok]] = True
 
 
 @dataclass
