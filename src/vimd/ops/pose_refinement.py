@@ -1,11 +1,11 @@
 """Photometric refinement of VIO relative poses against a dense depth (direct image alignment).
 
 The multi-view cost of the refiner is only as right as the relative poses it warps with. VIO
-hands relative poses between keyframes ~0.12 m apart with errors of ~0.15-0.2 deg in rotation
-and ~5 % of the baseline in translation (the synthetic worlds' VIO model; docs/
-accuracy_benchmark_2026-12-22.md, section 4): at a 160-pixel-wide working size a 0.2 deg
-rotation error moves every match by ~0.4 px, the parallax that a 3.5 % inverse-depth change
-causes at 1 m, and the iterations follow the cost to a depth that is wrong by as much.
+relative poses between keyframes are wrong by a fraction of a degree in rotation and a few
+percent of the baseline in translation; at the refiner's working size such a rotation error
+moves every match by a fraction of a pixel, as much as the parallax of a few percent change of
+inverse depth at a metre, and the iterations follow the cost to a depth that is wrong by as
+much.
 
 Given the target's depth, the pose that makes a reference image agree best with the target is
 the maximum-a-posteriori estimate of
@@ -32,6 +32,7 @@ cannot determine where VIO put it.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -178,92 +179,185 @@ def refine_relative_poses(
     Returns:
         ``(B, R, 4, 4)`` refined poses (no gradient).
     """
-    if iterations < 0:
-        raise ValueError(f"refine_relative_poses: iterations={iterations} must be >= 0")
-    for name, value in (
-        ("prior_rotation_deg", prior_rotation_deg),
-        ("prior_translation_m", prior_translation_m),
-        ("pixel_weight", pixel_weight),
-        ("max_step_rotation_deg", max_step_rotation_deg),
-        ("max_step_translation_m", max_step_translation_m),
-        ("max_pixels", max_pixels),
-    ):
-        if not value > 0:
-            raise ValueError(f"refine_relative_poses: {name}={value} must be > 0")
+    _check_arguments(
+        iterations,
+        prior_rotation_deg=prior_rotation_deg,
+        prior_translation_m=prior_translation_m,
+        pixel_weight=pixel_weight,
+        max_step_rotation_deg=max_step_rotation_deg,
+        max_step_translation_m=max_step_translation_m,
+        max_pixels=max_pixels,
+    )
     b, r = T_ref_tgt.shape[:2]
     if iterations == 0 or r == 0:
         return T_ref_tgt
-    h, w = target.shape[-2:]
     dtype = target.dtype
-    n = b * r
     T = T_ref_tgt.flatten(0, 1).to(dtype)
     refs = references.flatten(0, 1)
-    # Sampled together: the reference image and its gradients at the warped positions.
-    stack = torch.cat([refs, image_gradients(refs)], dim=1)
+    problem = _strided_problem(target, refs, inv_depth, K, valid, r, max_pixels, pixel_weight)
+    prior = _PosePrior.build(
+        prior_rotation_deg,
+        prior_translation_m,
+        max_step_rotation_deg,
+        max_step_translation_m,
+        target,
+    )
+    xi_total = target.new_zeros(b * r, 6)
+    for _ in range(iterations):
+        step = _gauss_newton_step(problem, prior, T, xi_total)
+        T = twist_to_pose(step) @ T
+        xi_total = xi_total + step
+    return T.view(b, r, 4, 4).to(T_ref_tgt.dtype)
+
+
+def _check_arguments(iterations: int, **positive: float) -> None:
+    """Raise a ValueError naming the first argument out of range."""
+    if iterations < 0:
+        raise ValueError(f"refine_relative_poses: iterations={iterations} must be >= 0")
+    for name, value in positive.items():
+        if not value > 0:
+            raise ValueError(f"refine_relative_poses: {name}={value} must be > 0")
+
+
+class _AlignmentProblem(NamedTuple):
+    """The target pixels one Gauss-Newton step compares with the warped references; ``n`` is
+    ``B * R`` (each batch item once per reference), ``P`` the number of pixels used."""
+
+    points: torch.Tensor  # (n, 3, h_used, w_used) target pixels back-projected, target camera
+    K: torch.Tensor  # (n, 3, 3) intrinsics at the full (H, W)
+    stack: torch.Tensor  # (n, 3, H, W) reference intensity and its x, y gradients
+    target: torch.Tensor  # (n, P) target intensity
+    use: torch.Tensor  # (n, P) bool, finite intensity, positive depth, valid
+    image_hw: tuple[int, int]  # (H, W)
+    pixel_weight: float  # weight of one used pixel (it stands for s^2 pixels)
+
+
+class _PosePrior(NamedTuple):
+    """The VIO poses' prior precision and the step bound, per twist component ``(t, r)``."""
+
+    precision: torch.Tensor  # (6,)
+    matrix: torch.Tensor  # (6, 6) diag(precision)
+    step_cap: torch.Tensor  # (6,)
+
+    @classmethod
+    def build(
+        cls,
+        prior_rotation_deg: float,
+        prior_translation_m: float,
+        max_step_rotation_deg: float,
+        max_step_translation_m: float,
+        like: torch.Tensor,
+    ) -> _PosePrior:
+        dtype, device = like.dtype, like.device
+        precision = [prior_translation_m**-2] * 3 + [math.radians(prior_rotation_deg) ** -2] * 3
+        # Built from Python numbers (a graph constant, where torch.diag would be an op to export).
+        matrix = torch.tensor(
+            [[p if i == j else 0.0 for j in range(6)] for i, p in enumerate(precision)],
+            dtype=dtype,
+            device=device,
+        )
+        step_cap = torch.tensor(
+            [max_step_translation_m] * 3 + [math.radians(max_step_rotation_deg)] * 3,
+            dtype=dtype,
+            device=device,
+        )
+        return cls(torch.tensor(precision, dtype=dtype, device=device), matrix, step_cap)
+
+
+def _strided_problem(
+    target: torch.Tensor,
+    refs: torch.Tensor,
+    inv_depth: torch.Tensor,
+    K: torch.Tensor,
+    valid: torch.Tensor | None,
+    r: int,
+    max_pixels: int,
+    pixel_weight: float,
+) -> _AlignmentProblem:
+    """The alignment problem on every ``s``-th target row and column.
+
+    ``target, inv_depth (B, 1, H, W)``, ``refs (B * R, 1, H, W)``, ``K (B, 3, 3)``, ``valid``
+    ``(B, 1, H, W)`` or ``None``; ``r`` is ``R``.
+    """
+    b = target.shape[0]
+    h, w = target.shape[-2:]
+    dtype = target.dtype
 
     def per_reference(x: torch.Tensor) -> torch.Tensor:
         """``(B, ...)`` -> ``(B * R, ...)``, each batch item once per reference."""
         return x[:, None].expand(b, r, *x.shape[1:]).flatten(0, 1)
 
+    # Sampled together: the reference image and its gradients at the warped positions.
+    stack = torch.cat([refs, image_gradients(refs)], dim=1)
     # Six parameters need a few thousand residuals, not every pixel of the working size: a
     # fixed stride keeps the cost flat in the resolution (each used pixel stands for s^2, so
     # the posterior's balance with the prior stays that of all pixels).
     s = max(1, math.ceil(math.sqrt(h * w / max_pixels)))
-    pixel_weight = pixel_weight * s * s
     inv_used = inv_depth[..., ::s, ::s]
     # Pixel (i, j) of the strided grid is pixel (s i, s j) of the image: K with f / s, c / s.
     K_used = K.to(dtype) * torch.tensor([[1.0 / s], [1.0 / s], [1.0]], dtype=dtype, device=K.device)
-    Kn = per_reference(K.to(dtype))
     points = per_reference(backproject(1.0 / inv_used.clamp_min(1e-6), K_used))
     tgt = per_reference(target[..., ::s, ::s].flatten(1))  # (n, HW used)
     use = torch.isfinite(tgt) & per_reference((inv_used > 0).flatten(1))
     if valid is not None:
         use &= per_reference(valid[..., ::s, ::s].flatten(1).bool())
-    fx, fy = Kn[:, 0, 0, None], Kn[:, 1, 1, None]
-    precision = [prior_translation_m**-2] * 3 + [math.radians(prior_rotation_deg) ** -2] * 3
-    prior = torch.tensor(precision, dtype=dtype, device=target.device)
-    # Built from Python numbers (a graph constant, where torch.diag would be an op to export).
-    prior_matrix = torch.tensor(
-        [[p if i == j else 0.0 for j in range(6)] for i, p in enumerate(precision)],
-        dtype=dtype,
-        device=target.device,
+    return _AlignmentProblem(
+        points=points,
+        K=per_reference(K.to(dtype)),
+        stack=stack,
+        target=tgt,
+        use=use,
+        image_hw=(h, w),
+        pixel_weight=pixel_weight * s * s,
     )
-    step_cap = torch.tensor(
-        [max_step_translation_m] * 3 + [math.radians(max_step_rotation_deg)] * 3,
-        dtype=dtype,
-        device=target.device,
-    )
-    xi_total = target.new_zeros(n, 6)
-    for _ in range(iterations):
-        moved = transform_points(T, points)
-        pixels, z = project(moved, Kn)
-        moved = moved.flatten(2)  # (n, 3, HW used)
-        u, v = pixels[:, 0].flatten(1), pixels[:, 1].flatten(1)
-        grid = torch.stack([2 * u / max(w - 1, 1) - 1, 2 * v / max(h - 1, 1) - 1], dim=-1)
-        sampled = F.grid_sample(
-            stack, grid[:, None].to(dtype), mode="bilinear", align_corners=True
-        )[:, :, 0]  # (n, 3, HW)
-        # One pixel of margin: the gradients at the border are one-sided.
-        inside = (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2) & (z.flatten(1) > 1e-3)
-        ok = use & inside
-        res = torch.where(ok, sampled[:, 0] - tgt, torch.zeros_like(tgt))
-        x, y, zz = moved[:, 0], moved[:, 1], moved[:, 2].clamp_min(1e-3)
-        gu, gv = sampled[:, 1], sampled[:, 2]
-        # d(intensity)/d(point in the reference camera) = grad I . d(pixel)/d(point)
-        g = torch.stack([gu * fx / zz, gv * fy / zz, -(gu * fx * x + gv * fy * y) / zz**2], 1)
-        J = torch.cat([g, _cross(moved, g)], dim=1)  # (n, 6, HW)
-        n_ok = ok.sum(dim=1)
-        sigma = (_MAD_TO_SIGMA * masked_median(res.abs(), ok)).clamp_min(1e-4)
-        k = _HUBER_K * sigma[:, None]
-        weight = torch.where(ok, (k / res.abs().clamp_min(1e-12)).clamp(max=1.0), 0.0)
-        weight = weight * (pixel_weight / sigma[:, None] ** 2)
-        Jw = J * weight[:, None]
-        H = Jw @ J.transpose(1, 2) + prior_matrix
-        grad = (Jw * res[:, None]).sum(dim=2) + prior * xi_total
-        step = -solve_spd(H, grad)
-        # Too few pixels to say anything (a textureless or out-of-view reference): no step.
-        step = torch.where((n_ok > 64)[:, None], step, torch.zeros_like(step))
-        step = torch.maximum(torch.minimum(step, step_cap), -step_cap)
-        T = twist_to_pose(step) @ T
-        xi_total = xi_total + step
-    return T.view(b, r, 4, 4).to(T_ref_tgt.dtype)
+
+
+def _gauss_newton_step(
+    problem: _AlignmentProblem, prior: _PosePrior, T: torch.Tensor, xi_total: torch.Tensor
+) -> torch.Tensor:
+    """The bounded twist ``(n, 6)`` that lowers the robust posterior of the poses ``T (n, 4, 4)``
+    whose correction so far is ``xi_total (n, 6)``."""
+    res, ok, J = _warped_residuals(problem, T)
+    n_ok = ok.sum(dim=1)
+    sigma = (_MAD_TO_SIGMA * masked_median(res.abs(), ok)).clamp_min(1e-4)
+    k = _HUBER_K * sigma[:, None]
+    weight = torch.where(ok, (k / res.abs().clamp_min(1e-12)).clamp(max=1.0), 0.0)
+    weight = weight * (problem.pixel_weight / sigma[:, None] ** 2)
+    Jw = J * weight[:, None]
+    H = Jw @ J.transpose(1, 2) + prior.matrix
+    grad = (Jw * res[:, None]).sum(dim=2) + prior.precision * xi_total
+    step = -solve_spd(H, grad)
+    # Too few pixels to say anything (a textureless or out-of-view reference): no step.
+    step = torch.where((n_ok > 64)[:, None], step, torch.zeros_like(step))
+    return torch.maximum(torch.minimum(step, prior.step_cap), -prior.step_cap)
+
+
+def _warped_residuals(
+    problem: _AlignmentProblem, T: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Photometric residuals of the references warped by ``T (n, 4, 4)``.
+
+    Returns ``res (n, P)`` (0 where not ``ok``), ``ok (n, P) bool`` and the Jacobian ``J (n, 6,
+    P)`` of the warped intensity in the twist ``(translation, rotation)``.
+    """
+    h, w = problem.image_hw
+    fx, fy = problem.K[:, 0, 0, None], problem.K[:, 1, 1, None]
+    tgt = problem.target
+    moved = transform_points(T, problem.points)
+    pixels, z = project(moved, problem.K)
+    moved = moved.flatten(2)  # (n, 3, HW used)
+    u, v = pixels[:, 0].flatten(1), pixels[:, 1].flatten(1)
+    grid = torch.stack([2 * u / max(w - 1, 1) - 1, 2 * v / max(h - 1, 1) - 1], dim=-1)
+    sampled = F.grid_sample(
+        problem.stack, grid[:, None].to(tgt.dtype), mode="bilinear", align_corners=True
+    )[:, :, 0]  # (n, 3, HW)
+    # One pixel of margin: the gradients at the border are one-sided.
+    inside = (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2) & (z.flatten(1) > 1e-3)
+    ok = problem.use & inside
+    res = torch.where(ok, sampled[:, 0] - tgt, torch.zeros_like(tgt))
+    x, y, zz = moved[:, 0], moved[:, 1], moved[:, 2].clamp_min(1e-3)
+    gu, gv = sampled[:, 1], sampled[:, 2]
+    # d(intensity)/d(point in the reference camera) = grad I . d(pixel)/d(point)
+    g = torch.stack([gu * fx / zz, gv * fy / zz, -(gu * fx * x + gv * fy * y) / zz**2], 1)
+    J = torch.cat([g, _cross(moved, g)], dim=1)  # (n, 6, HW)
+    return res, ok, J
