@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from vimd.ops.geometry import backproject, invert_pose, project, transform_points, warp
+from vimd.synthetic.primitives import Box, Cylinder, Room, Sphere
 from vimd.synthetic.render import camera_rays, render
-from vimd.synthetic.scene import Box, Cylinder, Light, Room, Scene, Sphere, Texture, random_scene
+from vimd.synthetic.scene import Light, Scene, random_scene
+from vimd.synthetic.texture import Texture
 from vimd.synthetic.trajectory import look_at, random_trajectory
 
 H, W = 48, 64

@@ -2,8 +2,10 @@
 
 The default data of ``python train.py`` and the source of every loader test's fixtures:
 
-* :mod:`~vimd.synthetic.scene` - analytic rooms (planes, boxes, spheres, cylinders) with
-  procedural solid textures; :func:`random_scene`.
+* :mod:`~vimd.synthetic.scene` - analytic rooms of boxes, spheres and cylinders, lights;
+  :func:`random_scene`.
+* :mod:`~vimd.synthetic.primitives` - the room and the shapes: ray hits, normals, distances.
+* :mod:`~vimd.synthetic.texture` - procedural solid textures.
 * :mod:`~vimd.synthetic.render` - vectorised ray casting of RGB and metric z-depth.
 * :mod:`~vimd.synthetic.trajectory` - smooth hand-held 6-DoF camera paths.
 * :mod:`~vimd.synthetic.imu` - :func:`simulate_imu` (splines + the paper's noise model),

@@ -1,6 +1,6 @@
 """Compiled (numba) ray casting and shading of :mod:`vimd.synthetic.scene` scenes.
 
-The numpy methods of the primitives (:meth:`~vimd.synthetic.scene.Primitive.intersect`,
+The numpy methods of the primitives (:meth:`~vimd.synthetic.primitives.Primitive.intersect`,
 ``normal``, ``albedo``) evaluate every primitive on every ray and allocate a dozen temporary
 arrays per primitive; with 20-60 primitives (cluttered desks) that is most of the generator's
 time. Here a scene is packed once per frame into flat arrays (:func:`pack_scene`) and one
@@ -18,7 +18,7 @@ never changes a stored value: the demo world's files are byte-identical
 (``tests/test_synthetic_randomize.py`` checks a frame against the numpy path).
 
 Primitive codes: 0 room, 1 box, 2 sphere, 3 cylinder. Texture patterns: 0 checker, 1 tiles,
-2 stripes, 3 noise (the order of :attr:`~vimd.synthetic.scene.Texture.PATTERNS`).
+2 stripes, 3 noise (the order of :attr:`~vimd.synthetic.texture.Texture.PATTERNS`).
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ import math
 import numpy as np
 from numba import njit
 
-from vimd.synthetic.scene import EPS, Box, Cylinder, Room, Scene, Sphere, Texture
+from vimd.synthetic.primitives import EPS, Box, Cylinder, Room, Sphere
+from vimd.synthetic.scene import Scene
+from vimd.synthetic.texture import Texture
 
 TILE = 16
 _KINDS = {Room: 0, Box: 1, Sphere: 2, Cylinder: 3}
@@ -46,7 +48,7 @@ def packable(scene: Scene) -> bool:
 
 
 def _seed_mix(seed: int) -> int:
-    """The seed term of :func:`vimd.synthetic.scene._hash3` (Python integers, as there)."""
+    """The seed term of :func:`vimd.synthetic.texture._hash3` (Python integers, as there)."""
     return (seed * 2654435761) & 0xFFFFFFFF
 
 
@@ -138,7 +140,7 @@ def _hash3(ix: int, iy: int, iz: int, seed_mix: int) -> float:  # pragma: no cov
 def _value_noise2(
     x: float, y: float, z: float, scale: float, seed0: int, seed1: int
 ) -> float:  # pragma: no cover - compiled
-    """:func:`vimd.synthetic.scene.value_noise` with two octaves at one point."""
+    """:func:`vimd.synthetic.texture.value_noise` with two octaves at one point."""
     total = 0.0
     amp = 1.0
     norm = 0.0
@@ -180,7 +182,7 @@ def _albedo(
     row: int,
     out: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
-    """:meth:`vimd.synthetic.scene.Texture.__call__` at one point (normal given), texture
+    """:meth:`vimd.synthetic.texture.Texture.__call__` at one point (normal given), texture
     ``row`` of the packed tables (rows are indexed in place: no per-pixel array views)."""
     px, py, pz = x + tf[row, 9], y + tf[row, 10], z + tf[row, 11]
     cell = tf[row, 6]
