@@ -9,7 +9,7 @@ on a shared machine):
 * ``interp``: :func:`vimd.ops.scaffold.interpolate_linear` alone (float64 knots to float64 map);
 * ``griddata``: ``scipy.interpolate.griddata(method="linear", fill_value=1.0)`` on the same
   knots (interpolation only: it gets the knots for free);
-* ``sweep`` / ``qhull``: the triangulation alone, by :func:`vimd.ops.scaffold._delaunay_kernel`
+* ``sweep`` / ``qhull``: the triangulation alone, by :func:`vimd.ops.delaunay.sweep_hull_delaunay`
   (exact sweep) and by scipy's Qhull (what griddata uses);
 * ``differ``: the fraction of pixels where the map differs from griddata's by more than 1e-5,
   the largest and the mean over ``--images`` random images (cocircular knots have two valid
@@ -39,9 +39,8 @@ import torch
 from scipy.interpolate import griddata
 from scipy.spatial import Delaunay
 
+from vimd.ops.delaunay import sweep_hull_delaunay, triangulate
 from vimd.ops.scaffold import (
-    _delaunay_kernel,
-    _triangulate,
     interpolate_linear,
     scaffold_knots,
     scale_scaffold,
@@ -123,14 +122,14 @@ def _bench_one(n: int, h: int, w: int, rng: np.random.Generator, args: argparse.
     e2e_med, e2e_min = _times_ms(lambda: scale_scaffold(t_aligned, t_depth, t_valid), args.repeats)
     ours_med, ours_min = _times_ms(lambda: interpolate_linear(points, knots, h, w), args.repeats)
     grid_med, grid_min = _times_ms(reference, args.griddata_repeats)
-    sweep_med, _ = _times_ms(lambda: _delaunay_kernel(u, v), args.repeats)
+    sweep_med, _ = _times_ms(lambda: sweep_hull_delaunay(u, v), args.repeats)
     qhull_med, _ = _times_ms(lambda: Delaunay(points), args.repeats)
     fractions = []
     for k in range(args.images):
         p, kn = (points, knots) if k == 0 else _image(n, h, w, rng)[2:]
         diff = np.abs(interpolate_linear(p, kn, h, w) - reference(p, kn))
         fractions.append(float((diff > DIFF_TOL).mean()))
-    path = _triangulate(points)[1]
+    path = triangulate(points)[1]
     return (
         f"{n:>6} | {e2e_med:6.2f} ({e2e_min:6.2f}) | "
         f"{grid_med / e2e_med:4.1f}x ({grid_min / e2e_min:3.0f}x) | "

@@ -10,11 +10,10 @@ import torch
 from scipy.interpolate import griddata
 from scipy.spatial import ConvexHull
 
+from vimd.ops.delaunay import MAX_SPAN, triangulate
 from vimd.ops.scaffold import (
     CONSTANT_SCAFFOLD,
     FILL_VALUE,
-    MAX_SPAN,
-    _triangulate,
     interpolate_linear,
     outlier_knots,
     scaffold_knots,
@@ -127,7 +126,7 @@ def _check_against_griddata(
     """``ours`` equals griddata to DIFF_TOL outside the cocircular-tie triangles; returns the
     fraction of pixels differing by more than DIFF_TOL."""
     ref = _griddata(points, values, h, w)
-    simplices, _ = _triangulate(points)
+    simplices, _ = triangulate(points)
     differ = np.abs(ours - ref) > DIFF_TOL
     if simplices is not None:
         ties = _tie_triangles(points, simplices)
@@ -149,7 +148,7 @@ def test_interpolation_equals_griddata(n: int, step: int, seed: int) -> None:
     points = _random_points(n, H, W, rng, step)
     values = rng.uniform(0.3, 3.0, size=n)
     ours = interpolate_linear(points, values, H, W)
-    simplices, path = _triangulate(points)
+    simplices, path = triangulate(points)
     assert path == "sweep"
     _assert_delaunay(points, simplices)
     np.testing.assert_allclose(ours, _barycentric(points, values, simplices, H, W), atol=1e-9)
@@ -168,7 +167,7 @@ def test_triangulation_is_delaunay_on_many_random_and_lattice_sets() -> None:
         gh, gw = (H - 1) // step + 1, (W - 1) // step + 1
         n = int(rng.integers(3, min(200, gh * gw) + 1))
         points = _random_points(n, H, W, rng, step) - (20 if trial % 3 == 0 else 0)
-        simplices, path = _triangulate(points)
+        simplices, path = triangulate(points)
         if path == "none":  # collinear: Qhull cannot triangulate them either
             assert np.linalg.matrix_rank(points - points[0]) < 2
             continue
@@ -204,7 +203,7 @@ def test_cocircular_ties_give_a_valid_triangulation() -> None:
     for points in (lattice, np.concatenate([ring, [[32.0, 22.0]]]), ring):
         values = np.random.default_rng(len(points)).uniform(0.2, 5.0, size=len(points))
         ours = interpolate_linear(points, values, H, W)
-        simplices, _ = _triangulate(points)
+        simplices, _ = triangulate(points)
         _assert_delaunay(points, simplices)
         # The ring with its centre has one triangulation (the fan); the others have ties.
         assert (len(_tie_triangles(points, simplices)) > 0) == (len(points) != 17)
@@ -229,16 +228,16 @@ def test_triangulation_path() -> None:
     MAX_SPAN pixels or more (beyond the exact int64 range); none for degenerate ones."""
     rng = np.random.default_rng(9)
     points = _random_points(50, H, W, rng)
-    simplices, path = _triangulate(points)
+    simplices, path = triangulate(points)
     assert path == "sweep" and simplices.ndim == 2 and simplices.shape[1] == 3
     duplicated = np.concatenate([points, points[:3]])
-    assert _triangulate(duplicated)[1] == "qhull"
+    assert triangulate(duplicated)[1] == "qhull"
     wide = np.concatenate([points, [[MAX_SPAN + 10.0, 5.0]]])
-    assert _triangulate(wide)[1] == "qhull"
+    assert triangulate(wide)[1] == "qhull"
     values = rng.uniform(0.5, 2.0, size=len(wide))
     _check_against_griddata(wide, values, H, W, interpolate_linear(wide, values, H, W))
     for pts in ([[3, 4], [10, 20]], [[0, 0], [5, 5], [10, 10]], [[1, 1], [1, 1], [1, 1]]):
-        assert _triangulate(np.array(pts, dtype=np.float64)) == (None, "none")
+        assert triangulate(np.array(pts, dtype=np.float64)) == (None, "none")
 
 
 def test_known_plane_is_reproduced() -> None:
