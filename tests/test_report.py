@@ -210,9 +210,9 @@ def test_custom_switch_paths(sweep: Path, tmp_path: Path) -> None:
 
 def test_bar_charts_never_mix_units(sweep: Path, tmp_path: Path) -> None:
     """The ablation chart had mm (MAE/RMSE) and 1/km (iMAE/iRMSE) on one axis."""
-    from vimd.workflow.report import _series_name, split_by_unit
+    from vimd.workflow.report.charts import series_name, split_by_unit
 
-    series = {_series_name(k): [1.0] for k in ("rmse", "mae", "irmse", "imae")}
+    series = {series_name(k): [1.0] for k in ("rmse", "mae", "irmse", "imae")}
     panels = split_by_unit(series)
     assert panels == {
         "mm": {"RMSE [mm]": [1.0], "MAE [mm]": [1.0]},
