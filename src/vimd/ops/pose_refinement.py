@@ -91,7 +91,7 @@ def solve_spd(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 
     While exporting to ONNX, a Cholesky unrolled over the (small, fixed) size: plain arithmetic
     that ONNX exports, where ``torch.linalg.solve`` has no operator; eagerly LAPACK's solve,
-    the same solution (to float rounding) in one call instead of ~100 tiny ones (0.5 ms).
+    the same solution (to float rounding) in one call instead of a hundred tiny ones.
     """
     if not torch.onnx.is_in_onnx_export():
         return torch.linalg.solve(H, g[..., None])[..., 0]

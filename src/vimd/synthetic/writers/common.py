@@ -128,6 +128,7 @@ def checked_extrinsic(
     if T is None:
         return default.copy()
     T = np.asarray(T, dtype=np.float64)
+    # Lazy: ops.geometry imports torch, which the generation workers start without.
     from vimd.ops.geometry import is_rigid
 
     if T.shape != (4, 4) or not is_rigid(T):

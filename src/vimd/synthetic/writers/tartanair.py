@@ -11,7 +11,13 @@ import numpy as np
 
 from vimd.data.io import write_rgb
 from vimd.synthetic.imu import simulate_imu
-from vimd.synthetic.world import derive_seed, generate_sequence, world_options
+from vimd.synthetic.world import (
+    SequenceData,
+    WorldOptions,
+    derive_seed,
+    generate_sequence,
+    world_options,
+)
 from vimd.synthetic.writers.common import (
     check_sizes,
     claim_outputs,
@@ -46,6 +52,7 @@ def zup_to_tartanair_pose(T_world_cam: np.ndarray) -> np.ndarray:
     :func:`vimd.ops.geometry.ned_to_opencv` gives ``M @ ZUP_TO_NED @ T``: the same camera in the
     axis-permuted NED world, in which gravity points along +y.
     """
+    # Lazy: ops.geometry imports torch, which the torch-free generation workers avoid.
     from vimd.ops.geometry import NED_TO_OPENCV
 
     return ZUP_TO_NED @ np.asarray(T_world_cam, dtype=np.float64) @ NED_TO_OPENCV
@@ -89,8 +96,6 @@ def write_tartanair(
             raise ValueError(f"TartanAir difficulty must be 'Easy' or 'Hard', got {diff!r}")
     if not envs:
         raise ValueError("write_tartanair needs at least one environment name")
-    from vimd.ops.geometry import NED_TO_OPENCV, pose_to_quat
-
     opt = world_options(**world_kwargs)
     refuse_randomize(opt, "write_tartanair")
     root = Path(root)
@@ -99,51 +104,60 @@ def write_tartanair(
     jobs = [(e, d, k) for e in envs for d in difficulties for k in range(n_trajectories)]
     with progress_bar(progress, len(jobs) * n_frames, "TartanAir") as bar:
         for env, diff, k in jobs:
-            seq_opt = opt
-            if diff == "Hard":
-                tr = opt.trajectory
-                hard = replace(
-                    tr,
-                    speed=tr.speed * 1.6,
-                    target_step=tr.target_step * 1.5,
-                    max_roll_deg=tr.max_roll_deg * 2.0,
-                )
-                seq_opt = replace(opt, trajectory=hard)
+            seq_opt = _hard_options(opt) if diff == "Hard" else opt
             seq_seed = derive_seed(seed, "tartanair", env, diff, k)
             data = generate_sequence(
                 seq_seed, n_frames, K, height, width, seq_opt, on_frame=lambda _: bar.advance()
             )
-            out = root / env / diff / f"P{k:03d}"
-            for folder in ("image_left", "depth_left", "relative_depth"):
-                (out / folder).mkdir(parents=True, exist_ok=True)
-            for i in range(n_frames):
-                write_rgb(out / "image_left" / f"{i:06d}_left.png", data.images[i])
-                np.save(
-                    out / "depth_left" / f"{i:06d}_left_depth.npy",
-                    data.depths[i].astype(np.float32),
-                )
-                np.save(
-                    out / "relative_depth" / f"{i:06d}_left.npy", data.priors[i].astype(np.float32)
-                )
-            t, q = pose_to_quat(zup_to_tartanair_pose(data.T_world_cam))
-            np.savetxt(out / "pose_left.txt", np.column_stack([t, q]), fmt="%.10e")
-            # IMU frame = camera NED body frame: T_cam_imu = M (NED -> OpenCV camera axes).
-            imu = simulate_imu(
-                data.timestamps,
-                data.T_world_cam @ NED_TO_OPENCV,
-                opt.imu_rate,
-                opt.imu_noise,
-                opt.gravity,
-                derive_seed(seq_seed, "imu"),
-            )
-            write_imu_text(
-                out / "imu.txt",
-                imu,
-                TARTANAIR_IMU_HEADER.format(
-                    fps=opt.trajectory.fps, rate=opt.imu_rate, noise=opt.imu_noise
-                ),
-            )
-            write_calibration(
-                out / "calibration.json", K, (height, width), NED_TO_OPENCV, opt.imu_noise, imu.rate
-            )
+            _write_trajectory(root / env / diff / f"P{k:03d}", data, K, opt, seq_seed)
     return root
+
+
+def _hard_options(opt: WorldOptions) -> WorldOptions:
+    """The world options of a "Hard" trajectory: faster, larger view changes, more roll."""
+    tr = opt.trajectory
+    hard = replace(
+        tr,
+        speed=tr.speed * 1.6,
+        target_step=tr.target_step * 1.5,
+        max_roll_deg=tr.max_roll_deg * 2.0,
+    )
+    return replace(opt, trajectory=hard)
+
+
+def _write_trajectory(
+    out: Path, data: SequenceData, K: np.ndarray, opt: WorldOptions, seed: int
+) -> None:
+    """One ``P00N`` folder: images, depths, priors, NED poses, the IMU and its calibration.
+
+    ``K (3, 3)`` at the images' size; ``opt`` gives the IMU (rate, noise, gravity), ``seed``
+    its noise.
+    """
+    # Lazy: ops.geometry imports torch, which the torch-free generation workers avoid.
+    from vimd.ops.geometry import NED_TO_OPENCV, pose_to_quat
+
+    for folder in ("image_left", "depth_left", "relative_depth"):
+        (out / folder).mkdir(parents=True, exist_ok=True)
+    for i in range(data.images.shape[0]):
+        write_rgb(out / "image_left" / f"{i:06d}_left.png", data.images[i])
+        np.save(out / "depth_left" / f"{i:06d}_left_depth.npy", data.depths[i].astype(np.float32))
+        np.save(out / "relative_depth" / f"{i:06d}_left.npy", data.priors[i].astype(np.float32))
+    t, q = pose_to_quat(zup_to_tartanair_pose(data.T_world_cam))
+    np.savetxt(out / "pose_left.txt", np.column_stack([t, q]), fmt="%.10e")
+    # IMU frame = camera NED body frame: T_cam_imu = M (NED -> OpenCV camera axes).
+    imu = simulate_imu(
+        data.timestamps,
+        data.T_world_cam @ NED_TO_OPENCV,
+        opt.imu_rate,
+        opt.imu_noise,
+        opt.gravity,
+        derive_seed(seed, "imu"),
+    )
+    write_imu_text(
+        out / "imu.txt",
+        imu,
+        TARTANAIR_IMU_HEADER.format(fps=opt.trajectory.fps, rate=opt.imu_rate, noise=opt.imu_noise),
+    )
+    write_calibration(
+        out / "calibration.json", K, data.images.shape[1:3], NED_TO_OPENCV, opt.imu_noise, imu.rate
+    )
