@@ -379,14 +379,7 @@ def scale_scaffold(
         with ``aligned_inv``'s dtype and device; with ``return_knots`` a third
         ``(B, 1, H, W)`` map holding the ratio of every kept knot at its pixel and 0 elsewhere.
     """
-    if aligned_inv.ndim != 4 or aligned_inv.shape[1] != 1:
-        raise ValueError(f"aligned_inv must be (B, 1, H, W), got {tuple(aligned_inv.shape)}")
-    for name, t in (("sparse_depth", sparse_depth), ("valid", valid)):
-        if t.shape != aligned_inv.shape:
-            raise ValueError(
-                f"{name} has shape {tuple(t.shape)}, expected {tuple(aligned_inv.shape)} "
-                "like aligned_inv"
-            )
+    _check_shapes(aligned_inv, sparse_depth, valid)
     bsz, _, h, w = aligned_inv.shape
     raw = torch.empty((bsz, 1, h, w), dtype=aligned_inv.dtype)
     norm = torch.empty_like(raw)
@@ -403,19 +396,15 @@ def scale_scaffold(
     norm_tol = max(CONSTANT_TOL, 8.0 * torch.finfo(raw.dtype).eps)
     knot_map = np.zeros((bsz, 1, h, w), dtype=np.float64) if return_knots else None
     for i in range(bsz):
-        rows, cols, knots, bad = _knots_kernel(
-            depth_np[i, 0], valid_np[i, 0], inv_np[i, 0], float(min_depth), float(max_depth)
+        rows, cols, knots = _image_knots(
+            i,
+            depth_np[i, 0],
+            valid_np[i, 0],
+            inv_np[i, 0],
+            (float(min_depth), float(max_depth)),
+            outlier_threshold,
+            outlier_neighbours,
         )
-        if bad >= 0:
-            ga = inv_np[i, 0, rows, cols].astype(np.float64)
-            raise ValueError(
-                f"aligned_inv of sample {i} is not positive and finite at the sparse points "
-                f"(min {ga.min():.3g}); pass the clamped output of global_align"
-            )
-        if outlier_threshold is not None:
-            points = np.stack([cols, rows], axis=1).astype(np.float64)
-            keep = ~outlier_knots(points, knots, outlier_neighbours, outlier_threshold)
-            knots, rows, cols = knots[keep], rows[keep], cols[keep]
         if knot_map is not None:
             knot_map[i, 0, rows, cols] = knots
         out = raw_np[i, 0]
@@ -431,3 +420,45 @@ def scale_scaffold(
         knots_t = torch.from_numpy(knot_map).to(device=device, dtype=aligned_inv.dtype)
         return norm.to(device), raw.to(device), knots_t
     return norm.to(device), raw.to(device)
+
+
+def _check_shapes(
+    aligned_inv: torch.Tensor, sparse_depth: torch.Tensor, valid: torch.Tensor
+) -> None:
+    """Raise a ValueError unless all three are ``(B, 1, H, W)`` of one shape."""
+    if aligned_inv.ndim != 4 or aligned_inv.shape[1] != 1:
+        raise ValueError(f"aligned_inv must be (B, 1, H, W), got {tuple(aligned_inv.shape)}")
+    for name, t in (("sparse_depth", sparse_depth), ("valid", valid)):
+        if t.shape != aligned_inv.shape:
+            raise ValueError(
+                f"{name} has shape {tuple(t.shape)}, expected {tuple(aligned_inv.shape)} "
+                "like aligned_inv"
+            )
+
+
+def _image_knots(
+    i: int,
+    depth: np.ndarray,
+    valid: np.ndarray,
+    inv: np.ndarray,
+    depth_range: tuple[float, float],
+    outlier_threshold: float | None,
+    outlier_neighbours: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kept knots of sample ``i``: ``rows, cols (N,)`` int64 and their ratios ``(N,)``.
+
+    ``depth, valid, inv (H, W)``: its sparse depth, validity and aligned inverse depth, which
+    must be positive and finite at the knots (a ValueError naming the sample otherwise).
+    """
+    rows, cols, knots, bad = _knots_kernel(depth, valid, inv, depth_range[0], depth_range[1])
+    if bad >= 0:
+        ga = inv[rows, cols].astype(np.float64)
+        raise ValueError(
+            f"aligned_inv of sample {i} is not positive and finite at the sparse points "
+            f"(min {ga.min():.3g}); pass the clamped output of global_align"
+        )
+    if outlier_threshold is not None:
+        points = np.stack([cols, rows], axis=1).astype(np.float64)
+        keep = ~outlier_knots(points, knots, outlier_neighbours, outlier_threshold)
+        knots, rows, cols = knots[keep], rows[keep], cols[keep]
+    return rows, cols, knots
