@@ -1,6 +1,6 @@
 """`vimd.predict(...)` and the ``vimd-infer`` CLI: dense metric depth for a sequence.
 
-Input (detected from the path, :mod:`vimd.data.indexers`):
+Input (detected from the path, :mod:`vimd.preparation.indexers`):
 
 * a **VOID-like sequence folder**: ``image/*.png``, ``sparse_depth/*.png`` (m x 256),
   ``validity_map/*.png`` (optional), ``absolute_pose/*.txt`` (camera-to-world), ``K.txt``,
@@ -40,17 +40,17 @@ from torch.utils.data import DataLoader
 
 from vimd.data import Frame
 from vimd.data.dataset import MultiViewDataset
-from vimd.data.indexers import (
-    detect_input,
-    index_bag,
-    index_tartanair_trajectory,
-    index_void_sequence,
-)
 from vimd.data.io import DatasetError
 from vimd.data.sample import collate_samples
 from vimd.data.views import ViewOptions
 from vimd.files import atomic_write_bytes
 from vimd.models.depth_module import BatchOutput, DepthModule
+from vimd.preparation.indexers import (
+    detect_input,
+    index_bag,
+    index_tartanair_trajectory,
+    index_void_sequence,
+)
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
 from vimd.workflow.export.runtimes import INT8_RUNTIMES, RUNTIMES, use_runtime
 from vimd.workflow.runs.model_loader import PARAMETER_FREE, load_model
@@ -218,7 +218,7 @@ def _check_runtime(runtime: str, streaming: bool) -> None:
 def _index_input(
     input_path: str | Path, prepared_root: str | Path | None, out_dir: Path
 ) -> tuple[str, dict[str, list[Frame]]]:
-    """``(kind, sequences)`` of the input (:func:`vimd.data.indexers.detect_input`): a bag is
+    """``(kind, sequences)`` of the input (:func:`vimd.preparation.indexers.detect_input`): a bag is
     extracted into ``<out_dir>/.bag_cache``."""
     kind = detect_input(input_path)
     if kind == "void":
