@@ -1,17 +1,14 @@
 """Multi-view matching costs of the refiner: how well the references agree with a depth.
 
-Every cost warps reference data into the target view with a candidate inverse depth and the
-relative poses (:func:`vimd.ops.geometry.warp`) and compares it with the target's own:
+The arithmetic of :class:`vimd.models.cost.MultiViewCost`. Every cost warps reference data
+into the target view with a candidate inverse depth and the relative poses
+(:func:`vimd.ops.geometry.warp`) and compares it with the target's own, as ``1 - cos``:
 
-* :func:`feature_cost` - learned stride-4 features (the paper's cosine cost, or ``sqdiff``).
-* :func:`patch_cost_volume` - zero-mean 3x3 grey patches at the *working* resolution, pooled
-  to the feature cells: at small working sizes a 10 % depth error moves a pixel by less than a
-  stride-4 feature pixel, which the patches still resolve. A patch is taken in one of two grids
-  (``grid``): ``reference`` warps each reference's own 3x3 patches (its pixel grid: a slanted
-  or near surface is foreshortened differently in each view, so the true depth's patches do not
-  match), ``target`` warps the reference's grey image with the whole depth map and takes the
-  3x3 patches of the warped image in the target's grid (each neighbour moves with its own
-  depth, so the true depth matches on any surface shape; and one channel is sampled, not nine).
+* :func:`feature_cost` - learned stride-4 features (the paper's cosine cost).
+* :func:`patch_cost_volume` - zero-mean 3x3 grey patches at the *working* resolution, each
+  reference's own patches warped, pooled to the feature cells: at small working sizes a 10 %
+  depth error moves a pixel by less than a stride-4 feature pixel, which the patches still
+  resolve.
 
 ``*_volume`` evaluate a cost at several inverse-depth factors ("hypotheses"), so the update
 block sees in which direction the match improves. What an invalid warp (outside the reference
@@ -23,52 +20,34 @@ or behind it) costs is ``invalid``:
   reference is still *cheaper* than one that stays inside: near the image border, and for near
   surfaces under a wide field of view or a large baseline, the update is pulled towards the
   hypothesis that looks least.
-* ``neutral``: the mean over the valid references only, and where none is valid the cost of
-  two unrelated views (``1 - cos`` of uncorrelated descriptors is 1 in expectation), so a
-  hypothesis without evidence is neither better nor worse than any other (cosine cost only).
-  But where a reference sees a pixel at some hypotheses and not at others, the set of
-  references averaged still changes from one hypothesis to the next.
-* ``consistent``: over several hypotheses, a reference counts for a pixel only where its warp
-  is valid at *every* hypothesis, and each hypothesis's cost is the mean over those references
-  (the ``neutral`` cost where none is left): every hypothesis of a pixel is then judged by the
-  same views, so leaving a reference's image neither helps nor hurts a hypothesis; the
-  validity channel is the fraction of references that count. At one hypothesis it is
-  ``neutral``.
+* ``consistent``: a reference counts for a pixel only where its warp is valid at *every*
+  hypothesis, and each hypothesis's cost is the mean over those references; where none is
+  left, the cost of two unrelated views (:data:`NEUTRAL_COST`: ``1 - cos`` of uncorrelated
+  descriptors is 1 in expectation), so a hypothesis without evidence is neither better nor
+  worse than any other. Every hypothesis of a pixel is then judged by the same views, so
+  leaving a reference's image neither helps nor hurts a hypothesis; the validity channel is
+  the fraction of references that count.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal, get_args
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
-from vimd.ops.geometry import (
-    backproject,
-    project,
-    reprojection,
-    sample_reprojected,
-    transform_points,
-)
+from vimd.ops.geometry import reprojection, sample_reprojected
 
-CostKind = Literal["cosine", "sqdiff"]
-InvalidCost = Literal["zero", "neutral", "consistent"]
-INVALID_COSTS: tuple[str, ...] = get_args(InvalidCost)
-PatchGrid = Literal["reference", "target"]
-PATCH_GRIDS: tuple[str, ...] = get_args(PatchGrid)
+InvalidCost = Literal["zero", "consistent"]
 
 # Stride of the feature maps, and the channels of one grey-patch descriptor (3x3).
 FEATURE_STRIDE = 4
 PATCH_CHANNELS = 9
 # F.normalize's floor on a vector norm.
 _NORM_EPS = 1e-12
-# Inverse-depth factors whose projections :func:`hypothesis_parallax` compares (+-10 %), and the
-# displacement (px) it saturates at: past it a cost is as decisive as it gets.
-PARALLAX_FACTORS = (0.9, 1.1)
-PARALLAX_MAX_PX = 64.0
-# E[1 - cos] of two uncorrelated descriptors: the ``neutral`` cost of a view without evidence.
+# E[1 - cos] of two uncorrelated descriptors: the cost of a view without evidence.
 NEUTRAL_COST = 1.0
 
 
@@ -77,15 +56,12 @@ def mean_over_references(
 ) -> torch.Tensor:
     """``(B, R, C, h, w)`` per-reference costs, ``(B, R, 1, h, w)`` validity -> ``(B, C, h, w)``.
 
-    ``zero``: ``mean_r cost * valid``; ``neutral`` (and ``consistent``, whose ``valid`` is
-    the validity at every hypothesis): the mean over valid references, :data:`NEUTRAL_COST`
-    where none is valid (module docstring).
+    ``zero``: ``mean_r cost * valid``; ``consistent`` (``valid``: the validity at every
+    hypothesis): the mean over valid references, :data:`NEUTRAL_COST` where none is valid.
     """
     valid = valid.to(cost.dtype)
     if invalid == "zero":
         return (cost * valid).mean(dim=1)
-    if invalid not in INVALID_COSTS:
-        raise ValueError(f"invalid={invalid!r}; expected one of {INVALID_COSTS}")
     n_valid = valid.sum(dim=1)
     mean = (cost * valid).sum(dim=1) / n_valid.clamp_min(1.0)
     return torch.where(n_valid > 0, mean, torch.full_like(mean, NEUTRAL_COST))
@@ -107,9 +83,7 @@ def cosine_similarity(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.T
 
     Equals ``(F.normalize(a, dim=dim) * F.normalize(b, dim=dim)).sum(dim, keepdim=True)`` to
     float rounding, but reduces with sums of squares: a norm over the channel dimension of an
-    NCHW tensor takes a slow strided path on the CPU (9-channel patches at 288x384: 30 ms per
-    ``F.normalize`` against 3 ms for this whole function), which made the patch cost 40 % of
-    the refiner's forward.
+    NCHW tensor takes a slow strided path on the CPU.
     """
     dot = (a * b).sum(dim, keepdim=True)
     # Two rsqrt, not rsqrt(sq_a * sq_b): the product of two floored squares (1e-48) underflows
@@ -130,7 +104,7 @@ def dot_and_square(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torc
     The same sums as ``(a * b).sum(2, keepdim=True)`` and ``(b * b).sum(2, keepdim=True)`` to
     float rounding, accumulated one channel plane at a time: a reduction over the channels of a
     few-channel NCHW tensor is strided on the CPU, and the broadcast product materialises a
-    tensor as large as ``b``; for the patch cost's nine channels at 288x384 this is ~3x faster.
+    tensor as large as ``b``.
     """
     dot = a[:, :, :1] * b[:, :, :1]
     square = b[:, :, :1].square()
@@ -163,17 +137,6 @@ def patch_descriptors(images: torch.Tensor) -> torch.Tensor:
     return patches - patches.mean(dim=1, keepdim=True)
 
 
-def patch_validity(valid: torch.Tensor) -> torch.Tensor:
-    """``(N, 1, H, W)`` 0/1 validity of pixels -> that of their 3x3 patches (all nine valid).
-
-    Outside the image counts as valid, as the replicate padding of :func:`patch_descriptors`
-    does. Separable minima: a sixth of the time of a 3x3 ``max_pool2d`` on the CPU.
-    """
-    p = F.pad(valid, (1, 1, 1, 1), value=1.0)
-    rows = torch.minimum(torch.minimum(p[..., :-2, :], p[..., 1:-1, :]), p[..., 2:, :])
-    return torch.minimum(torch.minimum(rows[..., :-2], rows[..., 1:-1]), rows[..., 2:])
-
-
 def unpack_descriptors(packed: torch.Tensor, stride: int = FEATURE_STRIDE) -> torch.Tensor:
     """``(..., 9 * stride^2, h, w)`` space-to-depth packed descriptors -> ``(..., 9, H, W)``."""
     lead = packed.shape[:-3]
@@ -189,7 +152,7 @@ def _reprojection(
     return reprojection(K.repeat_interleave(r, 0).to(refs.dtype), T.flatten(0, 1), refs.shape[-2:])
 
 
-def _centre(hypotheses: Sequence[float]) -> int:
+def centre_hypothesis(hypotheses: Sequence[float]) -> int:
     """Index of the hypothesis closest to the current depth (factor 1)."""
     return min(range(len(hypotheses)), key=lambda i: abs(hypotheses[i] - 1.0))
 
@@ -200,12 +163,11 @@ def feature_cost(
     inv_depth: torch.Tensor,
     K: torch.Tensor,
     T: torch.Tensor,
-    kind: CostKind = "cosine",
     validity: bool = False,
     invalid: InvalidCost = "zero",
     reprojected: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
-    """Matching cost of one inverse depth, averaged over references.
+    """Cosine matching cost of one inverse depth, averaged over references.
 
     Args:
         f_tgt: ``(B, C, h, w)`` target features.
@@ -213,39 +175,20 @@ def feature_cost(
         inv_depth: ``(B, 1, h, w)`` inverse depth at feature resolution.
         K: ``(B, 3, 3)`` intrinsics at feature resolution.
         T: ``(B, R, 4, 4)`` target-to-reference poses.
-        kind: ``cosine`` (one channel) or ``sqdiff`` (one per feature channel).
         validity: append the fraction of references whose warp is valid.
-        invalid: what an invalid warp costs (module docstring); ``neutral`` needs ``cosine``.
+        invalid: what an invalid warp costs (module docstring).
         reprojected: ``(rays, offset)`` of ``K`` and ``T`` for the flattened references
             (:func:`vimd.ops.geometry.reprojection`), when the caller evaluates several depths
             with the same poses (``None``: computed here).
 
     Returns:
-        ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2], or
-        ``(B, C, h, w)`` ``mean_r (F_t - F_r->t)^2 * valid`` for ``sqdiff``; with ``validity`` one
-        more channel.
+        ``(B, 1, h, w)`` cosine cost ``mean_r (1 - cos) * valid`` in [0, 2]; with ``validity``
+        one more channel.
     """
-    _check_invalid(invalid, kind)
-    c, h, w = f_tgt.shape[1:]
+    h, w = f_tgt.shape[-2:]
     if f_refs.shape[1] == 0:  # first frame of a stream: no evidence; the invalid-mask value
-        return no_reference_cost(f_tgt, 1 if kind == "cosine" else c, validity, invalid, (h, w))
-    cost, valid = feature_cost_per_reference(f_tgt, f_refs, inv_depth, K, T, kind, reprojected)
-    return _reduce_references(cost, valid, validity, invalid)
-
-
-def _check_invalid(invalid: InvalidCost, kind: CostKind) -> None:
-    if invalid not in INVALID_COSTS:
-        raise ValueError(f"invalid={invalid!r}; expected one of {INVALID_COSTS}")
-    if invalid != "zero" and kind != "cosine":
-        raise ValueError(
-            f"feature_cost(invalid={invalid!r}) is defined for the cosine cost, not {kind!r}"
-        )
-
-
-def _reduce_references(
-    cost: torch.Tensor, valid: torch.Tensor, validity: bool, invalid: InvalidCost
-) -> torch.Tensor:
-    """``(B, R, C, h, w)`` costs and ``(B, R, 1, h, w)`` validity -> ``(B, C [+ 1], h, w)``."""
+        return no_reference_cost(f_tgt, 1, validity, invalid, (h, w))
+    cost, valid = feature_cost_per_reference(f_tgt, f_refs, inv_depth, K, T, reprojected)
     mean = mean_over_references(cost, valid, invalid)
     if validity:
         return torch.cat([mean, valid.to(cost.dtype).mean(dim=1)], dim=1)
@@ -258,21 +201,17 @@ def feature_cost_per_reference(
     inv_depth: torch.Tensor,
     K: torch.Tensor,
     T: torch.Tensor,
-    kind: CostKind = "cosine",
     reprojected: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`feature_cost` before the mean over references (arguments as there): ``(B, R, C',
-    h, w)`` costs (``C' = 1`` for ``cosine``) and ``(B, R, 1, h, w)`` 0/1 validity."""
+    """:func:`feature_cost` before the mean over references (arguments as there): ``(B, R, 1,
+    h, w)`` costs and ``(B, R, 1, h, w)`` 0/1 validity."""
     b, r = f_refs.shape[:2]
     rays, offset = _reprojection(K, T, f_refs) if reprojected is None else reprojected
     warped, valid = sample_reprojected(
         f_refs.flatten(0, 1), rays, offset, inv_depth.repeat_interleave(r, 0)
     )
     warped = warped.unflatten(0, (b, r))
-    if kind == "cosine":
-        cost = 1.0 - cosine_similarity(f_tgt[:, None], warped, dim=2)
-    else:
-        cost = (f_tgt[:, None] - warped).square()
+    cost = 1.0 - cosine_similarity(f_tgt[:, None], warped, dim=2)
     return cost, valid.unflatten(0, (b, r))
 
 
@@ -292,7 +231,6 @@ def feature_cost_volume(
     K: torch.Tensor,
     T: torch.Tensor,
     hypotheses: Sequence[float] = (1.0,),
-    kind: CostKind = "cosine",
     validity: bool = False,
     invalid: InvalidCost = "zero",
 ) -> torch.Tensor:
@@ -301,9 +239,8 @@ def feature_cost_volume(
     # The poses are the same for every hypothesis: one reprojection serves them all.
     shared = _reprojection(K, T, f_refs) if f_refs.shape[1] else None
     if invalid == "consistent" and shared is not None:
-        _check_invalid(invalid, kind)
         per_ref = [
-            feature_cost_per_reference(f_tgt, f_refs, inv_depth * f, K, T, kind, shared)
+            feature_cost_per_reference(f_tgt, f_refs, inv_depth * f, K, T, shared)
             for f in hypotheses
         ]
         seen = seen_at_every_hypothesis([v for _, v in per_ref])
@@ -312,14 +249,14 @@ def feature_cost_volume(
             means.append(seen.to(means[0].dtype).mean(dim=1))
         return torch.cat(means, dim=1)
     costs = [
-        feature_cost(f_tgt, f_refs, inv_depth * f, K, T, kind, validity, invalid, shared)
+        feature_cost(f_tgt, f_refs, inv_depth * f, K, T, validity, invalid, shared)
         for f in hypotheses
     ]
     if len(costs) == 1:
         return costs[0]
     if not validity:
         return torch.cat(costs, dim=1)
-    centre = _centre(hypotheses)
+    centre = centre_hypothesis(hypotheses)
     return torch.cat([c[:, :-1] for c in costs] + [costs[centre][:, -1:]], dim=1)
 
 
@@ -333,17 +270,14 @@ def patch_cost_volume(
     validity: bool = False,
     stride: int = FEATURE_STRIDE,
     invalid: InvalidCost = "zero",
-    grid: PatchGrid = "reference",
     step: int = 1,
 ) -> torch.Tensor:
     """Patch cost at the working resolution, one channel per hypothesis, per feature cell.
 
     Args:
         d_tgt: ``(B, 9, H, W)`` the target's descriptors (:func:`patch_descriptors`) at the
-            working resolution (the refiner keeps them space-to-depth packed behind its
-            features and unpacks them once per forward: :func:`unpack_descriptors`).
-        d_refs: ``(B, R, 9, H, W)`` the references' descriptors (``grid="reference"``), or
-            ``(B, R, 1, H, W)`` their grey images (``grid="target"``).
+            working resolution.
+        d_refs: ``(B, R, 9, H, W)`` the references' descriptors.
         inv_depth: ``(B, 1, H, W)`` inverse depth at the working resolution.
         K: ``(B, 3, 3)`` intrinsics at the working resolution.
         T: ``(B, R, 4, 4)`` target-to-reference poses.
@@ -352,28 +286,21 @@ def patch_cost_volume(
             ``consistent``: of the references valid at every hypothesis).
         stride: the feature cell (``H`` and ``W`` are multiples of it).
         invalid: what an invalid warp costs (module docstring).
-        grid: the pixel grid the patches are taken in (module docstring); with ``target`` a
-            patch is valid where all its nine pixels are.
         step: the cost is evaluated at every ``step``-th pixel of a cell in each direction
-            (``grid="reference"`` only; ``step`` divides ``stride``): at 2 the 3x3 patches of
-            the four pixels still cover the 4x4 cell, at a quarter of the warps.
+            (``step`` divides ``stride``): at 2 the 3x3 patches of the four pixels still cover
+            the 4x4 cell, at a quarter of the warps.
 
     Returns:
         ``(B, len(hypotheses) [+ 1], H / stride, W / stride)``: the mean of
         ``mean_r (1 - cos) * valid`` (``zero``) over each feature cell's evaluated pixels.
     """
-    if grid not in PATCH_GRIDS:
-        raise ValueError(f"patch_cost_volume: grid={grid!r}; expected one of {PATCH_GRIDS}")
-    if step < 1 or stride % step or (step > 1 and grid != "reference"):
-        raise ValueError(
-            f"patch_cost_volume: step={step} must divide stride={stride}, and step > 1 needs "
-            f"grid='reference' (got {grid!r}: its patches need every warped pixel)"
-        )
+    if step < 1 or stride % step:
+        raise ValueError(f"patch_cost_volume: step={step} must divide stride={stride}")
     b, r = d_refs.shape[:2]
     h, w = d_tgt.shape[-2] // stride, d_tgt.shape[-1] // stride
     if r == 0:
         return no_reference_cost(d_tgt, len(hypotheses), validity, invalid, (h, w))
-    centre = _centre(hypotheses)
+    centre = centre_hypothesis(hypotheses)
     # Shared by every hypothesis: the reprojection's depth-independent part and the target's
     # unit descriptors (normalising them once halves the per-hypothesis passes over 9 channels).
     rays, offset = _reprojection(K, T, d_refs)
@@ -392,9 +319,6 @@ def patch_cost_volume(
         warped, valid = sample_reprojected(
             d_refs, rays, offset, (inv_depth * factor).repeat_interleave(r, 0)
         )
-        if grid == "target":
-            warped = patch_descriptors(warped)
-            valid = patch_validity(valid)
         warped = warped.unflatten(0, (b, r))
         dot, square = dot_and_square(unit_tgt, warped)
         sim = dot * torch.rsqrt(square.clamp_min(_NORM_EPS**2))
@@ -431,7 +355,7 @@ def hypothesis_contrast(cost: torch.Tensor, hypotheses: Sequence[float]) -> torc
     Returns:
         ``(B, C, h, w)``.
     """
-    n_hypotheses, centre = len(hypotheses), _centre(hypotheses)
+    n_hypotheses, centre = len(hypotheses), centre_hypothesis(hypotheses)
     if not 0 < n_hypotheses <= cost.shape[1]:
         raise ValueError(
             f"hypothesis_contrast: {n_hypotheses} hypotheses for a cost with {cost.shape[1]} "
@@ -447,43 +371,6 @@ def hypothesis_contrast(cost: torch.Tensor, hypotheses: Sequence[float]) -> torc
     return torch.cat(parts, dim=1)
 
 
-def hypothesis_parallax(
-    inv_depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor, pixel_scale: float = 1.0
-) -> torch.Tensor:
-    """How far a +-10 % change of inverse depth moves each pixel's match, as a network input.
-
-    A cost can only tell depths apart by the displacement they cause in the references: far
-    surfaces, short baselines, a narrow field of view or a small working size leave a flat,
-    uninformative cost, large displacements an aliased one. The cost alone cannot tell a flat
-    cost of a distant wall from that of a textureless one; this channel can.
-
-    Args:
-        inv_depth: ``(B, 1, h, w)`` current inverse depth.
-        K: ``(B, 3, 3)`` intrinsics at ``(h, w)``.
-        T: ``(B, R, 4, 4)`` target-to-reference poses.
-        pixel_scale: pixels of the cost's resolution per pixel of ``(h, w)`` (e.g. 4 for a cost
-            at the working size read at the stride-4 feature size).
-
-    Returns:
-        ``(B, 1, h, w)`` ``log(1 + d)``, ``d`` the mean over references of the distance (in
-        pixels of the cost's resolution, at most :data:`PARALLAX_MAX_PX`) between the
-        projections at 0.9x and 1.1x the inverse depth; 0 without references.
-    """
-    b, r = T.shape[:2]
-    if r == 0:
-        return inv_depth.new_zeros(b, 1, *inv_depth.shape[-2:])
-    inv = inv_depth.repeat_interleave(r, 0).clamp_min(1e-6)
-    Kr = K.repeat_interleave(r, 0)
-    Tr = T.flatten(0, 1).to(inv_depth.dtype)
-    lo, hi = (
-        project(transform_points(Tr, backproject(1.0 / (inv * f), Kr)), Kr)[0]
-        for f in PARALLAX_FACTORS
-    )
-    dist = (hi - lo).square().sum(dim=1, keepdim=True).sqrt() * pixel_scale
-    dist = dist.clamp(max=PARALLAX_MAX_PX).unflatten(0, (b, r)).mean(dim=1)
-    return torch.log1p(dist)
-
-
 # Bounds of hypothesis_vertex: the smallest curvature its Newton step divides by (cost per
 # (log inverse depth)^2; a cell's cost changes by ~0.02 over one 10 % step where the cost
 # resolves depth, a curvature of ~4), and the largest step, in spans of the hypotheses.
@@ -494,7 +381,7 @@ VERTEX_MAX_SPANS = 2.0
 def vertex_hypotheses(hypotheses: Sequence[float]) -> tuple[int, int, int]:
     """Indices of the centre hypothesis and its nearest neighbours below and above it, as
     ``(below, centre, above)``, for :func:`hypothesis_vertex` (``ValueError`` without both)."""
-    centre = _centre(hypotheses)
+    centre = centre_hypothesis(hypotheses)
     order = sorted(range(len(hypotheses)), key=lambda i: hypotheses[i])
     k = order.index(centre)
     if k == 0 or k == len(hypotheses) - 1:

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
+from vimd.ops.inverse import invert_intrinsics
+
 # TartanAir stores poses in NED axes (x forward, y right, z down); this permutation maps NED
 # axes onto OpenCV camera axes (x right, y down, z forward).
 NED_TO_OPENCV = np.array(
@@ -71,7 +73,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """
     b, _, h, w = depth.shape
     grid = pixel_grid(h, w, depth.device, depth.dtype).reshape(1, 3, h * w)
-    rays = torch.linalg.inv(K.to(depth.dtype)) @ grid  # (B, 3, HW)
+    rays = invert_intrinsics(K.to(depth.dtype)) @ grid  # (B, 3, HW)
     return (rays * depth.reshape(b, 1, h * w)).reshape(b, 3, h, w)
 
 
@@ -140,7 +142,7 @@ def reprojection(
     )
     P = to_grid @ K  # (B, 3, 3)
     grid = pixel_grid(h, w, K.device, dtype).reshape(1, 3, h * w)
-    rays = (P @ T[:, :3, :3] @ torch.linalg.inv(K)) @ grid  # (B, 3, HW)
+    rays = (P @ T[:, :3, :3] @ invert_intrinsics(K)) @ grid  # (B, 3, HW)
     offset = P @ T[:, :3, 3:]  # (B, 3, 1)
     return rays, offset
 

@@ -52,6 +52,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from vimd.files import atomic_open, atomic_write_text
+from vimd.models.refiner_upgrade import is_flat_refiner_config, upgrade_flat_refiner_config
 
 log = logging.getLogger(__name__)
 
@@ -409,7 +410,9 @@ MOVED_MODULES: dict[str, str] = {
 
 def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
     """``cfg`` with every ``_target_`` in a moved module (:data:`MOVED_MODULES`) renamed to
-    its new module (logged once, naming ``where``); the same object when none moved."""
+    its new module and every flat refiner config nested (:func:`vimd.models.refiner_upgrade.
+    upgrade_flat_refiner_config`), logged once naming ``where``; the same object when none
+    moved."""
 
     moved: list[str] = []
 
@@ -422,6 +425,9 @@ def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
                 if module in MOVED_MODULES:
                     out["_target_"] = f"{MOVED_MODULES[module]}.{name}"
                     moved.append(f"{target} -> {out['_target_']}")
+            if is_flat_refiner_config(out):  # the refiner's flat keys of 3b1dba3 -> its parts
+                out = upgrade_flat_refiner_config(out)
+                moved.append("flat refiner keys -> model.net.{widths,inputs,init,cost,layout}")
             return out
         if isinstance(node, list):
             return [rewrite(v) for v in node]
@@ -430,7 +436,7 @@ def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
     upgraded = rewrite(OmegaConf.to_container(cfg, resolve=False))
     if not moved:
         return cfg
-    log.info("%s: classes of moved modules renamed: %s", where, ", ".join(sorted(set(moved))))
+    log.info("%s: moved classes and keys renamed: %s", where, ", ".join(sorted(set(moved))))
     return OmegaConf.create(upgraded)
 
 
