@@ -14,26 +14,29 @@ import pytest
 import torch
 from helpers.views import rendered_views
 
+from vimd.ops.inverse import inverse_3x3, invert_intrinsics
 from vimd.ops.pose_refinement import refine_relative_poses, twist_to_pose
+from vimd.ops.resize import antialias_matrix, resize
 from vimd.workflow.export import (
     INPUT_NAMES,
     RefinerExport,
-    antialias_matrix,
     check_onnx,
     example_inputs,
     export_onnx,
     input_names,
-    inverse_3x3,
     main,
-    onnx_friendly_inverse,
-    onnx_friendly_resize,
 )
 from vimd.workflow.runtime import load_model
 
 
-def test_inverse_3x3_matches_linalg() -> None:
+def test_inverse_3x3_matches_linalg(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The closed form equals LAPACK's inverse; eagerly the intrinsics are inverted by LAPACK
+    (bit for bit as before), while exporting by the closed form."""
     A = torch.randn(4, 2, 3, 3, dtype=torch.float64) + 3 * torch.eye(3, dtype=torch.float64)
     torch.testing.assert_close(inverse_3x3(A), torch.linalg.inv(A))
+    assert torch.equal(invert_intrinsics(A), torch.linalg.inv(A))
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    assert torch.equal(invert_intrinsics(A), inverse_3x3(A))
 
 
 @pytest.mark.slow
@@ -60,9 +63,10 @@ def test_export_matches_pytorch(tmp_path: Path, trained_run: Path) -> None:
     assert errors["log_var"] < 1e-3 * float(log_var.abs().max()) + 1e-5, errors
 
 
-def test_antialias_matrix_equals_torch_resize() -> None:
+def test_antialias_matrix_equals_torch_resize(monkeypatch: pytest.MonkeyPatch) -> None:
     """The export's stand-in for antialiased F.interpolate equals it (both modes, shrinking
-    and a mixed shrink/grow), including the non-integer 480x640 -> 288x384 of VOID."""
+    and a mixed shrink/grow), including the non-integer 480x640 -> 288x384 of VOID; `resize`
+    takes it only while exporting."""
     import torch.nn.functional as F
 
     g = torch.Generator().manual_seed(0)
@@ -77,11 +81,15 @@ def test_antialias_matrix_equals_torch_resize() -> None:
             a_h = antialias_matrix(hw_in[0], hw_out[0], mode)
             a_w = antialias_matrix(hw_in[1], hw_out[1], mode)
             torch.testing.assert_close(a_h @ x @ a_w.T, ref, atol=2e-6, rtol=0)
-    # A plain (not antialiased) resize still goes to torch while exporting.
-    x = torch.rand(1, 1, 8, 8, generator=g)
-    with onnx_friendly_resize():
-        y = F.interpolate(x, size=(4, 4), mode="bicubic", align_corners=False)
-    torch.testing.assert_close(y, F.interpolate(x, size=(4, 4), mode="bicubic"))
+    x = torch.rand(1, 1, 48, 64, generator=g)
+    eager = resize(x, (24, 32))
+    assert torch.equal(eager, F.interpolate(x, size=(24, 32), mode="bicubic", antialias=True))
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    exported = resize(x, (24, 32))
+    assert not torch.equal(exported, eager)  # the matrix form ran
+    torch.testing.assert_close(exported, eager, atol=2e-6, rtol=0)
+    # Growing needs no antialiasing: the plain resize, which ONNX has.
+    assert torch.equal(resize(x, (96, 128)), F.interpolate(x, size=(96, 128), mode="bicubic"))
 
 
 def _perturbed(net: torch.nn.Module) -> torch.nn.Module:
@@ -107,8 +115,8 @@ class _PoseRefinement(torch.nn.Module):
 
 
 def test_export_with_pose_refinement_matches_pytorch(tmp_path: Path) -> None:
-    """model.net.pose_refinement (Gauss-Newton alignment of the poses inside the refiner) is
-    part of the graph: its exp map, 6x6 solve and median export as plain operators, and
+    """model.net.cost.patches.pose_alignment (Gauss-Newton alignment of the poses inside the
+    refiner) is part of the graph: its exp map, 6x6 solve and median export as plain operators, and
     onnxruntime gives PyTorch's refined poses and the refiner's output."""
     ort = pytest.importorskip("onnxruntime")
     from vimd.models.refiner import VIMDRefiner
@@ -124,23 +132,22 @@ def test_export_with_pose_refinement_matches_pytorch(tmp_path: Path) -> None:
         refined = _PoseRefinement()(*inputs)
     assert (refined - T).abs().max() > 1e-3, "the poses must move"
     path = tmp_path / "poses.onnx"
-    with torch.no_grad(), onnx_friendly_inverse():
+    with torch.no_grad():
         torch.onnx.export(_PoseRefinement(), inputs, str(path), opset_version=17, dynamo=False)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {i.name: x.numpy() for i, x in zip(session.get_inputs(), inputs, strict=True)}
     onnx_poses = torch.from_numpy(session.run(None, feed)[0])
     torch.testing.assert_close(onnx_poses, refined, atol=1e-5, rtol=0)
 
-    for realign in (False, True):  # pose_realign: aligned again before the second iteration
-        torch.manual_seed(0)
-        kwargs = dict(working_hw=(48, 64), iterations=2, image_cost=True, pose_refinement=3)
-        net = _perturbed(VIMDRefiner(**kwargs, pose_realign=realign).eval())
-        x = example_inputs(1, 48, 64, 2, seed=3, names=input_names(net))
-        with torch.no_grad():
-            inv, _ = RefinerExport(net, 2)(*x)
-        path = export_onnx(net, tmp_path / f"refiner_{realign}.onnx", iters=2, height=48, width=64)
-        errors = check_onnx(net, path, iters=2, height=48, width=64)
-        assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
+    torch.manual_seed(0)
+    cost = {"patches": {"pose_alignment": {"iterations": 3}}}
+    net = _perturbed(VIMDRefiner(working_hw=(48, 64), iterations=2, cost=cost).eval())
+    x = example_inputs(1, 48, 64, 2, seed=3, names=input_names(net))
+    with torch.no_grad():
+        inv, _ = RefinerExport(net, 2)(*x)
+    path = export_onnx(net, tmp_path / "refiner.onnx", iters=2, height=48, width=64)
+    errors = check_onnx(net, path, iters=2, height=48, width=64)
+    assert errors["inv_depth"] < 1e-4 * float(inv.abs().max()) + 1e-5, errors
 
 
 def test_readme_export_command(tmp_path: Path, trained_run: Path) -> None:
@@ -210,7 +217,7 @@ def test_export_cli_errors(tmp_path: Path, capsys, trained_run: Path) -> None:  
 def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     """The residual recipe's extra inputs (scaffold_raw, knots) are graph inputs and match,
     with the patch cost (every second pixel, references counted where they see every
-    hypothesis), the parallax input, the cost contrast and the cost's vertex in the graph."""
+    hypothesis), the cost contrast and the cost's vertex in the graph."""
     pytest.importorskip("onnxruntime")
     from vimd.models.refiner import VIMDRefiner
 
@@ -218,21 +225,16 @@ def test_export_with_raw_scaffold_and_knot_inputs(tmp_path: Path) -> None:
     net = VIMDRefiner(
         working_hw=(32, 48),
         iterations=2,
-        scaffold_encoding="log",
-        depth_encoding="log_mean",
-        init_base="scaffold",
-        init_scale="exp",
-        output_upsample="scale",
-        cost_hypotheses=(0.9, 1.0, 1.1),
-        cost_validity=True,
-        knot_inputs=True,
-        context_image=True,
-        image_cost=True,
-        cost_parallax=True,
-        cost_contrast=True,
-        cost_vertex=True,
-        cost_invalid="consistent",
-        patch_step=2,
+        inputs={"depth": "log_mean", "scaffold": "log", "knots": True},
+        init={"base": "scaffold", "scale": "exp", "upsample": "scale"},
+        cost={
+            "hypotheses": (0.9, 1.0, 1.1),
+            "validity": True,
+            "invalid": "consistent",
+            "contrast": True,
+            "vertex": True,
+            "patches": {"step": 2},
+        },
     )
     net = _perturbed(net.eval())
     assert input_names(net) == (*INPUT_NAMES, "scaffold_raw", "knots")
@@ -260,7 +262,7 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path, runtime: str) -> Non
     from vimd.workflow.export import OnnxRefiner, input_names
 
     torch.manual_seed(0)
-    net = VIMDRefiner(working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True)
+    net = VIMDRefiner(working_hw=(32, 48), iterations=2, inputs={"scaffold": "log", "knots": True})
     net = _perturbed(net.eval())
     names = input_names(net)
     x = dict(zip(names, example_inputs(3, 48, 64, 2, seed=2, names=names), strict=True))
@@ -277,7 +279,7 @@ def test_onnx_refiner_runs_like_the_refiner(tmp_path: Path, runtime: str) -> Non
     # Other weights: another digest, so a stale graph is never reused.
     other = _perturbed(
         VIMDRefiner(
-            working_hw=(32, 48), iterations=2, scaffold_encoding="log", knot_inputs=True
+            working_hw=(32, 48), iterations=2, inputs={"scaffold": "log", "knots": True}
         ).eval()
     )
     assert OnnxRefiner(other, tmp_path / "cache").digest != runner.digest

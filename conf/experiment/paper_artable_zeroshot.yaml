@@ -7,7 +7,7 @@
 # One run per table keeps the rows apart: add data.sequences=[table1] (or [table2]).
 defaults:
   - override /data: ar_table
-  - override /model: vimd
+  - override /model: vimd_large
   - override /model/backbone: dpt_hybrid
 
 task_name: paper_artable_zeroshot

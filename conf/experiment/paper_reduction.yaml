@@ -7,7 +7,7 @@
 #   vimd-report logs/paper_reduction --table reduction
 defaults:
   - override /data: void
-  - override /model: vimd
+  - override /model: vimd_large
   - override /model/backbone: dpt_hybrid
 
 task_name: paper_reduction

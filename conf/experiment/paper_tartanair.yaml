@@ -7,7 +7,7 @@
 #   python eval.py  experiment=paper_tartanair model=ga             # the GA row
 defaults:
   - override /data: tartanair
-  - override /model: vimd
+  - override /model: vimd_large
   - override /model/backbone: dpt_hybrid
   - override /trainer: gpu
 

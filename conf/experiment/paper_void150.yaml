@@ -8,7 +8,7 @@
 # The paper trained on 2 GPUs: add `trainer=ddp data.batch_size=4` for a global batch of 8.
 defaults:
   - override /data: void
-  - override /model: vimd
+  - override /model: vimd_large
   - override /model/backbone: dpt_hybrid
   - override /trainer: gpu
 

@@ -1,4 +1,8 @@
-# The VIMD refiner, the residual recipe (`model=vimd_paper`: the paper's choices): `python train.py`.
+# The VIMD refiner as the accuracy benchmark trains and reports it (`python train.py`,
+# `experiment=synthetic_benchmark`): the paper's iterative refiner with a residual start, a
+# patch cost in place of the ResNet-18 feature cost and a 32-channel update, sized so that it
+# trains on a CPU. Why each choice: docs/decisions.md. `model=vimd_paper` is the paper's
+# refiner, `model=vimd_large` the full-size one.
 defaults:
   - backbone: precomputed
   # null | correspondence (conf/model/feature_loss/): an extra training loss on the encoder.
@@ -8,9 +12,16 @@ defaults:
 
 method_name: vimd
 iterations: 3
-uncertainty: true
+# L1 on log depth without a log-variance head: with the Laplace NLL the loss fell through the
+# variance head while the depth drifted. `uncertainty=true loss.kind=laplace`: the paper's.
+uncertainty: false
+# Exact reference poses in half of the training steps where the data has them (VIO poses in
+# the others, and at validation and test): the update learns on geometry where the cost is
+# informative, and that the poses it meets later are not exact.
+training_poses: auto
+training_gt_fraction: 0.5
 
-# The residual recipe drops knots whose log ratio is 0.25 (28 %) off their 8 neighbours' median.
+# Drop knots whose log ratio is 0.25 (28 %) off their 8 neighbours' median.
 aligner:
   outlier_threshold: 0.25
 
@@ -18,62 +29,54 @@ net:
   _target_: vimd.models.refiner.VIMDRefiner
   working_hw: [288, 384]
   iterations: ${..iterations}
-  cost: cosine            # cosine | sqdiff
-  feature_dim: 64
-  hidden_dim: 128
-  context_dim: 32         # 64 = research code
-  proj_dim: 32            # 128 = research code
   num_refs: 2
   detach: true
   uncertainty: ${..uncertainty}
   min_depth: ${..min_depth}
   max_depth: ${..max_depth}
-  # Local ImageNet weights of the ResNet-18 trunk (e.g. ${paths.weights_dir}/resnet18.a1_in1k.safetensors);
-  # null = random init. Nothing is downloaded.
-  pretrained_path: null
-  feature_model: resnet18
-  ga_mean: 0.729
-  ga_std: 0.210
-  scaffold_mean: 0.404
-  scaffold_std: 0.117
-  context_norm: batch
-  upsample_intermediate: false
-  channels_last: true
-  input_resize: bicubic   # bicubic | bilinear | area
-  head_dim: 16            # 32 = research code
-  context_width: 48       # channels of the context encoder's stride-2 stage (x2 at stride 4)
-  # How the refiner reads its inputs and starts (vimd.models.refiner docstring). Defaults: the
-  # residual recipe that starts from GA x scaffold; the paper's choice is the first of each
-  # list (`model=vimd_paper` sets them all). The accuracy benchmark measured each.
-  scaffold_encoding: log      # minmax | log
-  depth_encoding: log_mean    # fixed | log_mean
-  init_base: scaffold         # ga | scaffold
-  init_scale: exp             # relu | exp
-  output_upsample: scale      # depth | scale
-  cost_hypotheses: [0.9, 1.0, 1.1]  # inverse-depth factors of the cost ([1.0]: the paper's one)
-  cost_validity: true         # append the fraction of valid warps to the cost
-  cost_invalid: zero          # zero | neutral | consistent: the cost of an invalid warp (refiner docstring)
-  cost_parallax: false        # + the pixels a 10 % inverse-depth change moves each match
-  cost_contrast: false        # costs as [level, differences]: the update wakes early (report 12-22 s7)
-  # + each cost's parabola-vertex step and curvature (refiner docstring); with cost_contrast on
-  # two seeds -7.3 / -4.5 / +4.8 % (docs/accuracy_benchmark_2026-12-24.md, section 1): off
-  cost_vertex: false
-  knot_inputs: true           # knot density + mean knot log ratio as context inputs
-  context_image: false        # the target image (grey) as a context input
-  # + a 3x3 patch cost at the working resolution per hypothesis (working size a multiple of
-  # 4): at 128x160 and a 0.10 m baseline the stride-4 features cannot resolve a 10 % error.
-  image_cost: true
-  feature_cost: true          # the stride-4 feature cost (false: patch cost only, no ResNet)
-  patch_grid: reference       # reference | target: the grid the cost's 3x3 patches are taken in
-  patch_step: 1               # 2: the patch cost at every 2nd pixel of a cell (a quarter of the warps)
-  # Gauss-Newton steps aligning each reference to the target photometrically with the initial
-  # depth before the iterations (0: VIO poses as given; needs image_cost). The prior is the
-  # VIO error per axis (vimd.ops.pose_refinement). On in model=vimd_fast, where it was
-  # measured (docs/accuracy_benchmark_2026-12-22.md, section 4).
-  pose_refinement: 0
-  pose_realign: false       # align again before every later iteration, with its depth
-  pose_prior_rotation_deg: 0.25
-  pose_prior_translation_m: 0.005
+  widths:
+    hidden: 32          # the update's separable convolutions are ~4x cheaper than at 64
+    context: 32
+    projection: 32
+    head: 16
+    context_stage: 48   # 32 lost accuracy on every world
+    context_norm: batch
+  inputs:
+    depth: log_mean     # log(Z / geometric mean): independent of the scene's depth range
+    scaffold: log       # keeps the size of the correction the sparse points ask for
+    knots: true         # where the scaffold is measured and where only interpolated
+    ga_mean: 0.729
+    ga_std: 0.210
+    scaffold_mean: 0.404
+    scaffold_std: 0.117
+    resize: bicubic
+  init:
+    base: scaffold      # start from GA x scaffold, the no-learning baseline: learn the residual
+    scale: exp
+    upsample: scale     # keep the prior's full-resolution edges
+  cost:
+    hypotheses: [0.9, 1.0, 1.1]
+    validity: true
+    # Over the references that see a pixel at every hypothesis: a hypothesis whose warp
+    # leaves a reference no longer looks better for it.
+    invalid: consistent
+    contrast: true      # the update reads each cost's level and its differences
+    vertex: true        # and the Newton step to its parabola's vertex
+    # At the benchmark's 128x160 the stride-4 features resolve depth no better than the
+    # patches do, and the ResNet-18 trunk was most of a training step.
+    features: null
+    patches:
+      step: 2           # every second pixel of a cell: a quarter of the warps
+      # The VIO poses aligned photometrically to the target with the initial depth.
+      pose_alignment:
+        iterations: 5
+        prior_rotation_deg: 0.25
+        prior_translation_m: 0.005
+  layout:
+    channels_last: true
+    upsample_intermediate: false
 
 loss:
-  kind: laplace
+  kind: l1
+  # Relative error: near surfaces, where iMAE is made, weigh ~1/D more.
+  space: log

@@ -147,7 +147,6 @@ class StreamingRefiner:
             iters,
             scaffold_raw=scaffold_raw,
             knots=knots,
-            image=image if self.refiner.context_image else None,
             descriptors=descriptors,
         )
         self.cache[frame_id] = (codes, T_world_cam)
