@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,26 +11,27 @@ import torch
 import torch.nn.functional as F
 from helpers.views import render_pair, rendered_views
 
+from vimd.models.cost import FrameCodes, MultiViewCost, cost_channels
 from vimd.models.cost_volume import (
     NEUTRAL_COST,
-    PARALLAX_MAX_PX,
     VERTEX_MAX_SPANS,
     cosine_similarity,
+    feature_cost,
     feature_cost_per_reference,
     feature_cost_volume,
     hypothesis_contrast,
-    hypothesis_parallax,
     hypothesis_vertex,
     mean_over_references,
     patch_cost_volume,
     patch_descriptors,
-    patch_validity,
     unpack_descriptors,
 )
+from vimd.models.encodings import encode_knots, encode_scaffold
 from vimd.models.features import FeatureEncoder
 from vimd.models.ga import GlobalAlignmentModel
 from vimd.models.prediction import DepthPrediction
 from vimd.models.refiner import VIMDRefiner
+from vimd.models.refiner_config import CostConfig, RefinerConfigError, as_config
 from vimd.models.update import SepConvGRU, same_layout
 from vimd.ops.geometry import relative_pose, scale_intrinsics
 from vimd.ops.pose_refinement import (
@@ -75,13 +77,12 @@ def perturb_heads(model: VIMDRefiner, scale: float = 0.05) -> None:
     [
         {},  # paper config
         {"iterations": 0},
-        {"cost": "sqdiff"},
         {"uncertainty": False},
         {"detach": False, "num_refs": 1},
-        {"context_dim": 64, "proj_dim": 128, "hidden_dim": 96},
-        {"working_hw": None, "iterations": 1, "channels_last": False},
+        {"widths": {"context": 64, "projection": 128, "hidden": 96}},
+        {"working_hw": None, "iterations": 1, "layout": {"channels_last": False}},
     ],
-    ids=["paper", "no_gru", "sqdiff", "no_uncert", "no_detach_1ref", "code_sizes", "native"],
+    ids=["paper", "no_gru", "no_uncert", "no_detach_1ref", "code_sizes", "native"],
 )
 def test_refiner_shapes_range_finite(kwargs: dict) -> None:
     kwargs = {"working_hw": WORK, **kwargs}
@@ -115,14 +116,12 @@ def test_untrained_refiner_returns_ga() -> None:
 
 
 RESIDUAL = {
-    "scaffold_encoding": "log",
-    "depth_encoding": "log_mean",
-    "init_base": "scaffold",
-    "init_scale": "exp",
-    "output_upsample": "scale",
-    "cost_hypotheses": (0.9, 1.0, 1.1),
-    "cost_validity": True,
+    "inputs": {"scaffold": "log", "depth": "log_mean"},
+    "init": {"base": "scaffold", "scale": "exp", "upsample": "scale"},
+    "cost": {"hypotheses": (0.9, 1.0, 1.1), "validity": True},
 }
+# The patch cost alone (no feature encoder) at three hypotheses.
+PATCHES_ONLY = {"hypotheses": (0.9, 1.0, 1.1), "features": None, "patches": {}}
 
 
 def with_raw_scaffold(x: dict[str, torch.Tensor], seed: int = 3) -> dict[str, torch.Tensor]:
@@ -143,7 +142,9 @@ def test_untrained_residual_refiner_returns_ga_times_scaffold_at_native_size() -
     )
     # With the paper's bicubic upsampling of the depth itself the baseline is only approximate.
     paper_up = VIMDRefiner(
-        working_hw=WORK, iterations=2, **{**RESIDUAL, "output_upsample": "depth"}
+        working_hw=WORK,
+        iterations=2,
+        **{**RESIDUAL, "init": {**RESIDUAL["init"], "upsample": "depth"}},
     )
     approx = paper_up.eval()(**x).final_inv_depth
     assert not torch.allclose(approx, pred.final_inv_depth, atol=1e-4)
@@ -162,10 +163,12 @@ def test_residual_options_shapes_gradients_and_errors() -> None:
     assert model.context.stem[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="scaffold_raw"):
         model(**make_inputs())
-    with pytest.raises(ValueError, match="init_base"):
-        VIMDRefiner(init_base="sml")
-    with pytest.raises(ValueError, match="cost_hypotheses"):
-        VIMDRefiner(cost_hypotheses=[])
+    with pytest.raises(RefinerConfigError, match=r"model\.net\.init\.base='sml'"):
+        VIMDRefiner(init={"base": "sml"})
+    with pytest.raises(RefinerConfigError, match=r"model\.net\.cost\.hypotheses=\[\]"):
+        VIMDRefiner(cost={"hypotheses": []})
+    with pytest.raises(RefinerConfigError, match=r"unknown key\(s\) model\.net\.init\.bas"):
+        VIMDRefiner(init={"bas": "ga"})
 
 
 def test_log_scaffold_encoding_keeps_the_correction_magnitude() -> None:
@@ -174,12 +177,12 @@ def test_log_scaffold_encoding_keeps_the_correction_magnitude() -> None:
     ramp = torch.linspace(0, 1, W).view(1, 1, 1, W).expand(1, 1, H, W)
     small, large = 1.0 + 0.02 * ramp, 1.0 + 0.4 * ramp
     norm = (ramp - ramp.min()) / (ramp.max() - ramp.min())
-    enc_small = model._encode_scaffold(norm, small)
-    enc_large = model._encode_scaffold(norm, large)
+    enc_small = encode_scaffold(model.inputs, norm, small)
+    enc_large = encode_scaffold(model.inputs, norm, large)
     assert float(enc_large.abs().max()) > 10 * float(enc_small.abs().max())
     paper = VIMDRefiner(working_hw=WORK, iterations=0)
     torch.testing.assert_close(
-        paper._encode_scaffold(norm, small), paper._encode_scaffold(norm, large)
+        encode_scaffold(paper.inputs, norm, small), encode_scaffold(paper.inputs, norm, large)
     )
 
 
@@ -191,7 +194,7 @@ def test_inference_skips_intermediate_upsampling_same_final() -> None:
     x = make_inputs()
     with torch.no_grad():
         fast = model(**x)
-        model.upsample_intermediate = True
+        model.layout = dataclasses.replace(model.layout, upsample_intermediate=True)
         every = model(**x)
     assert len(fast.inv_depth) == 1 and len(fast.inv_depth_lowres) == 4
     assert len(every.inv_depth) == 4
@@ -203,8 +206,8 @@ def test_inference_skips_intermediate_upsampling_same_final() -> None:
 
 def test_channels_last_does_not_change_outputs() -> None:
     torch.manual_seed(0)
-    a = VIMDRefiner(working_hw=WORK, iterations=2, channels_last=True)
-    b = VIMDRefiner(working_hw=WORK, iterations=2, channels_last=False)
+    a = VIMDRefiner(working_hw=WORK, iterations=2, layout={"channels_last": True})
+    b = VIMDRefiner(working_hw=WORK, iterations=2, layout={"channels_last": False})
     perturb_heads(a)
     b.load_state_dict(a.state_dict())
     a.eval()
@@ -226,7 +229,7 @@ def test_gru_inputs_stay_channels_last() -> None:
     assert kept.is_contiguous(memory_format=torch.channels_last) and not kept.is_contiguous()
     assert torch.equal(kept, torch.cat([like, plane], 1))
     assert same_layout(plane, like.contiguous()) is plane
-    model = VIMDRefiner(working_hw=WORK, iterations=1, channels_last=True).eval()
+    model = VIMDRefiner(working_hw=WORK, iterations=1, layout={"channels_last": True}).eval()
     seen = []
     model.update.gru.zr_h.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
     with torch.no_grad():
@@ -286,8 +289,10 @@ def test_iteration_options_and_errors() -> None:
         no_gru(**x, iters=1)
     with pytest.raises(ValueError, match="num_refs=3"):
         VIMDRefiner(working_hw=WORK, num_refs=3)(**x)
-    with pytest.raises(ValueError, match="cost"):
-        VIMDRefiner(cost="l2")  # type: ignore[arg-type]
+    with pytest.raises(RefinerConfigError, match="model.net.cost must be a mapping"):
+        VIMDRefiner(cost="sqdiff")  # type: ignore[arg-type]
+    with pytest.raises(RefinerConfigError, match="model.net.iterations=-1"):
+        VIMDRefiner(iterations=-1)
     with pytest.raises(FileNotFoundError, match="no_such_weights"):
         FeatureEncoder(pretrained_path="/nonexistent/no_such_weights.pth")
 
@@ -358,7 +363,7 @@ def test_cost_is_lowest_at_true_depth() -> None:
         feat_hw = tuple(feats.shape[-2:])
         K_feat = model.feature_intrinsics(K, (h, w), (h, w), feat_hw)
         inv = torch.nn.functional.interpolate(1.0 / depth, size=feat_hw, mode="area")
-        costs = {s: model.cost_volume(f_tgt, f_refs, inv / s, K_feat, T) for s in (1.0, 0.8, 1.25)}
+        costs = {s: feature_cost(f_tgt, f_refs, inv / s, K_feat, T) for s in (1.0, 0.8, 1.25)}
     # pixels seen by both references at every hypothesis (cost 0 elsewhere means "invalid")
     valid = (costs[1.0] > 0) & (costs[0.8] > 0) & (costs[1.25] > 0)
     assert valid.float().mean() > 0.5
@@ -367,7 +372,7 @@ def test_cost_is_lowest_at_true_depth() -> None:
     assert frac > 0.7, f"true depth has the lowest cost at only {frac:.2f} of the pixels"
     # and the sign convention of T matters: the inverted poses must do clearly worse
     with torch.no_grad():
-        wrong = model.cost_volume(f_tgt, f_refs, inv, K_feat, torch.linalg.inv(T))
+        wrong = feature_cost(f_tgt, f_refs, inv, K_feat, torch.linalg.inv(T))
     assert costs[1.0][valid].mean() < 0.8 * wrong[valid].mean()
 
 
@@ -429,11 +434,12 @@ def test_ga_model_returns_clamped_ga_and_has_no_parameters() -> None:
 
 
 def test_knot_inputs_give_density_and_mean_log_ratio() -> None:
-    model = VIMDRefiner(working_hw=WORK, iterations=0, knot_inputs=True, **RESIDUAL)
+    inputs = {**RESIDUAL["inputs"], "knots": True}
+    model = VIMDRefiner(working_hw=WORK, iterations=0, **{**RESIDUAL, "inputs": inputs})
     assert model.context.stem[0].in_channels == 4
     knots = torch.zeros(1, 1, H, W)
     knots[0, 0, 20, 20], knots[0, 0, 21, 21] = 1.2, 0.9  # both near working pixel (10, 10)
-    density, mean_log = model._encode_knots(knots, WORK)
+    density, mean_log = encode_knots(knots, WORK)
     assert float(density.sum()) == pytest.approx(2.0, rel=0.05)  # two knots in all
     assert float(density[0, 0, 10, 10]) == float(density.max()) > 0.2
     expected = (np.log(1.2) + np.log(0.9)) / 2 / 0.25
@@ -466,33 +472,24 @@ def test_cosine_similarity_equals_normalised_dot_and_is_finite_on_flat_patches()
     assert torch.equal(unpack_descriptors(packed[:, None].expand(2, 3, -1, -1, -1))[:, 1], a)
 
 
-@pytest.mark.parametrize("grid", ["reference", "target"])
-def test_image_cost_resolves_ten_percent_of_depth(grid: str) -> None:
+def test_image_cost_resolves_ten_percent_of_depth() -> None:
     # The patch cost at the working resolution must tell a 10 % depth error from the truth:
     # its channel at the true inverse depth is the lowest of the 0.9 / 1.0 / 1.1 hypotheses
     # over most feature cells, and a depth that is 10 % too far moves the minimum to 1.1.
-    # Either patch grid: a frame packs nine descriptor channels, or its grey image.
     v = rendered_views()
     h, w = v["images"].shape[-2:]
-    model = VIMDRefiner(
-        working_hw=(h, w),
-        iterations=1,
-        image_cost=True,
-        cost_hypotheses=(0.9, 1.0, 1.1),
-        patch_grid=grid,
-    ).eval()
-    channels = 9 if grid == "reference" else 1
+    model = VIMDRefiner(working_hw=(h, w), iterations=1, cost=PATCHES_ONLY).eval()
     with torch.no_grad():
-        packed = model.encode_images(model.prepare_image(v["images"]))[:, model.feature_dim :]
-        assert packed.shape == (3, channels * 16, h // 4, w // 4)
+        packed = model.encode_images(model.prepare_image(v["images"]))
+        assert model.feature_dim == 0 and packed.shape == (3, 9 * 16, h // 4, w // 4)
         inv = 1.0 / v["depth"]
-
-        desc = unpack_descriptors(packed)
-        assert desc.shape == (3, channels, h, w)
-        d_tgt = desc[:1] if grid == "reference" else patch_descriptors(desc[:1])
+        frames = FrameCodes.from_packed(packed[:1], packed[1:][None], model.cost)
+        assert frames.patches is not None and frames.patches[0].shape == (1, 9, h, w)
 
         def lowest(inv_depth: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
-            cost = model._image_cost(d_tgt, desc[1:][None], inv_depth, v["K"], T)
+            cost_fn = MultiViewCost(model.cost, frames, v["K"], (h, w), (h, w), T)
+            cost = cost_fn(inv_depth)
+            assert cost.shape == (1, cost_fn.out_channels, h // 4, w // 4)
             return cost.argmin(dim=1)[cost.amax(dim=1) > 0]
 
         at_truth = lowest(inv, v["T"])
@@ -518,96 +515,6 @@ def test_patch_descriptors_are_zero_mean_3x3_neighbourhoods() -> None:
     torch.testing.assert_close(patch_descriptors(rgb)[0], expected, atol=1e-6, rtol=0)
     torch.testing.assert_close(patch_descriptors(grey), patch_descriptors(rgb), atol=0, rtol=0)
     assert patch_descriptors(torch.full((1, 1, 5, 5), 0.7)).abs().max() < 1e-6  # flat: zero
-
-
-def test_patch_validity_needs_all_nine_pixels_and_outside_counts_valid() -> None:
-    valid = torch.ones(1, 1, 6, 8)
-    valid[0, 0, 2, 5] = 0
-    out = patch_validity(valid)
-    expected = torch.ones_like(valid)
-    expected[0, 0, 1:4, 4:7] = 0  # every patch that contains the invalid pixel
-    assert torch.equal(out, expected)
-    assert torch.equal(patch_validity(torch.ones(2, 1, 3, 3)), torch.ones(2, 1, 3, 3))
-
-
-def _rot_y(deg: float) -> torch.Tensor:
-    a = np.radians(deg)
-    c, s = float(np.cos(a)), float(np.sin(a))
-    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
-
-
-def _textured_plane_views(tilt_deg: float, hw: tuple[int, int] = (64, 96)) -> dict:
-    """A plane 1 m ahead, turned by ``tilt_deg`` about the vertical, seen by the target and by
-    two references 0.1 m to either side that turn 8 deg towards it; rendered analytically (ray
-    - plane intersection) with a texture of plane waves 10-33 cm long (7-25 px at 1 m), smooth
-    at the pixel scale, so that a bilinear warp at the true depth is exact to float rounding
-    and what is left of the cost at the truth is the patch grid's own error."""
-    h, w = hw
-    f = 0.8 * w
-    K = torch.tensor([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1]], dtype=torch.float64)
-    tilt = np.radians(tilt_deg)
-    normal = torch.tensor([np.sin(tilt), 0.0, -np.cos(tilt)], dtype=torch.float64)
-    axis_a = torch.tensor([np.cos(tilt), 0.0, np.sin(tilt)], dtype=torch.float64)
-    axis_b = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
-    centre = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    rng = np.random.default_rng(0)
-    freq, angle, phase = rng.uniform(3, 10, 12), rng.uniform(0, np.pi, 12), rng.uniform(0, 6, 12)
-    v, u = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
-    )
-    rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(K).T
-
-    def view(R_wc: torch.Tensor, C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        d = rays @ R_wc.T
-        X = C + (((centre - C) @ normal) / (d @ normal))[:, None] * d
-        a, b = (X - centre) @ axis_a, (X - centre) @ axis_b
-        waves = sum(
-            torch.sin(2 * np.pi * fr * (np.cos(an) * a + np.sin(an) * b) + ph)
-            for fr, an, ph in zip(freq, angle, phase, strict=True)
-        )
-        return (0.5 + 0.05 * waves).view(1, 1, h, w).float(), X[:, 2].view(1, 1, h, w).float()
-
-    target, depth = view(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
-    refs, poses = [], []
-    for side in (1.0, -1.0):
-        R_wc, C = _rot_y(-8 * side), torch.tensor([0.1 * side, 0, 0], dtype=torch.float64)
-        refs.append(view(R_wc, C)[0])
-        T = torch.eye(4, dtype=torch.float64)
-        T[:3, :3], T[:3, 3] = R_wc.T, -R_wc.T @ C
-        poses.append(T.float())
-    return {
-        "target": target,
-        "refs": torch.cat(refs)[None],
-        "depth": depth,
-        "K": K.float()[None],
-        "T": torch.stack(poses)[None],
-    }
-
-
-@pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
-def test_target_patch_grid_matches_at_the_true_depth_of_a_turned_plane(tilt_deg: float) -> None:
-    # In the target's grid each of a patch's nine pixels is warped with its own depth, so at
-    # the true depth the warped patches equal the target's up to the bilinear warp (a cost of
-    # ~1e-3); warping the references' own patches keeps their foreshortening, which differs
-    # from the target's wherever the views turn against each other or the surface: several
-    # times the cost at the truth, on a fronto-parallel plane too (the references turn 8 deg).
-    v = _textured_plane_views(tilt_deg)
-    inv = 1.0 / v["depth"]
-    d_tgt = patch_descriptors(v["target"])
-    d_ref_patches = patch_descriptors(v["refs"].flatten(0, 1)).unflatten(0, (1, 2))
-    hyp = (0.9, 1.0, 1.1)
-    at_truth, lowest = {}, {}
-    for grid, d_refs in (("reference", d_ref_patches), ("target", v["refs"])):
-        cost = patch_cost_volume(d_tgt, d_refs, inv, v["K"], v["T"], hyp, grid=grid)
-        seen = cost.amax(dim=1) > 0
-        assert seen.float().mean() > 0.9
-        at_truth[grid] = float(cost[:, 1][seen].mean())
-        lowest[grid] = float((cost.argmin(dim=1)[seen] == 1).float().mean())
-    assert at_truth["target"] < 0.005
-    assert at_truth["target"] < 0.4 * at_truth["reference"]
-    assert lowest["target"] >= 0.98 and lowest["reference"] >= 0.95
-    with pytest.raises(ValueError, match="grid='pixels'"):
-        patch_cost_volume(d_tgt, d_ref_patches, inv, v["K"], v["T"], hyp, grid="pixels")  # type: ignore[arg-type]
 
 
 def _pose_errors(T: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -688,86 +595,36 @@ def test_photometric_pose_refinement_recovers_a_perturbed_pose() -> None:
         refine_relative_poses(grey[:1], grey[1:][None], inv, v["K"], noisy, prior_translation_m=0)
 
 
-@pytest.mark.parametrize("grid", ["reference", "target"])
-def test_refiner_pose_refinement_aligns_the_packed_images(grid: str) -> None:
-    # model.net.pose_refinement aligns the references with what a frame packs (the grey image,
-    # or the descriptors' band-pass centre channel) before the iterations' costs use the poses.
+def test_cost_pose_alignment_aligns_the_descriptors_centre_channel() -> None:
+    # model.net.cost.patches.pose_alignment aligns the references with the descriptors'
+    # band-pass centre channel and the initial depth when the cost is built; every call of the
+    # cost then warps with those poses.
     v = rendered_views((192, 256))
     h, w = v["images"].shape[-2:]
-    kwargs = dict(working_hw=(h, w), iterations=1, image_cost=True, patch_grid=grid)
-    model = VIMDRefiner(**kwargs, pose_refinement=5).eval()
+    cost = {"features": None, "patches": {"pose_alignment": {"iterations": 5}}}
+    model = VIMDRefiner(working_hw=(h, w), iterations=1, cost=cost).eval()
     with torch.no_grad():
-        packed = model.encode_images(model.prepare_image(v["images"]))[:, model.feature_dim :]
-        desc = unpack_descriptors(packed)
+        features, desc = model.encode_frames(model.prepare_image(v["images"]))
+        frames = FrameCodes((features[:1], features[1:][None]), (desc[:1], desc[1:][None]))
         noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
-        refined = model._refine_poses(desc[:1], desc[1:][None], 1.0 / v["depth"], v["K"], noisy)
-    after = _pose_errors(refined[0], v["T"][0])
+        inv = 1.0 / v["depth"]
+        cost_fn = MultiViewCost(model.cost, frames, v["K"], (h, w), (h, w), noisy, inv)
+        centre = desc[:, 4:5]
+        expected = refine_relative_poses(centre[:1], centre[1:][None], inv, v["K"], noisy, 5)
+    assert torch.equal(cost_fn.T_ref_tgt, expected)
+    after = _pose_errors(cost_fn.T_ref_tgt[0], v["T"][0])
     assert (after[:, 0] < 0.5).all() and (after[:, 1] < 0.15).all(), after
-    with pytest.raises(ValueError, match="pose_refinement needs image_cost"):
-        VIMDRefiner(working_hw=(h, w), iterations=1, pose_refinement=3)
-    with pytest.raises(ValueError, match="pose_refinement=-1"):
-        VIMDRefiner(**kwargs, pose_refinement=-1)
+    with pytest.raises(RefinerConfigError, match=r"pose_alignment\.iterations=0"):
+        VIMDRefiner(cost={"patches": {"pose_alignment": {"iterations": 0}}})
+    with pytest.raises(RefinerConfigError, match="unknown key.*model.net.cost.pose_alignment"):
+        VIMDRefiner(cost={"pose_alignment": {"iterations": 3}})  # only inside the patch cost
 
 
-def test_pose_realign_aligns_from_the_vio_poses_with_each_iterations_depth() -> None:
-    # pose_realign: before every iteration after the first the VIO poses are aligned again,
-    # with the depth that iteration starts from, and that iteration's cost uses those poses.
-    v = rendered_views((96, 128))
-    h, w = v["images"].shape[-2:]
-    model = VIMDRefiner(
-        working_hw=(h, w),
-        iterations=3,
-        image_cost=True,
-        feature_cost=False,
-        hidden_dim=16,
-        pose_refinement=2,
-        pose_realign=True,
-    ).eval()
-    with torch.no_grad():  # a non-zero update head, so each iteration moves the depth
-        model.update.head.out.bias.fill_(0.2)
-    calls: list[tuple[torch.Tensor, torch.Tensor]] = []
-    aligned: list[torch.Tensor] = []
-    costs: list[torch.Tensor] = []
-    align, image_cost = model._refine_poses, model._image_cost
-
-    def spy_align(d_tgt, d_refs, inv, K, T):  # type: ignore[no-untyped-def]
-        calls.append((inv.clone(), T.clone()))
-        aligned.append(align(d_tgt, d_refs, inv, K, T))
-        return aligned[-1]
-
-    def spy_cost(d_tgt, d_refs, inv, K, T):  # type: ignore[no-untyped-def]
-        costs.append(T.clone())
-        return image_cost(d_tgt, d_refs, inv, K, T)
-
-    model._refine_poses, model._image_cost = spy_align, spy_cost
-    noisy = (twist_to_pose(POSE_ERROR) @ v["T"][0])[None]
-    depth = 1.0 / v["depth"][:1]
-    with torch.no_grad():
-        out = model(
-            v["images"][:1],
-            depth,
-            torch.full_like(depth, 0.5),
-            v["K"][:1],
-            v["images"][None, 1:],
-            noisy,
-        )
-    assert len(calls) == 3 and len(costs) == 3
-    for i, (inv, T) in enumerate(calls):
-        torch.testing.assert_close(inv, out.inv_depth_lowres[i])  # the iteration's start
-        torch.testing.assert_close(T, noisy)  # always from the VIO poses
-    assert not torch.equal(calls[0][0], calls[2][0])  # the depth moved between alignments
-    for i in range(3):  # each iteration's cost warps with its own alignment's poses
-        assert torch.equal(costs[i], aligned[i])
-    assert not torch.equal(aligned[0], aligned[2])
-    with pytest.raises(ValueError, match="pose_realign=True needs pose_refinement"):
-        VIMDRefiner(working_hw=(h, w), iterations=1, image_cost=True, pose_realign=True)
-
-
-def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> None:
+def test_invalid_cost_of_references_that_cannot_see_the_pixel() -> None:
     # A reference moved 100 m sideways sees none of the target. With invalid="zero" it halves
-    # the cost of every hypothesis (0 reads as a match); with "neutral" the cost is the other
-    # reference's alone, and where no reference sees the pixel every hypothesis costs the same
-    # (the cost of unrelated views), so no hypothesis is preferred without evidence.
+    # the cost of every hypothesis (0 reads as a match); with "consistent" the cost is the
+    # other reference's alone, and where no reference sees the pixel every hypothesis costs the
+    # same (the cost of unrelated views), so no hypothesis is preferred without evidence.
     v = rendered_views()
     desc = patch_descriptors(v["images"])
     d_tgt, d_ref = desc[:1], desc[1:2][None]
@@ -778,37 +635,33 @@ def test_neutral_invalid_cost_ignores_references_that_cannot_see_the_pixel() -> 
     T_two = torch.cat([T_one, away], dim=1)
     d_two = torch.cat([d_ref, d_ref], dim=1)
     hyp = (0.9, 1.0, 1.1)
-    one = patch_cost_volume(d_tgt, d_ref, inv, v["K"], T_one, hyp, invalid="neutral")
+    one = patch_cost_volume(d_tgt, d_ref, inv, v["K"], T_one, hyp, invalid="consistent")
     zero_one = patch_cost_volume(d_tgt, d_ref, inv, v["K"], T_one, hyp)
-    neutral_two = patch_cost_volume(d_tgt, d_two, inv, v["K"], T_two, hyp, invalid="neutral")
+    neutral_two = patch_cost_volume(d_tgt, d_two, inv, v["K"], T_two, hyp, invalid="consistent")
     zero_two = patch_cost_volume(d_tgt, d_two, inv, v["K"], T_two, hyp)
     seen = zero_one.amax(dim=1) > 0  # cells whose every pixel the reference sees
     seen &= (one == zero_one).all(dim=1)
     assert seen.float().mean() > 0.5
     torch.testing.assert_close(neutral_two[:, :, seen[0]], one[:, :, seen[0]])
     torch.testing.assert_close(zero_two, 0.5 * zero_one)
-    blind = patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp, invalid="neutral")
+    blind = patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp, invalid="consistent")
     assert torch.equal(blind, torch.full_like(blind, NEUTRAL_COST))
     assert float(patch_cost_volume(d_tgt, d_ref, inv, v["K"], away, hyp).abs().amax()) == 0.0
     # a stream's first frame (no reference): the same neutral cost, validity 0
     first = patch_cost_volume(
-        d_tgt, d_ref[:, :0], inv, v["K"], away[:, :0], hyp, True, 4, "neutral"
+        d_tgt, d_ref[:, :0], inv, v["K"], away[:, :0], hyp, True, 4, "consistent"
     )
     assert first.shape[1] == 4 and torch.equal(first[:, :3], torch.ones_like(first[:, :3]))
     assert float(first[:, 3].abs().amax()) == 0.0
     # the reduction itself, on known numbers: costs 0.2 / 0.6 with validity (1, 1), (1, 0), (0, 0)
     cost = torch.tensor([0.2, 0.6]).view(1, 2, 1, 1, 1).expand(1, 2, 1, 1, 3)
     valid = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]]).view(1, 2, 1, 1, 3)
-    assert mean_over_references(cost, valid, "neutral").flatten().tolist() == pytest.approx(
+    assert mean_over_references(cost, valid, "consistent").flatten().tolist() == pytest.approx(
         [0.4, 0.2, 1.0]
     )
     assert mean_over_references(cost, valid).flatten().tolist() == pytest.approx([0.4, 0.1, 0.0])
-    with pytest.raises(ValueError, match="invalid='nan'"):
-        mean_over_references(cost, valid, "nan")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="cost_invalid"):
-        VIMDRefiner(working_hw=WORK, cost_invalid="none")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="cost_invalid='neutral' needs cost='cosine'"):
-        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_invalid="neutral")
+    with pytest.raises(RefinerConfigError, match=r"model\.net\.cost\.invalid='neutral'"):
+        VIMDRefiner(working_hw=WORK, cost={"invalid": "neutral"})
 
 
 def test_consistent_invalid_cost_judges_every_hypothesis_by_the_same_references() -> None:
@@ -854,82 +707,31 @@ def test_consistent_invalid_cost_judges_every_hypothesis_by_the_same_references(
     assert bool((shed < got[0, :3][lost]).all())
     pooled = patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, hyp, True, 4, "consistent")
     torch.testing.assert_close(pooled, F.avg_pool2d(got, 4))
-    # one hypothesis: consistent is neutral
-    torch.testing.assert_close(
-        patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, (1.0,), True, 4, "consistent"),
-        patch_cost_volume(d_tgt, d_refs, inv, v["K"], T, (1.0,), True, 4, "neutral"),
-    )
     first = patch_cost_volume(
         d_tgt, d_refs[:, :0], inv, v["K"], T[:, :0], hyp, True, 4, "consistent"
     )
     assert torch.equal(first[:, :3], torch.full_like(first[:, :3], NEUTRAL_COST))
-    with pytest.raises(ValueError, match="cost_invalid='consistent' needs cost='cosine'"):
-        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_invalid="consistent")
     model = VIMDRefiner(
-        working_hw=WORK, iterations=2, image_cost=True, cost_invalid="consistent"
+        working_hw=WORK, iterations=2, cost={"invalid": "consistent", "patches": {}}
     ).eval()
     perturb_heads(model)
     with torch.no_grad():
         assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
 
 
-def test_hypothesis_parallax_is_the_analytic_disparity_change() -> None:
-    # A camera moved sideways by b in front of a fronto-parallel plane at depth Z: disparity is
-    # f b / Z, so +-10 % of inverse depth moves the match by 0.2 f b / Z pixels everywhere; a
-    # pure rotation moves nothing with depth; no reference gives 0.
-    f, b, z = 100.0, 0.1, 2.0
-    K = torch.tensor([[f, 0.0, 32.0], [0.0, f, 24.0], [0.0, 0.0, 1.0]])[None]
-    inv = torch.full((1, 1, 48, 64), 1.0 / z)
-    T = torch.eye(4).repeat(1, 2, 1, 1)
-    T[0, 0, 0, 3] = b
-    T[0, 1, 1, 3] = -2 * b
-    expected = (0.2 * f * b / z + 0.2 * f * 2 * b / z) / 2  # mean of the two references
-    out = hypothesis_parallax(inv, K, T)
-    assert out.shape == (1, 1, 48, 64)
-    torch.testing.assert_close(out, torch.full_like(out, np.log1p(expected)), rtol=1e-4, atol=0)
-    scaled = hypothesis_parallax(inv, K, T, pixel_scale=4.0)
-    torch.testing.assert_close(
-        scaled, torch.full_like(out, np.log1p(4 * expected)), rtol=1e-4, atol=0
-    )
-    near = hypothesis_parallax(inv * 100, K, T)  # 2 cm away: saturates
-    torch.testing.assert_close(near, torch.full_like(out, np.log1p(PARALLAX_MAX_PX)))
-    rot = torch.eye(4).repeat(1, 1, 1, 1)
-    rot[0, 0, :3, :3] = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    assert float(hypothesis_parallax(inv, K, rot).abs().amax()) < 1e-5
-    assert torch.equal(hypothesis_parallax(inv, K, T[:, :0]), torch.zeros_like(out))
-    # as a refiner input: one more update channel, the untrained refiner still returns its base
-    torch.manual_seed(0)
-    plain = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True, feature_cost=False)
-    torch.manual_seed(0)
-    model = VIMDRefiner(
-        working_hw=WORK, iterations=2, image_cost=True, feature_cost=False, cost_parallax=True
-    ).eval()
-    first = {n: p.shape for n, p in plain.named_parameters()}
-    grown = [n for n, p in model.named_parameters() if first[n] != p.shape]
-    assert grown and all(n.startswith("update.") for n in grown)
-    x = make_inputs(b=1)
-    with torch.no_grad():
-        pred = model(**x)
-    torch.testing.assert_close(pred.inv_depth_lowres[-1], pred.inv_depth_lowres[0])
-    perturb_heads(model)
-    with torch.no_grad():
-        assert torch.isfinite(model(**x).final_inv_depth).all()
-
-
-@pytest.mark.parametrize("pose_refinement", [0, 3])
+@pytest.mark.parametrize("alignment", [None, {"iterations": 3}])
 def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size(
-    pose_refinement: int,
+    alignment: dict | None,
 ) -> None:
-    # With pose_refinement the cached frames' packed grey images are aligned the same way.
-    with pytest.raises(ValueError, match="multiple of 4"):
-        VIMDRefiner(working_hw=(30, 48), image_cost=True)
-    native = VIMDRefiner(working_hw=None, iterations=1, image_cost=True)
-    with pytest.raises(ValueError, match=r"\(30, 48\) at the working size"):
+    # With the pose alignment the cached frames' descriptors are aligned the same way.
+    with pytest.raises(RefinerConfigError, match=r"working_hw \[30, 48\] must be a multiple"):
+        VIMDRefiner(working_hw=(30, 48), cost={"patches": {}})
+    native = VIMDRefiner(working_hw=None, iterations=1, cost={"patches": {}})
+    with pytest.raises(RefinerConfigError, match=r"working size \[30, 48\] must be a multiple"):
         native.encode_images(torch.rand(1, 3, 30, 48))
     torch.manual_seed(0)
-    model = VIMDRefiner(
-        working_hw=WORK, iterations=2, image_cost=True, pose_refinement=pose_refinement
-    ).eval()
+    cost = {"patches": {"pose_alignment": alignment}}
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost=cost).eval()
     x = make_inputs(b=1)
     with torch.no_grad():
         pred = model(**x)
@@ -950,21 +752,13 @@ def test_image_cost_refiner_starts_at_its_base_streams_and_checks_size(
     torch.testing.assert_close(preds[2].final_inv_depth, ref.final_inv_depth, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [
-        {"feature_cost": False},
-        {"feature_cost": False, "patch_grid": "target"},
-        {"feature_cost": True},
-    ],
-)
-def test_packed_frames_refine_as_the_unpacked_ones(kwargs: dict) -> None:
+@pytest.mark.parametrize("features", [None, {}], ids=["patches", "features_and_patches"])
+def test_packed_frames_refine_as_the_unpacked_ones(features: dict | None) -> None:
     """refine() on encode_images' packed tensors (the exported graph's layout) gives what
     forward() gives from encode_frames' unpacked patch channels, which skip the packing."""
     torch.manual_seed(0)
-    model = VIMDRefiner(
-        working_hw=WORK, iterations=2, image_cost=True, cost_hypotheses=(0.9, 1.0, 1.1), **kwargs
-    )
+    cost = {"hypotheses": (0.9, 1.0, 1.1), "features": features, "patches": {}}
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost=cost)
     perturb_heads(model)
     model.eval()
     x = make_inputs(b=1)
@@ -978,15 +772,14 @@ def test_packed_frames_refine_as_the_unpacked_ones(kwargs: dict) -> None:
             x["ga_inv"], x["scaffold"], x["K"], packed[:1], packed[None, 1:], x["T_ref_tgt"]
         )
     assert features.shape == (3, model.feature_dim, WORK[0] // 4, WORK[1] // 4)
-    channels = 1 if kwargs.get("patch_grid") == "target" else 9
-    assert patches is not None and patches.shape == (3, channels, *WORK)
+    assert patches is not None and patches.shape == (3, 9, *WORK)
     assert torch.equal(packed[:, model.feature_dim :], F.pixel_unshuffle(patches, 4))
     # to float rounding: the encoder's channels-last features are copied by the packing
     torch.testing.assert_close(out.final_inv_depth, ref.final_inv_depth, atol=1e-6, rtol=1e-6)
 
 
 def test_training_forward_exposes_encoder_features_only() -> None:
-    model = VIMDRefiner(working_hw=WORK, iterations=1, image_cost=True).train()
+    model = VIMDRefiner(working_hw=WORK, iterations=1, cost={"patches": {}}).train()
     pred = model(**make_inputs())
     assert pred.features is not None
     f_tgt, f_refs = pred.features
@@ -996,17 +789,10 @@ def test_training_forward_exposes_encoder_features_only() -> None:
 
 
 def test_patch_cost_alone_needs_no_feature_encoder() -> None:
-    with pytest.raises(ValueError, match="feature_cost=False needs image_cost"):
-        VIMDRefiner(working_hw=WORK, feature_cost=False)
+    with pytest.raises(RefinerConfigError, match="set model.net.cost.features or"):
+        VIMDRefiner(working_hw=WORK, cost={"features": None})
     torch.manual_seed(0)
-    model = VIMDRefiner(
-        working_hw=WORK,
-        iterations=2,
-        image_cost=True,
-        feature_cost=False,
-        cost_hypotheses=(0.9, 1.0, 1.1),
-        cost_validity=True,
-    )
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost={**PATCHES_ONLY, "validity": True})
     assert model.fnet is None and model.feature_dim == 0
     x = make_inputs()
     packed = model.encode_images(model.prepare_image(x["image"]))
@@ -1047,18 +833,15 @@ def cost_stream_inputs(model: VIMDRefiner) -> list[torch.Tensor]:
 
 
 def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> None:
-    with pytest.raises(ValueError, match="cost_contrast=True needs cost='cosine'"):
-        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_contrast=True)
-    kw = {"working_hw": WORK, "iterations": 2, "image_cost": True, "feature_cost": False}
-    kw |= {"cost_hypotheses": (0.9, 1.0, 1.1), "cost_validity": True}
+    cost = {**PATCHES_ONLY, "validity": True}
     torch.manual_seed(0)
-    model = VIMDRefiner(**kw, cost_contrast=True).eval()
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost={**cost, "contrast": True}).eval()
     first = model.update.projection.cost_stream[0]
     assert isinstance(first, torch.nn.BatchNorm2d) and first.num_features == 4
-    plain = VIMDRefiner(**kw)
+    plain = VIMDRefiner(working_hw=WORK, iterations=2, cost=cost)
     assert not isinstance(plain.update.projection.cost_stream[0], torch.nn.BatchNorm2d)
     # what the update reads is the contrast of what the cost computes
-    import vimd.models.refiner as refiner_module
+    import vimd.models.cost as cost_module
 
     computed: list[torch.Tensor] = []
 
@@ -1066,7 +849,7 @@ def test_cost_contrast_feeds_the_update_normalised_differences(monkeypatch) -> N
         computed.append(patch_cost_volume(*args, **kwargs))
         return computed[-1]
 
-    monkeypatch.setattr(refiner_module, "patch_cost_volume", recording_cost)
+    monkeypatch.setattr(cost_module, "patch_cost_volume", recording_cost)
     seen = cost_stream_inputs(model)
     assert len(computed) == len(seen) == 2
     for cost, read in zip(computed, seen, strict=True):
@@ -1107,14 +890,12 @@ def test_hypothesis_vertex_finds_the_minimum_of_a_parabola(hypotheses: tuple[flo
 
 
 def test_cost_vertex_appends_each_costs_vertex_to_what_the_update_reads() -> None:
-    with pytest.raises(ValueError, match="cost_vertex=True needs cost='cosine'"):
-        VIMDRefiner(working_hw=WORK, cost="sqdiff", cost_vertex=True, cost_hypotheses=(0.9, 1, 1.1))
-    with pytest.raises(ValueError, match="need a factor either side"):
-        VIMDRefiner(working_hw=WORK, cost_vertex=True)
-    kw = {"working_hw": WORK, "iterations": 2, "image_cost": True, "cost_validity": True}
-    kw |= {"cost_hypotheses": (0.9, 1.0, 1.1)}
+    with pytest.raises(RefinerConfigError, match="vertex=true needs .* either side"):
+        VIMDRefiner(working_hw=WORK, cost={"vertex": True})
+    cost = {"hypotheses": (0.9, 1.0, 1.1), "validity": True, "vertex": True, "patches": {}}
+    assert cost_channels(as_config(CostConfig, cost)) == 11
     torch.manual_seed(0)
-    model = VIMDRefiner(**kw, cost_vertex=True).eval()
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost=cost).eval()
     # feature cost 3 + 2, validity, patch cost 3 + 2: batch-normalised before the cost stream
     first = model.update.projection.cost_stream[0]
     assert isinstance(first, torch.nn.BatchNorm2d) and first.num_features == 11
@@ -1128,7 +909,7 @@ def test_cost_vertex_appends_each_costs_vertex_to_what_the_update_reads() -> Non
         assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
 
 
-@pytest.mark.parametrize("invalid", ["zero", "neutral", "consistent"])
+@pytest.mark.parametrize("invalid", ["zero", "consistent"])
 def test_patch_cost_at_every_second_pixel_is_the_mean_of_those_pixels_costs(invalid: str) -> None:
     views = rendered_views((H, W))
     gray = views["images"].mean(1, keepdim=True)
@@ -1147,11 +928,9 @@ def test_patch_cost_at_every_second_pixel_is_the_mean_of_those_pixels_costs(inva
     torch.testing.assert_close(one, per_pixel[:, :3, 1::4, 1::4], atol=1e-6, rtol=1e-5)
     with pytest.raises(ValueError, match="step=3 must divide stride=4"):
         patch_cost_volume(d_tgt, d_refs, inv, K, T, hyp, step=3)
-    with pytest.raises(ValueError, match="needs grid='reference'"):
-        patch_cost_volume(d_tgt, gray[1:][None], inv, K, T, hyp, step=2, grid="target")
-    with pytest.raises(ValueError, match="patch_step=2 must be 1, 2 or 4"):
-        VIMDRefiner(working_hw=WORK, image_cost=True, patch_step=2, patch_grid="target")
-    model = VIMDRefiner(working_hw=WORK, iterations=2, image_cost=True, patch_step=2).eval()
+    with pytest.raises(RefinerConfigError, match=r"model\.net\.cost\.patches\.step=3"):
+        VIMDRefiner(working_hw=WORK, cost={"patches": {"step": 3}})
+    model = VIMDRefiner(working_hw=WORK, iterations=2, cost={"patches": {"step": 2}}).eval()
     perturb_heads(model)
     with torch.no_grad():
         assert torch.isfinite(model(**make_inputs(b=1)).final_inv_depth).all()
