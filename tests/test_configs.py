@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Callable
@@ -15,7 +16,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
 from lightning.pytorch.loggers import CSVLogger, WandbLogger
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from vimd.workflow.callbacks import DepthImageLogger, RNGStateCheckpoint
 from vimd.workflow.runtime import instantiate_group
@@ -170,7 +171,7 @@ def test_model_configs_own_their_defaults(cfg_factory: Callable[..., DictConfig]
     """No ablation applies unless named: model=sml keeps its own loss and iterations."""
     sml = cfg_factory("train", ["model=sml"])
     assert sml.model.loss.kind == "l1" and sml.model.iterations == 0
-    assert cfg_factory("train", []).model.loss.kind == "laplace"
+    assert cfg_factory("train", ["model=vimd_large"]).model.loss.kind == "laplace"
     named = cfg_factory("train", ["model=sml", "ablation=full"])
     assert named.model.loss.kind == "laplace"  # an ablation named on the command line applies
 
@@ -196,30 +197,34 @@ def test_demo_sizing_lives_in_the_experiment(cfg_factory: Callable[..., DictConf
 
 
 def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> None:
-    """`experiment=synthetic_benchmark` trains the fast refiner (the patch cost at every second
-    pixel of a cell) for 1,300 steps under a cosine learning rate with the VIO poses refined
-    photometrically, `model=sml` under it gets only the shared sizing, and the paper's refiner
-    keeps the paper's single cost and the VIO poses."""
+    """`python train.py` and `experiment=synthetic_benchmark` train the same refiner,
+    `model=vimd` (the patch cost at every second pixel of a cell, the VIO poses aligned
+    photometrically, a 32-channel update), the benchmark for 1,300 steps under a cosine
+    learning rate; `model=sml` under it gets the shared sizing and loss, the full-size refiner
+    and the paper's keep their own costs and the VIO poses."""
     bench = cfg_factory("train", ["experiment=synthetic_benchmark"])
     net = bench.model.net
-    assert bench.model.method_name == "vimd" and net.image_cost and not net.feature_cost
-    assert net.hidden_dim == 32 and list(net.working_hw) == [128, 160]
-    # the parallax input and the target-grid patches were measured and stay options (off); the
-    # update reads the cost's contrast and vertex over the references seeing every hypothesis
-    assert not net.cost_parallax and net.patch_grid == "reference"
-    assert net.cost_contrast and net.cost_vertex and net.cost_invalid == "consistent"
-    # the fast variant's patch cost at every second pixel of a cell, the context at full width
-    assert net.patch_step == 2 and net.context_width == 48
-    assert cfg_factory("train", ["model=vimd_cpu"]).model.net.patch_step == 1
-    vimd = cfg_factory("train", ["model=vimd"]).model.net
-    assert not vimd.cost_contrast and not vimd.cost_vertex and vimd.cost_invalid == "zero"
+    assert bench.hydra.runtime.choices["model"] == "vimd"
+    assert bench.model.method_name == "vimd" and net.cost.features is None
+    assert net.widths.hidden == 32 and list(net.working_hw) == [128, 160]
+    # the update reads the cost's contrast and vertex over the references seeing every
+    # hypothesis; the patch cost at every second pixel of a cell, the context at full width
+    assert net.cost.contrast and net.cost.vertex and net.cost.invalid == "consistent"
+    assert net.cost.patches.step == 2 and net.widths.context_stage == 48
     # the VIO poses aligned photometrically before the iterations, under the VIO error's prior
-    assert net.pose_refinement == 5
-    assert (net.pose_prior_rotation_deg, net.pose_prior_translation_m) == (0.25, 0.005)
-    assert bench.hydra.runtime.choices["model"] == "vimd_fast"
+    alignment = net.cost.patches.pose_alignment
+    assert alignment.iterations == 5
+    assert (alignment.prior_rotation_deg, alignment.prior_translation_m) == (0.25, 0.005)
+    # the default model is the benchmark's, with its model-side recipe (not its schedule)
+    default = cfg_factory("train", [])
+    assert default.hydra.runtime.choices["model"] == "vimd"
+    for key in ("net.widths", "net.inputs", "net.init", "net.cost", "loss", "uncertainty"):
+        assert OmegaConf.select(default.model, key) == OmegaConf.select(bench.model, key), key
+    void = cfg_factory("train", ["model=vimd", "data=void"]).model
+    assert (void.loss.kind, void.loss.space, void.uncertainty) == ("l1", "log", False)
+    assert (void.training_poses, void.training_gt_fraction) == ("auto", 0.5)
     assert bench.model.scheduler._target_ == "vimd.models.schedules.WarmupCosineLR"
     assert bench.model.scheduler.total_steps == bench.trainer.max_steps == 1300
-    assert bench.model.training_gt_fraction == 0.5
     # the paper's per-epoch StepLR stays one option away
     step = cfg_factory("train", ["experiment=synthetic_benchmark", "model/scheduler=step"])
     assert step.model.scheduler._target_ == "torch.optim.lr_scheduler.StepLR"
@@ -227,22 +232,31 @@ def test_benchmark_recipe_per_model(cfg_factory: Callable[..., DictConfig]) -> N
     # the measured recipe: every frame a target of the 200-sequence world, L1, no variance head
     assert bench.data.train_targets == "all" and bench.data.generation.n_train_sequences == 200
     assert bench.model.loss.kind == "l1" and not bench.model.uncertainty
-    # L1 on log depth, for SML too; the paper's depth L1 everywhere else
+    # L1 on log depth, for SML too; the paper's depth L1 and Laplace loss in the paper's refiner
     assert bench.model.loss.space == "log"
-    assert cfg_factory("train", ["model=vimd"]).model.loss.space == "depth"
+    assert cfg_factory("train", ["model=vimd_paper"]).model.loss.space == "depth"
     assert not bench.model.net.uncertainty and bench.trainer.val_check_interval == 0.25
     assert bench.model.training_poses == "auto" and not bench.model.use_gt_poses
-    assert cfg_factory("train", ["model=vimd"]).model.training_poses == "vio"
+    assert cfg_factory("train", ["model=vimd_large"]).model.training_poses == "vio"
     sml = cfg_factory("train", ["experiment=synthetic_benchmark", "model=sml"])
-    assert sml.model.method_name == "sml" and "hidden_dim" not in sml.model.net
+    assert sml.model.method_name == "sml" and "widths" not in sml.model.net
     assert sml.model.scheduler.total_steps == 1300 and sml.model.loss.space == "log"
     assert list(sml.model.net.working_hw) == [128, 160] and sml.data.min_translation == 0.10
-    full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd"])
-    assert full.model.net.hidden_dim == 128 and full.model.net.feature_cost
-    assert full.model.net.pose_refinement == 0  # measured on the fast refiner only
+    assert sml.model.training_gt_fraction == 0.5
+    full = cfg_factory("train", ["experiment=synthetic_benchmark", "model=vimd_large"])
+    assert full.model.net.widths.hidden == 128 and full.model.net.cost.features.model == "resnet18"
+    assert full.model.net.cost.patches.pose_alignment is None  # measured on the fast refiner only
+    large = cfg_factory("train", ["model=vimd_large"]).model.net.cost
+    assert not large.contrast and not large.vertex and large.invalid == "zero"
     paper = cfg_factory("train", ["model=vimd_paper"]).model.net
-    assert not paper.image_cost and list(paper.cost_hypotheses) == [1.0]
-    assert paper.pose_refinement == 0
+    assert paper.cost.patches is None and list(paper.cost.hypotheses) == [1.0]
+    assert paper.inputs.scaffold == "minmax" and paper.init.base == "ga"
+    # every refiner config builds, complete in itself (no defaults chain on another refiner)
+    for name in ("vimd", "vimd_large", "vimd_paper"):
+        text = (CONF / "model" / f"{name}.yaml").read_text()
+        assert not re.search(r"^\s*- vimd", text, re.MULTILINE), name
+        composed = cfg_factory("train", [f"model={name}", "model.net.working_hw=[32,48]"])
+        instantiate(composed.model.net)
     # the out-of-distribution test worlds use the training world's keyframe spacing
     for world in ("synthetic_ood_prior", "synthetic_ood_noise"):
         assert cfg_factory("eval", [f"data={world}"]).data.min_translation == 0.10
