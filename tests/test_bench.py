@@ -166,7 +166,8 @@ def test_interleaved_ratios_are_per_round_and_streaming_runs_a_stream(
     assert out["twice"] == pytest.approx((8.0, 2.0))
     assert out["other"][1] == pytest.approx(1.0)  # median of 3, 3, 1, 1, 1
     monkeypatch.undo()
-    net = VIMDRefiner(working_hw=(32, 48), iterations=1, image_cost=True, feature_cost=False)
+    cost = {"features": None, "patches": {}}
+    net = VIMDRefiner(working_hw=(32, 48), iterations=1, cost=cost)
     call = bench_models.streaming_call(net.eval())
     with torch.inference_mode():
         for _ in range(3):

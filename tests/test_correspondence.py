@@ -74,10 +74,10 @@ def test_depth_module_adds_the_loss_and_names_missing_poses(cfg_factory) -> None
     cfg = cfg_factory(
         "train",
         [
-            "model=vimd",
+            "model=vimd_large",
             "model/feature_loss=correspondence",
             "model.net.working_hw=[24,32]",
-            "model.net.channels_last=false",
+            "model.net.layout.channels_last=false",
             "model.iterations=1",
         ],
     )

@@ -278,7 +278,7 @@ def test_ga_test_without_training(cfg_factory, tmp_path) -> None:
 def test_dashboard_tiles_of_a_forward_pass(cfg_factory) -> None:
     """The dashboard callback's panels of the module's own output: every tile, and one colour
     scale for all metric depths (identical depth maps give identical tiles)."""
-    module = build(cfg_factory, []).eval()
+    module = build(cfg_factory, ["model=vimd_large"]).eval()  # with an uncertainty head
     randomise_zero_inits(module)
     batch = make_batch()
     out = module.forward_batch(batch)
@@ -313,7 +313,7 @@ def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -
     with_gt["T_ref_tgt_gt"] = with_gt["T_ref_tgt"].clone()
     with_gt["T_ref_tgt_gt"][..., 1, 3] += 0.05  # distinguishable from the VIO poses
     vio_only = make_batch()
-    module = build(cfg_factory, ["model=vimd", "model.training_poses=gt"])
+    module = build(cfg_factory, ["model=vimd_large", "model.training_poses=gt"])
     seen = _record_poses(module, monkeypatch)
     module.model_step(with_gt, "train")
     module.model_step(with_gt, "val")
@@ -322,14 +322,14 @@ def test_training_poses_apply_to_training_steps_only(cfg_factory, monkeypatch) -
     with pytest.raises(KeyError, match="T_ref_tgt_gt"):
         module.model_step(vio_only, "train")
     module.model_step(vio_only, "val")  # validation never needs them
-    auto = build(cfg_factory, ["model=vimd", "model.training_poses=auto"])
+    auto = build(cfg_factory, ["model=vimd_large", "model.training_poses=auto"])
     seen = _record_poses(auto, monkeypatch)
     auto.model_step(with_gt, "train")
     auto.model_step(vio_only, "train")
     torch.testing.assert_close(seen[0], with_gt["T_ref_tgt_gt"])
     torch.testing.assert_close(seen[1], vio_only["T_ref_tgt"])
     with pytest.raises(InstantiationException, match="training_poses='GT'; use vio, gt or auto"):
-        build(cfg_factory, ["model=vimd", "model.training_poses=GT"])
+        build(cfg_factory, ["model=vimd_large", "model.training_poses=GT"])
 
 
 def test_training_gt_fraction_mixes_exact_and_vio_poses(cfg_factory, monkeypatch) -> None:
@@ -339,7 +339,7 @@ def test_training_gt_fraction_mixes_exact_and_vio_poses(cfg_factory, monkeypatch
     batch = make_batch()
     batch["T_ref_tgt_gt"] = batch["T_ref_tgt"].clone()
     batch["T_ref_tgt_gt"][..., 1, 3] += 0.05
-    overrides = ["model=vimd", "model.training_poses=auto", "model.training_gt_fraction=0.5"]
+    overrides = ["model=vimd_large", "model.training_poses=auto", "model.training_gt_fraction=0.5"]
     module = build(cfg_factory, overrides)
     seen = _record_poses(module, monkeypatch)
     torch.manual_seed(0)

@@ -137,7 +137,7 @@ def test_infer_loads_the_checkpoints_own_config(
     assert main([*argv, "--quiet", "--set", "data.height=3"]) == 2
     assert "not a model key" in capsys.readouterr().err
     # A model config that does not fit the weights is refused, naming the checkpoint.
-    assert main([*argv, "--quiet", "--set", "model.net.feature_dim=7"]) == 2
+    assert main([*argv, "--quiet", "--set", "model.net.widths.hidden=7"]) == 2
     assert "model.ckpt" in capsys.readouterr().err
 
 

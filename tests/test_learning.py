@@ -4,7 +4,7 @@ Both refiners start as an exact copy of their base (zero-initialised output laye
 on the held-out test room (a room never seen in training) over that base is learned.
 
 * ``model=vimd_paper`` starts from GA: after training it must be ``MIN_GAIN`` (5 %) below GA.
-* ``model=vimd`` (the residual recipe) starts from GA x robust scaffold: before training it
+* ``model=vimd_large`` (the residual recipe) starts from GA x robust scaffold: before training it
   equals the scaffold row exactly; after training it must keep that gain (no more than
   ``MAX_LOSS`` above it) and so stay far below GA.
 
@@ -37,7 +37,7 @@ OVERRIDES = [
     "data.batch_size=4",
     "data.val_split=none",
     "model.net.working_hw=[48,64]",
-    "model.net.channels_last=false",
+    "model.net.layout.channels_last=false",
     "model.iterations=1",
     "optim.lr=2e-3",
     "ablation=fullres_gru_l1",
@@ -90,10 +90,10 @@ def test_paper_refiner_learns_to_beat_ga_on_held_out_rooms(cfg_factory, tmp_path
 def test_residual_refiner_starts_at_and_keeps_the_scaffold_gain(cfg_factory, tmp_path) -> None:
     # The recipe's rate (the demo's and VOID's): the refiner refines a good start.
     extra = ("optim.lr=1e-4",)
-    start = _train_and_test(cfg_factory, tmp_path, "vimd", steps=0, extra=extra)
+    start = _train_and_test(cfg_factory, tmp_path, "vimd_large", steps=0, extra=extra)
     for key in ("mae", "rmse", "imae", "irmse"):
         assert start["vimd"][key] == pytest.approx(start["scaffold"][key], rel=1e-5), key
-    results = _train_and_test(cfg_factory, tmp_path, "vimd", extra=extra)
+    results = _train_and_test(cfg_factory, tmp_path, "vimd_large", extra=extra)
     ga, sc, vimd = (results[m]["imae"] for m in ("ga", "scaffold", "vimd"))
     print(f"held-out iMAE (1/km): GA {ga:.2f}, scaffold {sc:.2f}, vimd {vimd:.2f}")
     assert vimd <= (1.0 + MAX_LOSS) * sc, f"vimd {vimd:.2f} lost the scaffold's gain ({sc:.2f})"
@@ -105,10 +105,11 @@ def test_trained_refiner_reads_its_reference_poses(cfg_factory, tmp_path) -> Non
     """After training, the refiner's prediction depends on the reference poses (by more than
     0.1 mm on average): the dead multi-view branch of the first recipe changed its depth by
     2e-7 m for a 0.5 m pose error.
-    The benchmark's CPU refiner (patch cost, no feature encoder) is trained briefly, then the
+    A CPU-sized refiner (patch cost, no feature encoder) is trained briefly, then the
     held-out room is predicted with its VIO poses and with poses perturbed by 0.2 m / 3 deg."""
     base = [o for o in OVERRIDES if not o.startswith(("ablation=", "model.iterations="))]
-    cfg = cfg_factory("train", [*base, "model=vimd_cpu", "model.iterations=2"])
+    cpu = ["model=vimd_large", "model.net.widths.hidden=64", "model.net.cost.features=null"]
+    cfg = cfg_factory("train", [*base, *cpu, "model.iterations=2"])
     _, module, datamodule = _fit(cfg, tmp_path, steps=30)
     module.eval()
     datamodule.setup("test")

@@ -8,3 +8,5 @@ model:
   loss:
     kind: l1
     supervision: full
+    # The paper's rows compare depth (model=vimd's own loss is on log depth).
+    space: depth

@@ -8,3 +8,5 @@ model:
   loss:
     kind: laplace
     supervision: full
+    # The paper's rows compare depth (model=vimd's own loss is on log depth).
+    space: depth

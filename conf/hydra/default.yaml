@@ -30,7 +30,7 @@ job:
         - data.relative_depth_root
         - model.backbone.weights_path
         - model.net.checkpoint
-        - model.net.pretrained_path
+        - model.net.cost.features.pretrained_path
         - model.net.pretrained_encoder
 job_logging:
   handlers:
