@@ -74,7 +74,7 @@ def train(
 ) -> tuple[Path, float]:
     run_dir = out / "runs" / model
     minutes = int(budget_min)
-    # VIMD is the experiment's own model (model=vimd_fast); any other is named.
+    # VIMD is the experiment's own model (model=vimd); any other is named.
     cmd = [sys.executable, "train.py", "experiment=synthetic_benchmark"]
     cmd += [] if model == "vimd" else [f"model={model}"]
     cmd += [f"hydra.run.dir={run_dir}", "logger=csv", f"trainer.max_time=00:00:{minutes:02d}:00"]

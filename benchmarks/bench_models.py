@@ -8,8 +8,8 @@ Usage::
 All models run on one 480x640 frame (batch 1) with 2 reference frames; the refiner and SML at
 the 288x384 working size with native 480x640 output, DPT-Hybrid at its own input size
 (MiDaS "minimal": 384x512). The refiners are built from their model configs as
-``python train.py model=<name>`` builds them (:data:`REFINERS`: ``vimd_paper``, the default
-``vimd``, the accuracy benchmark's ``vimd_cpu`` and the fast ``vimd_fast`` at 3 / 2 / 0
+``python train.py model=<name>`` builds them (:data:`REFINERS`: ``vimd_paper``, the
+full-size ``vimd_large`` and the default ``vimd``, the accuracy benchmark's, at 3 / 2 / 0
 iterations), with the working size set to 288x384. Times are the median and minimum of
 ``--runs`` forwards after ``--warmup`` (``torch.inference_mode``,
 ``torch.set_num_threads(--threads)``; onnxruntime and OpenVINO get the same thread count).
@@ -45,8 +45,8 @@ needs trained checkpoints (``benchmarks/bench_accuracy.py``).
 
 Streaming: a :class:`vimd.workflow.streaming.StreamingRefiner` (BatchNorm folded) over a
 sequence of frames, so each frame's feature map is computed once and reused as a reference (ms
-per frame), for each of :data:`DEPLOYED`. Issue-14 targets: ``vimd_fast`` <= 1.3x SML per
-single frame and <= 1.0x streaming; the last lines time the BN-folded ``vimd_fast`` rows, their
+per frame), for each of :data:`DEPLOYED`. Issue-14 targets: ``vimd`` <= 1.3x SML per
+single frame and <= 1.0x streaming; the last lines time the BN-folded ``vimd`` rows, their
 streaming and SML round-robin (:func:`interleaved`: ``2 * --runs`` rounds, each model once per
 round) and give the median of the per-round ratios, which a shared machine's drifting speed
 does not move as it moves the separate medians of the table.
@@ -76,30 +76,28 @@ from torch.utils.flop_counter import FlopCounterMode
 NATIVE_HW = (480, 640)
 WORKING_HW = (288, 384)
 # The refiners of the table: (row name, conf/model config, overrides). vimd_paper is the
-# paper's refiner, vimd the default residual recipe, vimd_cpu the accuracy benchmark's
-# CPU-sized refiner (patch cost only, 64-channel GRU), vimd_fast the issue-14 variant.
+# paper's refiner, vimd_large the full-size residual recipe, vimd the accuracy benchmark's
+# (the issue-14 variant, the default).
 REFINERS = (
     ("vimd_paper (3 it)", "vimd_paper", []),
+    ("vimd_large (3 it)", "vimd_large", []),
     ("vimd (3 it)", "vimd", []),
-    ("vimd_cpu (3 it)", "vimd_cpu", []),
-    ("vimd_fast (3 it)", "vimd_fast", []),
-    ("vimd_fast (2 it)", "vimd_fast", ["model.iterations=2"]),
-    ("vimd_fast (0 it)", "vimd_fast", ["model.iterations=0"]),
-    # The options measured for the fast variant (docs/accuracy_benchmark_2026-12-24.md, section
-    # 13): the patch cost at every pixel (vimd_fast before 2026-12-24's adoption of patch_step
-    # 2: within 3 % of its accuracy), and the 32-channel context stage (+3.1-3.6 %, not taken).
-    ("vimd_fast, patch_step 1 (3 it)", "vimd_fast", ["model.net.patch_step=1"]),
-    ("vimd_fast, context 32 (3 it)", "vimd_fast", ["model.net.context_width=32"]),
+    ("vimd (2 it)", "vimd", ["model.iterations=2"]),
+    ("vimd (0 it)", "vimd", ["model.iterations=0"]),
+    # The options measured for the benchmarked refiner (docs/decisions.md): the patch cost at
+    # every pixel, and the 32-channel context stage (not taken).
+    ("vimd, patch_step 1 (3 it)", "vimd", ["model.net.cost.patches.step=1"]),
+    ("vimd, context 32 (3 it)", "vimd", ["model.net.widths.context_stage=32"]),
 )
 # The refiners of the runtime table and of the streaming rows.
 DEPLOYED = (
+    "vimd_large (3 it)",
     "vimd (3 it)",
-    "vimd_fast (3 it)",
-    "vimd_fast (2 it)",
-    "vimd_fast, patch_step 1 (3 it)",
+    "vimd (2 it)",
+    "vimd, patch_step 1 (3 it)",
 )
 # The deployed rows the issue-14 targets are about.
-FAST = tuple(n for n in DEPLOYED if n.startswith("vimd_fast"))
+FAST = tuple(n for n in DEPLOYED if n.startswith(("vimd ", "vimd,")))
 REFERENCE_MS = 716.0
 ITERS = 3
 CPU_RUNTIMES = (
@@ -554,7 +552,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--targets-only",
         action="store_true",
-        help="only the issue-14 target lines (round-robin timing of vimd_fast and SML)",
+        help="only the issue-14 target lines (round-robin timing of vimd and SML)",
     )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
@@ -594,13 +592,13 @@ def main(argv: list[str] | None = None) -> None:
     for name, net in nets.items():
         net.to(device)
         run(name, net, lambda net=net: net(**x))
-    ms_vimd = next(r.ms for r in rows if r.model == "vimd (3 it)")
+    ms_vimd = next(r.ms for r in rows if r.model == "vimd_large (3 it)")
     if not args.quick:
         paper = nets["vimd_paper (3 it)"]
-        nchw = config_net("vimd_paper", ["model.net.channels_last=false"]).to(device)
+        nchw = config_net("vimd_paper", ["model.net.layout.channels_last=false"]).to(device)
         nchw.load_state_dict(paper.state_dict())
         run("vimd_paper (NCHW)", nchw, lambda: nchw(**x))
-        every = config_net("vimd_paper", ["model.net.upsample_intermediate=true"]).to(device)
+        every = config_net("vimd_paper", ["model.net.layout.upsample_intermediate=true"]).to(device)
         every.load_state_dict(paper.state_dict())
         run("vimd_paper (upsample every it)", every, lambda: every(**x))
     sml = SMLModel().to(device)
@@ -648,7 +646,7 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print_table(runtime_rows, ms_sml, f"Runtimes ({common})")
     print()
-    print(f"ratio vimd / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
+    print(f"ratio vimd_large / sml (eager fp32): {ms_vimd / ms_sml:.2f}")
     print("\n".join(targets))
     if device.type == "cpu":
         ms_paper = next(r.ms for r in rows if r.model == "vimd_paper (3 it)")

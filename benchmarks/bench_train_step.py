@@ -2,14 +2,14 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_train_step.py [--data synthetic] [--model vimd_fast]
+    .venv/bin/python benchmarks/bench_train_step.py [--data synthetic] [--model vimd]
         [--steps 20] [--warmup 3] [--workers 0 2] [--threads 1] [--device cpu] [override ...]
 
 The step is the accuracy benchmark's (``experiment=synthetic_benchmark``: cached prior, 128x160
 working size, batch 4 unless overridden), composed as ``python train.py`` would compose it, on
 ``--data`` (default the demo world ``synthetic``, generated once like ``make demo`` does; the
 benchmark's own ``synthetic_large`` has the same 240x320 frames). Extra arguments are Hydra
-overrides (``model.net.hidden_dim=32``, ``data.batch_size=8``).
+overrides (``model.net.widths.hidden=32``, ``data.batch_size=8``).
 
 Each step is split into
 
@@ -97,7 +97,7 @@ def bench(
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="synthetic")
-    parser.add_argument("--model", default="vimd_fast")
+    parser.add_argument("--model", default="vimd")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
