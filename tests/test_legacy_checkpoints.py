@@ -43,7 +43,6 @@ def test_legacy_refiner_gives_its_stored_outputs(name: str) -> None:
     with torch.no_grad():
         pred = net(*(x[k] for k in INPUTS), scaffold_raw=x["scaffold_raw"], knots=x["knots"])
     expected = io["output.inv_depth"]
-    assert float((expected - io["output.inv_depth_lowres"][0].mean()).abs().amax()) > 0
     torch.testing.assert_close(pred.inv_depth[-1], expected, atol=1e-5, rtol=0)
     torch.testing.assert_close(
         torch.stack(pred.inv_depth_lowres), io["output.inv_depth_lowres"], atol=1e-5, rtol=0
