@@ -45,13 +45,15 @@ def tiny_overrides(synthetic_root: Path) -> tuple[str, ...]:
 
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_overrides: tuple[str, ...]) -> Path:
-    """The default model trained once (1 epoch, 2 steps, offline W&B, panels every step): its
+    """The full-size refiner (``model=vimd_large``: with an uncertainty head, which the
+    workflow tests read) trained once (1 epoch, 2 steps, offline W&B, panels every step): its
     run dir."""
     from vimd.workflow.train import train
 
     run_root = tmp_path_factory.mktemp("trained")
     overrides = [
         *tiny_overrides,
+        "model=vimd_large",
         "callbacks.image_logger.every_n_steps=1",
         "logger=wandb",  # offline (WANDB_MODE unset or offline in tests)
     ]
