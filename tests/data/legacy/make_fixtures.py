@@ -99,8 +99,14 @@ def make_refiner(name: str, overrides: list[str], out: Path, conf_dir: Path) -> 
     x = inputs()
     with torch.no_grad():
         pred = net(
-            x["image"], x["ga_inv"], x["scaffold"], x["K"], x["ref_images"], x["T_ref_tgt"],
-            scaffold_raw=x["scaffold_raw"], knots=x["knots"],
+            x["image"],
+            x["ga_inv"],
+            x["scaffold"],
+            x["K"],
+            x["ref_images"],
+            x["T_ref_tgt"],
+            scaffold_raw=x["scaffold_raw"],
+            knots=x["knots"],
         )
     io = {f"input.{k}": v for k, v in x.items()}
     io["output.inv_depth"] = pred.inv_depth[-1]
@@ -121,16 +127,31 @@ def make_lightning(out: Path, repo: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         cmd = [
-            sys.executable, "train.py", "model=vimd_fast", "trainer=cpu", "logger=none",
-            "model.net.working_hw=[48,64]", "model.net.context_width=8",
-            "model.net.hidden_dim=16", "model.net.context_dim=8",
-            "data.generation.height=48", "data.generation.width=64",
-            "data.generation.n_frames=12", "data.generation.n_train_sequences=2",
-            "data.generation.n_test_sequences=1", "data.generation.progress=false",
-            "data.batch_size=2", "data.num_workers=0", "trainer.max_epochs=1",
-            "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
-            "trainer.num_sanity_val_steps=0", "test=false", f"paths.root_dir={tmp}",
-            f"paths.data_dir={tmp}/data", f"paths.cache_dir={tmp}/cache",
+            sys.executable,
+            "train.py",
+            "model=vimd_fast",
+            "trainer=cpu",
+            "logger=none",
+            "model.net.working_hw=[48,64]",
+            "model.net.context_width=8",
+            "model.net.hidden_dim=16",
+            "model.net.context_dim=8",
+            "data.generation.height=48",
+            "data.generation.width=64",
+            "data.generation.n_frames=12",
+            "data.generation.n_train_sequences=2",
+            "data.generation.n_test_sequences=1",
+            "data.generation.progress=false",
+            "data.batch_size=2",
+            "data.num_workers=0",
+            "trainer.max_epochs=1",
+            "trainer.limit_train_batches=2",
+            "trainer.limit_val_batches=1",
+            "trainer.num_sanity_val_steps=0",
+            "test=false",
+            f"paths.root_dir={tmp}",
+            f"paths.data_dir={tmp}/data",
+            f"paths.cache_dir={tmp}/cache",
             f"hydra.run.dir={run}",
         ]
         subprocess.run(cmd, cwd=repo, check=True)
