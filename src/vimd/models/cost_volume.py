@@ -386,7 +386,7 @@ def vertex_hypotheses(hypotheses: Sequence[float]) -> tuple[int, int, int]:
     k = order.index(centre)
     if k == 0 or k == len(hypotheses) - 1:
         raise ValueError(
-            f"hypothesis_vertex: cost_hypotheses={list(hypotheses)} need a factor either side "
+            f"hypothesis_vertex: hypotheses {list(hypotheses)} need a factor either side "
             f"of the centre {hypotheses[centre]}"
         )
     return order[k - 1], centre, order[k + 1]
