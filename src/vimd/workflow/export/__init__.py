@@ -2,8 +2,6 @@
 
 * :mod:`~vimd.workflow.export.onnx_graph` -- ``model.net`` to ONNX with fixed iterations
   (:func:`~vimd.workflow.export.onnx_graph.export_onnx`) and the check against PyTorch;
-* :mod:`~vimd.workflow.export.onnx_compat` -- the ops ONNX lacks (a 3x3 inverse, antialiased
-  resizing), substituted while exporting;
 * :mod:`~vimd.workflow.export.sessions` -- onnxruntime and OpenVINO sessions of a graph;
 * :mod:`~vimd.workflow.export.int8` -- static int8 quantisation and its calibration frames;
 * :mod:`~vimd.workflow.export.runtimes` -- where a refiner runs (``vimd-infer --runtime``,

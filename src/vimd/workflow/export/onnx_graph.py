@@ -14,7 +14,9 @@ by the exporter; feed a session only the names it lists.
 
 The backbone, GA and scaffold stay outside (they run once per frame in any deployment). The
 export is checked against PyTorch with onnxruntime on a synthetic input and the max abs error
-is printed. Feature warping uses ``grid_sample``, which ONNX has from opset 16.
+is printed. Feature warping uses ``grid_sample``, which ONNX has from opset 16; the ops ONNX
+lacks (antialiased resize, 3x3 inverse) have their exported form in the model code
+(:mod:`vimd.ops.resize`, :mod:`vimd.ops.inverse`), nothing is patched while exporting.
 """
 
 from __future__ import annotations
@@ -27,8 +29,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-
-from vimd.workflow.export.onnx_compat import onnx_friendly_inverse, onnx_friendly_resize
 
 INPUT_NAMES = ("image", "ga_inv", "scaffold", "K", "ref_images", "T_ref_tgt")
 # Inputs some refiner options add, in this order after INPUT_NAMES.
@@ -137,7 +137,7 @@ def export_onnx(
     inputs = example_inputs(batch, height, width, refs, names=names)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad(), onnx_friendly_inverse(), onnx_friendly_resize(), quiet_export():
+    with torch.no_grad(), quiet_export():
         torch.onnx.export(
             wrapper,
             inputs,
