@@ -108,7 +108,7 @@ def test_checkpoint_loading_is_weights_only_and_checked(
     tmp_path: Path, trained_run: Path, tiny_overrides: tuple[str, ...]
 ) -> None:
     run = trained_run
-    cfg = compose("eval", tiny_overrides, tmp_path)
+    cfg = compose("eval", [*tiny_overrides, "model=vimd_large"], tmp_path)  # the run's model
     model = instantiate(cfg.model)
     ckpt = load_checkpoint_weights(model, run / "checkpoints" / "last.ckpt")
     assert ckpt["global_step"] == 2
