@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_default_run_end_to_end(trained_run: Path) -> None:
-    """The default config (model=vimd, data=synthetic, ablation=full), fit + test."""
+    """The session run (model=vimd_large, data=synthetic), fit + test."""
     run = trained_run
     metrics = read_metrics(run)
     assert methods(metrics) - {"scaffold"} == {"ga", "vimd"}
