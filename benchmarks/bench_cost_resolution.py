@@ -148,7 +148,7 @@ def aligned_poses(
     translation_m: float,
 ) -> torch.Tensor:
     """``T_vio (R, 4, 4)`` aligned to the target (``grey (1 + R, 1, h, w)``: target first) with
-    the inverse depth ``inv (1, 1, h, w)``, as the refiner's ``pose_refinement=5`` does."""
+    the inverse depth ``inv (1, 1, h, w)``, as the refiner's pose alignment does."""
     return refine_relative_poses(
         grey[:1],
         grey[None, 1:],

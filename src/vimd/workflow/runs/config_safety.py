@@ -17,6 +17,7 @@ from typing import Any
 from hydra.utils import get_object
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from vimd.models.refiner_upgrade import is_flat_refiner_config, upgrade_flat_refiner_config
 from vimd.workflow.runs.errors import UnsafeConfigError
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,9 @@ def moved_target(target: str) -> str:
 
 def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
     """``cfg`` with every ``_target_`` of a moved module or class (:func:`moved_target`) renamed
-    to its new path (logged once, naming ``where``); the same object when none moved."""
+    to its new path and every flat refiner config nested (:func:`vimd.models.refiner_upgrade.
+    upgrade_flat_refiner_config`), logged once naming ``where``; the same object when none
+    moved."""
 
     moved: list[str] = []
 
@@ -137,6 +140,9 @@ def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
                 if new != target:
                     out["_target_"] = new
                     moved.append(f"{target} -> {new}")
+            if is_flat_refiner_config(out):  # the refiner's flat keys of 3b1dba3 -> its parts
+                out = upgrade_flat_refiner_config(out)
+                moved.append("flat refiner keys -> model.net.{widths,inputs,init,cost,layout}")
             return out
         if isinstance(node, list):
             return [rewrite(v) for v in node]
@@ -145,7 +151,7 @@ def upgrade_moved_targets(cfg: DictConfig, where: str) -> DictConfig:
     upgraded = rewrite(OmegaConf.to_container(cfg, resolve=False))
     if not moved:
         return cfg
-    log.info("%s: classes of moved modules renamed: %s", where, ", ".join(sorted(set(moved))))
+    log.info("%s: moved classes and keys renamed: %s", where, ", ".join(sorted(set(moved))))
     return OmegaConf.create(upgraded)
 
 
