@@ -3,9 +3,10 @@ the typed parts of :mod:`vimd.models.refiner_config`.
 
 Checkpoints store their resolved config;
 :func:`vimd.workflow.runs.config_safety.upgrade_moved_targets` calls
-:func:`upgrade_flat_refiner_config` on every ``model.net`` node that still has the flat keys, so a checkpoint written by that code rebuilds the same refiner (same parameter names,
-same outputs). An option that was removed (docs/decisions.md) is accepted only at the value
-that left it off.
+:func:`upgrade_flat_refiner_config` on every ``model.net`` node that still has the flat keys, so
+a checkpoint written by that code rebuilds the same refiner (same parameter names, same
+outputs). An option that was removed (docs/decisions.md) is accepted only at the value that
+left it off.
 """
 
 from __future__ import annotations
