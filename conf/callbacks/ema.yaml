@@ -8,7 +8,7 @@
 # Measured on the accuracy benchmark's recipe (two seeds): 3 it iMAE +1.9 / 0.0 / +3.8 %
 # (large / ood_prior / ood_noise) against the last iterate: under the cosine schedule the
 # average of steps 400-1000 is pulled back by weights not yet as good as the last ones
-# (docs/accuracy_benchmark_2026-12-24.md, section 6). An option, off by default.
+# (docs/notes/accuracy_benchmark_2026-12-24.md, section 6). An option, off by default.
 defaults:
   - default
   - _self_

@@ -37,7 +37,7 @@ data:
     randomize: {}
   # References at least 0.10 m away, as VOID's keyframes: VIO's relative-pose error between
   # frames is ~0.5 cm / 0.15 deg here (realistic), which at 3 cm baselines is 11 % of the
-  # parallax the multi-view cost measures, at 0.10 m 5 % (docs/accuracy_benchmark_2026-12-17.md).
+  # parallax the multi-view cost measures, at 0.10 m 5 % (docs/notes/accuracy_benchmark_2026-12-17.md).
   min_translation: 0.10
   # Every frame is a training target with references >= 0.10 m along its own keyframe chain
   # (3,681 training samples from the 200 sequences; keyframes only: ~760), as evaluation does.

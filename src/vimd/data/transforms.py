@@ -169,8 +169,8 @@ def photometric(views: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator)
     One set of factors is drawn per call and applied to every view (target and references).
     Works on uint8 with OpenCV (a lookup table for gamma and brightness, ``convertScaleAbs``
     for contrast about each view's mean grey, ``addWeighted`` with the grey image for
-    saturation): about 20x faster than float arrays at 480x640, which keeps the loader ahead of
-    the training step.
+    saturation): far cheaper than float arrays at 480x640, which keeps the loader ahead of the
+    training step.
     """
     g = float(rng.uniform(1 - cfg.gamma, 1 + cfg.gamma)) if cfg.gamma > 0 else 1.0
     b = float(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)) if cfg.brightness > 0 else 1.0

@@ -5,7 +5,7 @@
     read_views -> crop_and_resize -> reduce_sparse -> augment / perturb_references -> to_sample
 
 Between the stages a sample is a :class:`Views`: numpy arrays on the target's pixel grid, the
-colour still ``uint8`` (decoding, cropping and resizing are 4x cheaper than on floats), with K
+colour still ``uint8`` (decoding, cropping and resizing are cheaper than on floats), with K
 and the relative poses kept consistent with every geometric change.
 """
 

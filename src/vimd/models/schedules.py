@@ -4,8 +4,8 @@ The epoch-stepped ``StepLR`` of the paper's recipe (``model/scheduler=step``) ne
 CPU budget on the large synthetic world: one epoch is 920 batches and a 2,000-step run is about
 two epochs. :class:`WarmupCosineLR` decays over the optimiser steps the run will take
 (``trainer.max_steps``), so the last checkpoint is taken at a small learning rate instead of at
-the full one, where the validation iMAE of the 2,000-step runs jumped by +-25 %
-(docs/accuracy_benchmark_2026-12-20.md, section 6).
+the full one, where the validation error of long constant-rate runs jumps from one
+checkpoint to the next (docs/notes/accuracy_benchmark_2026-12-20.md, section 6).
 """
 
 from __future__ import annotations

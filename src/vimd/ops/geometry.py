@@ -128,7 +128,7 @@ def reprojection(
         ``(z * gx, z * gy, z) * q`` with ``z`` the point's depth in the reference camera. Planes
         rather than points: every per-depth operation then runs over contiguous planes with one
         scalar per batch row (the ``(B, HW, 3)`` layout broadcasts over a last dimension of 3,
-        ~3x slower on the CPU).
+        a strided path on the CPU).
     """
     h, w = hw
     dtype = K.dtype if K.is_floating_point() else torch.float32

@@ -1,7 +1,7 @@
 """Ray casting of RGB images and metric z-depth.
 
 Two engines give the same result: the compiled one (:mod:`vimd.synthetic.raycast`, numba, the
-default for the built-in primitives and textures; 5-7x faster) and the reference one that
+default for the built-in primitives and textures, and much faster) and the reference one that
 calls each primitive's numpy methods (any :class:`~vimd.synthetic.primitives.Primitive` subclass).
 
 For every pixel centre ``(u, v)`` the ray direction in the world is ``R K^-1 [u, v, 1]^T`` with

@@ -94,7 +94,7 @@ class BackendConfig:
             projections' ``J^T J / sigma^2`` with the window's poses held fixed: it ignores the
             pose uncertainty, which within a window is small next to the depth uncertainty) or
             ``"marginal"`` (the ISAM2 marginal of each landmark when it leaves the window:
-            exact, but about 85 ms per landmark here, i.e. 20x slower than the whole VIO).
+            exact, but a marginal per landmark costs more than the whole VIO step).
     """
 
     window: int = 10
