@@ -4,7 +4,7 @@
 # `data=synthetic` only; `experiment=demo` selects it together with the data.
 optim:
   # The refiner starts at GA x scaffold: the VOID rate keeps that gain (1e-3 drifted away from
-  # it on held-out worlds, see docs/results.md).
+  # it on held-out worlds, docs/decisions.md).
   lr: 1.0e-4
 trainer:
   max_epochs: 4
