@@ -10,6 +10,7 @@ It imports nothing of vimd but :class:`~vimd.data.io.DatasetError`.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +47,37 @@ def open_reader(bag: Path) -> Any:
     try:
         reader.open()
     except Exception as err:  # noqa: BLE001 - rosbags' errors name no file
-        raise DatasetError(
-            f"{bag}: cannot read the bag ({type(err).__name__}: {err}); it is truncated or "
-            "damaged (an interrupted copy?): copy it again, or repair it with `rosbag reindex`"
-        ) from None
+        raise damaged_bag(bag, err) from None
     return reader
+
+
+def damaged_bag(bag: Path, err: BaseException) -> DatasetError:
+    """The one message of a bag that rosbags cannot read, naming the file."""
+    return DatasetError(
+        f"{bag}: cannot read the bag ({type(err).__name__}: {err}); it is truncated or "
+        "damaged (an interrupted copy?): copy it again, or repair it with `rosbag reindex`"
+    )
+
+
+def read_messages(
+    reader: Any, bag: Path, connections: Sequence[Any], **window: Any
+) -> Iterator[tuple[Any, int, Any]]:
+    """``(connection, t_ns, message)`` of ``connections`` in time order, deserialized.
+
+    An index that reads fine can still point into a damaged chunk (bytes overwritten, a bad
+    sector): rosbags then fails mid-stream naming no file, which becomes :func:`damaged_bag`.
+    ``window`` is passed to ``reader.messages`` (``start``, ``stop`` in ns).
+    """
+    stream = reader.messages(connections=list(connections), **window)
+    while True:
+        try:
+            conn, t_ns, raw = next(stream)
+            msg = reader.deserialize(raw, conn.msgtype)
+        except StopIteration:
+            return
+        except Exception as err:  # noqa: BLE001 - rosbags' errors name no file
+            raise damaged_bag(bag, err) from None
+        yield conn, t_ns, msg
 
 
 def bag_fingerprint(path: Path) -> str:

@@ -15,7 +15,11 @@ that each fail loudly, naming the file:
 
 from __future__ import annotations
 
+import io
 import pickle
+import pickletools
+import re
+import struct
 import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -28,6 +32,12 @@ StateDict = dict[str, torch.Tensor]
 
 # How many offending keys an error message lists before it summarises the rest.
 _MAX_LISTED = 12
+
+# torch.save's legacy (pre-zip) format opens with this number pickled (torch.serialization).
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+# What torch's weights_only unpickler says when it meets an object it refuses (a class, a
+# blocked module); any other unpickling error of a weights file is damage, not content.
+_REFUSED_OBJECT = re.compile(r"GLOBAL \S+ (was not an allowed global|whose module \S+ is blocked)")
 
 
 def _listing(keys: Iterable[str]) -> str:
@@ -66,31 +76,85 @@ def load_weights_file(
     """
     p = resolve_weights_path(path, what)
     if p.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        return load_file(str(p), device="cpu")
+        try:
+            return load_file(str(p), device="cpu")
+        except SafetensorError as err:
+            raise _damaged(p, what, err) from None
     try:
         return torch.load(p, map_location="cpu", weights_only=not allow_pickle)
     except pickle.UnpicklingError as err:
-        # torch's weights_only unpickler says "Weights only load failed" when it meets an object
-        # it refuses (a file that reads fine but holds more than tensors), in the zip format and
-        # in the legacy pickle format alike; anything else is a damaged file.
-        if zipfile.is_zipfile(p) or "Weights only load failed" in str(err):
+        # Unpickling is advice only for a real torch archive whose objects were refused; random
+        # bytes also fail inside torch's weights_only unpickler ("Weights only load failed"),
+        # and those are a damaged file, never one to unpickle.
+        if _whole_torch_archive(p) and _REFUSED_OBJECT.search(str(err)):
             raise RuntimeError(
                 f"{what}: '{p}' holds objects other than tensors and plain containers, so "
                 "torch.load(weights_only=True) refused it. If you trust the file, load it with "
                 "allow_pickle=true (a full unpickle), or re-save only its state dict."
             ) from err
         raise _damaged(p, what, err) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as err:
-        # e.g. "PytorchStreamReader failed reading zip archive": torch names no file.
+    except (RuntimeError, EOFError, OSError, ValueError, IndexError, KeyError, struct.error) as err:
+        # e.g. "PytorchStreamReader failed reading zip archive", or the unpickler's own errors
+        # on a cut legacy file (an index past its stack or memo): torch names no file.
         raise _damaged(p, what, err) from None
+
+
+def _torch_format(path: Path) -> str | None:
+    """``"zip"`` or ``"legacy"`` when ``path`` starts like a torch.save file, else ``None``.
+
+    The legacy format's first pickle (the magic number) is read opcode by opcode:
+    ``pickletools.genops`` runs nothing, so this is safe on any file.
+    """
+    with path.open("rb") as f:
+        head = f.read(64)
+    if head.startswith(b"PK\x03\x04"):
+        return "zip"
+    try:
+        for opcode, arg, _ in pickletools.genops(io.BytesIO(head)):
+            if opcode.name in ("LONG1", "LONG4"):
+                return "legacy" if arg == _LEGACY_MAGIC else None
+            if opcode.name != "PROTO":
+                return None
+    except (ValueError, EOFError):  # not a pickle at all: random bytes, text, another format
+        return None
+    return None
+
+
+def _whole_torch_archive(path: Path) -> bool:
+    """Whether ``path`` is a complete torch.save file, so that what its unpickler refused is
+    content and not damage: a zip with its directory, or a legacy file whose four pickles
+    (magic, protocol, system info, the object) all end (parsed, never run)."""
+    fmt = _torch_format(path)
+    if fmt == "zip":
+        return zipfile.is_zipfile(path)
+    if fmt != "legacy":
+        return False
+    with path.open("rb") as f:
+        try:
+            for _ in range(4):
+                for _op in pickletools.genops(f):
+                    pass
+        except (ValueError, EOFError):  # a pickle cut short
+            return False
+    return True
 
 
 def _damaged(path: Path, what: str, err: BaseException) -> RuntimeError:
     size = path.stat().st_size if path.is_file() else 0
+    if path.suffix == ".safetensors":
+        kind = "not a valid safetensors file"
+    elif _torch_format(path) is not None:
+        kind = "a torch archive that is truncated or corrupted"
+    else:
+        kind = (
+            "neither a torch archive (zip or legacy torch.save format) nor a safetensors file: "
+            "it is corrupted, truncated or not a weights file"
+        )
     return RuntimeError(
-        f"{what}: '{path}' ({size} bytes) cannot be read: it is truncated or corrupted "
+        f"{what}: '{path}' ({size} bytes) cannot be read: it is {kind} "
         f"({type(err).__name__}); download or copy the file again (compare its size and "
         "checksum with the release)"
     )

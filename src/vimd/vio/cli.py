@@ -72,7 +72,12 @@ def _print_summary(summary: dict[str, Any], out: Path) -> None:
         f"{summary['real_time_factor']:.2f}",
     ]
     tr = summary.get("trajectory")
-    if tr and "ate_rmse_m_se3" in tr:
+    if tr and tr.get("ate_undefined"):
+        lines.append(
+            f"{tr['ate_undefined']}; RPE {tr['rpe_trans_m']:.4f} m / {tr['rpe_rot_deg']:.3f} "
+            f"deg over {tr['rpe_delta_frames']:.0f} frames"
+        )
+    elif tr and "ate_rmse_m_se3" in tr:
         lines.append(
             f"ATE {tr['ate_rmse_m_se3']:.4f} m SE(3) ({tr['ate_percent_se3']:.2f} % of "
             f"{tr['path_length_m']:.2f} m), {tr['ate_rmse_m_sim3']:.4f} m Sim(3) (scale "

@@ -5,7 +5,9 @@ imported). The estimate is aligned to the ground truth by Umeyama, SE(3) (a VIO 
 this is the fair alignment) or Sim(3) (``correct_scale``: also shows how far off the scale
 is), then
 
-* ATE: RMSE of the translation error after alignment (m, and % of the GT path length);
+* ATE: RMSE of the translation error after alignment (m, and % of the GT path length).
+  Undefined when the alignment is (a camera at rest, or moving along a line only): then its
+  fields are ``None`` and ``ate_undefined`` says why;
 * RPE: RMSE of the relative translation (m) and rotation (deg) error over ``delta`` frames
   (alignment-free: it measures drift).
 
@@ -24,15 +26,43 @@ import numpy as np
 from vimd.vio.io import sparse_maps
 from vimd.vio.pipeline import VioResult
 
+# Below this GT path length (m) a degenerate alignment is reported as the camera not moving.
+_AT_REST_M = 0.01
+_ATE_FIELDS = (
+    "ate_rmse_m_se3",
+    "ate_percent_se3",
+    "ate_rmse_m_sim3",
+    "ate_percent_sim3",
+    "sim3_scale",
+)
+
+
+def _undefined_ate(path_length_m: float) -> dict[str, float | str | None]:
+    """The ATE fields of a trajectory that cannot be aligned, with the reason."""
+    if path_length_m < _AT_REST_M:
+        reason = (
+            f"no motion: ATE undefined (the ground truth moves {path_length_m:.3g} m; aligning "
+            "a trajectory needs motion)"
+        )
+    else:
+        reason = (
+            f"ATE undefined: the alignment is degenerate (over {path_length_m:.3g} m the "
+            "ground truth or the estimate moves along a line at most)"
+        )
+    return {**dict.fromkeys(_ATE_FIELDS), "ate_undefined": reason}
+
 
 def trajectory_errors(
     t: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, delta: int = 10
-) -> dict[str, float]:
+) -> dict[str, float | str | None]:
     """ATE / RPE of camera poses ``(N, 4, 4)`` against GT ``(N, 4, 4)`` at times ``(N,)``.
 
-    Frames whose GT pose is not finite (outside a mocap span) are left out.
+    Frames whose GT pose is not finite (outside a mocap span) are left out. When the
+    trajectory cannot be aligned the ATE fields are ``None`` and ``ate_undefined`` gives the
+    reason; the RPE, which needs no alignment, is still computed.
     """
     from evo.core import metrics
+    from evo.core.geometry import GeometryException
     from evo.core.trajectory import PoseTrajectory3D
 
     keep = np.all(np.isfinite(np.asarray(T_gt)), axis=(1, 2))
@@ -42,18 +72,22 @@ def trajectory_errors(
 
     ref = PoseTrajectory3D(poses_se3=list(np.asarray(T_gt)), timestamps=np.asarray(t))
     est = PoseTrajectory3D(poses_se3=list(np.asarray(T_est)), timestamps=np.asarray(t))
-    out: dict[str, float] = {
+    out: dict[str, float | str | None] = {
         "path_length_m": float(ref.path_length),
         "evaluated_frames": float(len(t)),
     }
     for name, sim3 in (("se3", False), ("sim3", True)):
         e = copy.deepcopy(est)
-        _, _, s = e.align(ref, correct_scale=sim3)
+        try:
+            _, _, s = e.align(ref, correct_scale=sim3)
+        except GeometryException:  # Umeyama's covariance has rank < 2
+            out.update(_undefined_ate(float(ref.path_length)))
+            break
         ape = metrics.APE(metrics.PoseRelation.translation_part)
         ape.process_data((ref, e))
         rmse = float(ape.get_statistic(metrics.StatisticsType.rmse))
         out[f"ate_rmse_m_{name}"] = rmse
-        out[f"ate_percent_{name}"] = 100.0 * rmse / max(out["path_length_m"], 1e-9)
+        out[f"ate_percent_{name}"] = 100.0 * rmse / max(float(ref.path_length), 1e-9)
         if sim3:
             out["sim3_scale"] = float(s)
     d = int(min(delta, max(1, len(t) - 1)))

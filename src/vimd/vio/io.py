@@ -40,7 +40,14 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vimd.data.bags import decode_image, header_stamp, imu_row, open_reader, to_rgb8
+from vimd.data.bags import (
+    decode_image,
+    header_stamp,
+    imu_row,
+    open_reader,
+    read_messages,
+    to_rgb8,
+)
 from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
 from vimd.data.io import read_trajectory
 from vimd.data.openvins import interpolate_poses
@@ -278,12 +285,11 @@ def open_bag(
                     f"{bag}: no {role} topic {topic!r}; the bag has {sorted(topics)}"
                 )
         rows = []
-        for conn, t_ns, raw in reader.messages(connections=[topics[imu_topic]]):
-            rows.append(imu_row(reader.deserialize(raw, conn.msgtype), t_ns))
+        for _, t_ns, msg in read_messages(reader, bag, [topics[imu_topic]]):
+            rows.append(imu_row(msg, t_ns))
         times = []
         hw: tuple[int, int] | None = None
-        for conn, t_ns, raw in reader.messages(connections=[topics[color_topic]]):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for _, t_ns, msg in read_messages(reader, bag, [topics[color_topic]]):
             times.append(header_stamp(msg, t_ns))
             if hw is None:
                 hw = (int(msg.height), int(msg.width))
@@ -310,8 +316,7 @@ def open_bag(
     def iterate() -> Iterator[tuple[int, np.ndarray]]:
         with contextlib.closing(open_reader(bag)) as reader:
             conn = [c for c in reader.connections if c.topic == color_topic]
-            for i, (c, _, raw) in enumerate(reader.messages(connections=conn)):
-                msg = reader.deserialize(raw, c.msgtype)
+            for i, (_, _, msg) in enumerate(read_messages(reader, bag, conn)):
                 arr, enc = decode_image(msg, f"{bag}:{color_topic}")
                 yield i, to_rgb8(arr, enc)
 

@@ -3,6 +3,7 @@ call)."""
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,8 @@ from vimd.vio.config import VioConfig
 from vimd.vio.evaluation import sparse_depth_errors, trajectory_errors
 from vimd.vio.io import VioInput, write_output
 from vimd.vio.pipeline import VioResult, VisualInertialOdometry
+
+log = logging.getLogger(__name__)
 
 
 def run_vio(
@@ -73,6 +76,9 @@ def run_vio(
         summary["trajectory"] = trajectory_errors(
             result.timestamps, result.T_world_cam, inp.gt_T_world_cam
         )
+        if summary["trajectory"].get("ate_undefined"):
+            # A static recording is a valid input: its outputs are still written.
+            log.warning("%s: %s", inp.name, summary["trajectory"]["ate_undefined"])
     if inp.gt_depth is not None:
         summary["sparse_depth"] = sparse_depth_errors(
             result, inp.gt_depth, inp.calibration.image_hw

@@ -18,7 +18,7 @@ from torch import nn
 from vimd.models.prediction import DepthPrediction
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, quantize_int8
 from vimd.workflow.export.onnx_graph import OUTPUT_NAMES, export_onnx, input_names
-from vimd.workflow.export.sessions import OpenVinoSession, onnx_session
+from vimd.workflow.export.sessions import OpenVinoSession, graph_damage, onnx_session
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +135,20 @@ def weights_digest(net: nn.Module) -> str:
     return h.hexdigest()[:16]
 
 
+def _drop_if_damaged(path: Path) -> None:
+    """Delete the cached graph ``path`` when it cannot be run, so that it is built again.
+
+    The cache is vimd's own: a file cut short (a full disk, a killed copy) or overwritten is
+    rebuilt with one warning instead of failing inside the runtime.
+    """
+    if not path.is_file():
+        return
+    damage = graph_damage(path)
+    if damage is not None:
+        log.warning("the cached refiner graph %s is damaged (%s): exporting it again", path, damage)
+        path.unlink(missing_ok=True)
+
+
 class OnnxRefiner(nn.Module):
     """A refiner run from its exported graph by onnxruntime or OpenVINO, called like the
     refiner (``vimd-infer --runtime onnxruntime|openvino|openvino-bf16|...-int8``).
@@ -205,6 +219,7 @@ class OnnxRefiner(nn.Module):
         key = (height, width, refs, iters)
         if key not in self._sessions:
             path = self.graph_path(*key)
+            _drop_if_damaged(path)
             if not path.is_file():
                 tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
                 log.info("vimd-infer: exporting the refiner to %s", path)
@@ -231,6 +246,7 @@ class OnnxRefiner(nn.Module):
                 )
         digest = tensors_digest(self.calibration, self.calibration_method)
         path = fp32.with_name(f"{fp32.stem}.int8-{digest}.onnx")
+        _drop_if_damaged(path)
         if not path.is_file():
             import onnxruntime as ort
 

@@ -12,9 +12,26 @@ from typing import Any
 import numpy as np
 import torch
 
-from vimd.workflow.export.onnx_graph import INPUT_NAMES, OPTIONAL_INPUTS
+from vimd.workflow.export.onnx_graph import INPUT_NAMES, OPTIONAL_INPUTS, OUTPUT_NAMES
 
 log = logging.getLogger(__name__)
+
+
+def graph_damage(path: str | Path) -> str | None:
+    """Why the ONNX graph file at ``path`` cannot be run (a truncated or overwritten file: not
+    parsed as ONNX, not a valid model, or without the refiner's outputs); ``None`` when it is
+    intact. A graph cut inside a field fails to parse; one cut between fields parses to a model
+    that the checker or the output names give away."""
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    try:
+        model = onnx.load(str(path))
+        onnx.checker.check_model(model)
+    except (DecodeError, onnx.checker.ValidationError, ValueError) as err:
+        return f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else 'unreadable'}"
+    missing = sorted(set(OUTPUT_NAMES) - {o.name for o in model.graph.output})
+    return f"the outputs {missing} are missing" if missing else None
 
 
 def onnx_session(path: str | Path, threads: int | None = None) -> Any:
