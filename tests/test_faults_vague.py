@@ -14,6 +14,7 @@ import argparse
 import json
 import logging
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -237,3 +238,18 @@ def test_vio_on_a_bag_with_a_damaged_chunk_is_one_line(small_bag: Path, tmp_path
     bag.write_bytes(bytes(data))
     line = _vio_error_line(_vimd_vio(str(bag), "--out", str(tmp_path / "out")), bag)
     assert "cannot read the bag" in line and "truncated or damaged" in line
+
+
+def test_a_plain_pickle_is_named_for_what_it_is(tmp_path: Path) -> None:
+    """``pickle.dump`` output is no torch.save file: torch.load fails on it even with
+    allow_pickle ("Invalid magic number"), so that advice would be wrong too."""
+    path = tmp_path / "dumped.pt"
+    with path.open("wb") as fh:
+        pickle.dump({"model": {"w": torch.ones(2)}, "optimizer": argparse.Namespace()}, fh)
+    with pytest.raises(RuntimeError) as err:
+        load_weights_file(path, "SML checkpoint (model.net.checkpoint)")
+    msg = str(err.value)
+    assert "dumped.pt" in msg and "plain pickle" in msg and "re-save" in msg
+    assert "allow_pickle=true" not in msg
+    with pytest.raises(RuntimeError, match="plain pickle"):
+        load_weights_file(path, allow_pickle=True)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import pytest
@@ -140,8 +139,7 @@ def test_checkpoint_errors_and_tolerances(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"scratch.layer2_rn.weight.*first.0.weight: file"):
         load_sml_checkpoint(other, tmp_path / "bad.pt")
     # A pickled object is refused by weights_only=True with a clear hint.
-    with open(tmp_path / "pickled.pt", "wb") as fh:
-        pickle.dump({"model": sd, "optimizer": nn.ReLU()}, fh)
+    torch.save({"model": sd, "optimizer": nn.ReLU()}, tmp_path / "pickled.pt")
     with pytest.raises(RuntimeError, match="allow_pickle"):
         load_sml_checkpoint(other, tmp_path / "pickled.pt")
     with pytest.raises(FileNotFoundError, match="absent.ckpt"):

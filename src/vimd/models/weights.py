@@ -142,8 +142,29 @@ def _whole_torch_archive(path: Path) -> bool:
     return True
 
 
+def _plain_pickle(path: Path) -> bool:
+    """Whether ``path`` is one whole pickle of ``pickle.dump`` (parsed, never run): torch.load
+    reads only torch.save's layouts, with or without unpickling."""
+    with path.open("rb") as f:
+        if f.read(1) != pickle.PROTO:
+            return False
+        f.seek(0)
+        try:
+            for _op in pickletools.genops(f):
+                pass
+        except (ValueError, EOFError):
+            return False
+    return _torch_format(path) is None
+
+
 def _damaged(path: Path, what: str, err: BaseException) -> RuntimeError:
     size = path.stat().st_size if path.is_file() else 0
+    if _plain_pickle(path):
+        return RuntimeError(
+            f"{what}: '{path}' ({size} bytes) is a plain pickle (pickle.dump), not a torch.save "
+            "file, so torch.load cannot read it (with or without allow_pickle); re-save its "
+            "state dict with torch.save, or as safetensors"
+        )
     if path.suffix == ".safetensors":
         kind = "not a valid safetensors file"
     elif _torch_format(path) is not None:
