@@ -19,7 +19,10 @@ Depth encodings (``kind`` strings used by the dataset records):
 
 from __future__ import annotations
 
+import math
 import os
+import re
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
@@ -34,6 +37,29 @@ _PNG_IEND = b"IEND\xaeB`\x82"
 
 class DatasetError(ValueError):
     """A dataset file is missing, malformed or inconsistent; the message names file and problem."""
+
+
+def frame_order_key(name: str) -> tuple[int, float, list[str | int]]:
+    """Sort key of a frame's file stem: by number, never as a string.
+
+    A stem that is a number (a timestamp ``1552097915.5257``, an index ``7``) sorts by its
+    value; any other stem in natural order (``frame_2`` before ``frame_10``, TartanAir's
+    ``000012_left`` by its index). As strings, unpadded names sort ``0, 1, 10, 11, ..., 2``, which
+    would make frame 2's past reference frame 19.
+    """
+    try:
+        value = float(name)
+    except ValueError:
+        value = math.nan
+    if math.isfinite(value):
+        return 0, value, []
+    parts = re.split(r"(\d+)", name)
+    return 1, 0.0, [int(p) if i % 2 else p for i, p in enumerate(parts)]
+
+
+def sorted_frame_paths(paths: Iterable[Path]) -> list[Path]:
+    """``paths`` in frame order (:func:`frame_order_key` of each stem, then the name)."""
+    return sorted(paths, key=lambda p: (frame_order_key(p.stem), p.name))
 
 
 def _check_png_container(path: Path) -> None:

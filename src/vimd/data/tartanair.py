@@ -45,6 +45,7 @@ from vimd.data.io import (
     check_pose,
     read_rgb,
     read_trajectory,
+    sorted_frame_paths,
 )
 from vimd.ops.geometry import NED_TO_OPENCV, ned_to_opencv, pose_from_quat
 
@@ -117,7 +118,7 @@ def read_tartanair_poses(path: Path) -> np.ndarray:
 
 def trajectory_frames(traj: Path) -> tuple[list[Path], list[Path]]:
     """Image and depth paths of a trajectory, checked to pair up one to one."""
-    images = sorted((traj / "image_left").glob("*_left.png"))
+    images = sorted_frame_paths((traj / "image_left").glob("*_left.png"))
     if not images:
         raise DatasetError(f"{traj / 'image_left'}: no *_left.png images")
     depths = [traj / "depth_left" / f"{p.stem}_depth.npy" for p in images]

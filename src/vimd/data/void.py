@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from vimd.data.frame import Frame
-from vimd.data.io import DatasetError, read_intrinsics, read_pose
+from vimd.data.io import DatasetError, frame_order_key, read_intrinsics, read_pose
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,8 @@ def index_void(
     split: str,
     relative_depth_root: str | None = None,
 ) -> dict[str, list[Frame]]:
-    """Index one VOID split into ``{sequence: [Frame, ...]}`` sorted by timestamp.
+    """Index one VOID split into ``{sequence: [Frame, ...]}`` sorted by timestamp (numbers by
+    value, other names in natural order: :func:`vimd.data.io.frame_order_key`).
 
     Raises:
         DatasetError: a missing list or file, lists of different lengths, misaligned
@@ -177,10 +178,7 @@ def index_void(
             )
         )
 
-    def order(f: Frame) -> tuple[float, str]:
-        try:
-            return float(f.timestamp), f.timestamp
-        except ValueError:
-            return 0.0, f.timestamp
-
-    return {k: sorted(v, key=order) for k, v in sequences.items()}
+    return {
+        k: sorted(v, key=lambda f: (frame_order_key(f.timestamp), f.timestamp))
+        for k, v in sequences.items()
+    }

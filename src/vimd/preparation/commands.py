@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vimd.data.io import DatasetError
+from vimd.data.io import DatasetError, sorted_frame_paths
 from vimd.data.openvins import import_openvins
 from vimd.data.tartanair import find_trajectories
 from vimd.ops.geometry import pose_from_quat
@@ -121,7 +121,7 @@ def cmd_tartanair(args: argparse.Namespace) -> int:
 
 def cmd_openvins(args: argparse.Namespace) -> int:
     frames_dir = Path(args.frames)
-    frames = sorted(p for p in frames_dir.glob("*.png"))
+    frames = sorted_frame_paths(frames_dir.glob("*.png"))
     if not frames:
         raise DatasetError(f"{frames_dir}: no *.png frames")
     if args.fps is None:

@@ -18,20 +18,21 @@ from pathlib import Path
 from typing import Any
 
 from vimd.data.frame import Frame
-from vimd.data.io import DatasetError, read_intrinsics, read_pose
+from vimd.data.io import DatasetError, read_intrinsics, read_pose, sorted_frame_paths
 from vimd.data.tartanair import index_tartanair
 from vimd.preparation.ar_table import ARTableDataModule
 
 
 def index_void_sequence(folder: str | Path, ground_truth: bool = True) -> dict[str, list[Frame]]:
-    """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (sorted by name).
+    """Index one VOID-like sequence folder into ``{sequence: [Frame, ...]}`` (in frame order:
+    numbers by value, :func:`vimd.data.io.frame_order_key`).
 
     A frame's ground truth is ``ground_truth/<name>.png`` where it exists, else none
     (``gt_path=None``); ``ground_truth=False`` indexes none at all (vimd-infer computes no
     metric and runs no outlier filter, so it would only read it for nothing).
     """
     root = Path(folder)
-    images = sorted((root / "image").glob("*.png"))
+    images = sorted_frame_paths((root / "image").glob("*.png"))
     if not images:
         raise DatasetError(f"{root / 'image'}: no *.png images (is {root} a VOID sequence?)")
     k_path = root / "K.txt"

@@ -1,0 +1,128 @@
+"""Faults of the inputs of the commands (issue 31): frame order, numeric flags, sweeps.
+
+* Unpadded frame names (``0.png ... 20.png``) are ordered by number, not as strings, by every
+  reader that orders frames by file name, so the references are the same frames as with
+  padded names.
+* ``vimd-infer`` and ``vimd-export`` refuse a numeric flag out of its range in one argparse
+  line (exit 2) naming the flag and the value: nothing runs as another value.
+* ``vimd-report`` visits each run once through symlinks (loops included) and leaves a run with
+  a non-finite metric out of everything a table says it left it out of.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vimd.data.dataset import MultiViewDataset
+from vimd.data.io import frame_order_key, write_depth_png, write_rgb
+from vimd.data.tartanair import trajectory_frames
+from vimd.data.void import index_void
+from vimd.preparation.indexers import index_void_sequence
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+N_FRAMES = 21
+STEP_M = 0.2  # camera motion per frame, above the 0.10 m reference filter
+
+
+def _run(command: str, *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``command`` run as a user runs it: the console script, this checkout's ``vimd``."""
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [str(BIN / command), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
+
+
+def _assert_one_line_refusal(res: subprocess.CompletedProcess[str], *needles: str) -> None:
+    assert res.returncode == 2, (res.returncode, res.stderr[-2000:])
+    assert "Traceback" not in res.stderr, res.stderr[-2000:]
+    errors = [line for line in res.stderr.splitlines() if ": error: " in line]
+    assert len(errors) == 1, res.stderr
+    for needle in needles:
+        assert needle in errors[0], (needle, errors[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Silent 3: frames ordered by number
+# ---------------------------------------------------------------------------------------------
+
+
+def _names(padded: bool) -> list[str]:
+    return [f"{i:02d}" if padded else str(i) for i in range(N_FRAMES)]
+
+
+def _write_void_sequence(seq: Path, names: list[str]) -> None:
+    """A VOID-like sequence whose frame ``i`` (named ``names[i]``) sits at x = i * STEP_M."""
+    rng = np.random.default_rng(0)
+    K = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    seq.mkdir(parents=True)
+    np.savetxt(seq / "K.txt", K)
+    for i, name in enumerate(names):
+        write_rgb(seq / "image" / f"{name}.png", rng.random((12, 16, 3)))
+        sparse = np.zeros((12, 16))
+        sparse[::3, ::3] = 2.0
+        write_depth_png(seq / "sparse_depth" / f"{name}.png", sparse, "png256")
+        write_depth_png(seq / "validity_map" / f"{name}.png", (sparse > 0) * 1.0, "png256")
+        write_depth_png(seq / "ground_truth" / f"{name}.png", np.full((12, 16), 2.0), "png256")
+        pose = np.eye(4)
+        pose[0, 3] = i * STEP_M
+        (seq / "absolute_pose").mkdir(exist_ok=True)
+        np.savetxt(seq / "absolute_pose" / f"{name}.txt", pose)
+
+
+def _references(sequences: dict) -> dict[int, list[int]]:  # type: ignore[type-arg]
+    """``{target frame number: [reference frame numbers]}`` of the evaluation pairing."""
+    ds = MultiViewDataset(sequences, dataset="t", targets="all", min_translation=0.1)
+    return {int(t.timestamp): [int(r.timestamp) for r in refs] for t, refs in ds.items}
+
+
+def test_frame_order_key_sorts_by_number() -> None:
+    names = ["10", "2", "1552097915.5257", "0", "1"]
+    assert sorted(names, key=frame_order_key) == ["0", "1", "2", "10", "1552097915.5257"]
+    tartan = ["000010_left", "2_left", "000001_left"]
+    assert sorted(tartan, key=frame_order_key) == ["000001_left", "2_left", "000010_left"]
+    assert sorted(["frame_10", "frame_9"], key=frame_order_key) == ["frame_9", "frame_10"]
+
+
+@pytest.mark.parametrize("padded", [True, False])
+def test_sequence_folder_orders_unpadded_frames_by_number(tmp_path: Path, padded: bool) -> None:
+    """The vimd-infer folder indexer: frame 2's past reference is frame 1 (as strings the
+    unpadded names sort 0, 1, 10, ..., 19, 2 and it became frame 19)."""
+    seq = tmp_path / "seq"
+    _write_void_sequence(seq, _names(padded))
+    frames = index_void_sequence(seq)["seq"]
+    assert [int(f.timestamp) for f in frames] == list(range(N_FRAMES))
+    refs = _references({"seq": frames})
+    assert refs[2] == [1, 3] and refs[10] == [9, 11] and refs[19] == [18, 20]
+    assert refs == {i: [i - 1, i + 1] for i in range(1, N_FRAMES - 1)} | {0: [1, 2], 20: [19, 18]}
+
+
+@pytest.mark.parametrize("padded", [True, False])
+def test_void_release_orders_unpadded_frames_by_number(tmp_path: Path, padded: bool) -> None:
+    """The VOID release layout, its image list written in string order (as `ls` writes it)."""
+    density = tmp_path / "void_release" / "void_150"
+    _write_void_sequence(density / "data" / "seq", _names(padded))
+    listed = sorted(f"data/seq/image/{n}.png" for n in _names(padded))
+    (density / "test_image.txt").write_text("\n".join(listed) + "\n")
+    frames = index_void(tmp_path / "void_release", 150, "test")["seq"]
+    assert [int(f.timestamp) for f in frames] == list(range(N_FRAMES))
+    assert _references({"seq": frames})[2] == [1, 3]
+
+
+def test_tartanair_orders_unpadded_frames_by_number(tmp_path: Path) -> None:
+    traj = tmp_path / "P000"
+    for i in range(12):
+        (traj / "image_left").mkdir(parents=True, exist_ok=True)
+        (traj / "depth_left").mkdir(exist_ok=True)
+        (traj / "image_left" / f"{i}_left.png").write_bytes(b"")
+        np.save(traj / "depth_left" / f"{i}_left_depth.npy", np.ones((2, 2), np.float32))
+    images, depths = trajectory_frames(traj)
+    assert [p.name for p in images] == [f"{i}_left.png" for i in range(12)]
+    assert [p.name for p in depths] == [f"{i}_left_depth.npy" for i in range(12)]
