@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -25,6 +24,8 @@ from vimd.data.io import frame_order_key, write_depth_png, write_rgb
 from vimd.data.tartanair import trajectory_frames
 from vimd.data.void import index_void
 from vimd.preparation.indexers import index_void_sequence
+from vimd.workflow.export.cli import main as export_main
+from vimd.workflow.inference import main as infer_main
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -40,13 +41,12 @@ def _run(command: str, *args: str, cwd: Path) -> subprocess.CompletedProcess[str
     )
 
 
-def _assert_one_line_refusal(res: subprocess.CompletedProcess[str], *needles: str) -> None:
+def _assert_one_line_refusal(res: subprocess.CompletedProcess[str], message: str) -> None:
+    """Exit 2, no traceback, and argparse's usage then ``message`` as the one error line."""
     assert res.returncode == 2, (res.returncode, res.stderr[-2000:])
     assert "Traceback" not in res.stderr, res.stderr[-2000:]
-    errors = [line for line in res.stderr.splitlines() if ": error: " in line]
-    assert len(errors) == 1, res.stderr
-    for needle in needles:
-        assert needle in errors[0], (needle, errors[0])
+    assert res.stderr.splitlines()[-1] == message, res.stderr
+    assert [line for line in res.stderr.splitlines() if "error" in line] == [message]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,3 +126,80 @@ def test_tartanair_orders_unpadded_frames_by_number(tmp_path: Path) -> None:
     images, depths = trajectory_frames(traj)
     assert [p.name for p in images] == [f"{i}_left.png" for i in range(12)]
     assert [p.name for p in depths] == [f"{i}_left_depth.npy" for i in range(12)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Silent 4 and vague: numeric flags out of range
+# ---------------------------------------------------------------------------------------------
+
+# (command, flag, value, the reason argparse gives); the first of each command runs as a user
+# runs it (a subprocess of the console script), the others through the same `main`.
+REFUSALS = [
+    ("vimd-infer", "--stream-cache", "0", "0 is not a whole number >= 1"),
+    ("vimd-infer", "--min-baseline", "-1", "-1 is not a finite number >= 0"),
+    ("vimd-export", "--height", "0", "0 is not a whole number >= 1"),
+]
+MORE_REFUSALS = [
+    ("vimd-infer", "--stream-cache", "-3", "-3 is not a whole number >= 1"),
+    ("vimd-infer", "--min-baseline", "nan", "nan is not a finite number >= 0"),
+    ("vimd-infer", "--batch-size", "0", "0 is not a whole number >= 1"),
+    ("vimd-infer", "--calibration-frames", "0", "0 is not a whole number >= 1"),
+    ("vimd-infer", "--height", "0", "0 is not a whole number >= 1"),
+    ("vimd-infer", "--width", "-8", "-8 is not a whole number >= 1"),
+    ("vimd-infer", "--iters", "-1", "-1 is not a whole number >= 0"),
+    ("vimd-infer", "--iters", "2.5", "'2.5' is not a whole number"),
+    ("vimd-export", "--width", "0", "0 is not a whole number >= 1"),
+    ("vimd-export", "--batch", "0", "0 is not a whole number >= 1"),
+    ("vimd-export", "--refs", "0", "0 is not a whole number >= 1"),
+    ("vimd-export", "--iters", "-2", "-2 is not a whole number >= 0"),
+    ("vimd-export", "--opset", "13", "13 is not a whole number >= 16"),
+]
+
+
+def _required_args(command: str, tmp_path: Path) -> list[str]:
+    """The command's other arguments: a real input for vimd-infer, so only the flag is wrong."""
+    if command == "vimd-export":
+        return ["--checkpoint", str(tmp_path / "run.ckpt"), "--out", str(tmp_path / "out")]
+    seq = tmp_path / "seq"
+    _write_void_sequence(seq, _names(padded=False)[:3])
+    return ["--input", str(seq), "--model", "ga", "--out", str(tmp_path / "out"), "--streaming"]
+
+
+@pytest.mark.parametrize(("command", "flag", "value", "why"), REFUSALS)
+def test_numeric_flags_out_of_range_are_refused(
+    tmp_path: Path, command: str, flag: str, value: str, why: str
+) -> None:
+    """Refused before anything runs (no output; not run as another value): ``--stream-cache 0``
+    ran as 1, ``--min-baseline -1`` was accepted, ``--height 0`` was a ZeroDivisionError deep
+    in the export (74 lines)."""
+    res = _run(command, *_required_args(command, tmp_path), flag, value, cwd=tmp_path)
+    _assert_one_line_refusal(res, f"{command}: error: argument {flag}: {why}")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("command", "flag", "value", "why"), MORE_REFUSALS)
+def test_every_numeric_flag_has_its_range(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    command: str,
+    flag: str,
+    value: str,
+    why: str,
+) -> None:
+    main = {"vimd-infer": infer_main, "vimd-export": export_main}[command]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*_required_args(command, tmp_path), flag, value])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == f"{command}: error: argument {flag}: {why}"
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_infer_accepts_the_edges_of_the_ranges(tmp_path: Path) -> None:
+    """``--stream-cache 1`` and ``--min-baseline 0`` pass the checks: the run goes on and
+    fails on the missing input, not on a flag."""
+    missing = tmp_path / "missing"
+    args = ["--input", str(missing), "--model", "ga", "--out", str(tmp_path / "out")]
+    res = _run("vimd-infer", *args, "--stream-cache", "1", "--min-baseline", "0", cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    assert "argument" not in res.stderr and str(missing) in res.stderr

@@ -51,6 +51,7 @@ from vimd.preparation.indexers import (
     index_tartanair_trajectory,
     index_void_sequence,
 )
+from vimd.workflow.arguments import real_number, whole_number
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
 from vimd.workflow.export.runtimes import INT8_RUNTIMES, RUNTIMES, use_runtime
 from vimd.workflow.runs.model_loader import PARAMETER_FREE, load_model
@@ -364,10 +365,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--prepared-root", type=Path, default=None, help="TartanAir preparation dir")
-    p.add_argument("--height", type=int, default=None)
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--iters", type=int, default=None, help="refinement iterations")
-    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--height", type=whole_number(1), default=None)
+    p.add_argument("--width", type=whole_number(1), default=None)
+    p.add_argument("--iters", type=whole_number(0), default=None, help="refinement iterations")
+    p.add_argument("--batch-size", type=whole_number(1), default=1)
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
     p.add_argument("--no-preview", action="store_true")
     p.add_argument(
@@ -379,7 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument(
         "--calibration-frames",
-        type=int,
+        type=whole_number(1),
         default=16,
         help="frames of the input the int8 runtimes measure activation ranges on",
     )
@@ -400,10 +401,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="frame by frame, each frame encoded once, references from the past frames only",
     )
-    p.add_argument("--stream-cache", type=int, default=4, help="past frames kept with --streaming")
+    p.add_argument(
+        "--stream-cache",
+        type=whole_number(1),
+        default=4,
+        help="past frames kept with --streaming",
+    )
     p.add_argument(
         "--min-baseline",
-        type=float,
+        type=real_number(0.0),
         default=0.10,
         help="preferred reference distance (m) with --streaming",
     )

@@ -7,7 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from vimd.workflow.export.onnx_graph import check_onnx, export_onnx
+from vimd.workflow.arguments import whole_number
+from vimd.workflow.export.onnx_graph import MIN_OPSET, check_onnx, export_onnx
 from vimd.workflow.runs.model_loader import load_model
 
 
@@ -21,12 +22,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--checkpoint", type=Path, required=True, help="Lightning .ckpt of a run")
     p.add_argument("--config", type=Path, default=None, help="run config (default: from the run)")
     p.add_argument("--out", type=Path, required=True, help="output .onnx file")
-    p.add_argument("--iters", type=int, default=3, help="refinement iterations baked in")
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--refs", type=int, default=2, help="number of reference images")
-    p.add_argument("--opset", type=int, default=17)
+    p.add_argument(
+        "--iters", type=whole_number(0), default=3, help="refinement iterations baked in"
+    )
+    p.add_argument("--height", type=whole_number(1), default=240)
+    p.add_argument("--width", type=whole_number(1), default=320)
+    p.add_argument("--batch", type=whole_number(1), default=1)
+    p.add_argument("--refs", type=whole_number(1), default=2, help="number of reference images")
+    p.add_argument("--opset", type=whole_number(MIN_OPSET), default=17)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
     args = p.parse_args(argv)
