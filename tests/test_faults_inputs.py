@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -203,3 +204,72 @@ def test_infer_accepts_the_edges_of_the_ranges(tmp_path: Path) -> None:
     res = _run("vimd-infer", *args, "--stream-cache", "1", "--min-baseline", "0", cwd=tmp_path)
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
     assert "argument" not in res.stderr and str(missing) in res.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Silent 5: vimd-report through symlinks, and NaN runs
+# ---------------------------------------------------------------------------------------------
+
+ENTRY = {"mae": 1.0, "rmse": 2.0, "absrel": 0.1, "imae": 3.0, "irmse": 4.0, "iabsrel": 0.1}
+
+
+def _write_run(run: Path, ablation: str, vimd: dict[str, float]) -> Path:
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "overrides.yaml").write_text(f"- ablation={ablation}\n- seed={run.name}\n")
+    metrics = {"ga": {"0": ENTRY}, "vimd": {"0": vimd, "50": vimd}}
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return run
+
+
+def test_report_visits_each_run_once_through_symlinks(tmp_path: Path) -> None:
+    """A link loop inside the sweep and a second link to a run add no run; a link to a run
+    kept elsewhere adds that run once."""
+    sweep = tmp_path / "sweep"
+    _write_run(sweep / "0", "a", ENTRY)
+    _write_run(sweep / "1", "a", ENTRY)
+    outside = _write_run(tmp_path / "kept_elsewhere" / "2", "a", ENTRY)
+    (sweep / "0" / "loop").symlink_to("..")  # sweep/0/loop -> sweep
+    (sweep / "1" / "loop").symlink_to(sweep / "1")  # a folder that is itself
+    (sweep / "again").symlink_to("0")
+    (sweep / "linked").symlink_to(outside)
+    res = _run("vimd-report", str(sweep), "--out", str(tmp_path / "report"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = (tmp_path / "report" / "runs.csv").read_text().splitlines()[1:]
+    assert sorted({row.split(",")[0] for row in rows}) == [
+        str(sweep / "0"),
+        str(sweep / "1"),
+        str(sweep / "linked"),
+    ]
+    table = (tmp_path / "report" / "table_ablation.md").read_text()
+    assert "| a | Ours |" in table and table.rstrip().endswith("| 3 |")
+
+
+def test_report_leaves_nan_runs_out_of_what_it_says(tmp_path: Path) -> None:
+    """A run with one NaN metric is left out of every mean of its row (its MAE of 5 was
+    averaged in, "3.00 ± 2.83", under "1 of 2 (NaN dropped)"); a row or column whose runs
+    are all NaN is not written as a row of dashes."""
+    sweep = tmp_path / "sweep"
+    _write_run(sweep / "0", "a", ENTRY)
+    _write_run(sweep / "1", "a", dict(ENTRY, mae=5.0, rmse=float("nan")))
+    _write_run(sweep / "2", "b", {k: float("nan") for k in ENTRY})
+    res = _run("vimd-report", str(sweep), "--out", str(tmp_path / "report"), cwd=tmp_path)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    ablation = (tmp_path / "report" / "table_ablation.md").read_text().splitlines()
+    row_a = next(line for line in ablation if line.startswith("| a | Ours |"))
+    cells = [c.strip() for c in row_a.strip("|").split("|")]
+    assert cells[3:7] == ["2.00", "1.00", "4.00", "3.00"], row_a  # RMSE MAE iRMSE iMAE of run 0
+    assert cells[-1] == "1 of 2 (NaN dropped)"
+    assert not any(line.startswith("| b |") for line in ablation), ablation
+    reduction = (tmp_path / "report" / "table_reduction.csv").read_text()
+    header, *rows = reduction.splitlines()
+    assert "Ours (b)" not in header and "nan" not in reduction.lower()
+    assert [r.split(",")[0] for r in rows] == ["0", "50"]
+    assert "MAE Ours (a)" in header
+    mae_a = header.split(",").index("MAE Ours (a)")
+    assert [r.split(",")[mae_a] for r in rows] == ["1.00", "1.00"]
+    for said in (
+        f"run {sweep / '1'} has non-finite (NaN/inf) metrics, not averaged",
+        "b vimd: no run with finite metrics, row left out",
+        "Ours (b): no run with finite metrics, column left out",
+    ):
+        assert said in res.stderr, (said, res.stderr)

@@ -122,6 +122,8 @@ def _write_ablation(
 def _write_reduction(runs: Sequence[Run], out: Path, metrics: Sequence[str]) -> dict[str, Path]:
     """The reduction table (.md, .csv) and a chart of its first metric."""
     t = reduction_table(runs, metrics=metrics)
+    for note in t.notes:
+        print(f"vimd-report: {note}", file=sys.stderr)
     atomic_write_text(out / "table_reduction.md", t.markdown())
     t.write_csv(out / "table_reduction.csv")
     reds = sorted({red for v in t.numbers.values() for red in v}, key=reduction_key)

@@ -7,6 +7,7 @@ declares); :func:`load_metrics` validates it, :func:`find_runs` reads every run 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,6 +99,10 @@ def find_runs(
 ) -> list[Run] | tuple[list[Run], list[tuple[Path, str]]]:
     """Every run below ``sweep_dir`` (sorted by path), with its Hydra metadata when present.
 
+    Symlinked folders are followed (a sweep may be a folder of links to runs), but each real
+    folder and each real ``metrics.json`` is read once, under the first path that reaches it
+    (:func:`metrics_files`): a link loop or a second link to a run adds no run.
+
     A run whose ``metrics.json`` or Hydra records cannot be read (an empty file left by a job
     that died on a full disk, a hand-edited YAML) is skipped, not fatal to the whole sweep:
     ``return_skipped=True`` also returns ``[(metrics.json path, reason), ...]``.
@@ -107,12 +112,7 @@ def find_runs(
         raise FileNotFoundError(f"sweep dir {root} does not exist or is not a directory")
     runs = []
     skipped: list[tuple[Path, str]] = []
-    for mpath in sorted(root.rglob("metrics.json")):
-        # Skip W&B/Hydra internals and earlier reports (relative to the sweep dir, so a sweep
-        # inside a hidden folder such as ~/.cache still works).
-        rel_parts = mpath.relative_to(root).parts[:-1]
-        if any(part.startswith(".") or part in ("wandb", "report") for part in rel_parts):
-            continue
+    for mpath in metrics_files(root):
         try:
             runs.append(_read_run(mpath))
         except (ValueError, OSError, AttributeError, UnicodeDecodeError) as e:
@@ -127,6 +127,37 @@ def find_runs(
             f"no metrics.json below {root}: is it a sweep dir of finished runs?"
         )
     return (runs, skipped) if return_skipped else runs
+
+
+def metrics_files(root: Path) -> list[Path]:
+    """Every ``metrics.json`` below ``root``, sorted, each real file once.
+
+    The folders below ``root`` come first, then those reached through symlinked folders (so a
+    run is named by its own path where it has one); the second walk enters each real folder
+    once (its resolved path), so a link loop ends. W&B/Hydra internals and earlier reports
+    are skipped, judged by the path relative to ``root`` (so a sweep inside a hidden folder
+    such as ~/.cache still works).
+    """
+    seen_files: set[str] = set()
+    found: list[Path] = []
+    for follow_links in (False, True):
+        seen_dirs: set[str] = set()
+        for dirpath, dirnames, filenames in os.walk(root, followlinks=follow_links):
+            here = Path(dirpath)
+            real = os.path.realpath(here)
+            rel_parts = here.relative_to(root).parts
+            if real in seen_dirs or any(
+                p.startswith(".") or p in ("wandb", "report") for p in rel_parts
+            ):
+                dirnames.clear()
+                continue
+            seen_dirs.add(real)
+            dirnames.sort()  # the first path to reach a folder is the same on every run
+            real_file = os.path.realpath(here / "metrics.json")
+            if "metrics.json" in filenames and real_file not in seen_files:
+                seen_files.add(real_file)
+                found.append(here / "metrics.json")
+    return sorted(found)
 
 
 def _read_run(mpath: Path) -> Run:

@@ -74,28 +74,32 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
 
 
-def _runs_cell(
+def _finite(values: dict[str, float], metrics: Sequence[str]) -> bool:
+    return all(math.isfinite(float(values.get(k, "nan"))) for k in metrics)
+
+
+def _averaged_runs(
     runs: Sequence[Run],
     method: str,
     reduction: str,
     metrics: Sequence[str],
     label: str,
     notes: list[str],
-) -> str:
-    """``"2"``, or ``"1 of 2 (NaN dropped)"`` when a run's metric is NaN/inf and so left out
-    of its mean (the run is then named in ``notes``): the count says what was averaged."""
-    dropped = [
-        r
-        for r in runs
-        if any(
-            not math.isfinite(float(r.metrics[method][reduction].get(k, "nan"))) for k in metrics
-        )
-    ]
-    if not dropped:
-        return str(len(runs))
-    for r in dropped:
-        notes.append(f"{label}: run {r.path} has non-finite (NaN/inf) metrics, not averaged")
-    return f"{len(runs) - len(dropped)} of {len(runs)} (NaN dropped)"
+) -> tuple[list[Run], str]:
+    """The runs a row averages, and its Runs cell: ``"2"``, or ``"1 of 2 (NaN dropped)"``.
+
+    A run with any non-finite (NaN/inf) metric of the table is left out of every mean of the
+    row, not only of that metric's, so the count says what each mean is of; the run is named
+    in ``notes``, and so is a row left out because no run is left.
+    """
+    kept = [r for r in runs if _finite(r.metrics[method][reduction], metrics)]
+    for r in runs:
+        if r not in kept:
+            notes.append(f"{label}: run {r.path} has non-finite (NaN/inf) metrics, not averaged")
+    if not kept:
+        notes.append(f"{label}: no run with finite metrics, row left out")
+    cell = str(len(runs)) if len(kept) == len(runs) else f"{len(kept)} of {len(runs)} (NaN dropped)"
+    return kept, cell
 
 
 def _fmt(mean: float, std: float | None = None, digits: int = 2) -> str:
@@ -159,10 +163,10 @@ def ablation_table(
     for b in BASELINES:
         rs = [r for r in runs if reduction in r.metrics.get(b, {})]
         if rs:
-            base_runs[b] = _runs_cell(rs, b, reduction, metrics, METHOD_LABELS[b], notes)
+            rs, base_runs[b] = _averaged_runs(rs, b, reduction, metrics, METHOD_LABELS[b], notes)
+        if rs:
             base_vals[b] = {
-                k: _mean_std([float(r.metrics[b][reduction].get(k, "nan")) for r in rs])[0]
-                for k in metrics
+                k: _mean_std([float(r.metrics[b][reduction][k]) for r in rs])[0] for k in metrics
             }
     header = ["Ablation", "Method", "Loss"] + [METRIC_LABELS[k] for k in metrics]
     header += [f"{METRIC_LABELS[k]} vs {METHOD_LABELS[b]}" for k in metrics for b in base_vals]
@@ -174,13 +178,16 @@ def ablation_table(
         row = ["–", METHOD_LABELS[b], ""] + [_fmt(vals[k]) for k in metrics]
         rows.append(row + ["–"] * (n_ratio + len(switches)) + [base_runs[b]])
     one_method = len({m for _, m in groups}) == 1
-    for (abl, method), rs in sorted(groups.items()):
+    for (abl, method), group in sorted(groups.items()):
+        rs, runs_cell = _averaged_runs(group, method, reduction, metrics, f"{abl} {method}", notes)
+        if not rs:
+            continue
         row = [abl, method_label(method), _loss_name(rs[0].config)]
         # Bar-chart group name: the ablation, plus the method when a sweep mixes methods.
         key = abl if one_method else f"{abl} {method_label(method)}"
         numbers[key] = {}
         for k in metrics:
-            mean, std = _mean_std([float(r.metrics[method][reduction].get(k, "nan")) for r in rs])
+            mean, std = _mean_std([float(r.metrics[method][reduction][k]) for r in rs])
             row.append(_fmt(mean, std))
             numbers[key][k] = mean
         row += [_change(numbers[key][k], base_vals[b][k]) for k in metrics for b in base_vals]
@@ -195,8 +202,12 @@ def ablation_table(
                         break
                 marks.add(mark)
             row.append(marks.pop() if len(marks) == 1 else UNKNOWN)
-        row.append(_runs_cell(rs, method, reduction, metrics, f"{abl} {method}", notes))
+        row.append(runs_cell)
         rows.append(row)
+    if not numbers:
+        raise ValueError(
+            f"no run reports finite model metrics at reduction {reduction!r}: " + "; ".join(notes)
+        )
     return Table(header, rows, numbers, f"Ablations (reduction {reduction} %)", notes)
 
 
@@ -217,7 +228,12 @@ def _change(model: float, base: float) -> str:
 def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS) -> Table:
     """Tab. II: one row per reduction %; per metric one column per method (GA, scaffold, SML,
     then the models; a model trained with several ablations gets one labelled column per
-    ablation), then every model's change against GA and scaffold. Best value in bold."""
+    ablation), then every model's change against GA and scaffold. Best value in bold.
+
+    As in :func:`ablation_table`, a run with a non-finite metric at a reduction is left out of
+    that cell's every metric (named in the notes); a column or a row left without a finite
+    value is left out.
+    """
     abls: dict[str, set[str]] = defaultdict(set)
     for r in runs:
         for m in r.model_methods:
@@ -225,18 +241,35 @@ def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS)
     values: dict[tuple[str, str, str], list[float]] = defaultdict(list)
     columns: list[str] = []
     labels: dict[str, str] = {}
-    reductions: set[str] = set()
+    notes: list[str] = []
+    listed: set[str] = set()
     for r in runs:
         for m, per_red in r.metrics.items():
             split = m not in BASELINES and len(abls[m]) > 1
             col = f"{m}|{r.ablation}" if split else m
-            if col not in columns:
-                columns.append(col)
-                labels[col] = column_label(m, r.ablation if split else None)
+            labels.setdefault(col, column_label(m, r.ablation if split else None))
             for red, vals in per_red.items():
-                reductions.add(red)
+                listed.add(red)
+                if not _finite(vals, metrics):
+                    notes.append(
+                        f"reduction {red} % {labels[col]}: run {r.path} has non-finite (NaN/inf) "
+                        "metrics, not averaged"
+                    )
+                    continue
+                if col not in columns:
+                    columns.append(col)
                 for k in metrics:
-                    values[(red, col, k)].append(float(vals.get(k, "nan")))
+                    values[(red, col, k)].append(float(vals[k]))
+    reductions = {red for red, _, _ in values}
+    notes += [
+        f"{labels[c]}: no run with finite metrics, column left out"
+        for c in labels
+        if c not in columns
+    ]
+    notes += [
+        f"reduction {red} %: no run with finite metrics, row left out"
+        for red in sorted(listed - reductions, key=reduction_key)
+    ]
     # GA, scaffold, SML, then the rest in order of appearance (the paper's column order).
     order = {"ga": 0, "scaffold": 1, "sml": 2}
     seen = {c: i for i, c in enumerate(columns)}
@@ -262,4 +295,4 @@ def reduction_table(runs: Sequence[Run], metrics: Sequence[str] = TABLE_METRICS)
                 numbers.setdefault(f"{k}/{labels[c]}", {})[red] = means[c]
             row += [_change(means[m], means[b]) for m in models for b in base]
         rows.append(row)
-    return Table(header, rows, numbers, title="Sparse point reduction")
+    return Table(header, rows, numbers, title="Sparse point reduction", notes=notes)
