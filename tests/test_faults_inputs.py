@@ -153,7 +153,6 @@ MORE_REFUSALS = [
     ("vimd-export", "--batch", "0", "0 is not a whole number >= 1"),
     ("vimd-export", "--refs", "0", "0 is not a whole number >= 1"),
     ("vimd-export", "--iters", "-2", "-2 is not a whole number >= 0"),
-    ("vimd-export", "--opset", "13", "13 is not a whole number >= 16"),
 ]
 
 

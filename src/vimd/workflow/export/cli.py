@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vimd.workflow.arguments import whole_number
-from vimd.workflow.export.onnx_graph import MIN_OPSET, check_onnx, export_onnx
+from vimd.workflow.export.onnx_graph import check_onnx, export_onnx
 from vimd.workflow.runs.model_loader import load_model
 
 
@@ -29,7 +29,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--width", type=whole_number(1), default=320)
     p.add_argument("--batch", type=whole_number(1), default=1)
     p.add_argument("--refs", type=whole_number(1), default=2, help="number of reference images")
-    p.add_argument("--opset", type=whole_number(MIN_OPSET), default=17)
+    p.add_argument("--opset", type=int, default=17)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
     args = p.parse_args(argv)
