@@ -347,8 +347,8 @@ def _write_outputs(
     return frames
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point of ``vimd-infer``."""
+def _parser() -> argparse.ArgumentParser:
+    """The arguments of ``vimd-infer``; numeric flags are checked against their range."""
     p = argparse.ArgumentParser(
         prog="vimd-infer",
         description="Dense metric depth for a VOID-like folder, a TartanAir trajectory or a bag.",
@@ -414,6 +414,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="preferred reference distance (m) with --streaming",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``vimd-infer``."""
+    p = _parser()
     args = p.parse_args(argv)
     if args.checkpoint is None and args.model not in PARAMETER_FREE:
         p.error("--checkpoint is required (or --model ga / --model scaffold)")
