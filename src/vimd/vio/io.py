@@ -49,7 +49,7 @@ from vimd.data.bags import (
     to_rgb8,
 )
 from vimd.data.calibrations import AR_TABLE_HW, AR_TABLE_K, AR_TABLE_T_CAM_IMU
-from vimd.data.io import read_trajectory
+from vimd.data.io import read_trajectory, sorted_frame_paths
 from vimd.data.openvins import interpolate_poses
 from vimd.data.tartanair import read_tartanair_poses
 from vimd.vio.config import Calibration, check_calibration, read_calibration
@@ -162,7 +162,7 @@ def open_void_sequence(
 ) -> VioInput:
     """A VOID-like sequence folder (see the module docstring); ``imu_path`` and
     ``calibration`` replace the sequence's own ``imu.txt`` and calibration."""
-    images = sorted((seq / "image").glob("*.png"))
+    images = sorted_frame_paths((seq / "image").glob("*.png"))
     if not images:
         raise VioInputError(f"{seq / 'image'}: no *.png frames")
     try:
@@ -217,7 +217,7 @@ def open_tartanair_trajectory(
     max_gap_periods: float = 5.0,
 ) -> VioInput:
     """A TartanAir trajectory folder (see the module docstring)."""
-    images = sorted((traj / "image_left").glob("*_left.png"))
+    images = sorted_frame_paths((traj / "image_left").glob("*_left.png"))
     if not images:
         raise VioInputError(f"{traj / 'image_left'}: no *_left.png images")
     first = _read_rgb_u8(images[0])
