@@ -1,11 +1,14 @@
 """No code from a run folder: the classes a config read from a run folder or a checkpoint may
-name, and the upgrade of the classes that moved since it was written.
+name, the trust switches and weight files it may not set, and the upgrade of the classes that
+moved since it was written.
 
 A run folder's YAML (and the config inside a checkpoint) is data from wherever the folder came
 from: before anything of it is instantiated, :func:`check_targets` allows only classes defined
 in ``vimd``, ``torch.optim`` and the named ``torch.nn`` blocks of :data:`TORCH_NN_BLOCKS` (a
 resume also Lightning's callbacks, loggers and ``Trainer``, and any target of the job's own
-composed config).
+composed config). Its arguments are data too, but some of them decide what is loaded:
+:func:`check_trusted_keys` refuses a config read back whose ``allow_pickle`` (a full unpickle)
+or weight path (``checkpoint``, ``weights_path``, ...) differs from the user's own config.
 """
 
 from __future__ import annotations
@@ -211,4 +214,89 @@ def check_targets(
             "blocks of vimd.workflow.runs.config_safety.TORCH_NN_BLOCKS. If you trust this file, "
             "rebuild the "
             "model from the package's conf/ with explicit options instead"
+        )
+
+
+# Keys that switch a loader to a full unpickle (arbitrary code): only the user's own command
+# line or config may turn them on, never a file read back.
+TRUST_SWITCHES: frozenset[str] = frozenset({"allow_pickle"})
+# Keys that point a model constructor at a file it loads (conf/model and vimd.models): a file
+# read back may only repeat what the user's own config names.
+WEIGHT_PATH_KEYS: frozenset[str] = frozenset(
+    {"checkpoint", "weights_path", "pretrained_path", "pretrained_encoder"}
+)
+_ABSENT = object()
+
+
+def trust_sensitive_keys(node: Any, prefix: str = "", under_model: bool = False) -> list[str]:
+    """Dotted keys (lists as ``.<i>``) of every trust switch of a config, at any depth, and of
+    every weight path below its ``model`` node (``prefix`` ``"model."`` counts as below)."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        node = OmegaConf.to_container(node, resolve=False)
+    under_model = under_model or prefix.startswith("model.")
+    items: list[tuple[Any, Any]] = []
+    if isinstance(node, Mapping):
+        items = list(node.items())
+    elif isinstance(node, (list, tuple)):
+        items = list(enumerate(node))
+    out: list[str] = []
+    for k, v in items:
+        key = f"{prefix}{k}"
+        if isinstance(k, str) and (k in TRUST_SWITCHES or (under_model and k in WEIGHT_PATH_KEYS)):
+            out.append(key)
+        else:
+            out += trust_sensitive_keys(v, key + ".", under_model)
+    return out
+
+
+def _value(cfg: Any, key: str) -> Any:
+    """``key`` of ``cfg`` resolved (its raw value where it does not resolve), or ``_ABSENT``."""
+    if cfg is None:
+        return _ABSENT
+    try:
+        return OmegaConf.select(cfg, key, default=_ABSENT)
+    except Exception:  # noqa: BLE001 - an interpolation that needs a Hydra job: compare the raw
+        return OmegaConf.select(cfg, key, default=_ABSENT, throw_on_resolution_failure=False)
+
+
+def _same(stored: Any, yours: Any) -> bool:
+    if stored is _ABSENT:
+        return True
+    if isinstance(stored, (DictConfig, ListConfig)):
+        stored = OmegaConf.to_container(stored, resolve=False)
+    if isinstance(yours, (DictConfig, ListConfig)):
+        yours = OmegaConf.to_container(yours, resolve=False)
+    # A key the user's config does not have is off / no file.
+    yours = None if yours is _ABSENT else yours
+    if not stored and not yours:  # false, null, "" and 0 all mean off / no file
+        return True
+    return stored == yours
+
+
+def check_trusted_keys(cfg: Any, where: str, yours: DictConfig | None, prefix: str = "") -> None:
+    """Refuse a config from ``where`` (a checkpoint, a run folder) whose trust switch
+    (:data:`TRUST_SWITCHES`) or weight path (:data:`WEIGHT_PATH_KEYS`) differs from what the
+    user's own config names: those come only from the user's command line or config.
+
+    Args:
+        cfg: the config (node) read back, about to be instantiated.
+        where: the file it came from, for the message.
+        yours: the user's own config, rooted like ``prefix + key`` (the composed job config,
+            or the ``--set`` dotlist); ``None``: every switch off, no weights file.
+        prefix: the dotted key of ``cfg`` in its file (``model.``).
+
+    Raises:
+        UnsafeConfigError: one line naming the key, both values and what to do.
+    """
+    for key in trust_sensitive_keys(cfg, prefix):
+        inner = key[len(prefix) :]
+        stored, mine = _value(cfg, inner), _value(yours, key)
+        if _same(stored, mine):
+            continue
+        mine = None if mine is _ABSENT else mine
+        kind = "a trust switch" if key.rsplit(".", 1)[-1] in TRUST_SWITCHES else "a weights file"
+        raise UnsafeConfigError(
+            f"{where}: refusing {key}={stored!r} read back from this file: {key} is {kind}, "
+            f"taken only from your own command line or config (yours: {mine!r}); give "
+            f"{key}=<value> yourself if you trust it"
         )

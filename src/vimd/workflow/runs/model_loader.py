@@ -24,7 +24,12 @@ from vimd.workflow.runs.checkpoint_config import (
     model_config_for_checkpoint,
 )
 from vimd.workflow.runs.checkpoint_files import load_weights
-from vimd.workflow.runs.config_safety import MODEL_MODULES, check_targets, upgrade_moved_targets
+from vimd.workflow.runs.config_safety import (
+    MODEL_MODULES,
+    check_targets,
+    check_trusted_keys,
+    upgrade_moved_targets,
+)
 from vimd.workflow.runs.overrides import plain
 from vimd.workflow.runtime import compose_config
 
@@ -87,11 +92,26 @@ def load_model(
         raise ValueError("load_model: give a checkpoint (or model='ga' / 'scaffold')")
     stored, where = _stored_config(checkpoint, config, who)
     model_cfg = model_config_for_checkpoint(stored, composed, overrides, where, who)
-    # The stored config comes from the checkpoint or its run folder: never run its code.
+    # The stored config comes from the checkpoint or its run folder: never run its code, and
+    # never let it unpickle or load a file the user did not name.
     check_targets(model_cfg, where, MODEL_MODULES, prefix="model.")
+    check_trusted_keys(model_cfg, where, _own_config(config, composed, overrides), "model.")
     module = instantiate(model_cfg)
     load_weights(module, checkpoint)
     return module.eval(), model_cfg
+
+
+def _own_config(
+    config: str | Path | DictConfig | None, composed: DictConfig | None, overrides: Sequence[str]
+) -> DictConfig:
+    """The user's own config a checkpoint's trust switches and weight paths must agree with: a
+    config object passed in, else the job's composed config, else the ``--set`` dotlist (no
+    composed config: every switch off, no weights file unless set there)."""
+    if isinstance(config, DictConfig):
+        return config if "model" in config else OmegaConf.create({"model": config})
+    if composed is not None:
+        return composed
+    return OmegaConf.from_dotlist(list(overrides))
 
 
 def _stored_config(

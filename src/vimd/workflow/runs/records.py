@@ -25,6 +25,7 @@ from vimd.files import atomic_write_text
 from vimd.workflow.runs.config_safety import (
     TRAINING_MODULES,
     check_targets,
+    check_trusted_keys,
     config_targets,
     upgrade_moved_targets,
 )
@@ -78,7 +79,7 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
             f"resume: {output_dir} holds no config_resolved.yaml or .hydra/config.yaml; "
             "it is not a run dir of train.py"
         )
-    restored = upgrade_moved_targets(OmegaConf.load(path), str(path))
+    restored = relocated(upgrade_moved_targets(OmegaConf.load(path), str(path)), output_dir)
     # The run folder's config is rebuilt wholesale (data, model, trainer, callbacks): only
     # allowed classes, plus whatever this job's own composed config names.
     own = [t for _, t in config_targets(cfg)]
@@ -114,7 +115,32 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
                 restored, key, plain(OmegaConf.select(cfg, key)), merge=False, force_add=True
             )
     restored.ckpt_path = cfg.get("ckpt_path")
+    # Trust switches and weight files only as this command's own config names them.
+    check_trusted_keys(restored, str(path), cfg)
     return restored
+
+
+def relocated(restored: DictConfig, output_dir: Path) -> DictConfig:
+    """``restored`` with every path below the run dir it was recorded in (its
+    ``paths.output_dir``) re-pointed at ``output_dir``: a copied or moved run writes only into
+    itself, never into the folder it was copied from."""
+    old = OmegaConf.select(restored, "paths.output_dir", throw_on_resolution_failure=False)
+    if not isinstance(old, str) or old.startswith("${") or Path(old) == output_dir:
+        return restored
+    old_dir, new_dir = old.rstrip("/"), str(output_dir)
+
+    def repoint(node: Any) -> Any:
+        if isinstance(node, Mapping):
+            return {k: repoint(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [repoint(v) for v in node]
+        if isinstance(node, str) and (node == old_dir or node.startswith(old_dir + "/")):
+            return new_dir + node[len(old_dir) :]
+        return node
+
+    moved = repoint(OmegaConf.to_container(restored, resolve=False))
+    log.info("resume: the run recorded in %s continues in %s", old_dir, new_dir)
+    return OmegaConf.create(moved)
 
 
 def write_records(
