@@ -89,9 +89,7 @@ def test_eval_refuses_a_checkpoint_that_turns_on_unpickling(
 ) -> None:
     ckpt, marker = _evil_checkpoint(tmp_path)
     cwd, _ = tiny_run
-    res = run_cli(
-        cwd, "eval.py", f"ckpt_path={ckpt}", *CLI_TINY, f"data.root={synthetic_root}", "model=sml"
-    )
+    res = run_cli(cwd, "eval.py", f"ckpt_path={ckpt}", *CLI_TINY, f"data.root={synthetic_root}")
     _assert_refused(res, "model.net.", marker)
     assert "model.net.checkpoint=" in res.stderr or "model.net.allow_pickle=" in res.stderr
 
@@ -149,6 +147,10 @@ def test_stored_trust_keys_must_equal_the_users_own() -> None:
     check_trusted_keys(OmegaConf.create({"net": {"allow_pickle": True}}), "x", on, "model.")
     with pytest.raises(UnsafeConfigError, match=r"model\.net\.allow_pickle=True"):
         check_trusted_keys(OmegaConf.create({"net": {"allow_pickle": True}}), "x", None, "model.")
+    # Positional arguments would pass the same switch without its name.
+    positional = {"net": {"_target_": "vimd.models.sml.SMLModel", "_args_": ["dpt_hybrid", 150]}}
+    with pytest.raises(UnsafeConfigError, match=r"model\.net\._args_=.*positional arguments"):
+        check_trusted_keys(OmegaConf.create(positional), "x", None, "model.")
 
 
 def _snapshot(folder: Path) -> dict[str, tuple[str, int]]:

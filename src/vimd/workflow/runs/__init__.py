@@ -7,7 +7,8 @@ checkpoint becomes a model again.
   :func:`~vimd.workflow.runs.checkpoint_files.read_checkpoint` (every load in vimd) and the
   newest good checkpoint of a folder;
 * :mod:`~vimd.workflow.runs.config_safety` -- the ``_target_`` allow-list of configs read from
-  run folders and checkpoints, and the upgrade of classes that moved;
+  run folders and checkpoints, the trust switches and weight files they may not set, and the
+  upgrade of classes that moved;
 * :mod:`~vimd.workflow.runs.overrides` -- the current Hydra job's overrides and choices;
 * :mod:`~vimd.workflow.runs.checkpoint_config` -- the config a checkpoint carries and the model
   config it is rebuilt with;

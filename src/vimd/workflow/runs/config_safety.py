@@ -225,12 +225,16 @@ TRUST_SWITCHES: frozenset[str] = frozenset({"allow_pickle"})
 WEIGHT_PATH_KEYS: frozenset[str] = frozenset(
     {"checkpoint", "weights_path", "pretrained_path", "pretrained_encoder"}
 )
+# Positional arguments would pass a switch or a path without its name (SMLModel's
+# ``allow_pickle``, DPTHybridBackbone's ``weights_path``); conf/ never uses them.
+POSITIONAL_KEY = "_args_"
 _ABSENT = object()
 
 
 def trust_sensitive_keys(node: Any, prefix: str = "", under_model: bool = False) -> list[str]:
-    """Dotted keys (lists as ``.<i>``) of every trust switch of a config, at any depth, and of
-    every weight path below its ``model`` node (``prefix`` ``"model."`` counts as below)."""
+    """Dotted keys (lists as ``.<i>``) of every trust switch and ``_args_`` of a config, at any
+    depth, and of every weight path below its ``model`` node (``prefix`` ``"model."`` counts as
+    below)."""
     if isinstance(node, (DictConfig, ListConfig)):
         node = OmegaConf.to_container(node, resolve=False)
     under_model = under_model or prefix.startswith("model.")
@@ -242,7 +246,7 @@ def trust_sensitive_keys(node: Any, prefix: str = "", under_model: bool = False)
     out: list[str] = []
     for k, v in items:
         key = f"{prefix}{k}"
-        if isinstance(k, str) and (k in TRUST_SWITCHES or (under_model and k in WEIGHT_PATH_KEYS)):
+        if k in TRUST_SWITCHES or k == POSITIONAL_KEY or (under_model and k in WEIGHT_PATH_KEYS):
             out.append(key)
         else:
             out += trust_sensitive_keys(v, key + ".", under_model)
@@ -294,7 +298,10 @@ def check_trusted_keys(cfg: Any, where: str, yours: DictConfig | None, prefix: s
         if _same(stored, mine):
             continue
         mine = None if mine is _ABSENT else mine
-        kind = "a trust switch" if key.rsplit(".", 1)[-1] in TRUST_SWITCHES else "a weights file"
+        leaf = key.rsplit(".", 1)[-1]
+        kind = {POSITIONAL_KEY: "positional arguments"}.get(
+            leaf, "a trust switch" if leaf in TRUST_SWITCHES else "a weights file"
+        )
         raise UnsafeConfigError(
             f"{where}: refusing {key}={stored!r} read back from this file: {key} is {kind}, "
             f"taken only from your own command line or config (yours: {mine!r}); give "

@@ -3,8 +3,9 @@ the loader of ``eval.py``, ``vimd-infer``, :func:`vimd.predict`, ``vimd-export``
 benchmarks.
 
 The model config is the checkpoint's own (:mod:`~vimd.workflow.runs.checkpoint_config`), then
-only the model keys the user gave; it is allow-listed (:mod:`~vimd.workflow.runs.config_safety`)
-before it is instantiated, and the weights are checked as they load
+only the model keys the user gave; it is allow-listed (:mod:`~vimd.workflow.runs.config_safety`:
+its classes, and its trust switches and weight files against the user's own config) before it
+is instantiated, and the weights are checked as they load
 (:mod:`~vimd.workflow.runs.checkpoint_files`).
 """
 

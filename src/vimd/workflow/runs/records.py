@@ -5,8 +5,10 @@ Both jobs write ``.hydra/{config,hydra,overrides}.yaml`` and ``config_resolved.y
 themselves (``hydra.output_subdir: null``), after the job has been validated: a resume typed
 without the original overrides restores the run's own config (:func:`restore_run_config`) and
 never rewrites a record before its checkpoint has been shown to fit. Every start of a run
-appends its overrides to ``.hydra/overrides_history.yaml``. A run that fails before it wrote a
-checkpoint or metrics is removed again (:func:`remove_failed_run`).
+appends its overrides to ``.hydra/overrides_history.yaml``. A run folder is relocatable: a
+resume re-points every path of the restored config below the recorded run dir at the one it is
+started in (:func:`relocated`). A run that fails before it wrote a checkpoint or metrics is
+removed again (:func:`remove_failed_run`).
 """
 
 from __future__ import annotations
@@ -125,9 +127,10 @@ def relocated(restored: DictConfig, output_dir: Path) -> DictConfig:
     ``paths.output_dir``) re-pointed at ``output_dir``: a copied or moved run writes only into
     itself, never into the folder it was copied from."""
     old = OmegaConf.select(restored, "paths.output_dir", throw_on_resolution_failure=False)
-    if not isinstance(old, str) or old.startswith("${") or Path(old) == output_dir:
+    new_dir = str(output_dir.absolute())
+    if not isinstance(old, str) or old.startswith("${") or Path(old).absolute() == Path(new_dir):
         return restored
-    old_dir, new_dir = old.rstrip("/"), str(output_dir)
+    old_dir = old.rstrip("/")
 
     def repoint(node: Any) -> Any:
         if isinstance(node, Mapping):
