@@ -5,8 +5,10 @@ Both jobs write ``.hydra/{config,hydra,overrides}.yaml`` and ``config_resolved.y
 themselves (``hydra.output_subdir: null``), after the job has been validated: a resume typed
 without the original overrides restores the run's own config (:func:`restore_run_config`) and
 never rewrites a record before its checkpoint has been shown to fit. Every start of a run
-appends its overrides to ``.hydra/overrides_history.yaml``. A run that fails before it wrote a
-checkpoint or metrics is removed again (:func:`remove_failed_run`).
+appends its overrides to ``.hydra/overrides_history.yaml``. A run folder is relocatable: a
+resume re-points every path of the restored config below the recorded run dir at the one it is
+started in (:func:`relocated`). A run that fails before it wrote a checkpoint or metrics is
+removed again (:func:`remove_failed_run`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from vimd.files import atomic_write_text
 from vimd.workflow.runs.config_safety import (
     TRAINING_MODULES,
     check_targets,
+    check_trusted_keys,
     config_targets,
     upgrade_moved_targets,
 )
@@ -78,7 +81,7 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
             f"resume: {output_dir} holds no config_resolved.yaml or .hydra/config.yaml; "
             "it is not a run dir of train.py"
         )
-    restored = upgrade_moved_targets(OmegaConf.load(path), str(path))
+    restored = relocated(upgrade_moved_targets(OmegaConf.load(path), str(path)), output_dir)
     # The run folder's config is rebuilt wholesale (data, model, trainer, callbacks): only
     # allowed classes, plus whatever this job's own composed config names.
     own = [t for _, t in config_targets(cfg)]
@@ -114,7 +117,33 @@ def restore_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
                 restored, key, plain(OmegaConf.select(cfg, key)), merge=False, force_add=True
             )
     restored.ckpt_path = cfg.get("ckpt_path")
+    # Trust switches and weight files only as this command's own config names them.
+    check_trusted_keys(restored, str(path), cfg)
     return restored
+
+
+def relocated(restored: DictConfig, output_dir: Path) -> DictConfig:
+    """``restored`` with every path below the run dir it was recorded in (its
+    ``paths.output_dir``) re-pointed at ``output_dir``: a copied or moved run writes only into
+    itself, never into the folder it was copied from."""
+    old = OmegaConf.select(restored, "paths.output_dir", throw_on_resolution_failure=False)
+    new_dir = str(output_dir.absolute())
+    if not isinstance(old, str) or old.startswith("${") or Path(old).absolute() == Path(new_dir):
+        return restored
+    old_dir = old.rstrip("/")
+
+    def repoint(node: Any) -> Any:
+        if isinstance(node, Mapping):
+            return {k: repoint(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [repoint(v) for v in node]
+        if isinstance(node, str) and (node == old_dir or node.startswith(old_dir + "/")):
+            return new_dir + node[len(old_dir) :]
+        return node
+
+    moved = repoint(OmegaConf.to_container(restored, resolve=False))
+    log.info("resume: the run recorded in %s continues in %s", old_dir, new_dir)
+    return OmegaConf.create(moved)
 
 
 def write_records(
