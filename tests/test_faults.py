@@ -638,9 +638,9 @@ def test_option_errors_name_the_key(tmp_path: Path) -> None:
     ):
         with pytest.raises(ValueError, match=match):
             VoidDataModule(root=str(tmp_path), **kw)
-    with pytest.raises(ValueError, match=r"eval\.iters: 'abc' is not a whole number"):
+    with pytest.raises(ValueError, match=r"eval\.iters=\[abc\]: 'abc' is not a whole number"):
         parse_iters(["abc"])
-    with pytest.raises(ValueError, match=r"eval\.reduction: 100 % is outside \[0, 100\)"):
+    with pytest.raises(ValueError, match=r"eval\.reduction=\[0,100\]: 100 % is outside \[0, 100\)"):
         parse_reductions([0, 100], 0.0)
     with pytest.raises(ValueError, match=r"eval\.pose_noise"):
         parse_pose_noise([["a", 1]])

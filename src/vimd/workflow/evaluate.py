@@ -34,7 +34,9 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from vimd.data import VimdDataModule
+from vimd.data.io import DatasetError
 from vimd.models.depth_module import DepthModule
+from vimd.models.refiner import VIMDRefiner
 from vimd.ops.uncertainty import UncertaintyEvaluator
 from vimd.results import (
     BASELINES,
@@ -48,15 +50,18 @@ from vimd.results import (
     write_uncertainty_files,
 )
 from vimd.workflow.export.int8 import CALIBRATION_METHODS, calibration_inputs
-from vimd.workflow.export.runtimes import INT8_RUNTIMES, use_runtime
+from vimd.workflow.export.runtimes import INT8_RUNTIMES, RUNTIMES, use_runtime
 from vimd.workflow.runs.checkpoint_files import resolve_ckpt_path
 from vimd.workflow.runs.model_loader import load_model
 from vimd.workflow.runs.overrides import task_overrides
 from vimd.workflow.runs.records import is_fresh, remove_failed_run, write_records
 from vimd.workflow.runtime import (
+    OptionError,
+    check_seed,
     ensure_hydra_config,
     finish_wandb,
     instantiate_group,
+    option_text,
     quiet_third_party,
     to_device,
 )
@@ -84,8 +89,11 @@ def parse_pose_noise(value: Any) -> list[tuple[float, float]]:
         except (TypeError, ValueError):
             pair = []
         if len(pair) != 2 or pair[0] < 0 or pair[1] < 0:
-            raise ValueError(
-                f"eval.pose_noise entries must be [translation_m, rotation_deg] >= 0, got {it!r}"
+            raise OptionError(
+                "eval.pose_noise",
+                value,
+                f"entry {option_text(it)} is not [translation_m, rotation_deg] >= 0; use e.g. "
+                "eval.pose_noise=[[0,0],[0.05,2.5]]",
             )
         out.append((pair[0], pair[1]))
     return out
@@ -100,11 +108,15 @@ def parse_reductions(value: Any, default: float) -> list[float]:
         try:
             pct = float(r)
         except (TypeError, ValueError):
-            raise ValueError(f"eval.reduction: {r!r} is not a number (percent)") from None
+            raise OptionError(
+                "eval.reduction", value, f"{r!r} is not a number (percent of the sparse points)"
+            ) from None
         if not 0.0 <= pct < 100.0:
-            raise ValueError(
-                f"eval.reduction: {pct:g} % is outside [0, 100): removing every sparse point "
-                "leaves GA nothing to fit; use levels such as [0,10,50,80]"
+            raise OptionError(
+                "eval.reduction",
+                value,
+                f"{pct:g} % is outside [0, 100): removing every sparse point leaves GA nothing "
+                "to fit; use levels such as [0,10,50,80]",
             )
         out.append(pct)
     return out
@@ -121,11 +133,68 @@ def parse_iters(value: Any) -> list[int | None]:
             if isinstance(it, bool) or float(it) != int(float(it)) or int(float(it)) < 0:
                 raise ValueError
         except (TypeError, ValueError, OverflowError):
-            raise ValueError(
-                f"eval.iters: {it!r} is not a whole number >= 0 (refinement iterations)"
+            raise OptionError(
+                "eval.iters",
+                value,
+                f"{it!r} is not a whole number >= 0 (refinement iterations); use e.g. "
+                "eval.iters=[0,3]",
             ) from None
         out.append(int(float(it)))
     return out
+
+
+def check_iters_fit(model: DepthModule, value: Any) -> None:
+    """Refuse ``eval.iters`` > 0 for a refiner built without its update (``ablation=no_gru``),
+    before any frame is computed."""
+    net = model.net
+    wanted = [it for it in parse_iters(value) if it]
+    if wanted and isinstance(net, VIMDRefiner) and net.update is None:
+        raise OptionError(
+            "eval.iters",
+            value,
+            f"this {model.method_name} model was built without update iterations (iterations=0, "
+            "e.g. ablation=no_gru): it runs only eval.iters=[0]",
+        )
+
+
+def check_eval_options(cfg: DictConfig) -> None:
+    """Every ``eval.*`` option that needs no model, checked before the data or the model is
+    built: a typo fails in a second with the key named, not after a test pass."""
+    ev = cfg.get("eval") or {}
+    parse_reductions(ev.get("reduction"), 0.0)
+    parse_pose_noise(ev.get("pose_noise"))
+    parse_iters(ev.get("iters"))
+    runtime = str(ev.get("runtime") or "torch")
+    if runtime not in RUNTIMES:
+        raise OptionError("eval.runtime", runtime, f"expected one of {', '.join(RUNTIMES)}")
+    calibration_options(ev.get("calibration"))
+    check_gt_range(cfg)
+
+
+def check_gt_range(cfg: DictConfig) -> None:
+    """``data.gt_min_depth < data.gt_max_depth``: an empty range leaves no pixel to evaluate."""
+    data = cfg.get("data") or {}
+    lo, hi = data.get("gt_min_depth"), data.get("gt_max_depth")
+    if lo is not None and hi is not None and not float(lo) < float(hi):
+        raise OptionError(
+            "data.gt_min_depth",
+            lo,
+            f"the ground-truth range must be below data.gt_max_depth={option_text(hi)} (metres); "
+            "an empty range leaves no pixel to evaluate",
+        )
+
+
+def check_test_images(results: dict[str, dict[str, float]], what: str) -> None:
+    """Refuse a test pass in which no image had a valid ground-truth pixel (every metric NaN):
+    an all-zero ground truth, or a range that excludes all of it."""
+    counts = [int(v.get("n_images", 0)) for v in results.values()]
+    if counts and max(counts) == 0:
+        empty = max(int(v.get("n_empty", 0)) for v in results.values())
+        raise DatasetError(
+            f"{what}: none of the {empty} test images has a valid ground-truth pixel (all zero, "
+            "or outside data.gt_min_depth..data.gt_max_depth and the model's "
+            "eval_min_depth..eval_max_depth): check the dataset's ground-truth files and ranges"
+        )
 
 
 def method_key(
@@ -187,14 +256,14 @@ def calibration_options(node: Any) -> tuple[str, int, str]:
     node = node or {}
     split = str(node.get("split", "train"))
     if split not in ("train", "test"):
-        raise ValueError(f"eval.calibration.split={split!r}; expected train or test")
+        raise OptionError("eval.calibration.split", split, "expected train or test")
     frames = node.get("frames", 16)
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        raise ValueError(f"eval.calibration.frames={frames!r}; expected an integer >= 1")
+        raise OptionError("eval.calibration.frames", frames, "expected an integer >= 1")
     method = str(node.get("method", "minmax"))
     if method not in CALIBRATION_METHODS:
-        raise ValueError(
-            f"eval.calibration.method={method!r}; expected one of {', '.join(CALIBRATION_METHODS)}"
+        raise OptionError(
+            "eval.calibration.method", method, f"expected one of {', '.join(CALIBRATION_METHODS)}"
         )
     return split, frames, method
 
@@ -227,6 +296,7 @@ def run_evaluation(
                     "testing %s: iters=%s pose_noise=%s reduction=%s%%", method, it, noise, red
                 )
                 trainer.test(model, datamodule=datamodule, verbose=False)
+                check_test_images(model.test_results(), "eval.py")
                 for m, vals in model.test_results().items():
                     # The baselines (GA, scaffold) use neither iterations nor poses: one entry
                     # per reduction.
@@ -268,8 +338,10 @@ def evaluate(cfg: DictConfig) -> Results:
     fresh = is_fresh(output_dir)
     loggers: list[Any] = []
     try:
-        if cfg.get("seed") is not None:
-            L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        check_eval_options(cfg)
+        seed = check_seed(cfg.get("seed"))
+        if seed is not None:
+            L.seed_everything(seed, workers=True, verbose=False)
         datamodule = instantiate(cfg.data)
         if not isinstance(datamodule, VimdDataModule):
             raise TypeError(
@@ -291,10 +363,13 @@ def evaluate(cfg: DictConfig) -> Results:
         ev_cfg = cfg.get("eval") or {}
         trainable = any(p.requires_grad for p in model.parameters())
         if ckpt is None and trainable and method != "ga":
-            raise ValueError(
-                f"eval.py with model={method} needs ckpt_path=<file.ckpt | run dir>; only "
-                "model=ga evaluates without a checkpoint"
+            raise OptionError(
+                "ckpt_path",
+                None,
+                f"model={method} needs ckpt_path=<file.ckpt | run dir>; only model=ga and "
+                "model=scaffold evaluate without a checkpoint",
             )
+        check_iters_fit(model, ev_cfg.get("iters"))
         # The refiner in another runtime (its exported graph), to measure what deployment
         # changes; GA and the scaffold stay in torch.
         runtime = str(ev_cfg.get("runtime") or "torch")

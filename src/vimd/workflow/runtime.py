@@ -27,7 +27,7 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.loggers import Logger, WandbLogger
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from vimd.data.io import DatasetError
 from vimd.files import WriteError
@@ -157,16 +157,66 @@ def quiet_third_party() -> None:
         logging.getLogger(name).addFilter(tips)
 
 
+class OptionError(ValueError):
+    """An option of the job (a ``key=value`` of the command line or the config) it cannot run
+    with; the message is ``<key>=<value>: <what to do>``, checked before any frame is computed
+    where the option allows it."""
+
+    def __init__(self, key: str, value: Any, advice: str) -> None:
+        super().__init__(f"{key}={option_text(value)}: {advice}")
+        self.key = key
+        self.value = value
+
+
+def option_text(value: Any) -> str:
+    """``value`` as a user types it on the command line (``[[0.1]]``, ``100``, ``abc``)."""
+    if isinstance(value, ListConfig | DictConfig):
+        value = OmegaConf.to_container(value)
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(option_text(v) for v in value) + "]"
+    return str(value)
+
+
+def check_seed(value: Any) -> int | None:
+    """``seed`` as an int in numpy's range ``[0, 2**32 - 1]`` (``None``: unseeded)."""
+    if value is None:
+        return None
+    try:
+        if isinstance(value, bool) or float(value) != int(float(value)):
+            raise ValueError
+        seed = int(float(value))
+    except (TypeError, ValueError, OverflowError):
+        seed = -1
+    if not 0 <= seed <= 2**32 - 1:
+        raise OptionError(
+            "seed", value, "expected a whole number in [0, 4294967295], or null (unseeded)"
+        )
+    return seed
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors whose message says all a user needs: printed alone, without a traceback."""
-    return (DatasetError, RunConfigError, FileNotFoundError, WriteError)
+    return (DatasetError, RunConfigError, OptionError, FileNotFoundError, WriteError)
+
+
+def one_line(message: str) -> str:
+    """``message`` on one line: a library's multi-line text (torch's list of mismatched
+    weights) joined with ``; ``, so the error stays the last and only line a user reads."""
+    return "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
 
 
 def run_cli(job: Callable[[DictConfig], Any], cfg: DictConfig, prog: str) -> Any:
-    """Run ``job(cfg)``; a user error (missing dataset, bad resume, missing file) prints one
-    line ``<prog>: <message>`` and exits with status 2 instead of a traceback."""
+    """Run ``job(cfg)``; a user error (a bad option, missing dataset, bad resume, missing file,
+    full disk) prints one line ``<prog>: error: <message>`` and exits with status 2 instead
+    of a traceback."""
     try:
         return job(cfg)
     except user_errors() as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(str(e))}", file=sys.stderr)
         raise SystemExit(2) from None

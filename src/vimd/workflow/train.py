@@ -19,6 +19,7 @@ in-memory weights) -> write the metrics files and print the GA-vs-model table.
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +44,19 @@ from vimd.workflow.runs.records import (
     write_records,
 )
 from vimd.workflow.runtime import (
+    OptionError,
+    check_seed,
     ensure_hydra_config,
     finish_wandb,
     instantiate_group,
+    option_text,
     quiet_third_party,
 )
 
 log = logging.getLogger(__name__)
+
+# The per-step cosine schedule (conf/model/scheduler/cosine.yaml), whose steps are checked.
+_COSINE = "vimd.models.schedules.WarmupCosineLR"
 
 
 def plain_config(cfg: DictConfig) -> dict[str, Any]:
@@ -79,6 +86,62 @@ def collect_test_results(
     return {m: {reduction_key(reduction): clean_metrics(v)} for m, v in per_method.items()}
 
 
+def _number(node: Any, key: str) -> tuple[str, Any]:
+    """``(the key a user sets, its value)`` of ``node[key]``: ``optim.lr`` when the model's
+    ``lr`` is the ``${optim.lr}`` interpolation, else the node's own key."""
+    target = node._get_full_key(key)
+    if OmegaConf.is_interpolation(node, key):
+        target = str(node._get_node(key)._value()).strip("${}")
+    return target, node.get(key)
+
+
+def _as_float(key: str, value: Any, advice: str) -> float:
+    try:
+        if isinstance(value, bool):
+            raise ValueError
+        number = float(value)
+    except (TypeError, ValueError):
+        raise OptionError(key, value, f"not a number; {advice}") from None
+    if not math.isfinite(number):
+        raise OptionError(key, value, advice)
+    return number
+
+
+def check_train_options(cfg: DictConfig) -> None:
+    """The optimiser's learning rate and the cosine schedule's steps, checked before the data,
+    the model or a run record is made (else they fail after the first batch, or inside
+    Lightning, with a traceback)."""
+    model = cfg.get("model") or {}
+    optimizer = model.get("optimizer")
+    if isinstance(optimizer, DictConfig) and "lr" in optimizer:
+        key, value = _number(optimizer, "lr")
+        if _as_float(key, value, "use a learning rate >= 0, e.g. 1e-4") < 0:
+            raise OptionError(key, value, "the learning rate must be >= 0, e.g. 1e-4")
+    scheduler = model.get("scheduler")
+    if not isinstance(scheduler, DictConfig) or scheduler.get("_target_") != _COSINE:
+        return
+    key, total = _number(scheduler, "total_steps")
+    advice = (
+        "the cosine schedule decays over the run's optimiser steps: set trainer.max_steps=N "
+        "(N > 0) or model.scheduler.total_steps=N, or use model/scheduler=step"
+    )
+    steps = _as_float(key, total, advice)
+    if steps <= 0:
+        raise OptionError(key, total, advice)
+    warmup = _as_float("model.scheduler.warmup_steps", scheduler.get("warmup_steps", 0), "")
+    if not 0 <= warmup < steps:
+        raise OptionError(
+            "model.scheduler.warmup_steps",
+            scheduler.get("warmup_steps"),
+            f"must be in [0, {key}={option_text(total)})",
+        )
+    ratio = _as_float("model.scheduler.final_lr_ratio", scheduler.get("final_lr_ratio", 0.05), "")
+    if not 0.0 <= ratio <= 1.0:
+        raise OptionError(
+            "model.scheduler.final_lr_ratio", ratio, "must be in [0, 1] (of the base rate)"
+        )
+
+
 def train(cfg: DictConfig) -> float | None:
     """Train and test one configuration; returns the best ``val/model/imae`` (or, without
     training, the test ``imae`` of the model) for sweepers, ``None`` when neither exists.
@@ -105,8 +168,10 @@ def train(cfg: DictConfig) -> float | None:
         if resumed:
             cfg = restore_run_config(cfg, output_dir)
             log.info("resuming the run in %s with its recorded config", output_dir)
-        if cfg.get("seed") is not None:
-            L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        check_train_options(cfg)
+        seed = check_seed(cfg.get("seed"))
+        if seed is not None:
+            L.seed_everything(seed, workers=True, verbose=False)
 
         log.info("Instantiating datamodule <%s>", cfg.data._target_)
         datamodule: L.LightningDataModule = instantiate(cfg.data)
