@@ -27,9 +27,12 @@ class WriteError(OSError):
     """Writing a file failed; the message names the file, and the previous file is intact."""
 
 
-def _describe(err: OSError) -> str:
+def _describe(err: OSError, path: Path) -> str:
     if err.errno == errno_mod.ENOSPC:
-        return "no space left on the device (free space or write elsewhere)"
+        return (
+            f"no space left on {path.parent} while writing {path.name} (free space or write "
+            "elsewhere)"
+        )
     return err.strerror or str(err)
 
 
@@ -70,7 +73,9 @@ def atomic_open(path: str | Path, tmp_path: str | Path | None = None) -> Iterato
             tmp = str(tmp_path)
         f = open(tmp, "wb")  # noqa: SIM115 - closed below, before the rename
     except OSError as err:
-        raise WriteError(err.errno, f"cannot write {path}: {_describe(err)}", str(path)) from err
+        raise WriteError(
+            err.errno, f"cannot write {path}: {_describe(err, path)}", str(path)
+        ) from err
     try:
         try:
             yield f
@@ -84,7 +89,8 @@ def atomic_open(path: str | Path, tmp_path: str | Path | None = None) -> Iterato
         if isinstance(err, OSError) and not isinstance(err, WriteError):
             raise WriteError(
                 err.errno,
-                f"cannot write {path}: {_describe(err)}; the previous file (if any) is unchanged",
+                f"cannot write {path}: {_describe(err, path)}; the previous file (if any) is "
+                "unchanged",
                 str(path),
             ) from err
         raise

@@ -157,6 +157,23 @@ def check_iters_fit(model: DepthModule, value: Any) -> None:
         )
 
 
+def check_references_fit(model: DepthModule, data: Any) -> None:
+    """Refuse data with fewer reference frames per target (``data.references``) than the
+    refiner was built for (``model.net.num_refs``), before any frame is computed."""
+    net = model.net
+    refs = (data or {}).get("references")
+    if not isinstance(net, VIMDRefiner) or refs is None:
+        return
+    have = len(_as_list(refs, []))
+    if have < net.num_refs:
+        raise OptionError(
+            "data.references",
+            refs,
+            f"{have} reference frame(s) per target, but this model was built for "
+            f"model.net.num_refs={net.num_refs}: give as many, e.g. data.references=[-1,1]",
+        )
+
+
 def check_eval_options(cfg: DictConfig) -> None:
     """Every ``eval.*`` option that needs no model, checked before the data or the model is
     built: a typo fails in a second with the key named, not after a test pass."""
@@ -370,6 +387,7 @@ def evaluate(cfg: DictConfig) -> Results:
                 "model=scaffold evaluate without a checkpoint",
             )
         check_iters_fit(model, ev_cfg.get("iters"))
+        check_references_fit(model, cfg.get("data"))
         # The refiner in another runtime (its exported graph), to measure what deployment
         # changes; GA and the scaffold stay in torch.
         runtime = str(ev_cfg.get("runtime") or "torch")

@@ -218,5 +218,7 @@ def run_cli(job: Callable[[DictConfig], Any], cfg: DictConfig, prog: str) -> Any
     try:
         return job(cfg)
     except user_errors() as e:
-        print(f"{prog}: error: {one_line(str(e))}", file=sys.stderr)
+        # A WriteError's own text names the file; str() would add "[Errno 28]" and the path.
+        text = e.strerror if isinstance(e, WriteError) and e.strerror else str(e)
+        print(f"{prog}: error: {one_line(text)}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -21,7 +21,7 @@ import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from vimd.files import atomic_open
-from vimd.workflow.runs.errors import CheckpointError
+from vimd.workflow.runs.errors import CheckpointError, CheckpointMismatchError
 
 CHECKSUM_KEY = "vimd_state_dict_sha256"
 CHECKPOINT_SUFFIX = ".ckpt"
@@ -171,7 +171,15 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         target = Path(path)
         checkpoint[CHECKSUM_KEY] = state_dict_checksum(checkpoint.get("state_dict", {}))
         with atomic_open(target, tmp_path=target.with_name(target.name + ".tmp")) as f:
-            torch.save(checkpoint, f)
+            try:
+                torch.save(checkpoint, f)
+            except RuntimeError as e:
+                # A failed write inside torch's zip writer (a full disk) surfaces as its
+                # "[enforce fail at inline_container.cc]"; the OSError behind it names the
+                # cause, and atomic_open turns it into a WriteError naming the file.
+                if isinstance(e.__context__, OSError):
+                    raise e.__context__ from e
+                raise
 
     def load_checkpoint(
         self, path: Any, map_location: Any = None, weights_only: bool | None = None
@@ -192,10 +200,13 @@ def load_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
     try:
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as e:
-        msg = str(e)
+        msg = "; ".join(line.strip() for line in str(e).splitlines() if line.strip())
         if len(msg) > 600:
             msg = msg[:600] + " ..."
-        raise RuntimeError(f"checkpoint {p} does not fit the configured model: {msg}") from e
+        raise CheckpointMismatchError(
+            f"checkpoint {p} does not fit the configured model (a model.* override that "
+            f"changes a layer, or a checkpoint of another model): {msg}"
+        ) from e
     return ckpt
 
 

@@ -15,3 +15,8 @@ class CheckpointError(RunConfigError):
 class UnsafeConfigError(RunConfigError):
     """A config read from a run folder or checkpoint names a ``_target_`` outside the
     allow-list (:func:`check_targets`)."""
+
+
+class CheckpointMismatchError(RunConfigError, RuntimeError):
+    """A checkpoint's weights do not fit the configured model (another shape or other keys);
+    a ``RuntimeError`` as torch's own ``load_state_dict`` error."""
