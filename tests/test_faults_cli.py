@@ -230,9 +230,14 @@ def test_training_on_a_full_disk_says_so_in_one_line(
         "hydra.run.dir=logs/full",
     ]
     res = run_cli(cwd, "-c", _TRAIN_ON_A_FULL_DISK, *args, timeout=300)
-    line = _assert_one_line_refusal(res, "train.py", 2, "no space left on ")
-    assert "checkpoints while writing " in line and ".ckpt" in line
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    # Lightning's notes of the started training precede it; ours is the last line and one.
+    line = res.stderr.strip().splitlines()[-1]
+    assert line.startswith("train.py: error: cannot write "), res.stderr[-3000:]
+    checkpoints = cwd / "logs" / "full" / "checkpoints"
+    assert f"no space left on {checkpoints} while writing epoch_000" in line
     assert "inline_container" not in res.stderr + res.stdout
+    assert res.stderr.count("train.py: error:") == 1
 
 
 def test_all_zero_ground_truth_is_refused_naming_the_cause() -> None:
@@ -245,3 +250,32 @@ def test_all_zero_ground_truth_is_refused_naming_the_cause() -> None:
     with pytest.raises(DatasetError, match=r"none of the 2 test images has a valid ground-truth"):
         check_test_images({"ga": values, "vimd": values}, "eval.py")
     check_test_images({"ga": dict(values, n_images=1.0)}, "eval.py")  # one image is enough
+
+
+_ON_A_READ_ONLY_DISK = """
+import errno, os, pathlib, runpy, sys
+read_only = sys.argv[1]
+real_mkdir = pathlib.Path.mkdir
+
+def mkdir(self, *args, **kwargs):
+    if str(self).startswith(read_only):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+    return real_mkdir(self, *args, **kwargs)
+
+pathlib.Path.mkdir = mkdir
+sys.argv = sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("script", ["train.py", "eval.py"])
+def test_a_read_only_log_folder_is_one_line(tmp_path: Path, script: str) -> None:
+    """``paths.log_dir`` on a read-only disk: the run folder Hydra would create is refused in
+    one line naming it (it was Hydra's ``OSError`` traceback, outside the job)."""
+    cwd = cli_workdir(tmp_path)
+    read_only = tmp_path / "read_only"
+    args = [f"paths.log_dir={read_only}", "model=ga", "logger=none"]
+    res = run_cli(cwd, "-c", _ON_A_READ_ONLY_DISK, str(read_only), script, *args, timeout=120)
+    line = _assert_one_line_refusal(res, script, 2, f"hydra.run.dir={read_only}/")
+    assert "cannot create the run folder (Read-only file system)" in line
+    assert "paths.log_dir=<dir>" in line and not read_only.exists()

@@ -11,6 +11,10 @@ sweep:
 # (vimd.workflow.runs.records.write_records) once the job has been validated, so a mistyped
 # resume never overwrites a run's record.
 output_subdir: null
+# A run folder that cannot be created (a read-only log folder): one line and exit status 2.
+callbacks:
+  writable_run_dir:
+    _target_: vimd.workflow.runtime.WritableRunDir
 job:
   chdir: false
   config:

@@ -8,11 +8,13 @@ noise and the command-line entry points' error handling.
   ``hydra`` node.
 * :func:`instantiate_group`, :func:`to_device`, :func:`finish_wandb`, :func:`quiet_third_party`.
 * :func:`run_cli` and :func:`user_errors`: ``train.py`` and ``eval.py`` print a user error as
-  one line instead of a traceback.
+  one line instead of a traceback; :class:`OptionError` is the error of a bad ``key=value``,
+  :class:`WritableRunDir` the refusal of a run folder that cannot be created.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import sys
@@ -25,6 +27,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
 from hydra.utils import instantiate
 from lightning.pytorch.loggers import Logger, WandbLogger
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
@@ -209,6 +212,35 @@ def one_line(message: str) -> str:
     """``message`` on one line: a library's multi-line text (torch's list of mismatched
     weights) joined with ``; ``, so the error stays the last and only line a user reads."""
     return "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
+
+
+class WritableRunDir(Callback):
+    """Hydra callback (``conf/hydra/default.yaml``): a run or sweep folder that cannot be
+    created (a read-only or full log folder) is refused in one line with exit status 2,
+    before Hydra's own ``mkdir`` fails with a traceback, outside any job's error handling."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self._create(config, "hydra.run.dir")
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self._create(config, "hydra.sweep.dir")
+
+    @staticmethod
+    def _create(config: DictConfig, key: str) -> None:
+        folder = Path(str(OmegaConf.select(config, key)))
+        try:
+            folder.mkdir(parents=True, exist_ok=True)  # as Hydra does next, so nothing new
+            if not os.access(folder, os.W_OK):  # an existing folder on a read-only disk
+                raise PermissionError(errno.EACCES, "not writable")
+        except OSError as err:
+            prog = Path(sys.argv[0]).name or "vimd"
+            print(
+                f"{prog}: error: {key}={folder}: cannot create the run folder "
+                f"({err.strerror or err}): give a writable folder with {key}=<dir> or "
+                "paths.log_dir=<dir>",
+                file=sys.stderr,
+            )
+            raise SystemExit(2) from None
 
 
 def run_cli(job: Callable[[DictConfig], Any], cfg: DictConfig, prog: str) -> Any:
