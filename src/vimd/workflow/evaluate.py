@@ -57,6 +57,7 @@ from vimd.workflow.runs.overrides import task_overrides
 from vimd.workflow.runs.records import is_fresh, remove_failed_run, write_records
 from vimd.workflow.runtime import (
     OptionError,
+    check_depth_ranges,
     check_seed,
     ensure_hydra_config,
     finish_wandb,
@@ -185,20 +186,7 @@ def check_eval_options(cfg: DictConfig) -> None:
     if runtime not in RUNTIMES:
         raise OptionError("eval.runtime", runtime, f"expected one of {', '.join(RUNTIMES)}")
     calibration_options(ev.get("calibration"))
-    check_gt_range(cfg)
-
-
-def check_gt_range(cfg: DictConfig) -> None:
-    """``data.gt_min_depth < data.gt_max_depth``: an empty range leaves no pixel to evaluate."""
-    data = cfg.get("data") or {}
-    lo, hi = data.get("gt_min_depth"), data.get("gt_max_depth")
-    if lo is not None and hi is not None and not float(lo) < float(hi):
-        raise OptionError(
-            "data.gt_min_depth",
-            lo,
-            f"the ground-truth range must be below data.gt_max_depth={option_text(hi)} (metres); "
-            "an empty range leaves no pixel to evaluate",
-        )
+    check_depth_ranges(cfg)
 
 
 def check_test_images(results: dict[str, dict[str, float]], what: str) -> None:

@@ -203,6 +203,35 @@ def check_seed(value: Any) -> int | None:
     return seed
 
 
+# (node, low key, high key) of the depth ranges (m) whose low end must be below the high end.
+_DEPTH_RANGES = (
+    ("data", "gt_min_depth", "gt_max_depth"),
+    ("data", "sparse_min_depth", "sparse_max_depth"),
+    ("model", "eval_min_depth", "eval_max_depth"),
+    ("model", "sparse_min_depth", "sparse_max_depth"),
+    ("model", "min_depth", "max_depth"),
+)
+
+
+def check_depth_ranges(cfg: DictConfig) -> None:
+    """Every depth range of ``data`` and ``model`` non-empty, before anything is built: an
+    inverted ground-truth range leaves no pixel to evaluate (every metric NaN)."""
+    for node_key, lo_key, hi_key in _DEPTH_RANGES:
+        node = cfg.get(node_key)
+        if not isinstance(node, DictConfig):
+            continue
+        lo, hi = node.get(lo_key), node.get(hi_key)
+        if not isinstance(lo, int | float) or not isinstance(hi, int | float):
+            continue
+        if not 0 <= lo < hi:
+            raise OptionError(
+                f"{node_key}.{lo_key}",
+                lo,
+                f"the range must satisfy 0 <= {node_key}.{lo_key} < {node_key}.{hi_key}="
+                f"{option_text(hi)} (metres); an empty range leaves no pixel to use",
+            )
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors whose message says all a user needs: printed alone, without a traceback."""
     return (DatasetError, RunConfigError, OptionError, FileNotFoundError, WriteError)

@@ -45,6 +45,7 @@ from vimd.workflow.runs.records import (
 )
 from vimd.workflow.runtime import (
     OptionError,
+    check_depth_ranges,
     check_seed,
     ensure_hydra_config,
     finish_wandb,
@@ -169,6 +170,7 @@ def train(cfg: DictConfig) -> float | None:
             cfg = restore_run_config(cfg, output_dir)
             log.info("resuming the run in %s with its recorded config", output_dir)
         check_train_options(cfg)
+        check_depth_ranges(cfg)
         seed = check_seed(cfg.get("seed"))
         if seed is not None:
             L.seed_everything(seed, workers=True, verbose=False)
