@@ -273,7 +273,7 @@ def test_eval_runtime_runs_the_exported_graph_with_the_torch_metrics(
         # The model is not GA in disguise, so equal metrics mean the graph computed the same.
         assert abs(ref["vimd"]["0"]["mae"] - ref["ga"]["0"]["mae"]) > 1e-3 * ref["ga"]["0"]["mae"]
         tmp = tmp_path_factory.mktemp("rt_bad")
-        with pytest.raises(ValueError, match="eval.runtime: runtime 'tensorrt'"):
+        with pytest.raises(ValueError, match=r"eval\.runtime=tensorrt: expected one of torch"):
             evaluate(compose("eval", [*base, "eval.runtime=tensorrt"], tmp))
         with pytest.raises(ValueError, match="eval.runtime=onnxruntime .*none to export"):
             evaluate(
