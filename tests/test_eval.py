@@ -324,10 +324,10 @@ def test_eval_int8_runtime_is_calibrated_on_frames_the_test_never_sees(
         assert len(test_graphs) == 1 and test_graphs != graphs  # other frames, other ranges
         tmp = tmp_path_factory.mktemp("i8_bad")
         bad = {
-            "split=val": "eval.calibration.split='val'; expected train or test",
-            "method=kl": "eval.calibration.method='kl'; expected one of minmax",
-            "frames=0": "eval.calibration.frames=0; expected an integer >= 1",
-            "frames=many": "eval.calibration.frames='many'",
+            "split=val": "eval.calibration.split=val: expected train or test",
+            "method=kl": "eval.calibration.method=kl: expected one of minmax",
+            "frames=0": "eval.calibration.frames=0: expected an integer >= 1",
+            "frames=many": "eval.calibration.frames=many: expected an integer",
         }
         for override, message in bad.items():
             with pytest.raises(ValueError, match=re.escape(message)):
