@@ -240,6 +240,30 @@ def test_vio_on_a_bag_with_a_damaged_chunk_is_one_line(small_bag: Path, tmp_path
     assert "cannot read the bag" in line and "truncated or damaged" in line
 
 
+def test_ar_table_extraction_of_a_damaged_bag_is_one_line(small_bag: Path, tmp_path: Path) -> None:
+    """``vimd-prepare ar_table`` read the window's messages past the wrapper that names the bag
+    (rosbags' ``ReaderError`` traceback); now the same one line as ``vimd-vio``."""
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(small_bag.with_name("table1_groundtruth.txt"), root)
+    bag = root / "table1.bag"
+    data = bytearray(small_bag.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 2000] = b"\xff" * 2000
+    bag.write_bytes(bytes(data))
+    cmd = ["ar_table", "--root", str(root), "--cache-root", str(tmp_path / "cache")]
+    res = subprocess.run(
+        [sys.executable, "-c", "import sys; from vimd.workflow.prepare_cli import main; "
+         "sys.exit(main(sys.argv[1:]))", *cmd, "--sequences", "table1"],
+        capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    errors = [line for line in res.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and errors[0].startswith("vimd-prepare ar_table: error: "), res.stderr
+    assert str(bag) in errors[0] and "truncated or damaged" in errors[0]
+
+
 def test_a_plain_pickle_is_named_for_what_it_is(tmp_path: Path) -> None:
     """``pickle.dump`` output is no torch.save file: torch.load fails on it even with
     allow_pickle ("Invalid magic number"), so that advice would be wrong too."""

@@ -30,7 +30,15 @@ from typing import Any
 
 import numpy as np
 
-from vimd.data.bags import decode_image, header_stamp, imu_row, open_reader, to_depth_m, to_rgb8
+from vimd.data.bags import (
+    decode_image,
+    header_stamp,
+    imu_row,
+    open_reader,
+    read_messages,
+    to_depth_m,
+    to_rgb8,
+)
 from vimd.data.frame import Frame
 from vimd.data.io import (
     DatasetError,
@@ -263,10 +271,10 @@ def _read_window(
     by_topic = {c.topic: c for c in reader.connections}
     conns = [by_topic[t] for t in topics]
     # The window starts at the first colour frame's stamp (+ window_start_s).
-    first = next(iter(reader.messages(connections=[by_topic[color_topic]])), None)
+    first = next(read_messages(reader, bag, [by_topic[color_topic]]), None)
     if first is None:
         raise DatasetError(f"{bag}: colour topic {color_topic!r} has no messages")
-    first_msg = reader.deserialize(first[2], first[0].msgtype)
+    first_msg = first[2]
     t_first = header_stamp(first_msg, first[1])
     color_hw = (int(first_msg.height), int(first_msg.width))
     # Read only the window (plus 2 s margins, in bag record time) so a one-minute window
@@ -279,8 +287,7 @@ def _read_window(
     depth_t: list[float] = []
     imu_rows: list[list[float]] = []
     hw: tuple[int, int] | None = None
-    for conn, t_ns, raw in reader.messages(connections=conns, start=start, stop=stop):
-        msg = reader.deserialize(raw, conn.msgtype)
+    for conn, t_ns, msg in read_messages(reader, bag, conns, start=start, stop=stop):
         t = header_stamp(msg, t_ns)
         if conn.topic == imu_topic:
             imu_rows.append(imu_row(msg, t_ns))
